@@ -1,0 +1,15 @@
+//! Perception: scene sources (closed-loop world on CommonRoad maps + NGSIM traffic), expert, sensors.
+
+pub mod commonroad;
+pub mod map;
+pub mod scenarios;
+pub mod world;
+
+/// Data root: `--data`, else `$DIVER_DATA`, else `../shared/data` relative to the working dir.
+pub fn data_root(flag: Option<&std::path::Path>) -> std::path::PathBuf {
+    if let Some(p) = flag {
+        return p.to_path_buf();
+    }
+    std::env::var_os("DIVER_DATA")
+        .map_or_else(|| std::path::PathBuf::from("../shared/data"), Into::into)
+}

@@ -1,0 +1,71 @@
+//! Lanes derived from lanelets: centerline, bounds, width profile and polygon.
+
+use diver_geom::{P2, Polyline, polygon};
+
+use crate::commonroad::Lanelet;
+
+/// Samples per lane used to derive the centerline from the two bounds.
+const CENTER_SAMPLES: usize = 32;
+
+/// One lanelet with its derived geometry.
+#[derive(Debug, Clone)]
+pub struct Lane {
+    pub id: i64,
+    pub centerline: Polyline,
+    pub left: Polyline,
+    pub right: Polyline,
+    /// Lane width at the centerline samples (`CENTER_SAMPLES` equally spaced).
+    pub widths: Vec<f64>,
+    /// Closed ring: left bound forward, right bound backward.
+    pub polygon: Vec<P2>,
+    pub bbox: (P2, P2),
+    pub left_marking: Option<String>,
+    pub right_marking: Option<String>,
+}
+
+impl Lane {
+    /// Derives a lane; `None` if a bound degenerates to a point.
+    pub fn from_lanelet(l: &Lanelet) -> Option<Lane> {
+        let left = Polyline::new(l.left.points.iter().copied())?;
+        let right = Polyline::new(l.right.points.iter().copied())?;
+        // Centerline: midpoints of both bounds sampled at equal arc-length fractions.
+        let lp = left.resample(CENTER_SAMPLES);
+        let rp = right.resample(CENTER_SAMPLES);
+        let mids: Vec<P2> = lp
+            .iter()
+            .zip(&rp)
+            .map(|(a, b)| P2::from((a.coords + b.coords) * 0.5))
+            .collect();
+        let widths = lp.iter().zip(&rp).map(|(a, b)| (a - b).norm()).collect();
+        let centerline = Polyline::new(mids)?;
+        let mut ring: Vec<P2> = left.points().to_vec();
+        ring.extend(right.points().iter().rev());
+        let bbox = polygon::bounds(&ring)?;
+        Some(Lane {
+            id: l.id,
+            centerline,
+            left,
+            right,
+            widths,
+            polygon: ring,
+            bbox,
+            left_marking: l.left.marking.clone(),
+            right_marking: l.right.marking.clone(),
+        })
+    }
+
+    /// Width at arc length `s` of the centerline (nearest sample).
+    pub fn width_at(&self, s: f64) -> f64 {
+        let f = (s / self.centerline.length()).clamp(0.0, 1.0);
+        let i = (f * (self.widths.len() - 1) as f64).round() as usize;
+        self.widths[i.min(self.widths.len() - 1)]
+    }
+
+    pub fn mean_width(&self) -> f64 {
+        self.widths.iter().sum::<f64>() / self.widths.len() as f64
+    }
+
+    pub fn length(&self) -> f64 {
+        self.centerline.length()
+    }
+}

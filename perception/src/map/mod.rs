@@ -1,0 +1,144 @@
+//! Road maps derived from CommonRoad lanelet networks: lanes, the routable lane graph and the
+//! drivable area.
+
+pub mod drivable;
+pub mod graph;
+pub mod lanes;
+
+use diver_geom::{OrientedBox, P2, Polyline, wrap_angle};
+
+pub use drivable::DrivableArea;
+pub use graph::{Edge, LaneGraph};
+pub use lanes::Lane;
+
+use crate::commonroad::Scenario;
+
+#[derive(Debug, thiserror::Error)]
+pub enum MapError {
+    #[error("{0}: no usable lanelets")]
+    Empty(String),
+}
+
+/// A lane-level road map.
+#[derive(Debug, Clone)]
+pub struct RoadMap {
+    pub name: String,
+    pub lanes: Vec<Lane>,
+    pub graph: LaneGraph,
+    pub drivable: DrivableArea,
+    /// Road boundaries: lane bounds with no same-direction neighbour on that side.
+    pub edges: Vec<Polyline>,
+    /// References to lanelets missing from the file (dropped).
+    pub dangling_refs: usize,
+}
+
+/// Where a pose sits on the map.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LanePos {
+    pub lane: usize,
+    pub s: f64,
+    pub lateral: f64,
+    /// Heading relative to the centerline.
+    pub heading_error: f64,
+}
+
+impl RoadMap {
+    pub fn from_scenario(sc: &Scenario) -> Result<RoadMap, MapError> {
+        let name = sc
+            .file
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let pairs: Vec<_> = sc
+            .lanelets
+            .iter()
+            .filter_map(|l| Lane::from_lanelet(l).map(|lane| (l, lane)))
+            .collect();
+        if pairs.is_empty() {
+            return Err(MapError::Empty(name));
+        }
+        let lanelets: Vec<_> = pairs.iter().map(|p| p.0).collect();
+        let lanes: Vec<Lane> = pairs.iter().map(|p| p.1.clone()).collect();
+        let (graph, dangling_refs) =
+            LaneGraph::build(&lanelets, lanes.iter().map(Lane::length).collect());
+        let drivable = DrivableArea::build(&lanes);
+        let mut edges = Vec::new();
+        for (i, l) in lanes.iter().enumerate() {
+            if graph.left[i].is_none() {
+                edges.push(l.left.clone());
+            }
+            if graph.right[i].is_none() {
+                edges.push(l.right.clone());
+            }
+        }
+        Ok(RoadMap {
+            name,
+            lanes,
+            graph,
+            drivable,
+            edges,
+            dangling_refs,
+        })
+    }
+
+    pub fn is_drivable(&self, p: P2) -> bool {
+        self.drivable.contains(&self.lanes, p)
+    }
+
+    /// A box is on the road when its corners and centre are.
+    pub fn box_on_road(&self, b: &OrientedBox) -> bool {
+        self.is_drivable(b.center) && b.corners().iter().all(|c| self.is_drivable(*c))
+    }
+
+    /// The lane that best explains a pose: holds the point, heading aligned within 90°,
+    /// smallest |lateral| + heading penalty; falls back to the nearest lane within 10 m.
+    pub fn locate(&self, p: P2, yaw: f64) -> Option<LanePos> {
+        let score = |lp: &LanePos| lp.lateral.abs() + 4.0 * lp.heading_error.abs();
+        let pos = |i: usize| {
+            let pr = self.lanes[i].centerline.project(p);
+            let he = wrap_angle(yaw - self.lanes[i].centerline.heading_at(pr.s));
+            LanePos {
+                lane: i,
+                s: pr.s,
+                lateral: pr.lateral,
+                heading_error: he,
+            }
+        };
+        let inside = self
+            .drivable
+            .lanes_at(&self.lanes, p)
+            .map(pos)
+            .filter(|lp| lp.heading_error.abs() < std::f64::consts::FRAC_PI_2)
+            .min_by(|a, b| score(a).total_cmp(&score(b)));
+        inside.or_else(|| {
+            self.drivable
+                .candidates(p)
+                .iter()
+                .map(|&i| pos(i))
+                .filter(|lp| {
+                    lp.heading_error.abs() < std::f64::consts::FRAC_PI_2 && lp.lateral.abs() < 10.0
+                })
+                .min_by(|a, b| score(a).total_cmp(&score(b)))
+        })
+    }
+
+    /// Centerline of a lane sequence joined into one polyline.
+    pub fn path_centerline(&self, seq: &[usize]) -> Option<Polyline> {
+        let mut it = seq.iter();
+        let first = self.lanes.get(*it.next()?)?.centerline.clone();
+        Some(it.fold(first, |acc, &i| acc.concat(&self.lanes[i].centerline)))
+    }
+
+    /// Axis-aligned extent of the map.
+    pub fn bounds(&self) -> (P2, P2) {
+        self.lanes.iter().fold(
+            (self.lanes[0].bbox.0, self.lanes[0].bbox.1),
+            |(lo, hi), l| {
+                (
+                    P2::new(lo.x.min(l.bbox.0.x), lo.y.min(l.bbox.0.y)),
+                    P2::new(hi.x.max(l.bbox.1.x), hi.y.max(l.bbox.1.y)),
+                )
+            },
+        )
+    }
+}
