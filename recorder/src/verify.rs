@@ -1,0 +1,193 @@
+//! Deterministic replay: feed every recorded scene to a planner loaded with the weights
+//! version and seed that produced the recorded plan, and compare the plans bit for bit.
+//!
+//! This crate cannot depend on the planner (process crates never depend on each other), so the
+//! planner comes in as a [`PlanOracle`]; the `diver` binary wires the real one.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use diver_bus::{OwnedFrame, topics};
+
+use crate::error::{RecorderError, Result};
+use crate::session::{Frames, Recorded};
+
+/// One recorded scene with everything needed to plan it again exactly.
+#[derive(Debug)]
+pub struct RecordedScene<'a> {
+    /// The scene frame exactly as the planner received it.
+    pub scene: &'a OwnedFrame,
+    /// Weights version of the recorded plan.
+    pub weights_version: u64,
+    /// That version's safetensors bytes (attachment `weights/v<N>.safetensors`), if recorded.
+    pub weights: Option<&'a [u8]>,
+    /// `plan_info` of the recorded plan: seed, stochastic (0/1), weights version, scene sequence.
+    pub plan_info: [i64; 4],
+    /// Every metadata record of the session (launch file, seeds, model config, ...).
+    pub metadata: &'a BTreeMap<String, BTreeMap<String, String>>,
+}
+
+/// A planner that answers a recorded scene with a plan frame.
+pub trait PlanOracle {
+    fn plan(&mut self, scene: &RecordedScene<'_>) -> anyhow::Result<OwnedFrame>;
+}
+
+impl<F> PlanOracle for F
+where
+    F: FnMut(&RecordedScene<'_>) -> anyhow::Result<OwnedFrame>,
+{
+    fn plan(&mut self, scene: &RecordedScene<'_>) -> anyhow::Result<OwnedFrame> {
+        self(scene)
+    }
+}
+
+/// The outcome of a verification.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct VerifyReport {
+    /// Scenes whose recorded plan was compared with a fresh one.
+    pub frames_compared: u64,
+    /// Of those, plans that differ in any bit of any tensor (or in weights version).
+    pub mismatches: u64,
+    /// Recorded scenes without a recorded plan (not compared).
+    pub unanswered: u64,
+    /// The first few mismatches, described.
+    pub details: Vec<String>,
+    /// Weights versions used.
+    pub weights_versions: Vec<u64>,
+}
+
+/// Mismatch descriptions kept in the report.
+const MAX_DETAILS: usize = 10;
+
+/// The weights attachments of a session by version.
+pub fn weights_by_version(path: &Path) -> Result<BTreeMap<u64, Vec<u8>>> {
+    let mut out = BTreeMap::new();
+    for r in Frames::open(path)? {
+        if let Recorded::Attachment { name, data, .. } = r?
+            && let Some(v) = parse_weights_name(&name)
+        {
+            out.insert(v, data);
+        }
+    }
+    Ok(out)
+}
+
+/// `weights/v<N>.safetensors` → N.
+pub fn parse_weights_name(name: &str) -> Option<u64> {
+    name.strip_prefix("weights/v")?
+        .strip_suffix(".safetensors")?
+        .parse()
+        .ok()
+}
+
+/// Re-plans every recorded scene that has a recorded plan and compares the two.
+pub fn verify(path: &Path, oracle: &mut impl PlanOracle) -> Result<VerifyReport> {
+    // Pass 1: recorded plans keyed by (world, scene sequence), weights, metadata.
+    let mut plans: HashMap<(u64, u64), OwnedFrame> = HashMap::new();
+    let mut weights: BTreeMap<u64, Vec<u8>> = BTreeMap::new();
+    let mut metadata: BTreeMap<String, BTreeMap<String, String>> = BTreeMap::new();
+    for r in Frames::open(path)? {
+        match r? {
+            Recorded::Frame(f) if f.spec.name == topics::PLAN.name => {
+                let h = f.frame.header();
+                plans.insert((h.frame_id, h.reply_to), f.frame);
+            }
+            Recorded::Attachment { name, data, .. } => {
+                if let Some(v) = parse_weights_name(&name) {
+                    weights.insert(v, data);
+                }
+            }
+            Recorded::Metadata { name, fields } => {
+                metadata.entry(name).or_default().extend(fields);
+            }
+            Recorded::Frame(_) => {}
+        }
+    }
+    // Pass 2: each scene in file order through the oracle.
+    let mut report = VerifyReport::default();
+    let mut versions = std::collections::BTreeSet::new();
+    for r in Frames::open(path)? {
+        let Recorded::Frame(f) = r? else { continue };
+        if f.spec.name != topics::SCENE.name {
+            continue;
+        }
+        let h = f.frame.header();
+        let Some(recorded) = plans.get(&(h.frame_id, h.sequence)) else {
+            report.unanswered += 1;
+            continue;
+        };
+        let rec_view = recorded.view(false).map_err(|source| RecorderError::BadFrame {
+            topic: topics::PLAN.name.into(),
+            log_time: f.log_time,
+            source,
+        })?;
+        let mut plan_info = [0i64; 4];
+        if let Ok(info) = rec_view.i64("plan_info") {
+            for (d, s) in plan_info.iter_mut().zip(info.data) {
+                *d = *s;
+            }
+        }
+        let version = recorded.header().weights_version;
+        versions.insert(version);
+        let scene = RecordedScene {
+            scene: &f.frame,
+            weights_version: version,
+            weights: weights.get(&version).map(Vec::as_slice),
+            plan_info,
+            metadata: &metadata,
+        };
+        let fresh = oracle.plan(&scene).map_err(|e| {
+            RecorderError::Invalid(format!(
+                "planner failed on scene {} of world {}: {e:#}",
+                h.sequence, h.frame_id
+            ))
+        })?;
+        report.frames_compared += 1;
+        if let Some(why) = compare(recorded, &fresh) {
+            report.mismatches += 1;
+            if report.details.len() < MAX_DETAILS {
+                report.details.push(format!(
+                    "scene {} (world {}): {why}",
+                    h.sequence, h.frame_id
+                ));
+            }
+        }
+    }
+    report.weights_versions = versions.into_iter().collect();
+    Ok(report)
+}
+
+/// Compares two plan frames tensor by tensor, bit for bit; `None` when identical.
+pub fn compare(recorded: &OwnedFrame, fresh: &OwnedFrame) -> Option<String> {
+    if recorded.header().weights_version != fresh.header().weights_version {
+        return Some(format!(
+            "weights version {} vs {}",
+            recorded.header().weights_version,
+            fresh.header().weights_version
+        ));
+    }
+    let (a, b) = match (recorded.view(false), fresh.view(false)) {
+        (Ok(a), Ok(b)) => (a, b),
+        (_, Err(e)) => return Some(format!("fresh plan is not a valid frame: {e}")),
+        (Err(e), _) => return Some(format!("recorded plan is not a valid frame: {e}")),
+    };
+    for ta in a.tensors() {
+        let Some(tb) = b.tensors().find(|t| t.name == ta.name) else {
+            return Some(format!("tensor '{}' missing from the fresh plan", ta.name));
+        };
+        if ta.dtype != tb.dtype || ta.shape != tb.shape {
+            return Some(format!(
+                "tensor '{}': {:?}{:?} vs {:?}{:?}",
+                ta.name, ta.dtype, ta.shape, tb.dtype, tb.shape
+            ));
+        }
+        if let Some(i) = ta.bytes.iter().zip(tb.bytes).position(|(x, y)| x != y) {
+            let elem = i / ta.dtype.size();
+            return Some(format!("tensor '{}' differs first at element {elem}", ta.name));
+        }
+    }
+    if let Some(extra) = b.tensors().find(|t| !a.has(t.name)) {
+        return Some(format!("fresh plan has an extra tensor '{}'", extra.name));
+    }
+    None
+}
