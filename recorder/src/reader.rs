@@ -19,6 +19,8 @@ use crate::error::{RecorderError, Result};
 const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 const OP_CHUNK: u8 = 0x06;
 const OP_DATA_END: u8 = 0x0F;
+/// Largest uncompressed chunk accepted (the writer targets 8 MiB; a frame is at most 32 MiB).
+const MAX_CHUNK: u64 = 1 << 30;
 
 /// One record of interest, owned.
 #[derive(Debug, Clone)]
@@ -184,20 +186,29 @@ impl McapFileReader {
             .map_err(|e| self.corrupt(at, format!("record 0x{op:02x}: {e}")))?;
         match record {
             Record::Chunk { header, data } => {
+                // The decompressor allocates `uncompressed_size` up front: refuse absurd sizes
+                // (a damaged header) before it does.
+                if header.uncompressed_size > MAX_CHUNK
+                    || (header.compression.is_empty()
+                        && header.uncompressed_size != header.compressed_size)
+                {
+                    return Err(self.corrupt(
+                        at,
+                        format!(
+                            "chunk claims {} uncompressed bytes from {} ({})",
+                            header.uncompressed_size, header.compressed_size, header.compression
+                        ),
+                    ));
+                }
                 self.pending.push_back(Item::Chunk {
                     offset: at,
                     compression: header.compression.clone(),
                     compressed: header.compressed_size,
                     uncompressed: header.uncompressed_size,
                 });
-                let chunk = mcap::read::ChunkReader::new(header, &data)
-                    .map_err(|e| self.corrupt(at, format!("chunk: {e}")))?;
-                for rec in chunk {
-                    let rec = rec.map_err(|e| self.corrupt(at, format!("chunk: {e}")))?;
-                    if let Some(item) = to_item(rec) {
-                        self.pending.push_back(item);
-                    }
-                }
+                let raw = decompress_chunk(&header, &data).map_err(|why| self.corrupt(at, why))?;
+                parse_chunk_records(&raw, &mut self.pending)
+                    .map_err(|why| self.corrupt(at, format!("chunk: {why}")))?;
             }
             Record::Footer(_) => {
                 let mut magic = [0u8; 8];
@@ -301,4 +312,60 @@ fn read_up_to(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
         }
     }
     Ok(n)
+}
+
+/// Decompresses a chunk and checks its length and CRC, so its records are parsed only from
+/// bytes known to be what the writer wrote.
+fn decompress_chunk(
+    header: &mcap::records::ChunkHeader,
+    data: &[u8],
+) -> std::result::Result<Vec<u8>, String> {
+    let raw = match header.compression.as_str() {
+        "" => data.to_vec(),
+        "zstd" => zstd::bulk::decompress(data, header.uncompressed_size as usize)
+            .map_err(|e| format!("chunk does not decompress: {e}"))?,
+        other => return Err(format!("unsupported chunk compression '{other}'")),
+    };
+    if raw.len() as u64 != header.uncompressed_size {
+        return Err(format!(
+            "chunk decompresses to {} bytes, its header says {}",
+            raw.len(),
+            header.uncompressed_size
+        ));
+    }
+    if header.uncompressed_crc != 0 {
+        let crc = crc32fast::hash(&raw);
+        if crc != header.uncompressed_crc {
+            return Err(format!(
+                "chunk CRC mismatch: stored 0x{:08x}, computed 0x{crc:08x}",
+                header.uncompressed_crc
+            ));
+        }
+    }
+    Ok(raw)
+}
+
+/// The records inside a decompressed chunk.
+fn parse_chunk_records(raw: &[u8], out: &mut VecDeque<Item>) -> std::result::Result<(), String> {
+    let mut pos = 0usize;
+    while pos < raw.len() {
+        let Some(head) = raw.get(pos..pos + 9) else {
+            return Err(format!("record header cut off at chunk byte {pos}"));
+        };
+        let op = head[0];
+        let mut len = [0u8; 8];
+        len.copy_from_slice(&head[1..]);
+        let len = u64::from_le_bytes(len);
+        let body = usize::try_from(len)
+            .ok()
+            .and_then(|n| raw.get(pos + 9..(pos + 9).checked_add(n)?))
+            .ok_or_else(|| format!("record at chunk byte {pos} overruns the chunk"))?;
+        let rec = mcap::parse_record(op, body)
+            .map_err(|e| format!("record 0x{op:02x} at chunk byte {pos}: {e}"))?;
+        if let Some(item) = to_item(rec) {
+            out.push_back(item);
+        }
+        pos += 9 + body.len();
+    }
+    Ok(())
 }

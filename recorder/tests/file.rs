@@ -1,0 +1,230 @@
+//! The session file on its own: exact bytes, Foxglove channels, metadata and attachments,
+//! an independent Python reader, unfinished and corrupt files, recover, verify.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use common::*;
+use diver_bus::topics;
+use diver_recorder::reader::{Item, McapFileReader};
+use diver_recorder::{Frames, Recorded, RecorderError, SessionWriter, WriterOptions};
+use prost::Message as _;
+
+const STEPS: u64 = 20;
+
+fn session(name: &str) -> (std::path::PathBuf, u64) {
+    let dir = tmp_dir(name);
+    let path = dir.join("session.mcap");
+    let scenes = write_session(&path, STEPS, 100, WriterOptions::default());
+    (path, scenes)
+}
+
+#[test]
+fn exact_channels_return_the_bytes_as_recorded() {
+    let (path, scenes) = session("exact");
+    let mut seen = 0;
+    let mut step_of_world = [0u64; 2];
+    for r in Frames::open(&path).unwrap() {
+        let Recorded::Frame(f) = r.unwrap() else { continue };
+        if f.spec.name != topics::SCENE.name {
+            continue;
+        }
+        let world = f.frame.header().frame_id;
+        let want = scene(world, f.frame.header().sequence, step_of_world[world as usize]);
+        step_of_world[world as usize] += 1;
+        assert_eq!(f.frame.header().as_bytes(), want.header().as_bytes());
+        assert_eq!(f.frame.payload(), want.payload());
+        seen += 1;
+    }
+    assert_eq!(seen, scenes);
+}
+
+#[test]
+fn info_lists_channels_metadata_and_weights_attachments() {
+    let (path, scenes) = session("info");
+    let info = diver_recorder::info(&path).unwrap();
+    assert!(info.complete && info.warning.is_none());
+    assert_eq!(info.channel("scene").unwrap().messages, scenes);
+    assert_eq!(info.channel("plan").unwrap().messages, scenes);
+    assert_eq!(info.channel("/viz/w0/scene").unwrap().messages, scenes / 2);
+    assert_eq!(info.channel("/viz/w1/cam2").unwrap().messages, scenes / 2);
+    assert!(info.channel("/viz/map").unwrap().messages >= 2, "map is re-published");
+    assert!(info.channel("/plot/rewards").is_some() && info.channel("/plot/metrics").is_some());
+    let names: Vec<&str> = info.attachments.iter().map(|a| a.name.as_str()).collect();
+    assert_eq!(names, ["weights/v1.safetensors", "weights/v2.safetensors"]);
+    let config = info.metadata.iter().find(|(n, _)| n == "diver.config").unwrap();
+    assert!(config.1["seeds"].contains("planner"));
+    assert!((info.duration_s() - 2.0).abs() < 0.01, "{}", info.duration_s());
+    let text = diver_recorder::info::render(&info);
+    assert!(text.contains("weights/v2.safetensors") && text.contains("foxglove.SceneUpdate"));
+    println!("{text}");
+}
+
+#[test]
+fn foxglove_channels_decode_with_prost() {
+    let (path, _) = session("prost");
+    let mut schemas: BTreeMap<u16, String> = BTreeMap::new();
+    let mut channel_schema: BTreeMap<u16, (String, String)> = BTreeMap::new();
+    let mut decoded = 0;
+    for item in McapFileReader::open(&path).unwrap() {
+        match item.unwrap() {
+            Item::Schema { id, name, .. } => {
+                schemas.insert(id, name);
+            }
+            Item::Channel { id, schema_id, topic, .. } => {
+                channel_schema.insert(id, (topic, schemas[&schema_id].clone()));
+            }
+            Item::Message { channel_id, data, .. } => {
+                let (topic, schema) = &channel_schema[&channel_id];
+                match schema.as_str() {
+                    "foxglove.SceneUpdate" => {
+                        let u = foxglove::messages::SceneUpdate::decode(data.as_slice()).unwrap();
+                        if topic.ends_with("/scene") {
+                            let agents = u.entities.iter().find(|e| e.id == "agents").unwrap();
+                            assert_eq!(agents.cubes.len(), 3, "only valid agents");
+                            let refs = u.entities.iter().find(|e| e.id == "ref_gts").unwrap();
+                            assert_eq!(refs.lines.len(), 6);
+                        }
+                        if topic.ends_with("/plan") {
+                            let modes = &u.entities[0];
+                            assert_eq!(modes.lines.len(), M);
+                            let chosen = modes.lines.last().unwrap();
+                            assert!(chosen.thickness > modes.lines[0].thickness);
+                        }
+                        decoded += 1;
+                    }
+                    "foxglove.FrameTransform" => {
+                        let tf = foxglove::messages::FrameTransform::decode(data.as_slice()).unwrap();
+                        assert_eq!(tf.parent_frame_id, "world");
+                        decoded += 1;
+                    }
+                    "foxglove.RawImage" => {
+                        let img = foxglove::messages::RawImage::decode(data.as_slice()).unwrap();
+                        assert_eq!((img.width, img.height, img.data.len()), (W as u32, H as u32, W * H * 3));
+                        decoded += 1;
+                    }
+                    _ => {}
+                }
+            }
+            _ => {}
+        }
+    }
+    assert!(decoded > 0);
+}
+
+#[test]
+fn python_reference_reader_decodes_every_foxglove_channel_and_the_exact_scene() {
+    let Some(py) = python() else { return };
+    let (path, scenes) = session("python");
+    let out = run_py(py, "check_mcap.py", &[&path]);
+    let info = diver_recorder::info(&path).unwrap();
+    for c in &info.channels {
+        assert_eq!(out["channels"][&c.topic].as_u64(), Some(c.messages), "{}", c.topic);
+    }
+    assert_eq!(out["exact"]["frames"].as_u64(), Some(scenes));
+    assert_eq!(out["exact"]["tensors"]["cameras"], serde_json::json!([NC, H, W, 3]));
+    assert!(out["foxglove"]["foxglove.SceneUpdate"].as_u64().unwrap() > 0);
+    assert!(out["foxglove"]["foxglove.RawImage"].as_u64().unwrap() > 0);
+    assert!(out["foxglove"]["json"].as_u64().unwrap() > 0);
+    println!("python checker: {out}");
+}
+
+/// Writes `flushed` steps and flushes, then more frames that never reach a flush, and drops
+/// the writer without finishing (what `kill -9` leaves on disk). Returns scenes flushed.
+fn unfinished(path: &Path, flushed: u64) -> u64 {
+    let mut w = SessionWriter::create(path, WriterOptions::default()).unwrap();
+    let mut seq = 0;
+    for step in 0..flushed + 30 {
+        if step == flushed {
+            w.flush().unwrap();
+        }
+        let s = scene(0, seq, step);
+        seq += 1;
+        w.write_frame(&topics::SCENE, &s.view(false).unwrap(), T0 + step * 1000).unwrap();
+    }
+    std::mem::forget(w);
+    flushed
+}
+
+#[test]
+fn unfinished_file_is_read_up_to_the_last_flush_and_recovered() {
+    let dir = tmp_dir("unfinished");
+    let killed = dir.join("killed.mcap");
+    let flushed = unfinished(&killed, 25);
+    let info = diver_recorder::info(&killed).unwrap();
+    assert!(!info.complete);
+    assert!(info.warning.as_deref().unwrap().contains("unfinished"), "{:?}", info.warning);
+    let scenes = info.channel("scene").unwrap().messages;
+    assert!(scenes >= flushed, "{scenes} < {flushed}");
+    let out = dir.join("recovered.mcap");
+    let report = diver_recorder::recover(&killed, &out).unwrap();
+    assert!(!report.input_complete);
+    let rec = diver_recorder::info(&out).unwrap();
+    assert!(rec.complete);
+    assert_eq!(rec.channel("scene").unwrap().messages, scenes);
+    if let Some(py) = python() {
+        let k = run_py(py, "check_killed.py", &[&killed]);
+        assert!(k["channels"]["scene"].as_u64().unwrap() >= flushed, "{k}");
+        let r = run_py(py, "check_mcap.py", &[&out]);
+        assert_eq!(r["exact"]["frames"].as_u64(), Some(scenes));
+    }
+}
+
+#[test]
+fn corrupt_bytes_are_an_error_naming_the_offset() {
+    let (path, _) = session("corrupt");
+    let good = std::fs::read(&path).unwrap();
+    let mid = good.len() / 2;
+    let mut bad = good.clone();
+    for b in &mut bad[mid..mid + 64] {
+        *b ^= 0x5a;
+    }
+    let bad_path = path.with_file_name("bad.mcap");
+    std::fs::write(&bad_path, &bad).unwrap();
+    match diver_recorder::info(&bad_path) {
+        Err(RecorderError::Corrupt { offset, why }) => {
+            assert!(offset as usize <= mid + 64, "offset {offset} after the damage at {mid}");
+            let msg = RecorderError::Corrupt { offset, why }.to_string();
+            assert!(msg.contains(&offset.to_string()), "{msg}");
+            println!("{msg}");
+        }
+        other => panic!("expected a corrupt-file error, got {other:?}"),
+    }
+    // Damage anywhere: an error or a tolerant read, never a panic.
+    for k in 1..40 {
+        let at = good.len() * k / 40;
+        let mut bad = good.clone();
+        for b in &mut bad[at..(at + 16).min(good.len())] {
+            *b = b.wrapping_add(0x33);
+        }
+        std::fs::write(&bad_path, &bad).unwrap();
+        let _ = diver_recorder::info(&bad_path);
+        let _ = Frames::open(&bad_path).map(|f| f.count());
+    }
+    std::fs::write(&bad_path, b"not an mcap file").unwrap();
+    assert!(matches!(diver_recorder::info(&bad_path), Err(RecorderError::NotMcap { .. })));
+}
+
+#[test]
+fn verify_reproduces_recorded_plans_and_catches_a_different_planner() {
+    let (path, scenes) = session("verify");
+    let weights = diver_recorder::verify::weights_by_version(&path).unwrap();
+    assert_eq!(weights.keys().copied().collect::<Vec<_>>(), [1, 2]);
+    let mut same = |s: &diver_recorder::RecordedScene<'_>| -> anyhow::Result<diver_bus::OwnedFrame> {
+        anyhow::ensure!(s.weights == Some(weights_bytes(s.weights_version).as_slice()), "weights");
+        anyhow::ensure!(s.metadata["diver.config"].contains_key("seeds"), "config");
+        Ok(plan_for(s.scene, s.weights_version, s.plan_info[0]))
+    };
+    let report = diver_recorder::verify(&path, &mut same).unwrap();
+    assert_eq!(report.frames_compared, scenes);
+    assert_eq!(report.mismatches, 0, "{:?}", report.details);
+    assert_eq!(report.weights_versions, [1, 2]);
+    let mut other = |s: &diver_recorder::RecordedScene<'_>| -> anyhow::Result<diver_bus::OwnedFrame> {
+        Ok(plan_for(s.scene, s.weights_version, s.plan_info[0] + 1))
+    };
+    let report = diver_recorder::verify(&path, &mut other).unwrap();
+    assert_eq!(report.mismatches, scenes);
+    assert!(report.details[0].contains("modes"), "{:?}", report.details);
+}
