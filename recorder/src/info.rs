@@ -173,7 +173,12 @@ const MAX_VALUE: usize = 120;
 /// Renders an [`Info`] like `mcap info`.
 pub fn render(info: &Info) -> String {
     let mut s = String::new();
-    let _ = writeln!(s, "file:        {} ({:.2} MiB)", info.path, mib(info.file_bytes));
+    let _ = writeln!(
+        s,
+        "file:        {} ({:.2} MiB)",
+        info.path,
+        mib(info.file_bytes)
+    );
     let _ = writeln!(s, "library:     {}", info.library);
     let _ = writeln!(s, "profile:     {}", info.profile);
     let status = match &info.warning {
@@ -190,7 +195,11 @@ pub fn render(info: &Info) -> String {
     }
     let _ = writeln!(s, "chunks:      {}", info.chunks);
     for (name, (c, u)) in &info.compression {
-        let ratio = if *u > 0 { 100.0 * *c as f64 / *u as f64 } else { 0.0 };
+        let ratio = if *u > 0 {
+            100.0 * *c as f64 / *u as f64
+        } else {
+            0.0
+        };
         let name = if name.is_empty() { "none" } else { name };
         let _ = writeln!(
             s,
@@ -200,10 +209,19 @@ pub fn render(info: &Info) -> String {
         );
     }
     let _ = writeln!(s, "channels:");
-    let width = info.channels.iter().map(|c| c.topic.len()).max().unwrap_or(0);
+    let width = info
+        .channels
+        .iter()
+        .map(|c| c.topic.len())
+        .max()
+        .unwrap_or(0);
     let dur = info.duration_s();
     for c in &info.channels {
-        let hz = if dur > 0.0 { c.messages as f64 / dur } else { 0.0 };
+        let hz = if dur > 0.0 {
+            c.messages as f64 / dur
+        } else {
+            0.0
+        };
         let _ = writeln!(
             s,
             "  ({:>2}) {:<width$}  {:>7} msgs ({:>7.2} Hz) {:>9.2} MiB : {} [{}] / {}",

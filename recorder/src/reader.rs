@@ -97,7 +97,8 @@ impl McapFileReader {
             .len();
         let mut source = BufReader::with_capacity(1 << 20, file);
         let mut magic = [0u8; 8];
-        let got = read_up_to(&mut source, &mut magic).map_err(|e| RecorderError::io("read", path, e))?;
+        let got =
+            read_up_to(&mut source, &mut magic).map_err(|e| RecorderError::io("read", path, e))?;
         if got < 8 || &magic != MAGIC {
             return Err(RecorderError::NotMcap {
                 path: path.display().to_string(),

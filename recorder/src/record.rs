@@ -132,7 +132,10 @@ fn session_metadata(
         "diver.session",
         BTreeMap::from([
             ("recorder".into(), env!("CARGO_PKG_VERSION").into()),
-            ("contract_version".into(), diver_bus::CONTRACT_VERSION.to_string()),
+            (
+                "contract_version".into(),
+                diver_bus::CONTRACT_VERSION.to_string(),
+            ),
             ("start_unix_ns".into(), now_ns().to_string()),
             ("topics".into(), recorded.join(",")),
         ]),
@@ -207,7 +210,9 @@ pub fn record(args: &RecorderArgs) -> anyhow::Result<RecordReport> {
     bus.ready()?;
     tracing::info!(path = %path.display(), topics = ?names, "recording");
     let started = Instant::now();
-    let deadline = args.duration.map(|s| started + Duration::from_secs_f64(s.max(0.0)));
+    let deadline = args
+        .duration
+        .map(|s| started + Duration::from_secs_f64(s.max(0.0)));
     let wait = opts.flush_interval.min(Duration::from_millis(200));
     loop {
         if deadline.is_some_and(|d| Instant::now() >= d) {

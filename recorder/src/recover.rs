@@ -32,7 +32,11 @@ pub fn recover(input: &Path, output: &Path) -> Result<RecoverReport> {
     let file = File::create(output).map_err(|e| RecorderError::io("create", output, e))?;
     let mut w = WriteOptions::new()
         .profile("diver")
-        .library(concat!("diver-recorder ", env!("CARGO_PKG_VERSION"), " (recover)"))
+        .library(concat!(
+            "diver-recorder ",
+            env!("CARGO_PKG_VERSION"),
+            " (recover)"
+        ))
         .compression_threads(1)
         .create(BufWriter::with_capacity(1 << 20, file))
         .map_err(RecorderError::write("header"))?;

@@ -150,7 +150,11 @@ impl PauseControl {
                 if byte[0] == b' ' {
                     let now = !flag.load(Ordering::Relaxed);
                     flag.store(now, Ordering::Relaxed);
-                    tracing::info!(paused = now, "replay {}", if now { "paused" } else { "resumed" });
+                    tracing::info!(
+                        paused = now,
+                        "replay {}",
+                        if now { "paused" } else { "resumed" }
+                    );
                 }
             }
         });
@@ -202,7 +206,10 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
 /// `--duration`) ends, or on SIGINT/SIGTERM.
 pub fn replay(bus: &Bus, args: &ReplayArgs) -> Result<ReplayReport> {
     if !(args.rate > 0.0 && args.rate.is_finite()) {
-        return Err(RecorderError::Invalid(format!("--rate {} must be > 0", args.rate)));
+        return Err(RecorderError::Invalid(format!(
+            "--rate {} must be > 0",
+            args.rate
+        )));
     }
     let filter = TopicFilter::new(&args.topics, &args.exclude)?;
     let (specs, first, warning) = scan(&args.file)?;

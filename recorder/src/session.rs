@@ -23,8 +23,15 @@ pub struct RecordedFrame {
 #[derive(Debug, Clone)]
 pub enum Recorded {
     Frame(Box<RecordedFrame>),
-    Attachment { name: String, log_time: u64, data: Vec<u8> },
-    Metadata { name: String, fields: BTreeMap<String, String> },
+    Attachment {
+        name: String,
+        log_time: u64,
+        data: Vec<u8>,
+    },
+    Metadata {
+        name: String,
+        fields: BTreeMap<String, String>,
+    },
 }
 
 /// Iterates the frames of a session file (exact channels only; Foxglove channels are skipped).
@@ -70,7 +77,9 @@ impl Iterator for Frames {
                         Ok(spec) => {
                             self.channels.insert(id, spec);
                         }
-                        Err(_) => tracing::warn!(topic = %name, "recorded topic unknown to this build; skipped"),
+                        Err(_) => {
+                            tracing::warn!(topic = %name, "recorded topic unknown to this build; skipped")
+                        }
                     }
                 }
                 Item::Message {
@@ -104,8 +113,17 @@ impl Iterator for Frames {
                     });
                 }
                 Item::Attachment {
-                    name, log_time, data, ..
-                } => return Some(Ok(Recorded::Attachment { name, log_time, data })),
+                    name,
+                    log_time,
+                    data,
+                    ..
+                } => {
+                    return Some(Ok(Recorded::Attachment {
+                        name,
+                        log_time,
+                        data,
+                    }));
+                }
                 Item::Metadata { name, fields } => {
                     return Some(Ok(Recorded::Metadata { name, fields }));
                 }

@@ -116,11 +116,13 @@ pub fn verify(path: &Path, oracle: &mut impl PlanOracle) -> Result<VerifyReport>
             report.unanswered += 1;
             continue;
         };
-        let rec_view = recorded.view(false).map_err(|source| RecorderError::BadFrame {
-            topic: topics::PLAN.name.into(),
-            log_time: f.log_time,
-            source,
-        })?;
+        let rec_view = recorded
+            .view(false)
+            .map_err(|source| RecorderError::BadFrame {
+                topic: topics::PLAN.name.into(),
+                log_time: f.log_time,
+                source,
+            })?;
         let mut plan_info = [0i64; 4];
         if let Ok(info) = rec_view.i64("plan_info") {
             for (d, s) in plan_info.iter_mut().zip(info.data) {
@@ -183,7 +185,10 @@ pub fn compare(recorded: &OwnedFrame, fresh: &OwnedFrame) -> Option<String> {
         }
         if let Some(i) = ta.bytes.iter().zip(tb.bytes).position(|(x, y)| x != y) {
             let elem = i / ta.dtype.size();
-            return Some(format!("tensor '{}' differs first at element {elem}", ta.name));
+            return Some(format!(
+                "tensor '{}' differs first at element {elem}",
+                ta.name
+            ));
         }
     }
     if let Some(extra) = b.tensors().find(|t| !a.has(t.name)) {

@@ -185,7 +185,8 @@ pub fn scene(view: &FrameView<'_>, log_time_ns: u64) -> Vec<VizMessage> {
     {
         let mut ent = entity("ego", &frame, log_time_ns);
         let (l, w) = (ego.data[6] as f64, ego.data[7] as f64);
-        ent.cubes.push(cube(0.0, 0.0, 0.0, l, w, rgba(0.2, 0.5, 1.0, 0.9)));
+        ent.cubes
+            .push(cube(0.0, 0.0, 0.0, l, w, rgba(0.2, 0.5, 1.0, 0.9)));
         update.entities.push(ent);
     }
     if let Ok(agents) = view.f32("agents") {
@@ -205,8 +206,12 @@ pub fn scene(view: &FrameView<'_>, log_time_ns: u64) -> Vec<VizMessage> {
     }
     if let Ok(gt) = view.f32("gt") {
         let mut ent = entity("gt", &frame, log_time_ns);
-        ent.lines
-            .push(trajectory_line(gt.data, 0.05, 0.25, rgba(0.1, 0.9, 0.2, 1.0)));
+        ent.lines.push(trajectory_line(
+            gt.data,
+            0.05,
+            0.25,
+            rgba(0.1, 0.9, 0.2, 1.0),
+        ));
         update.entities.push(ent);
     }
     if let Ok(refs) = view.f32("ref_gts") {
@@ -219,7 +224,11 @@ pub fn scene(view: &FrameView<'_>, log_time_ns: u64) -> Vec<VizMessage> {
             .map(|n| n as usize);
         if let Some(per) = per.filter(|p| *p > 0) {
             let mut ent = entity("ref_gts", &frame, log_time_ns);
-            for r in refs.data.chunks_exact(per).take(n_valid.unwrap_or(usize::MAX)) {
+            for r in refs
+                .data
+                .chunks_exact(per)
+                .take(n_valid.unwrap_or(usize::MAX))
+            {
                 ent.lines
                     .push(trajectory_line(r, 0.04, 0.08, rgba(0.8, 0.8, 0.8, 0.7)));
             }
@@ -243,7 +252,9 @@ pub fn scene(view: &FrameView<'_>, log_time_ns: u64) -> Vec<VizMessage> {
                 height: h as u32,
                 encoding: "rgb8".into(),
                 step: (w * 3) as u32,
-                data: foxglove::bytes::Bytes::copy_from_slice(&cams.data[c * bytes..(c + 1) * bytes]),
+                data: foxglove::bytes::Bytes::copy_from_slice(
+                    &cams.data[c * bytes..(c + 1) * bytes],
+                ),
             };
             out.push(encode_proto(
                 format!("/viz/w{world}/cam{c}"),
@@ -307,7 +318,9 @@ pub fn plan(view: &FrameView<'_>, log_time_ns: u64) -> Option<VizMessage> {
         .map(|s| {
             s.iter()
                 .filter(|v| v.is_finite())
-                .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), v| (a.min(*v), b.max(*v)))
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), v| {
+                    (a.min(*v), b.max(*v))
+                })
         })
         .unwrap_or((0.0, 0.0));
     let mut ent = entity("modes", &ego_frame(world), log_time_ns);
@@ -319,7 +332,8 @@ pub fn plan(view: &FrameView<'_>, log_time_ns: u64) -> Option<VizMessage> {
         if Some(m) == chosen {
             continue;
         }
-        ent.lines.push(trajectory_line(xy, 0.08, 0.12, score_color(t)));
+        ent.lines
+            .push(trajectory_line(xy, 0.08, 0.12, score_color(t)));
     }
     if let Some(xy) = chosen.and_then(|c| modes.data.chunks_exact(per).nth(c)) {
         ent.lines
@@ -351,7 +365,11 @@ pub fn map(view: &FrameView<'_>, log_time_ns: u64) -> Option<VizMessage> {
         entities: vec![ent],
         ..Default::default()
     };
-    Some(encode_proto("/viz/map".into(), VizKind::SceneUpdate, &update))
+    Some(encode_proto(
+        "/viz/map".into(),
+        VizKind::SceneUpdate,
+        &update,
+    ))
 }
 
 /// Parses a `json` u8 tensor; `None` when absent or not JSON.

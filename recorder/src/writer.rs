@@ -178,7 +178,11 @@ impl SessionWriter {
                 id
             }
         };
-        let encoding = if kind == VizKind::Json { "json" } else { "protobuf" };
+        let encoding = if kind == VizKind::Json {
+            "json"
+        } else {
+            "protobuf"
+        };
         let id = self
             .mcap
             .add_channel(schema, topic, encoding, &BTreeMap::new())
@@ -187,7 +191,13 @@ impl SessionWriter {
         Ok(id)
     }
 
-    fn put(&mut self, channel_id: u16, log_time: u64, publish_time: u64, data: &[u8]) -> Result<()> {
+    fn put(
+        &mut self,
+        channel_id: u16,
+        log_time: u64,
+        publish_time: u64,
+        data: &[u8],
+    ) -> Result<()> {
         let seq = self.sequences.entry(channel_id).or_insert(0);
         let header = MessageHeader {
             channel_id,
@@ -242,7 +252,12 @@ impl SessionWriter {
                 if self.weights_attached.insert(version)
                     && let Ok(bytes) = view.u8("safetensors")
                 {
-                    self.attach(&weights_attachment_name(version), SAFETENSORS_MEDIA_TYPE, bytes.data, log_time)?;
+                    self.attach(
+                        &weights_attachment_name(version),
+                        SAFETENSORS_MEDIA_TYPE,
+                        bytes.data,
+                        log_time,
+                    )?;
                 }
             }
             n if n == topics::CONFIG.name => {
@@ -344,7 +359,13 @@ impl SessionWriter {
     }
 
     /// Writes an attachment (e.g. `weights/v3.safetensors`).
-    pub fn attach(&mut self, name: &str, media_type: &str, data: &[u8], log_time: u64) -> Result<()> {
+    pub fn attach(
+        &mut self,
+        name: &str,
+        media_type: &str,
+        data: &[u8],
+        log_time: u64,
+    ) -> Result<()> {
         self.mcap
             .attach(&Attachment {
                 log_time,

@@ -27,12 +27,18 @@ fn exact_channels_return_the_bytes_as_recorded() {
     let mut seen = 0;
     let mut step_of_world = [0u64; 2];
     for r in Frames::open(&path).unwrap() {
-        let Recorded::Frame(f) = r.unwrap() else { continue };
+        let Recorded::Frame(f) = r.unwrap() else {
+            continue;
+        };
         if f.spec.name != topics::SCENE.name {
             continue;
         }
         let world = f.frame.header().frame_id;
-        let want = scene(world, f.frame.header().sequence, step_of_world[world as usize]);
+        let want = scene(
+            world,
+            f.frame.header().sequence,
+            step_of_world[world as usize],
+        );
         step_of_world[world as usize] += 1;
         assert_eq!(f.frame.header().as_bytes(), want.header().as_bytes());
         assert_eq!(f.frame.payload(), want.payload());
@@ -50,13 +56,24 @@ fn info_lists_channels_metadata_and_weights_attachments() {
     assert_eq!(info.channel("plan").unwrap().messages, scenes);
     assert_eq!(info.channel("/viz/w0/scene").unwrap().messages, scenes / 2);
     assert_eq!(info.channel("/viz/w1/cam2").unwrap().messages, scenes / 2);
-    assert!(info.channel("/viz/map").unwrap().messages >= 2, "map is re-published");
+    assert!(
+        info.channel("/viz/map").unwrap().messages >= 2,
+        "map is re-published"
+    );
     assert!(info.channel("/plot/rewards").is_some() && info.channel("/plot/metrics").is_some());
     let names: Vec<&str> = info.attachments.iter().map(|a| a.name.as_str()).collect();
     assert_eq!(names, ["weights/v1.safetensors", "weights/v2.safetensors"]);
-    let config = info.metadata.iter().find(|(n, _)| n == "diver.config").unwrap();
+    let config = info
+        .metadata
+        .iter()
+        .find(|(n, _)| n == "diver.config")
+        .unwrap();
     assert!(config.1["seeds"].contains("planner"));
-    assert!((info.duration_s() - 2.0).abs() < 0.01, "{}", info.duration_s());
+    assert!(
+        (info.duration_s() - 2.0).abs() < 0.01,
+        "{}",
+        info.duration_s()
+    );
     let text = diver_recorder::info::render(&info);
     assert!(text.contains("weights/v2.safetensors") && text.contains("foxglove.SceneUpdate"));
     println!("{text}");
@@ -73,10 +90,17 @@ fn foxglove_channels_decode_with_prost() {
             Item::Schema { id, name, .. } => {
                 schemas.insert(id, name);
             }
-            Item::Channel { id, schema_id, topic, .. } => {
+            Item::Channel {
+                id,
+                schema_id,
+                topic,
+                ..
+            } => {
                 channel_schema.insert(id, (topic, schemas[&schema_id].clone()));
             }
-            Item::Message { channel_id, data, .. } => {
+            Item::Message {
+                channel_id, data, ..
+            } => {
                 let (topic, schema) = &channel_schema[&channel_id];
                 match schema.as_str() {
                     "foxglove.SceneUpdate" => {
@@ -96,13 +120,17 @@ fn foxglove_channels_decode_with_prost() {
                         decoded += 1;
                     }
                     "foxglove.FrameTransform" => {
-                        let tf = foxglove::messages::FrameTransform::decode(data.as_slice()).unwrap();
+                        let tf =
+                            foxglove::messages::FrameTransform::decode(data.as_slice()).unwrap();
                         assert_eq!(tf.parent_frame_id, "world");
                         decoded += 1;
                     }
                     "foxglove.RawImage" => {
                         let img = foxglove::messages::RawImage::decode(data.as_slice()).unwrap();
-                        assert_eq!((img.width, img.height, img.data.len()), (W as u32, H as u32, W * H * 3));
+                        assert_eq!(
+                            (img.width, img.height, img.data.len()),
+                            (W as u32, H as u32, W * H * 3)
+                        );
                         decoded += 1;
                     }
                     _ => {}
@@ -121,10 +149,18 @@ fn python_reference_reader_decodes_every_foxglove_channel_and_the_exact_scene() 
     let out = run_py(py, "check_mcap.py", &[&path]);
     let info = diver_recorder::info(&path).unwrap();
     for c in &info.channels {
-        assert_eq!(out["channels"][&c.topic].as_u64(), Some(c.messages), "{}", c.topic);
+        assert_eq!(
+            out["channels"][&c.topic].as_u64(),
+            Some(c.messages),
+            "{}",
+            c.topic
+        );
     }
     assert_eq!(out["exact"]["frames"].as_u64(), Some(scenes));
-    assert_eq!(out["exact"]["tensors"]["cameras"], serde_json::json!([NC, H, W, 3]));
+    assert_eq!(
+        out["exact"]["tensors"]["cameras"],
+        serde_json::json!([NC, H, W, 3])
+    );
     assert!(out["foxglove"]["foxglove.SceneUpdate"].as_u64().unwrap() > 0);
     assert!(out["foxglove"]["foxglove.RawImage"].as_u64().unwrap() > 0);
     assert!(out["foxglove"]["json"].as_u64().unwrap() > 0);
@@ -135,14 +171,13 @@ fn python_reference_reader_decodes_every_foxglove_channel_and_the_exact_scene() 
 /// the writer without finishing (what `kill -9` leaves on disk). Returns scenes flushed.
 fn unfinished(path: &Path, flushed: u64) -> u64 {
     let mut w = SessionWriter::create(path, WriterOptions::default()).unwrap();
-    let mut seq = 0;
     for step in 0..flushed + 30 {
         if step == flushed {
             w.flush().unwrap();
         }
-        let s = scene(0, seq, step);
-        seq += 1;
-        w.write_frame(&topics::SCENE, &s.view(false).unwrap(), T0 + step * 1000).unwrap();
+        let s = scene(0, step, step);
+        w.write_frame(&topics::SCENE, &s.view(false).unwrap(), T0 + step * 1000)
+            .unwrap();
     }
     std::mem::forget(w);
     flushed
@@ -155,7 +190,11 @@ fn unfinished_file_is_read_up_to_the_last_flush_and_recovered() {
     let flushed = unfinished(&killed, 25);
     let info = diver_recorder::info(&killed).unwrap();
     assert!(!info.complete);
-    assert!(info.warning.as_deref().unwrap().contains("unfinished"), "{:?}", info.warning);
+    assert!(
+        info.warning.as_deref().unwrap().contains("unfinished"),
+        "{:?}",
+        info.warning
+    );
     let scenes = info.channel("scene").unwrap().messages;
     assert!(scenes >= flushed, "{scenes} < {flushed}");
     let out = dir.join("recovered.mcap");
@@ -185,7 +224,10 @@ fn corrupt_bytes_are_an_error_naming_the_offset() {
     std::fs::write(&bad_path, &bad).unwrap();
     match diver_recorder::info(&bad_path) {
         Err(RecorderError::Corrupt { offset, why }) => {
-            assert!(offset as usize <= mid + 64, "offset {offset} after the damage at {mid}");
+            assert!(
+                offset as usize <= mid + 64,
+                "offset {offset} after the damage at {mid}"
+            );
             let msg = RecorderError::Corrupt { offset, why }.to_string();
             assert!(msg.contains(&offset.to_string()), "{msg}");
             println!("{msg}");
@@ -204,7 +246,10 @@ fn corrupt_bytes_are_an_error_naming_the_offset() {
         let _ = Frames::open(&bad_path).map(|f| f.count());
     }
     std::fs::write(&bad_path, b"not an mcap file").unwrap();
-    assert!(matches!(diver_recorder::info(&bad_path), Err(RecorderError::NotMcap { .. })));
+    assert!(matches!(
+        diver_recorder::info(&bad_path),
+        Err(RecorderError::NotMcap { .. })
+    ));
 }
 
 #[test]
@@ -212,18 +257,23 @@ fn verify_reproduces_recorded_plans_and_catches_a_different_planner() {
     let (path, scenes) = session("verify");
     let weights = diver_recorder::verify::weights_by_version(&path).unwrap();
     assert_eq!(weights.keys().copied().collect::<Vec<_>>(), [1, 2]);
-    let mut same = |s: &diver_recorder::RecordedScene<'_>| -> anyhow::Result<diver_bus::OwnedFrame> {
-        anyhow::ensure!(s.weights == Some(weights_bytes(s.weights_version).as_slice()), "weights");
-        anyhow::ensure!(s.metadata["diver.config"].contains_key("seeds"), "config");
-        Ok(plan_for(s.scene, s.weights_version, s.plan_info[0]))
-    };
+    let mut same =
+        |s: &diver_recorder::RecordedScene<'_>| -> anyhow::Result<diver_bus::OwnedFrame> {
+            anyhow::ensure!(
+                s.weights == Some(weights_bytes(s.weights_version).as_slice()),
+                "weights"
+            );
+            anyhow::ensure!(s.metadata["diver.config"].contains_key("seeds"), "config");
+            Ok(plan_for(s.scene, s.weights_version, s.plan_info[0]))
+        };
     let report = diver_recorder::verify(&path, &mut same).unwrap();
     assert_eq!(report.frames_compared, scenes);
     assert_eq!(report.mismatches, 0, "{:?}", report.details);
     assert_eq!(report.weights_versions, [1, 2]);
-    let mut other = |s: &diver_recorder::RecordedScene<'_>| -> anyhow::Result<diver_bus::OwnedFrame> {
-        Ok(plan_for(s.scene, s.weights_version, s.plan_info[0] + 1))
-    };
+    let mut other =
+        |s: &diver_recorder::RecordedScene<'_>| -> anyhow::Result<diver_bus::OwnedFrame> {
+            Ok(plan_for(s.scene, s.weights_version, s.plan_info[0] + 1))
+        };
     let report = diver_recorder::verify(&path, &mut other).unwrap();
     assert_eq!(report.mismatches, scenes);
     assert!(report.details[0].contains("modes"), "{:?}", report.details);

@@ -43,19 +43,56 @@ pub fn scene(world: u64, seq: u64, step: u64) -> OwnedFrame {
     h.sequence = seq;
     h.sim_time_ns = (step * 500_000_000) as i64;
     h.wall_time_ns = 1_700_000_000_000_000_000 + h.sim_time_ns;
-    f.f32_mut("ego")
-        .unwrap()
-        .copy_from_slice(&[s * 2.0, world as f32 * 10.0, 0.1 * s, 4.0, 0.0, 0.0, 4.5, 1.9]);
+    f.f32_mut("ego").unwrap().copy_from_slice(&[
+        s * 2.0,
+        world as f32 * 10.0,
+        0.1 * s,
+        4.0,
+        0.0,
+        0.0,
+        4.5,
+        1.9,
+    ]);
     f.i32_mut("command").unwrap()[0] = 1;
-    for (i, a) in f.f32_mut("agents").unwrap().chunks_exact_mut(10).enumerate() {
-        a.copy_from_slice(&[8.0 + 6.0 * i as f32, 3.5 - i as f32, 0.0, 3.0, 0.0, 4.5, 1.9, (i % 3) as f32, (i < 3) as u8 as f32, i as f32]);
+    for (i, a) in f
+        .f32_mut("agents")
+        .unwrap()
+        .chunks_exact_mut(10)
+        .enumerate()
+    {
+        a.copy_from_slice(&[
+            8.0 + 6.0 * i as f32,
+            3.5 - i as f32,
+            0.0,
+            3.0,
+            0.0,
+            4.5,
+            1.9,
+            (i % 3) as f32,
+            (i < 3) as u8 as f32,
+            i as f32,
+        ]);
     }
-    for (l, lane) in f.f32_mut("map_lanes").unwrap().chunks_exact_mut(30).enumerate() {
+    for (l, lane) in f
+        .f32_mut("map_lanes")
+        .unwrap()
+        .chunks_exact_mut(30)
+        .enumerate()
+    {
         for (p, pt) in lane.chunks_exact_mut(3).enumerate() {
-            pt.copy_from_slice(&[-10.0 + 5.0 * p as f32, -3.5 + 3.5 * l as f32, (p < 8) as u8 as f32]);
+            pt.copy_from_slice(&[
+                -10.0 + 5.0 * p as f32,
+                -3.5 + 3.5 * l as f32,
+                (p < 8) as u8 as f32,
+            ]);
         }
     }
-    for (l, edge) in f.f32_mut("map_edges").unwrap().chunks_exact_mut(30).enumerate() {
+    for (l, edge) in f
+        .f32_mut("map_edges")
+        .unwrap()
+        .chunks_exact_mut(30)
+        .enumerate()
+    {
         for (p, pt) in edge.chunks_exact_mut(3).enumerate() {
             pt.copy_from_slice(&[-10.0 + 5.0 * p as f32, -5.25 + 10.5 * l as f32, 1.0]);
         }
@@ -66,11 +103,21 @@ pub fn scene(world: u64, seq: u64, step: u64) -> OwnedFrame {
     for (t, p) in f.f32_mut("gt").unwrap().chunks_exact_mut(2).enumerate() {
         p.copy_from_slice(&[2.0 * (t + 1) as f32, 0.1 * s]);
     }
-    for (k, p) in f.f32_mut("ref_gts").unwrap().chunks_exact_mut(2).enumerate() {
+    for (k, p) in f
+        .f32_mut("ref_gts")
+        .unwrap()
+        .chunks_exact_mut(2)
+        .enumerate()
+    {
         let (m, t) = (k / T, k % T);
-        p.copy_from_slice(&[2.0 * (t + 1) as f32, (m as f32 - 2.5) * 0.3 * (t + 1) as f32]);
+        p.copy_from_slice(&[
+            2.0 * (t + 1) as f32,
+            (m as f32 - 2.5) * 0.3 * (t + 1) as f32,
+        ]);
     }
-    f.i32_mut("info").unwrap().copy_from_slice(&[0, 0, 0, step as i32, world as i32, 0, 0, 6]);
+    f.i32_mut("info")
+        .unwrap()
+        .copy_from_slice(&[0, 0, 0, step as i32, world as i32, 0, 0, 6]);
     f
 }
 
@@ -96,22 +143,33 @@ pub fn plan_for(scene: &OwnedFrame, weights_version: u64, seed: i64) -> OwnedFra
     let spread = ((seed % 7) as f32 + 1.0) * 0.1 + weights_version as f32 * 0.01;
     for (k, p) in f.f32_mut("modes").unwrap().chunks_exact_mut(2).enumerate() {
         let (m, t) = (k / T, k % T);
-        p.copy_from_slice(&[gt[2 * t], gt[2 * t + 1] + (m as f32 - 1.5) * spread * (t + 1) as f32]);
+        p.copy_from_slice(&[
+            gt[2 * t],
+            gt[2 * t + 1] + (m as f32 - 1.5) * spread * (t + 1) as f32,
+        ]);
     }
-    f.f32_mut("scores").unwrap().copy_from_slice(&[0.1, 0.7, 0.4, 0.2]);
+    f.f32_mut("scores")
+        .unwrap()
+        .copy_from_slice(&[0.1, 0.7, 0.4, 0.2]);
     f.i32_mut("chosen").unwrap()[0] = 1;
     let chosen: Vec<f32> = f.f32_mut("modes").unwrap()[T * 2..T * 4].to_vec();
     f.f32_mut("trajectory").unwrap().copy_from_slice(&chosen);
-    f.i64_mut("plan_info")
-        .unwrap()
-        .copy_from_slice(&[seed, 1, weights_version as i64, scene.header().sequence as i64]);
+    f.i64_mut("plan_info").unwrap().copy_from_slice(&[
+        seed,
+        1,
+        weights_version as i64,
+        scene.header().sequence as i64,
+    ]);
     f
 }
 
 pub fn map() -> OwnedFrame {
     let mut f = frame(
         &topics::MAP,
-        &[TensorSpec::f32("lanes", &[2, 10, 3]), TensorSpec::f32("edges", &[2, 10, 3])],
+        &[
+            TensorSpec::f32("lanes", &[2, 10, 3]),
+            TensorSpec::f32("edges", &[2, 10, 3]),
+        ],
     );
     for name in ["lanes", "edges"] {
         for (l, lane) in f.f32_mut(name).unwrap().chunks_exact_mut(30).enumerate() {
@@ -130,7 +188,10 @@ pub fn json_frame(spec: &TopicSpec, json: &str) -> OwnedFrame {
 }
 
 pub fn weights(version: u64, bytes: &[u8]) -> OwnedFrame {
-    let mut f = frame(&topics::WEIGHTS, &[TensorSpec::u8("safetensors", &[bytes.len()])]);
+    let mut f = frame(
+        &topics::WEIGHTS,
+        &[TensorSpec::u8("safetensors", &[bytes.len()])],
+    );
     f.header_mut().weights_version = version;
     f.u8_mut("safetensors").unwrap().copy_from_slice(bytes);
     f
@@ -140,7 +201,10 @@ pub fn rewards(world: u64) -> OwnedFrame {
     let json = r#"{"group_mean": 0.5}"#;
     let mut f = frame(
         &topics::REWARDS,
-        &[TensorSpec::f32("rewards", &[M, 6]), TensorSpec::u8("json", &[json.len()])],
+        &[
+            TensorSpec::f32("rewards", &[M, 6]),
+            TensorSpec::u8("json", &[json.len()]),
+        ],
     );
     f.header_mut().frame_id = world;
     for (i, r) in f.f32_mut("rewards").unwrap().iter_mut().enumerate() {
@@ -152,7 +216,9 @@ pub fn rewards(world: u64) -> OwnedFrame {
 
 /// Fake safetensors bytes of weights `version`.
 pub fn weights_bytes(version: u64) -> Vec<u8> {
-    (0..4096u64).map(|i| ((i * 31 + version * 17) % 256) as u8).collect()
+    (0..4096u64)
+        .map(|i| ((i * 31 + version * 17) % 256) as u8)
+        .collect()
 }
 
 /// Plan seed of a scene (the test planner's "recorded seed").
@@ -168,35 +234,58 @@ pub const T0: u64 = 1_700_000_000_000_000_000;
 /// Returns the number of scene frames.
 pub fn write_session(path: &Path, steps: u64, dt_ms: u64, opts: WriterOptions) -> u64 {
     let mut w = SessionWriter::create(path, opts).unwrap();
-    let config = r#"{"seeds": {"perception": 1, "planner": 2}, "model": {"modes": 4}, "launch": "[nodes]"}"#;
+    let config =
+        r#"{"seeds": {"perception": 1, "planner": 2}, "model": {"modes": 4}, "launch": "[nodes]"}"#;
     let mut t = T0;
-    w.write_frame(&topics::CONFIG, &json_frame(&topics::CONFIG, config).view(false).unwrap(), t)
+    w.write_frame(
+        &topics::CONFIG,
+        &json_frame(&topics::CONFIG, config).view(false).unwrap(),
+        t,
+    )
+    .unwrap();
+    w.write_frame(&topics::MAP, &map().view(false).unwrap(), t)
         .unwrap();
-    w.write_frame(&topics::MAP, &map().view(false).unwrap(), t).unwrap();
     let mut version = 0;
     let mut seq = 0;
     for step in 0..steps {
         if step == 0 || step == steps / 2 {
             version += 1;
             let wf = weights(version, &weights_bytes(version));
-            w.write_frame(&topics::WEIGHTS, &wf.view(false).unwrap(), t).unwrap();
+            w.write_frame(&topics::WEIGHTS, &wf.view(false).unwrap(), t)
+                .unwrap();
         }
         for world in 0..2 {
             let s = scene(world, seq, step);
             seq += 1;
-            w.write_frame(&topics::SCENE, &s.view(false).unwrap(), t).unwrap();
-            let p = plan_for(&s, version, seed_of(&s));
-            w.write_frame(&topics::PLAN, &p.view(false).unwrap(), t + 1_000_000).unwrap();
-            w.write_frame(&topics::REWARDS, &rewards(world).view(false).unwrap(), t + 2_000_000)
+            w.write_frame(&topics::SCENE, &s.view(false).unwrap(), t)
                 .unwrap();
+            let p = plan_for(&s, version, seed_of(&s));
+            w.write_frame(&topics::PLAN, &p.view(false).unwrap(), t + 1_000_000)
+                .unwrap();
+            w.write_frame(
+                &topics::REWARDS,
+                &rewards(world).view(false).unwrap(),
+                t + 2_000_000,
+            )
+            .unwrap();
         }
         let metrics = format!(r#"{{"loss": {}, "kl": 0.01}}"#, 1.0 / (step + 1) as f64);
-        w.write_frame(&topics::METRICS, &json_frame(&topics::METRICS, &metrics).view(false).unwrap(), t + 3_000_000)
-            .unwrap();
+        w.write_frame(
+            &topics::METRICS,
+            &json_frame(&topics::METRICS, &metrics).view(false).unwrap(),
+            t + 3_000_000,
+        )
+        .unwrap();
         t += dt_ms * 1_000_000;
     }
-    w.write_frame(&topics::EPISODE, &json_frame(&topics::EPISODE, r#"{"score": 0.9}"#).view(false).unwrap(), t)
-        .unwrap();
+    w.write_frame(
+        &topics::EPISODE,
+        &json_frame(&topics::EPISODE, r#"{"score": 0.9}"#)
+            .view(false)
+            .unwrap(),
+        t,
+    )
+    .unwrap();
     w.finish().unwrap();
     seq
 }
@@ -212,7 +301,10 @@ pub fn tmp_dir(name: &str) -> PathBuf {
 /// `CI` is unset. With `CI` set, missing packages fail the test.
 pub fn python() -> Option<&'static str> {
     let ok = Command::new("python3")
-        .args(["-c", "import mcap, mcap_protobuf, foxglove_schemas_protobuf, numpy"])
+        .args([
+            "-c",
+            "import mcap, mcap_protobuf, foxglove_schemas_protobuf, numpy",
+        ])
         .output()
         .map(|o| o.status.success())
         .unwrap_or(false);
@@ -230,7 +322,9 @@ pub fn python() -> Option<&'static str> {
 
 /// Runs a checker script and parses its JSON line.
 pub fn run_py(py: &str, script: &str, args: &[&Path]) -> serde_json::Value {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/py").join(script);
+    let script = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/py")
+        .join(script);
     let out = Command::new(py).arg(&script).args(args).output().unwrap();
     assert!(
         out.status.success(),
