@@ -1,0 +1,316 @@
+//! Scene inputs of the model: a bus-free host form ([`SceneInputs`], plain `Vec`s + shapes laid
+//! out like the `scene` topic) and its batched tensor form ([`SceneBatch`]).
+
+use candle_core::{Device, Tensor};
+
+use crate::anchors::Anchors;
+use crate::config::PadgConfig;
+use crate::error::{PadgError, Result};
+use crate::traj_pooler::Camera;
+
+/// A row-major host array with its shape.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct HostTensor<T> {
+    pub data: Vec<T>,
+    pub shape: Vec<usize>,
+}
+
+impl<T> HostTensor<T> {
+    pub fn new(data: Vec<T>, shape: &[usize]) -> Self {
+        Self {
+            data,
+            shape: shape.to_vec(),
+        }
+    }
+
+    /// Checks `data.len()` against the shape and the rank / fixed dims (`None` = any size).
+    fn check(&self, name: &str, dims: &[Option<usize>]) -> Result<()> {
+        let bad = |reason: String| PadgError::Input {
+            name: name.to_string(),
+            reason,
+        };
+        if self.shape.len() != dims.len() {
+            return Err(bad(format!("rank {} != {}", self.shape.len(), dims.len())));
+        }
+        for (i, (got, want)) in self.shape.iter().zip(dims).enumerate() {
+            if let Some(want) = want
+                && got != want
+            {
+                return Err(bad(format!("dim {i} is {got}, expected {want}")));
+            }
+        }
+        if self.shape.iter().product::<usize>() != self.data.len() {
+            return Err(bad(format!(
+                "{} values for shape {:?}",
+                self.data.len(),
+                self.shape
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// One scene, tensor names and layouts as in the `scene` topic (ego frame, metres).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct SceneInputs {
+    /// world x, y, yaw, speed, accel, steer, length, width
+    pub ego: [f32; 8],
+    /// 0 left, 1 straight, 2 right
+    pub command: i32,
+    pub target: [f32; 2],
+    /// `[NA, 10]`: x, y, yaw, vx, vy, length, width, class, valid, track_id
+    pub agents: HostTensor<f32>,
+    /// `[NA, H, 3]`: past x, y, yaw, oldest first
+    pub agent_hist: HostTensor<f32>,
+    /// `[NL, P, 3]`: x, y, valid
+    pub map_lanes: HostTensor<f32>,
+    /// `[NE, P, 3]`: x, y, valid
+    pub map_edges: HostTensor<f32>,
+    /// `[NC, H, W, 3]` RGB
+    pub cameras: HostTensor<u8>,
+    /// `[NC, 3, 3]`
+    pub cam_k: HostTensor<f32>,
+    /// `[NC, 4, 4]` camera-from-ego
+    pub cam_t: HostTensor<f32>,
+    /// `[T, 2]`
+    pub gt: HostTensor<f32>,
+    /// `[K, T, 2]`
+    pub ref_gts: HostTensor<f32>,
+    /// `[T, 2]` previously executed plan (valid when `prev_plan_valid`)
+    pub prev_plan: HostTensor<f32>,
+    pub prev_plan_valid: bool,
+}
+
+impl SceneInputs {
+    /// Validates every shape against the config (T, H, P fixed; counts free).
+    pub fn validate(&self, cfg: &PadgConfig) -> Result<()> {
+        let t = Some(cfg.horizon);
+        self.agents.check("agents", &[None, Some(10)])?;
+        let na = Some(self.agents.shape[0]);
+        self.agent_hist
+            .check("agent_hist", &[na, Some(cfg.agent_hist), Some(3)])?;
+        let p = Some(cfg.map_points);
+        self.map_lanes.check("map_lanes", &[None, p, Some(3)])?;
+        self.map_edges.check("map_edges", &[None, p, Some(3)])?;
+        self.cameras
+            .check("cameras", &[None, None, None, Some(3)])?;
+        let nc = Some(self.cameras.shape[0]);
+        if self.cameras.shape[0] == 0 {
+            return Err(PadgError::Input {
+                name: "cameras".into(),
+                reason: "no camera".into(),
+            });
+        }
+        self.cam_k.check("cam_k", &[nc, Some(3), Some(3)])?;
+        self.cam_t.check("cam_t", &[nc, Some(4), Some(4)])?;
+        self.gt.check("gt", &[t, Some(2)])?;
+        self.ref_gts.check("ref_gts", &[None, t, Some(2)])?;
+        self.prev_plan.check("prev_plan", &[t, Some(2)])?;
+        Ok(())
+    }
+
+    pub fn n_cameras(&self) -> usize {
+        self.cameras.shape[0]
+    }
+
+    pub fn camera(&self, c: usize) -> Camera {
+        let mut k = [0.0; 9];
+        let mut t = [0.0; 16];
+        k.copy_from_slice(&self.cam_k.data[c * 9..(c + 1) * 9]);
+        t.copy_from_slice(&self.cam_t.data[c * 16..(c + 1) * 16]);
+        Camera { k, t }
+    }
+}
+
+/// B scenes as model tensors. Built once per frame; every denoising step reuses it.
+#[derive(Debug, Clone)]
+pub struct SceneBatch {
+    pub batch: usize,
+    /// `[B, 10]`: speed, accel, steer, length, width, one-hot command (3), target x, y
+    pub ego: Tensor,
+    /// `[B, NA, agent_input_dim]` and validity `[B, NA]`
+    pub agents: Tensor,
+    pub agent_valid: Tensor,
+    /// `[B, NL+NE, map_input_dim]` and validity `[B, NL+NE]`
+    pub map: Tensor,
+    pub map_valid: Tensor,
+    /// `[B·NC, 3, H, W]` in [0, 1]
+    pub images: Tensor,
+    /// `B·NC` cameras, scene-major
+    pub cameras: Vec<Camera>,
+    pub n_cameras: usize,
+    /// (H, W) of the camera images
+    pub image_hw: (usize, usize),
+    /// The anchors of each scene's command, normalised `[B, M, T, 2]`
+    pub anchors: Tensor,
+}
+
+impl SceneBatch {
+    /// Batches scenes that share every count (NA, NL, NE, NC, H, W).
+    pub fn from_inputs(
+        cfg: &PadgConfig,
+        scenes: &[SceneInputs],
+        anchors: &Anchors,
+        device: &Device,
+    ) -> Result<Self> {
+        let first = scenes.first().ok_or_else(|| PadgError::Input {
+            name: "scenes".into(),
+            reason: "empty batch".into(),
+        })?;
+        for s in scenes {
+            s.validate(cfg)?;
+            for (name, a, b) in [
+                ("agents", &s.agents.shape, &first.agents.shape),
+                ("map_lanes", &s.map_lanes.shape, &first.map_lanes.shape),
+                ("map_edges", &s.map_edges.shape, &first.map_edges.shape),
+                ("cameras", &s.cameras.shape, &first.cameras.shape),
+            ] {
+                if a != b {
+                    return Err(PadgError::Input {
+                        name: name.into(),
+                        reason: format!("shape {a:?} differs from {b:?} within the batch"),
+                    });
+                }
+            }
+        }
+        let b = scenes.len();
+        let pos = 1.0 / cfg.norm.x_scale;
+        let h = cfg.agent_hist;
+
+        let mut ego = Vec::with_capacity(b * 10);
+        for s in scenes {
+            let cmd = s.command.clamp(0, 2) as usize;
+            let mut onehot = [0.0; 3];
+            onehot[cmd] = 1.0;
+            ego.extend_from_slice(&[
+                s.ego[3] / 10.0,
+                s.ego[4] / 5.0,
+                s.ego[5],
+                s.ego[6] / 5.0,
+                s.ego[7] / 5.0,
+            ]);
+            ego.extend_from_slice(&onehot);
+            ego.extend_from_slice(&[s.target[0] * pos, s.target[1] * pos]);
+        }
+
+        let na = first.agents.shape[0];
+        let ad = cfg.agent_input_dim();
+        let mut agents = vec![0.0f32; b * na * ad];
+        let mut agent_valid = vec![0.0f32; b * na];
+        for (si, s) in scenes.iter().enumerate() {
+            for a in 0..na {
+                let row = &s.agents.data[a * 10..(a + 1) * 10];
+                if row[8] < 0.5 || row.iter().any(|v| !v.is_finite()) {
+                    continue;
+                }
+                agent_valid[si * na + a] = 1.0;
+                let out = &mut agents[(si * na + a) * ad..(si * na + a + 1) * ad];
+                out[..9].copy_from_slice(&[
+                    row[0] * pos,
+                    row[1] * pos,
+                    row[2].cos(),
+                    row[2].sin(),
+                    row[3] / 10.0,
+                    row[4] / 10.0,
+                    row[5] / 5.0,
+                    row[6] / 5.0,
+                    row[7] / 10.0,
+                ]);
+                for k in 0..h {
+                    let p = &s.agent_hist.data[(a * h + k) * 3..(a * h + k + 1) * 3];
+                    out[9 + k * 4..9 + (k + 1) * 4].copy_from_slice(&[
+                        p[0] * pos,
+                        p[1] * pos,
+                        p[2].cos(),
+                        p[2].sin(),
+                    ]);
+                }
+            }
+        }
+
+        let (nl, ne) = (first.map_lanes.shape[0], first.map_edges.shape[0]);
+        let np = nl + ne;
+        let md = cfg.map_input_dim();
+        let pts = cfg.map_points;
+        let mut map = vec![0.0f32; b * np * md];
+        let mut map_valid = vec![0.0f32; b * np];
+        for (si, s) in scenes.iter().enumerate() {
+            for (kind, src, count) in [(0, &s.map_lanes, nl), (1, &s.map_edges, ne)] {
+                for l in 0..count {
+                    let idx = si * np + kind * nl + l;
+                    let out = &mut map[idx * md..(idx + 1) * md];
+                    let mut any = false;
+                    for p in 0..pts {
+                        let q = &src.data[(l * pts + p) * 3..(l * pts + p + 1) * 3];
+                        if q[2] > 0.5 && q[0].is_finite() && q[1].is_finite() {
+                            out[p * 3..p * 3 + 3].copy_from_slice(&[q[0] * pos, q[1] * pos, 1.0]);
+                            any = true;
+                        }
+                    }
+                    if any {
+                        out[pts * 3 + kind] = 1.0;
+                        map_valid[idx] = 1.0;
+                    }
+                }
+            }
+        }
+
+        let (nc, ih, iw) = (
+            first.cameras.shape[0],
+            first.cameras.shape[1],
+            first.cameras.shape[2],
+        );
+        // NHWC u8 → NCHW f32 in [0, 1]
+        let mut images = vec![0.0f32; b * nc * 3 * ih * iw];
+        let plane = ih * iw;
+        for (si, s) in scenes.iter().enumerate() {
+            for c in 0..nc {
+                let src = &s.cameras.data[c * plane * 3..(c + 1) * plane * 3];
+                let dst = &mut images[(si * nc + c) * 3 * plane..(si * nc + c + 1) * 3 * plane];
+                for (px, rgb) in src.chunks_exact(3).enumerate() {
+                    for ch in 0..3 {
+                        dst[ch * plane + px] = f32::from(rgb[ch]) / 255.0;
+                    }
+                }
+            }
+        }
+        let cameras = scenes
+            .iter()
+            .flat_map(|s| (0..nc).map(move |c| s.camera(c)))
+            .collect();
+
+        let m = anchors.modes();
+        let t = anchors.horizon();
+        if t != cfg.horizon {
+            return Err(PadgError::Anchors(format!(
+                "anchors have {t} waypoints, model plans {}",
+                cfg.horizon
+            )));
+        }
+        let mut anchor_data = Vec::with_capacity(b * m * t * 2);
+        for s in scenes {
+            anchor_data.extend(crate::anchors::normalise(
+                anchors.for_command(s.command),
+                &cfg.norm,
+            ));
+        }
+
+        Ok(Self {
+            batch: b,
+            ego: Tensor::from_vec(ego, (b, 10), device)?,
+            agents: Tensor::from_vec(agents, (b, na, ad), device)?,
+            agent_valid: Tensor::from_vec(agent_valid, (b, na), device)?,
+            map: Tensor::from_vec(map, (b, np, md), device)?,
+            map_valid: Tensor::from_vec(map_valid, (b, np), device)?,
+            images: Tensor::from_vec(images, (b * nc, 3, ih, iw), device)?,
+            cameras,
+            n_cameras: nc,
+            image_hw: (ih, iw),
+            anchors: Tensor::from_vec(anchor_data, (b, m, t, 2), device)?,
+        })
+    }
+
+    pub fn modes(&self) -> Result<usize> {
+        Ok(self.anchors.dim(1)?)
+    }
+}

@@ -1,0 +1,56 @@
+//! TrajPooler geometry: a known ego-frame point projects to the expected pixel and feature
+//! location, and bilinear sampling reads the feature there.
+
+use candle_core::{Device, Tensor};
+use diver_padg::image_encoder::FeatureLevel;
+use diver_padg::synthetic::forward_camera;
+use diver_padg::traj_pooler::{bilinear_taps, feature_coord};
+
+#[test]
+fn known_point_hits_expected_feature_location() {
+    // 96×48 image, f = 48, centre (47.5, 23.5), camera 1.6 m high at x = 0 looking forward
+    let cam = forward_camera(0.0, 0.0, 1.6, 96, 48);
+    // a ground point 10 m ahead, 2 m to the left
+    let [u, v] = cam.project([10.0, 2.0, 0.0]).expect("in front");
+    assert!((u - (47.5 - 48.0 * 0.2)).abs() < 1e-4, "u = {u}");
+    assert!((v - (23.5 + 48.0 * 0.16)).abs() < 1e-4, "v = {v}");
+    assert!(cam.project([-5.0, 0.0, 0.0]).is_none(), "behind the camera");
+
+    // a stride-4 level whose feature at (x, y) of image 1 is (x, y, 1)
+    let (h, w) = (12, 24);
+    let mut flat = vec![0.0f32; 2 * h * w * 3];
+    for y in 0..h {
+        for x in 0..w {
+            let row = (h + y) * w + x;
+            flat[row * 3..row * 3 + 3].copy_from_slice(&[x as f32, y as f32, 1.0]);
+        }
+    }
+    let level = FeatureLevel {
+        flat: Tensor::from_vec(flat.clone(), (2 * h * w, 3), &Device::Cpu).unwrap(),
+        h,
+        w,
+        stride: 4,
+    };
+    let (fx, fy) = (feature_coord(u, 4), feature_coord(v, 4));
+    assert!((fx - u / 4.0).abs() < 1e-6 && (fy - v / 4.0).abs() < 1e-6);
+    let taps = bilinear_taps(&level, 1, fx, fy).expect("inside");
+    let mut sampled = [0.0f32; 3];
+    for (row, wt) in taps {
+        for c in 0..3 {
+            sampled[c] += wt * flat[row as usize * 3 + c];
+        }
+    }
+    assert!(
+        (sampled[0] - fx).abs() < 1e-4,
+        "x feature {sampled:?} vs {fx}"
+    );
+    assert!(
+        (sampled[1] - fy).abs() < 1e-4,
+        "y feature {sampled:?} vs {fy}"
+    );
+    assert!((sampled[2] - 1.0).abs() < 1e-5);
+    assert!(
+        bilinear_taps(&level, 0, -3.0, 2.0).is_none(),
+        "outside the map"
+    );
+}

@@ -1,0 +1,148 @@
+//! Sampler: the stochastic step's log-prob is the hand-computed Gaussian density; the learner's
+//! recomputation matches the rollout; deterministic sampling is bit-identical across runs and
+//! thread counts.
+
+mod common;
+
+use candle_core::Tensor;
+use diver_padg::SamplerConfig;
+use diver_padg::schedule::gaussian_log_density;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+fn to_vec(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+}
+
+/// ᾱ_t straight from the paper's schedule: β = linspace(√1e-4, √0.02, 1000)².
+fn alpha_bar(t: usize) -> f64 {
+    (0..=t)
+        .map(|i| {
+            let s = 1e-4f64.sqrt() + (0.02f64.sqrt() - 1e-4f64.sqrt()) * i as f64 / 999.0;
+            1.0 - s * s
+        })
+        .product()
+}
+
+#[test]
+fn stochastic_log_prob_is_the_gaussian_density() {
+    let fx = common::fixture(2, 1, 5);
+    let ctx = fx.context();
+    let sampler = SamplerConfig {
+        trunc_step: 8,
+        steps: 2,
+        eta: 1.0,
+        std_floor: 0.04,
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(99);
+    let r = fx.model.sample(&ctx, &sampler, &mut rng).unwrap();
+    assert_eq!(r.timesteps, vec![8, 4, 0]);
+    let lp = to_vec(&r.log_probs);
+    for (i, pair) in r.timesteps.windows(2).enumerate() {
+        let (t, prev) = (pair[0], pair[1]);
+        let x_t = r.chain.get(i).unwrap();
+        let (x0, _) = fx
+            .model
+            .denoise(&ctx, &x_t, &[t], &ctx.anchors, None)
+            .unwrap();
+        let x0: Vec<f64> = to_vec(&x0)
+            .iter()
+            .map(|&v| f64::from(v.clamp(-1.0, 1.0)))
+            .collect();
+        let xt: Vec<f64> = to_vec(&x_t).iter().map(|&v| f64::from(v)).collect();
+        let next: Vec<f64> = to_vec(&r.chain.get(i + 1).unwrap())
+            .iter()
+            .map(|&v| f64::from(v))
+            .collect();
+        let a_t = alpha_bar(t);
+        let a_prev = if i + 1 == r.timesteps.len() - 1 {
+            1.0
+        } else {
+            alpha_bar(prev)
+        };
+        let sigma = ((1.0 - a_prev) / (1.0 - a_t)).sqrt() * (1.0 - a_t / a_prev).sqrt();
+        let std = sigma.max(0.04);
+        for m in 0..2 {
+            let mut want = 0.0;
+            for k in 0..12 {
+                let j = m * 12 + k;
+                let eps = (xt[j] - a_t.sqrt() * x0[j]) / (1.0 - a_t).sqrt();
+                let mu = a_prev.sqrt() * x0[j] + (1.0 - a_prev - sigma * sigma).sqrt() * eps;
+                want += gaussian_log_density(next[j], mu, std);
+            }
+            let got = f64::from(lp[i * 2 + m]);
+            assert!(
+                (got - want).abs() < 1e-3 * want.abs().max(1.0),
+                "step {i} mode {m}: {got} vs {want}"
+            );
+        }
+    }
+    let recomputed = fx
+        .model
+        .chain_log_prob(&ctx, &r.chain, &r.timesteps, &sampler)
+        .unwrap();
+    for (a, b) in to_vec(&recomputed).iter().zip(&lp) {
+        assert!((a - b).abs() < 1e-4, "recomputed {a} vs rollout {b}");
+    }
+}
+
+fn deterministic_bits(seed: u64) -> Vec<u32> {
+    let fx = common::fixture(6, 2, 7);
+    let ctx = fx.context();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let r = fx
+        .model
+        .sample(&ctx, &SamplerConfig::default(), &mut rng)
+        .unwrap();
+    let mut bits: Vec<u32> = to_vec(&r.chain).iter().map(|v| v.to_bits()).collect();
+    bits.extend(to_vec(&r.scores).iter().map(|v| v.to_bits()));
+    bits
+}
+
+#[test]
+fn deterministic_sampling_is_bit_identical_across_runs() {
+    assert_eq!(deterministic_bits(42), deterministic_bits(42));
+    assert_ne!(
+        deterministic_bits(42),
+        deterministic_bits(43),
+        "the seed must matter"
+    );
+}
+
+/// Child half of the thread-count test: prints the bits when asked to by the parent.
+#[test]
+#[ignore = "run by deterministic_sampling_is_bit_identical_across_thread_counts"]
+fn determinism_child() {
+    if let Ok(path) = std::env::var("PADG_DETERMINISM_OUT") {
+        let bits = deterministic_bits(42);
+        let text: Vec<String> = bits.iter().map(|b| b.to_string()).collect();
+        std::fs::write(path, text.join(",")).unwrap();
+    }
+}
+
+#[test]
+fn deterministic_sampling_is_bit_identical_across_thread_counts() {
+    let exe = std::env::current_exe().unwrap();
+    let dir = std::env::temp_dir();
+    let mut outputs = Vec::new();
+    for threads in [1, 2] {
+        let out = dir.join(format!("padg-det-{}-{threads}.txt", std::process::id()));
+        let status = std::process::Command::new(&exe)
+            .args([
+                "--exact",
+                "determinism_child",
+                "--include-ignored",
+                "--test-threads",
+                "1",
+            ])
+            .env("RAYON_NUM_THREADS", threads.to_string())
+            .env("PADG_DETERMINISM_OUT", &out)
+            .status()
+            .unwrap();
+        assert!(status.success());
+        outputs.push(std::fs::read_to_string(&out).unwrap());
+        let _ = std::fs::remove_file(&out);
+    }
+    assert!(!outputs[0].is_empty());
+    assert_eq!(outputs[0], outputs[1], "1 vs 2 threads differ");
+}
