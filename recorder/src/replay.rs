@@ -142,6 +142,10 @@ impl PauseControl {
                 let _ = stty(&["-icanon", "-echo", "min", "1"]);
             }
         }
+        // Only read stdin when someone can press space: a launched replay leaves it alone.
+        if !start_paused && !stdin.is_terminal() {
+            return PauseControl { paused, saved_tty };
+        }
         let flag = paused.clone();
         std::thread::spawn(move || {
             let mut byte = [0u8; 1];

@@ -168,7 +168,7 @@ fn kill_9_keeps_everything_up_to_the_last_flush() {
 }
 
 /// Subscribes to `spec` in a thread (ports are not Send) and collects frames until `quiet`
-/// passes without one.
+/// passes without one (after the first, or after 10 s without any).
 fn collect(
     test: &'static str,
     spec: &'static TopicSpec,
@@ -181,8 +181,9 @@ fn collect(
         let mut sub = b.subscriber(spec).unwrap();
         ready_tx.send(()).unwrap();
         let mut got = Vec::new();
-        let mut last = Instant::now();
-        while last.elapsed() < quiet {
+        // The first frame may take a while (the publisher scans its file first).
+        let mut last = Instant::now() + Duration::from_secs(10);
+        while Instant::now() < last + quiet {
             if let Some(f) = sub.recv_timeout(Duration::from_millis(100)).unwrap() {
                 got.push(f.view().to_owned());
                 last = Instant::now();
@@ -274,4 +275,68 @@ fn start_offset_resends_static_topics_first() {
     let got = scene_rx.recv().unwrap();
     assert_eq!(got.len() as u64, scenes / 2, "steps 10..20 of 2 worlds");
     assert_eq!(got[0].header().sim_time_ns, 10 * 500_000_000);
+}
+
+/// `diver-recorder replay` as a process, stdin piped.
+fn spawn_replay(test: &str, file: &Path, extra: &[&str]) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_diver-recorder"))
+        .arg("replay")
+        .arg(file)
+        .args(extra)
+        .env(PREFIX_ENV, prefix(test))
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+#[test]
+fn start_paused_waits_for_space_and_loop_repeats_until_sigint() {
+    let dir = tmp_dir("paused");
+    let file = dir.join("session.mcap");
+    write_session(&file, 10, 50, WriterOptions::default());
+    let mut paused = spawn_replay(
+        "paused",
+        &file,
+        &["--start-paused", "--as-fast-as-possible"],
+    );
+    std::thread::sleep(Duration::from_millis(800));
+    assert!(
+        paused.try_wait().unwrap().is_none(),
+        "played before space was pressed"
+    );
+    std::io::Write::write_all(paused.stdin.as_mut().unwrap(), b" ").unwrap();
+    assert!(wait_exit(&mut paused, Duration::from_secs(20)).success());
+    let report = last_json_line(&mut paused);
+    assert_eq!(report["published"]["scene"].as_u64(), Some(20), "{report}");
+
+    let mut looping = spawn_replay("paused", &file, &["--loop", "--rate", "4"]);
+    std::thread::sleep(Duration::from_millis(1500));
+    Command::new("kill")
+        .args(["-INT", &looping.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(wait_exit(&mut looping, Duration::from_secs(20)).success());
+    let report = last_json_line(&mut looping);
+    assert!(report["loops"].as_u64().unwrap() >= 2, "{report}");
+}
+
+#[test]
+fn duration_and_topic_filters_limit_what_is_published() {
+    let dir = tmp_dir("window");
+    let file = dir.join("session.mcap");
+    write_session(&file, 20, 100, WriterOptions::default());
+    let b = bus("window", "replay");
+    let args = ReplayArgs {
+        duration: Some(0.45),
+        topics: vec!["scene|plan".into()],
+        exclude: vec!["plan".into()],
+        as_fast_as_possible: true,
+        ..replay_args(file)
+    };
+    let report = diver_recorder::replay(&b, &args).unwrap();
+    let topics: Vec<&String> = report.published.keys().collect();
+    assert_eq!(topics, ["scene"]);
+    assert_eq!(report.published["scene"], 10, "steps 0..=4 of 2 worlds");
 }
