@@ -16,6 +16,8 @@ use crate::writer::{SessionWriter, WriteStats, WriterOptions};
 pub const SESSION_DIR_ENV: &str = "DIVER_SESSION_DIR";
 /// Environment variable naming the launch file, embedded as metadata.
 pub const LAUNCH_FILE_ENV: &str = "DIVER_LAUNCH_FILE";
+/// How often a running recorder logs its counters.
+const STATUS_EVERY: Duration = Duration::from_secs(10);
 /// File name of the recording inside the session directory.
 pub const SESSION_FILE: &str = "session.mcap";
 
@@ -214,6 +216,7 @@ pub fn record(args: &RecorderArgs) -> anyhow::Result<RecordReport> {
         .duration
         .map(|s| started + Duration::from_secs_f64(s.max(0.0)));
     let wait = opts.flush_interval.min(Duration::from_millis(200));
+    let mut last_status = Instant::now();
     loop {
         if deadline.is_some_and(|d| Instant::now() >= d) {
             break;
@@ -230,6 +233,19 @@ pub fn record(args: &RecorderArgs) -> anyhow::Result<RecordReport> {
             Err(DrainError::Other(e)) => return Err(e),
         }
         writer.tick(now_ns())?;
+        if last_status.elapsed() >= STATUS_EVERY {
+            last_status = Instant::now();
+            let st = writer.stats();
+            let secs = started.elapsed().as_secs_f64();
+            tracing::info!(
+                messages = st.exact_messages(),
+                msgs_per_s = format!("{:.0}", st.exact_messages() as f64 / secs),
+                mb_per_s = format!("{:.2}", st.frame_bytes as f64 / 1e6 / secs),
+                file_mib = format!("{:.1}", st.file_bytes as f64 / 1048576.0),
+                gaps = subs.iter().map(|s| s.stats().gaps).sum::<u64>(),
+                "recording"
+            );
+        }
     }
     // Whatever is already queued belongs to the session too.
     match drain(&mut subs, &mut writer) {

@@ -266,6 +266,90 @@ pub fn scene(view: &FrameView<'_>, log_time_ns: u64) -> Vec<VizMessage> {
     out
 }
 
+/// Quaternion (x, y, z, w) of a row-major 3×3 rotation matrix (Shepperd's method).
+fn matrix_quaternion(r: [[f64; 3]; 3]) -> Quaternion {
+    let trace = r[0][0] + r[1][1] + r[2][2];
+    let (x, y, z, w) = if trace > 0.0 {
+        let s = (trace + 1.0).sqrt() * 2.0;
+        (
+            (r[2][1] - r[1][2]) / s,
+            (r[0][2] - r[2][0]) / s,
+            (r[1][0] - r[0][1]) / s,
+            s / 4.0,
+        )
+    } else if r[0][0] > r[1][1] && r[0][0] > r[2][2] {
+        let s = (1.0 + r[0][0] - r[1][1] - r[2][2]).sqrt() * 2.0;
+        (
+            s / 4.0,
+            (r[0][1] + r[1][0]) / s,
+            (r[0][2] + r[2][0]) / s,
+            (r[2][1] - r[1][2]) / s,
+        )
+    } else if r[1][1] > r[2][2] {
+        let s = (1.0 + r[1][1] - r[0][0] - r[2][2]).sqrt() * 2.0;
+        (
+            (r[0][1] + r[1][0]) / s,
+            s / 4.0,
+            (r[1][2] + r[2][1]) / s,
+            (r[0][2] - r[2][0]) / s,
+        )
+    } else {
+        let s = (1.0 + r[2][2] - r[0][0] - r[1][1]).sqrt() * 2.0;
+        (
+            (r[0][2] + r[2][0]) / s,
+            (r[1][2] + r[2][1]) / s,
+            s / 4.0,
+            (r[1][0] - r[0][1]) / s,
+        )
+    };
+    let n = (x * x + y * y + z * z + w * w)
+        .sqrt()
+        .max(f64::MIN_POSITIVE);
+    Quaternion {
+        x: x / n,
+        y: y / n,
+        z: z / n,
+        w: w / n,
+    }
+}
+
+/// `ego<k> → w<k>_cam<c>` transforms from the scene's `cam_t` (camera-from-ego), so the
+/// RawImage channels sit on their cameras in Foxglove's 3D panel. The pose of the camera in
+/// the ego frame is the inverse: rotation Rᵀ, translation −Rᵀt.
+pub fn camera_transforms(view: &FrameView<'_>, log_time_ns: u64) -> Vec<VizMessage> {
+    let world = view.header().frame_id;
+    let Ok(cam_t) = view.f32("cam_t") else {
+        return Vec::new();
+    };
+    cam_t
+        .data
+        .chunks_exact(16)
+        .enumerate()
+        .map(|(c, m)| {
+            let r = |i: usize, j: usize| m[4 * i + j] as f64;
+            let rt = [
+                [r(0, 0), r(1, 0), r(2, 0)],
+                [r(0, 1), r(1, 1), r(2, 1)],
+                [r(0, 2), r(1, 2), r(2, 2)],
+            ];
+            let t = [r(0, 3), r(1, 3), r(2, 3)];
+            let tr = |i: usize| -(rt[i][0] * t[0] + rt[i][1] * t[1] + rt[i][2] * t[2]);
+            let tf = FrameTransform {
+                timestamp: Some(stamp(log_time_ns)),
+                parent_frame_id: ego_frame(world),
+                child_frame_id: format!("w{world}_cam{c}"),
+                translation: Some(Vector3 {
+                    x: tr(0),
+                    y: tr(1),
+                    z: tr(2),
+                }),
+                rotation: Some(matrix_quaternion(rt)),
+            };
+            encode_proto("/tf".into(), VizKind::FrameTransform, &tf)
+        })
+        .collect()
+}
+
 /// The scene's lane centerlines and road edges (ego frame, not frame-locked, so they stay put
 /// in the world once drawn) on their own topic, `/viz/w<k>/lanes`.
 pub fn scene_lanes(view: &FrameView<'_>, log_time_ns: u64) -> Option<VizMessage> {
@@ -430,4 +514,27 @@ fn json_message(topic: &str, doc: &Value) -> Option<VizMessage> {
         kind: VizKind::Json,
         data: serde_json::to_vec(doc).ok()?,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rotation_matrices_become_unit_quaternions() {
+        for yaw in [0.0f64, 0.7, -2.5, std::f64::consts::PI] {
+            let (s, c) = yaw.sin_cos();
+            let q = matrix_quaternion([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]);
+            let want = yaw_quaternion(yaw);
+            let dot = q.x * want.x + q.y * want.y + q.z * want.z + q.w * want.w;
+            assert!(
+                (dot.abs() - 1.0).abs() < 1e-9,
+                "yaw {yaw}: {q:?} vs {want:?}"
+            );
+        }
+        // Camera axes (x right, y down, z forward) from ego (x forward, y left, z up).
+        let q = matrix_quaternion([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]);
+        let n = q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w;
+        assert!((n - 1.0).abs() < 1e-9);
+    }
 }

@@ -281,9 +281,14 @@ impl SessionWriter {
                     .lanes_written
                     .get(&world)
                     .is_none_or(|t| log_time >= t + period);
-                if due && let Some(msg) = viz::scene_lanes(view, log_time) {
+                if due {
                     self.lanes_written.insert(world, log_time);
-                    self.put_viz(msg, log_time)?;
+                    for msg in viz::camera_transforms(view, log_time)
+                        .into_iter()
+                        .chain(viz::scene_lanes(view, log_time))
+                    {
+                        self.put_viz(msg, log_time)?;
+                    }
                 }
             }
             n if n == topics::PLAN.name => {

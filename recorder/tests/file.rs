@@ -122,7 +122,15 @@ fn foxglove_channels_decode_with_prost() {
                     "foxglove.FrameTransform" => {
                         let tf =
                             foxglove::messages::FrameTransform::decode(data.as_slice()).unwrap();
-                        assert_eq!(tf.parent_frame_id, "world");
+                        if tf.child_frame_id.contains("cam") {
+                            // The camera sits 1.5 m above the ego origin.
+                            assert!(tf.parent_frame_id.starts_with("ego"));
+                            let t = tf.translation.unwrap();
+                            assert!(t.x.abs() < 1e-5 && t.y.abs() < 1e-5, "{t:?}");
+                            assert!((t.z - 1.5).abs() < 1e-5, "{t:?}");
+                        } else {
+                            assert_eq!(tf.parent_frame_id, "world");
+                        }
                         decoded += 1;
                     }
                     "foxglove.RawImage" => {

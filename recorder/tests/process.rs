@@ -139,6 +139,28 @@ fn sigint_finishes_the_file_with_every_frame_and_no_drops() {
 }
 
 #[test]
+fn sigterm_also_finishes_the_file() {
+    let dir = tmp_dir("sigterm");
+    let out = dir.join("session.mcap");
+    let b = bus("sigterm", "publisher");
+    let mut rec = start_recorder("sigterm", &b, &out, &["--no-foxglove"]);
+    let scenes = publish_steps(&b, 5);
+    std::thread::sleep(Duration::from_millis(300));
+    Command::new("kill")
+        .args(["-TERM", &rec.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(wait_exit(&mut rec, Duration::from_secs(20)).success());
+    let info = diver_recorder::info(&out).unwrap();
+    assert!(info.complete, "{:?}", info.warning);
+    assert_eq!(info.channel("scene").unwrap().messages, scenes);
+    assert!(
+        info.channels.iter().all(|c| !c.topic.starts_with('/')),
+        "no Foxglove channels"
+    );
+}
+
+#[test]
 fn kill_9_keeps_everything_up_to_the_last_flush() {
     let dir = tmp_dir("kill9");
     let killed = dir.join("session.mcap");

@@ -32,6 +32,7 @@ pub fn scene(world: u64, seq: u64, step: u64) -> OwnedFrame {
             TensorSpec::f32("map_lanes", &[3, 10, 3]),
             TensorSpec::f32("map_edges", &[2, 10, 3]),
             TensorSpec::u8("cameras", &[NC, H, W, 3]),
+            TensorSpec::f32("cam_t", &[NC, 4, 4]),
             TensorSpec::f32("gt", &[T, 2]),
             TensorSpec::f32("ref_gts", &[6, T, 2]),
             TensorSpec::i32("info", &[8]),
@@ -99,6 +100,19 @@ pub fn scene(world: u64, seq: u64, step: u64) -> OwnedFrame {
     }
     for (i, px) in f.u8_mut("cameras").unwrap().iter_mut().enumerate() {
         *px = ((i as u64 + step * 7) % 251) as u8;
+    }
+    // Cameras looking forward, left and right, 1.5 m up (camera-from-ego).
+    for (c, m) in f.f32_mut("cam_t").unwrap().chunks_exact_mut(16).enumerate() {
+        let yaw = [0.0f32, 1.2, -1.2][c % 3];
+        let (sn, cs) = yaw.sin_cos();
+        // rows: camera x (right), y (down), z (forward) in ego coordinates
+        let rows = [[sn, -cs, 0.0], [0.0, 0.0, -1.0], [cs, sn, 0.0]];
+        let t = [0.0, 0.0, 1.5f32];
+        for i in 0..3 {
+            m[4 * i..4 * i + 3].copy_from_slice(&rows[i]);
+            m[4 * i + 3] = -(rows[i][0] * t[0] + rows[i][1] * t[1] + rows[i][2] * t[2]);
+        }
+        m[15] = 1.0;
     }
     for (t, p) in f.f32_mut("gt").unwrap().chunks_exact_mut(2).enumerate() {
         p.copy_from_slice(&[2.0 * (t + 1) as f32, 0.1 * s]);
