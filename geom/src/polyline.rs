@@ -164,6 +164,28 @@ impl Polyline {
         Polyline::new(pts).unwrap_or_else(|| self.clone())
     }
 
+    /// Crossings with another polyline as (s on self, s on other), in order along self.
+    pub fn intersections(&self, other: &Polyline) -> Vec<(f64, f64)> {
+        let mut out = Vec::new();
+        for i in 0..self.pts.len() - 1 {
+            let (p, r) = (self.pts[i], self.pts[i + 1] - self.pts[i]);
+            for j in 0..other.pts.len() - 1 {
+                let (q, w) = (other.pts[j], other.pts[j + 1] - other.pts[j]);
+                let denom = r.x * w.y - r.y * w.x;
+                if denom.abs() < 1e-12 {
+                    continue;
+                }
+                let qp = q - p;
+                let t = (qp.x * w.y - qp.y * w.x) / denom;
+                let u = (qp.x * r.y - qp.y * r.x) / denom;
+                if (0.0..1.0).contains(&t) && (0.0..1.0).contains(&u) {
+                    out.push((self.cum[i] + t * r.norm(), other.cum[j] + u * w.norm()));
+                }
+            }
+        }
+        out
+    }
+
     /// Offsets every vertex along its (averaged) left normal by `d` metres.
     pub fn offset(&self, d: f64) -> Polyline {
         let n = self.pts.len();
@@ -222,5 +244,8 @@ mod tests {
             .unwrap_or_else(|| unreachable!())
             .offset(1.5);
         assert!((off.points()[1] - P2::new(10.0, 1.5)).norm() < 1e-12);
+        let cross = Polyline::new([P2::new(5.0, -5.0), P2::new(5.0, 5.0)])
+            .unwrap_or_else(|| unreachable!());
+        assert_eq!(pl.intersections(&cross), vec![(5.0, 5.0)]);
     }
 }

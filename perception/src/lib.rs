@@ -1,8 +1,11 @@
 //! Perception: scene sources (closed-loop world on CommonRoad maps + NGSIM traffic), expert, sensors.
 
 pub mod commonroad;
+pub mod expert;
 pub mod map;
 pub mod scenarios;
+pub mod scene;
+pub mod sensors;
 pub mod world;
 
 /// Data root: `--data`, else `$DIVER_DATA`, else `../shared/data` relative to the working dir.

@@ -64,3 +64,25 @@ fn all_shared_commonroad_files_parse() {
         all.join("\n")
     );
 }
+
+/// Known facts of one NGSIM US-101 map: 18 → 16 (successor), 42 → 40, 18 | 42 neighbours.
+#[test]
+fn lane_graph_of_a_known_map() {
+    let f = data().join("commonroad/ngsim/US101/USA_US101-10_1_T-1.xml");
+    let sc = read_scenario(&f).unwrap_or_else(|e| panic!("{e}"));
+    let map = RoadMap::from_scenario(&sc).unwrap_or_else(|e| panic!("{e}"));
+    let i = |id: i64| map.graph.index_of[&id];
+    assert!(map.graph.successors[i(18)].contains(&i(16)));
+    assert!(map.graph.successors[i(42)].contains(&i(40)));
+    assert_eq!(map.graph.right[i(18)], Some(i(42)));
+    assert_eq!(map.graph.left[i(42)], Some(i(18)));
+    let route = map
+        .graph
+        .route(i(18), i(40))
+        .unwrap_or_else(|| panic!("18 → 40 unroutable"));
+    assert_eq!(route.len(), 3);
+    assert!(map.graph.reachable(i(18))[i(40)]);
+    // Lane widths are plausible for a freeway (2.5 – 6 m).
+    let w = map.lanes[i(18)].mean_width();
+    assert!((2.5..6.0).contains(&w), "width {w}");
+}

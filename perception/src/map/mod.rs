@@ -4,6 +4,7 @@
 pub mod drivable;
 pub mod graph;
 pub mod lanes;
+pub mod synthetic;
 
 use diver_geom::{OrientedBox, P2, Polyline, wrap_angle};
 

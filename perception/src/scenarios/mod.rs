@@ -1,5 +1,9 @@
 //! Scenario families on real maps and recorded NGSIM scenes, seeded and reproducible.
 
+pub mod build;
+pub mod catalog;
 pub mod family;
 
+pub use build::{ScenarioError, build, build_on_map};
+pub use catalog::{Catalog, CatalogError, Loaded};
 pub use family::Family;

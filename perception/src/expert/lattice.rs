@@ -1,0 +1,393 @@
+//! Frenet lattice. Each candidate follows a target lane's centerline `path`: the longitudinal
+//! profile reaches its target speed with a bounded constant acceleration, the lateral offset
+//! moves from the ego's current offset to the target offset along a quintic with zero end
+//! velocity and acceleration. Candidates are sampled every world step, checked every
+//! `check_dt` against the agents' predicted boxes, against the drivable area and against the
+//! bicycle's curvature limit, and ranked by a cost on speed, offset, lane, comfort and clearance.
+
+use diver_geom::{OrientedBox, P2, Polyline, Se2, metrics};
+
+use crate::world::World;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExpertConfig {
+    /// Number of reference trajectories (K ≥ 6).
+    pub k_refs: usize,
+    /// Target speeds as fractions of the route's cruise speed.
+    pub speed_fractions: Vec<f64>,
+    /// Lateral offsets (m) from the target lane's centerline.
+    pub offsets: Vec<f64>,
+    /// Duration of the lateral move (s).
+    pub lateral_time: f64,
+    /// Largest acceleration / deceleration a profile uses (m/s²).
+    pub max_accel: f64,
+    pub max_decel: f64,
+    /// Two references must be at least this far apart at some waypoint (m).
+    pub min_distinct: f64,
+    /// Extra clearance (m) added around the ego box in the collision check.
+    pub margin: f64,
+    /// Time between collision checks (s).
+    pub check_dt: f64,
+}
+
+impl Default for ExpertConfig {
+    fn default() -> Self {
+        Self {
+            k_refs: 6,
+            speed_fractions: vec![0.0, 0.35, 0.6, 0.8, 1.0, 1.2],
+            offsets: vec![-0.8, 0.0, 0.8],
+            lateral_time: 3.0,
+            max_accel: 2.0,
+            max_decel: 6.0,
+            min_distinct: 1.0,
+            margin: 0.25,
+            check_dt: 0.2,
+        }
+    }
+}
+
+/// Which lane a candidate targets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum TargetLane {
+    Route,
+    Left,
+    Right,
+}
+
+/// A manoeuvre = target lane × speed class; lateral offsets are variants of one manoeuvre.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Manoeuvre {
+    pub lane: TargetLane,
+    pub speed: usize,
+}
+
+#[derive(Debug, Clone)]
+pub struct Candidate {
+    pub manoeuvre: Manoeuvre,
+    pub offset: f64,
+    /// World poses every world step (dt) from dt to the horizon.
+    pub fine: Vec<Se2>,
+    /// Ego-frame waypoints at plan_dt, 2·plan_dt, …
+    pub waypoints: Vec<P2>,
+    pub cost: f64,
+    pub collision: bool,
+    pub off_road: bool,
+    pub kinematic_ok: bool,
+}
+
+impl Candidate {
+    pub fn feasible(&self) -> bool {
+        !self.collision && !self.off_road && self.kinematic_ok
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct ExpertOutput {
+    /// The ground-truth future (ego frame, T waypoints).
+    pub gt: Vec<P2>,
+    /// K reference trajectories; the first `n_valid` are feasible and pairwise distinct.
+    pub refs: Vec<Vec<P2>>,
+    pub n_valid: usize,
+    /// Whether the GT came from the lattice (false: recorded log).
+    pub gt_from_lattice: bool,
+    pub gt_feasible: bool,
+    pub candidates: Vec<Candidate>,
+}
+
+/// Lateral position of a quintic from (d0, v0, 0) to (d1, 0, 0) over `tl`, at time `t`.
+fn quintic(d0: f64, v0: f64, d1: f64, tl: f64, t: f64) -> f64 {
+    if t >= tl {
+        return d1;
+    }
+    // d(t) = d0 + v0 t + c3 t³ + c4 t⁴ + c5 t⁵ with d(T)=d1, d'(T)=0, d''(T)=0.
+    let (t2, t3, t4, t5) = (tl * tl, tl.powi(3), tl.powi(4), tl.powi(5));
+    let a = d1 - d0 - v0 * tl;
+    let b = -v0;
+    let c = 0.0;
+    let c3 = (10.0 * a - 4.0 * b * tl + 0.5 * c * t2) / t3;
+    let c4 = (-15.0 * a + 7.0 * b * tl - c * t2) / t4;
+    let c5 = (6.0 * a - 3.0 * b * tl + 0.5 * c * t2) / t5;
+    d0 + v0 * t + c3 * t.powi(3) + c4 * t.powi(4) + c5 * t.powi(5)
+}
+
+/// Candidate target lanes: the route path and the same-direction neighbours of the ego's lane.
+fn target_paths(world: &World) -> Vec<(TargetLane, Polyline)> {
+    let mut out = vec![(TargetLane::Route, world.route.path.clone())];
+    let map = &world.map;
+    if let Some(lp) = map.locate(world.ego.pose.position(), world.ego.pose.yaw) {
+        for (lane, side) in [
+            (TargetLane::Left, &map.graph.left),
+            (TargetLane::Right, &map.graph.right),
+        ] {
+            if let Some(n) = side[lp.lane] {
+                let seq = map.graph.follow(n, lp.s + 120.0, |_| 0);
+                if let Some(p) = map.path_centerline(&seq) {
+                    out.push((lane, p));
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Runs the lattice for the world's current state.
+pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
+    let wc = &world.cfg;
+    let dt = wc.dt;
+    let n_fine = wc.horizon * wc.substeps();
+    let per_wp = wc.substeps();
+    let v_des = world.route.speed;
+    let ego = world.ego;
+    let pose = ego.pose;
+    let vp = &wc.vehicle;
+    let check_every = ((cfg.check_dt / dt).round() as usize).max(1);
+    let n_checks = n_fine / check_every;
+    // Agents that can matter within the horizon.
+    let reach = 20.0 + (ego.speed + 15.0) * wc.horizon as f64 * wc.plan_dt;
+    let near: Vec<usize> = world
+        .agents
+        .iter()
+        .enumerate()
+        .filter(|(_, a)| a.active && (a.pose.position() - pose.position()).norm() < reach)
+        .map(|(i, _)| i)
+        .collect();
+    let predictions: Vec<Vec<OrientedBox>> = near
+        .iter()
+        .map(|&i| {
+            let a = &world.agents[i];
+            a.predict(world.step, dt, cfg.check_dt, n_checks)
+                .iter()
+                .map(|p| OrientedBox::from_pose(p, a.length, a.width, 0.0))
+                .collect()
+        })
+        .collect();
+    let mut candidates = Vec::new();
+    for (lane, path) in target_paths(world) {
+        let pr = path.project(pose.position());
+        let heading_err = diver_geom::wrap_angle(pose.yaw - path.heading_at(pr.s));
+        let (vs, vd) = (ego.speed * heading_err.cos(), ego.speed * heading_err.sin());
+        for (si, frac) in cfg.speed_fractions.iter().enumerate() {
+            let v_target = frac * v_des;
+            let a = ((v_target - vs) / 2.0).clamp(-cfg.max_decel, cfg.max_accel);
+            for &offset in &cfg.offsets {
+                let mut fine = Vec::with_capacity(n_fine);
+                let (mut s, mut v) = (pr.s, vs.max(0.0));
+                let mut prev = pose.position();
+                let mut yaw = pose.yaw;
+                for k in 1..=n_fine {
+                    let t = k as f64 * dt;
+                    let v_next = if a >= 0.0 {
+                        (v + a * dt).min(v_target.max(v))
+                    } else {
+                        (v + a * dt).max(v_target.min(v)).max(0.0)
+                    };
+                    s += 0.5 * (v + v_next) * dt;
+                    v = v_next;
+                    let d = quintic(pr.lateral, vd, offset, cfg.lateral_time, t);
+                    let p = path.point_at(s) + path.normal_at(s) * d;
+                    if (p - prev).norm() > 1e-3 {
+                        yaw = (p.y - prev.y).atan2(p.x - prev.x);
+                    }
+                    prev = p;
+                    fine.push(Se2::new(p.x, p.y, yaw));
+                }
+                let waypoints = (1..=wc.horizon)
+                    .map(|j| pose.to_local(fine[j * per_wp - 1].position()))
+                    .collect();
+                candidates.push(evaluate(
+                    world,
+                    cfg,
+                    Manoeuvre { lane, speed: si },
+                    offset,
+                    fine,
+                    waypoints,
+                    &predictions,
+                    check_every,
+                    v_des,
+                    vp,
+                ));
+            }
+        }
+    }
+    candidates.sort_by(|a, b| a.cost.total_cmp(&b.cost));
+    let refs = select_references(&candidates, cfg);
+    let n_valid = refs.len();
+    let best = candidates
+        .iter()
+        .find(|c| c.feasible())
+        .or(candidates.first());
+    let gt_feasible = best.is_some_and(Candidate::feasible);
+    let lattice_gt = best
+        .map(|c| c.waypoints.clone())
+        .unwrap_or_else(|| vec![P2::origin(); wc.horizon]);
+    let (gt, gt_from_lattice) = match recorded_future(world) {
+        Some(g) => (g, false),
+        None => (lattice_gt, true),
+    };
+    let mut ref_trajs: Vec<Vec<P2>> = refs
+        .iter()
+        .map(|&i| candidates[i].waypoints.clone())
+        .collect();
+    ref_trajs.resize(cfg.k_refs, vec![P2::origin(); wc.horizon]);
+    ExpertOutput {
+        gt,
+        refs: ref_trajs,
+        n_valid,
+        gt_from_lattice,
+        gt_feasible,
+        candidates,
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn evaluate(
+    world: &World,
+    cfg: &ExpertConfig,
+    manoeuvre: Manoeuvre,
+    offset: f64,
+    fine: Vec<Se2>,
+    waypoints: Vec<P2>,
+    predictions: &[Vec<OrientedBox>],
+    check_every: usize,
+    v_des: f64,
+    vp: &crate::world::BicycleParams,
+) -> Candidate {
+    let dt = world.cfg.dt;
+    let mut collision = false;
+    let mut clearance_cost = 0.0;
+    for (c, pred_idx) in (check_every..=fine.len()).step_by(check_every).zip(0..) {
+        let p = &fine[c - 1];
+        let inflated = OrientedBox::from_pose(
+            p,
+            vp.length + 2.0 * cfg.margin,
+            vp.width + 2.0 * cfg.margin,
+            0.0,
+        );
+        let t = c as f64 * dt;
+        let v = if c >= 2 {
+            (fine[c - 1].position() - fine[c - 2].position()).norm() / dt
+        } else {
+            world.ego.speed
+        };
+        // Desired clearance grows with speed (a 1 s time gap), checked against every agent.
+        let want = 2.0 + 1.0 * v;
+        for pred in predictions {
+            let Some(b) = pred.get(pred_idx) else {
+                continue;
+            };
+            if inflated.overlaps(b) {
+                collision = true;
+            }
+            let gap = inflated.distance_to_box(b);
+            if gap < want {
+                clearance_cost += (want - gap) / want * (1.0 / (1.0 + t));
+            }
+        }
+    }
+    let per_wp = world.cfg.substeps();
+    let off_road = (1..=world.cfg.horizon).any(|j| {
+        world.is_off_road(&OrientedBox::from_pose(
+            &fine[j * per_wp - 1],
+            vp.length,
+            vp.width,
+            0.0,
+        ))
+    });
+    // Curvature and lateral acceleration along the candidate.
+    let max_curv = vp.max_steer.tan() / vp.wheelbase;
+    let mut kinematic_ok = true;
+    let mut lat_cost = 0.0;
+    for w in fine.windows(2) {
+        let ds = (w[1].position() - w[0].position()).norm();
+        if ds < 0.05 {
+            continue;
+        }
+        let k = diver_geom::wrap_angle(w[1].yaw - w[0].yaw).abs() / ds;
+        let v = ds / dt;
+        if k > max_curv * 1.05 || v * v * k > 6.0 {
+            kinematic_ok = false;
+        }
+        lat_cost += (v * v * k).powi(2) * dt;
+    }
+    let end_v = fine.len().checked_sub(2).map_or(0.0, |i| {
+        (fine[i + 1].position() - fine[i].position()).norm() / dt
+    });
+    let speed_cost = ((end_v - v_des) / v_des.max(1.0)).powi(2) * 4.0;
+    let lane_cost = if manoeuvre.lane == TargetLane::Route {
+        0.0
+    } else {
+        0.6
+    };
+    let offset_cost = offset * offset * 0.8;
+    let accel_cost =
+        ((end_v - world.ego.speed) / (world.cfg.horizon as f64 * world.cfg.plan_dt)).powi(2) * 0.05;
+    let cost =
+        speed_cost + lane_cost + offset_cost + accel_cost + 0.02 * lat_cost + 3.0 * clearance_cost;
+    Candidate {
+        manoeuvre,
+        offset,
+        fine,
+        waypoints,
+        cost,
+        collision,
+        off_road,
+        kinematic_ok,
+    }
+}
+
+/// Greedy pick of up to K feasible candidates, cheapest first: one per manoeuvre first, then
+/// any remaining; each must differ from all picked ones by `min_distinct` at some waypoint.
+fn select_references(cands: &[Candidate], cfg: &ExpertConfig) -> Vec<usize> {
+    let mut picked: Vec<usize> = Vec::new();
+    let distinct = |i: usize, picked: &[usize]| {
+        picked.iter().all(|&j| {
+            metrics::max_pointwise_distance(&cands[i].waypoints, &cands[j].waypoints)
+                >= cfg.min_distinct
+        })
+    };
+    for pass in 0..2 {
+        for (i, c) in cands.iter().enumerate() {
+            if picked.len() >= cfg.k_refs {
+                return picked;
+            }
+            if !c.feasible() || picked.contains(&i) {
+                continue;
+            }
+            let new_manoeuvre = picked.iter().all(|&j| cands[j].manoeuvre != c.manoeuvre);
+            if (pass == 1 || new_manoeuvre) && distinct(i, &picked) {
+                picked.push(i);
+            }
+        }
+    }
+    picked
+}
+
+/// On recorded scenes the GT is the pseudo-ego's logged future in the current ego frame.
+fn recorded_future(world: &World) -> Option<Vec<P2>> {
+    let track = world.recorded_ego.as_ref()?;
+    let per_wp = world.cfg.substeps() as i64;
+    (1..=world.cfg.horizon as i64)
+        .map(|k| {
+            track
+                .state_at(world.step + k * per_wp)
+                .map(|s| world.ego.pose.to_local(s.position))
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quintic_meets_boundary_conditions() {
+        let (d0, v0, d1, tl) = (1.0, 0.5, -2.0, 3.0);
+        assert!((quintic(d0, v0, d1, tl, 0.0) - d0).abs() < 1e-12);
+        assert!((quintic(d0, v0, d1, tl, tl) - d1).abs() < 1e-9);
+        let h = 1e-5;
+        let vel0 = (quintic(d0, v0, d1, tl, h) - quintic(d0, v0, d1, tl, 0.0)) / h;
+        assert!((vel0 - v0).abs() < 1e-3);
+        let vel_t = (quintic(d0, v0, d1, tl, tl) - quintic(d0, v0, d1, tl, tl - h)) / h;
+        assert!(vel_t.abs() < 1e-3);
+    }
+}
