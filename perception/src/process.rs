@@ -1,0 +1,324 @@
+//! The `diver perception` process: runs N worlds, publishes one `scene` frame per world per
+//! planning step, waits for each world's `plan` (lockstep) and advances the worlds with it.
+//! With `--driver expert` the worlds follow the expert's GT and no plans are awaited.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use diver_bus::{Bus, TensorSpec, TensorsMut, topics};
+use diver_geom::P2;
+
+use crate::scenarios::{Catalog, Family};
+use crate::scene::{Driver, SceneFrame, SceneSource, SourceConfig, TensorData};
+use crate::sensors::map_tokens::world_map;
+use crate::world::{EpisodeSummary, WorldConfig};
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct PerceptionArgs {
+    /// Data root (holds commonroad/); else $DIVER_DATA, else ../shared/data.
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Worlds run in parallel (one frame per world per step).
+    #[arg(long, default_value_t = 1)]
+    pub worlds: usize,
+    /// Who drives the ego: the planner's chosen plan, or the expert's GT.
+    #[arg(long, value_enum, default_value_t = Driver::Planner)]
+    pub driver: Driver,
+    /// Scenario family, or `all` to cycle through every family.
+    #[arg(long, default_value = "all")]
+    pub scenario: String,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// How long to wait for a plan before saying so (the world then keeps holding).
+    #[arg(long, default_value_t = 2000)]
+    pub plan_timeout_ms: u64,
+    /// Stop after this many frames (all worlds together).
+    #[arg(long)]
+    pub max_frames: Option<u64>,
+    /// Stop after this many finished episodes.
+    #[arg(long)]
+    pub max_episodes: Option<u64>,
+    /// Stop after this many wall-clock seconds.
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Planning steps per second of wall time (default: as fast as possible).
+    #[arg(long)]
+    pub rate: Option<f64>,
+    /// Worker threads stepping the worlds.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Planning period (s) and waypoints per plan.
+    #[arg(long, default_value_t = 0.5)]
+    pub plan_dt: f64,
+    #[arg(long, default_value_t = 6)]
+    pub horizon: usize,
+    /// Episode time limit (s).
+    #[arg(long, default_value_t = 30.0)]
+    pub episode_timeout: f64,
+    /// Write PNG renders (cameras, depth, BEV of GT + references) of each episode's first frame here.
+    #[arg(long)]
+    pub render_dir: Option<PathBuf>,
+}
+
+/// Parses `--scenario`.
+pub fn families(arg: &str) -> anyhow::Result<Vec<Family>> {
+    if arg == "all" {
+        return Ok(Family::ALL.to_vec());
+    }
+    arg.split(',')
+        .map(|name| {
+            Family::ALL
+                .into_iter()
+                .find(|f| f.name() == name.trim())
+                .with_context(|| {
+                    format!("unknown scenario family {name:?} (try `diver scenarios list`)")
+                })
+        })
+        .collect()
+}
+
+/// Builds the scene source an `PerceptionArgs` describes.
+pub fn source(args: &PerceptionArgs) -> anyhow::Result<SceneSource> {
+    let data = crate::data_root(args.data.as_deref());
+    let catalog =
+        Arc::new(Catalog::open(&data).with_context(|| format!("data root {}", data.display()))?);
+    let world = WorldConfig {
+        plan_dt: args.plan_dt,
+        horizon: args.horizon,
+        timeout_s: args.episode_timeout,
+        ..WorldConfig::default()
+    };
+    let cfg = SourceConfig {
+        worlds: args.worlds.max(1),
+        families: families(&args.scenario)?,
+        seed: args.seed,
+        driver: args.driver,
+        threads: args.threads.max(1),
+        world,
+        ..SourceConfig::default()
+    };
+    Ok(SceneSource::new(cfg, catalog)?)
+}
+
+fn specs(frame: &SceneFrame) -> Vec<TensorSpec> {
+    frame
+        .tensors
+        .iter()
+        .map(|t| match &t.data {
+            TensorData::F32(_) => TensorSpec::f32(t.name, &t.shape),
+            TensorData::I32(_) => TensorSpec::i32(t.name, &t.shape),
+            TensorData::U8(_) => TensorSpec::u8(t.name, &t.shape),
+        })
+        .collect()
+}
+
+fn publish_scene(publisher: &mut diver_bus::Publisher, frame: &SceneFrame) -> anyhow::Result<u64> {
+    let mut loan = publisher.loan(&specs(frame))?;
+    loan.header_mut().sim_time_ns = frame.sim_time_ns;
+    loan.header_mut().frame_id = frame.world as u64;
+    for t in &frame.tensors {
+        match &t.data {
+            TensorData::F32(v) => loan.f32_mut(t.name)?.copy_from_slice(v),
+            TensorData::I32(v) => loan.i32_mut(t.name)?.copy_from_slice(v),
+            TensorData::U8(v) => loan.u8_mut(t.name)?.copy_from_slice(v),
+        }
+    }
+    Ok(loan.send()?)
+}
+
+fn publish_json(
+    publisher: &mut diver_bus::Publisher,
+    world: usize,
+    json: &[u8],
+) -> anyhow::Result<()> {
+    let mut loan = publisher.loan(&[TensorSpec::u8("json", &[json.len()])])?;
+    loan.header_mut().frame_id = world as u64;
+    loan.u8_mut("json")?.copy_from_slice(json);
+    loan.send()?;
+    Ok(())
+}
+
+fn publish_map(
+    publisher: &mut diver_bus::Publisher,
+    src: &SceneSource,
+    world: usize,
+) -> anyhow::Result<()> {
+    let Some(w) = src.worlds().nth(world) else {
+        return Ok(());
+    };
+    let p = src.cfg.scene.p;
+    let (lanes, nl, edges, ne) = world_map(&w.map, p);
+    let mut loan = publisher.loan(&[
+        TensorSpec::f32("lanes", &[nl, p, 3]),
+        TensorSpec::f32("edges", &[ne, p, 3]),
+    ])?;
+    loan.header_mut().frame_id = world as u64;
+    loan.f32_mut("lanes")?.copy_from_slice(&lanes);
+    loan.f32_mut("edges")?.copy_from_slice(&edges);
+    loan.send()?;
+    tracing::info!(world, map = %w.scene_name, lanes = nl, edges = ne, "map published");
+    Ok(())
+}
+
+/// Running totals over finished episodes.
+#[derive(Debug, Default)]
+struct Totals {
+    episodes: u64,
+    successes: u64,
+    score: f64,
+}
+
+impl Totals {
+    fn add(&mut self, s: &EpisodeSummary) {
+        self.episodes += 1;
+        self.successes += u64::from(s.success);
+        self.score += s.driving_score;
+    }
+}
+
+/// Collects one plan per world answering `seqs`; holds (and says so) while any is missing.
+fn await_plans(
+    bus: &Bus,
+    sub: &mut diver_bus::Subscriber,
+    seqs: &[u64],
+    horizon: usize,
+    timeout: Duration,
+) -> anyhow::Result<Option<Vec<Option<Vec<P2>>>>> {
+    let mut plans: Vec<Option<Vec<P2>>> = vec![None; seqs.len()];
+    let mut waited = Instant::now();
+    while plans.iter().any(Option::is_none) {
+        if bus.should_stop() {
+            return Ok(None);
+        }
+        let Some(frame) = sub.recv_timeout(Duration::from_millis(100))? else {
+            if waited.elapsed() >= timeout {
+                let missing: Vec<usize> = plans
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, p)| p.is_none())
+                    .map(|(i, _)| i)
+                    .collect();
+                tracing::warn!(
+                    ?missing,
+                    timeout_ms = timeout.as_millis() as u64,
+                    "no plan within the timeout: holding the worlds (no fallback)"
+                );
+                waited = Instant::now();
+            }
+            continue;
+        };
+        let h = frame.header();
+        let w = h.frame_id as usize;
+        if w >= seqs.len() || h.reply_to != seqs[w] {
+            tracing::debug!(
+                world = w,
+                reply_to = h.reply_to,
+                "ignoring a plan for another scene"
+            );
+            continue;
+        }
+        let traj = frame.f32("trajectory")?;
+        if traj.shape() != [horizon, 2] {
+            bail!(
+                "plan for world {w} has trajectory shape {:?}, expected [{horizon}, 2]",
+                traj.shape()
+            );
+        }
+        plans[w] = Some(
+            traj.data
+                .chunks_exact(2)
+                .map(|c| P2::new(f64::from(c[0]), f64::from(c[1])))
+                .collect(),
+        );
+    }
+    Ok(Some(plans))
+}
+
+/// `diver perception`.
+pub fn run(args: PerceptionArgs) -> anyhow::Result<()> {
+    let mut src = source(&args)?;
+    let n = src.cfg.worlds;
+    let bus = Bus::new("perception")?;
+    let mut scene_pub = bus.publisher(&topics::SCENE)?;
+    let mut episode_pub = bus.publisher(&topics::EPISODE)?;
+    let mut map_pub = bus.publisher(&topics::MAP)?;
+    let mut plan_sub = match args.driver {
+        Driver::Planner => Some(bus.subscriber(&topics::PLAN)?),
+        Driver::Expert => None,
+    };
+    bus.ready()?;
+    tracing::info!(worlds = n, driver = args.driver.name(), scenario = %args.scenario, seed = args.seed, "perception running");
+    for w in 0..n {
+        publish_map(&mut map_pub, &src, w)?;
+    }
+    if let Some(dir) = &args.render_dir {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let start = Instant::now();
+    let mut frames_sent = 0u64;
+    let mut totals = Totals::default();
+    let mut rendered: std::collections::HashSet<u64> = std::collections::HashSet::new();
+    let timeout = Duration::from_millis(args.plan_timeout_ms);
+    'run: loop {
+        let step_start = Instant::now();
+        let frames = src.frames();
+        let mut seqs = Vec::with_capacity(n);
+        for f in &frames {
+            seqs.push(publish_scene(&mut scene_pub, f)?);
+        }
+        frames_sent += frames.len() as u64;
+        if let Some(dir) = &args.render_dir {
+            for (i, w) in src.worlds().enumerate() {
+                if rendered.insert(w.episode_id) {
+                    let tag = format!("ep{:04}_{}", w.episode_id, w.family.name());
+                    crate::render::write_all(&src, i, &frames[i], dir, &tag)?;
+                }
+            }
+        }
+        let plans = match plan_sub.as_mut() {
+            Some(sub) => match await_plans(&bus, sub, &seqs, src.cfg.world.horizon, timeout)? {
+                Some(p) => p,
+                None => break 'run,
+            },
+            None => vec![None; n],
+        };
+        for (w, out) in src.apply(&plans)?.into_iter().enumerate() {
+            if let Some(s) = &out.ended {
+                totals.add(s);
+                tracing::info!(world = w, episode = s.episode_id, family = %s.family, scene = %s.scene, end = ?s.end, score = s.driving_score, "episode finished");
+                publish_json(&mut episode_pub, w, &serde_json::to_vec(s)?)?;
+            }
+            if out.new_map {
+                publish_map(&mut map_pub, &src, w)?;
+            }
+        }
+        let done = bus.should_stop()
+            || args.max_frames.is_some_and(|m| frames_sent >= m)
+            || args.max_episodes.is_some_and(|m| totals.episodes >= m)
+            || args
+                .duration
+                .is_some_and(|d| start.elapsed().as_secs_f64() >= d);
+        if done {
+            break;
+        }
+        if let Some(rate) = args.rate.filter(|r| *r > 0.0) {
+            let period = Duration::from_secs_f64(1.0 / rate);
+            if let Some(rest) = period.checked_sub(step_start.elapsed()) {
+                std::thread::sleep(rest);
+            }
+        }
+    }
+    let secs = start.elapsed().as_secs_f64();
+    tracing::info!(
+        frames = frames_sent,
+        seconds = secs,
+        frames_per_s = frames_sent as f64 / secs.max(1e-9),
+        episodes = totals.episodes,
+        success_rate = totals.successes as f64 / totals.episodes.max(1) as f64,
+        mean_driving_score = totals.score / totals.episodes.max(1) as f64,
+        "perception stopped"
+    );
+    Ok(())
+}
