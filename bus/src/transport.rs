@@ -5,6 +5,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use iceoryx2::node::NodeView;
 use iceoryx2::port::BackpressureAction;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -48,6 +49,9 @@ pub struct BusOptions {
     pub prefix: Option<String>,
     /// The contract version this node claims. Only tests set another one.
     pub contract_version: u32,
+    /// Let iceoryx2 turn SIGINT/SIGTERM into termination requests (off for the launcher,
+    /// which handles signals itself).
+    pub handle_signals: bool,
 }
 
 impl Default for BusOptions {
@@ -55,6 +59,7 @@ impl Default for BusOptions {
         BusOptions {
             prefix: std::env::var(PREFIX_ENV).ok().filter(|p| !p.is_empty()),
             contract_version: CONTRACT_VERSION,
+            handle_signals: true,
         }
     }
 }
@@ -80,18 +85,28 @@ impl Bus {
     }
 
     pub fn with_options(name: &str, opts: BusOptions) -> Result<Bus> {
-        let mut config = Config::global_config().clone();
+        // iceoryx2's own logger speaks up only for errors unless IOX2_LOG_LEVEL says otherwise.
+        set_log_level_from_env_or(LogLevel::Error);
+        // Defaults, not a config file: every diver process must agree on the layout.
+        let mut config = Config::default();
         if let Some(p) = &opts.prefix {
             config.global.prefix =
                 FileName::new(p.as_bytes()).map_err(|e| BusError::ipc("prefix", p, e))?;
         }
         // We remove dead nodes ourselves (below) so we can count and log them.
         config.global.node.cleanup_dead_nodes_on_creation = false;
+        // Under the launcher a node carries its launch name (monitors show it as such).
+        let launched = std::env::var(NODE_NAME_ENV).ok().filter(|n| !n.is_empty());
+        let name = launched.as_deref().unwrap_or(name);
         let node_name = NodeName::new(name).map_err(|e| BusError::ipc("node name", name, e))?;
         let node = NodeBuilder::new()
             .name(&node_name)
             .config(&config)
-            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .signal_handling_mode(if opts.handle_signals {
+                SignalHandlingMode::HandleTerminationRequests
+            } else {
+                SignalHandlingMode::Disabled
+            })
             .create::<Ipc>()
             .map_err(|e| BusError::ipc("node create", name, e))?;
         let state = node.try_cleanup_dead_nodes();
@@ -120,6 +135,22 @@ impl Bus {
 
     pub fn name(&self) -> &str {
         &self.name
+    }
+
+    /// Names of the live diver nodes under this prefix (the bridge mirrors them as liveliness).
+    pub fn alive_nodes(&self) -> Vec<String> {
+        let mut names = Vec::new();
+        let _ = Node::<Ipc>::list(self.node.config(), |state| {
+            if let NodeState::Alive(view) = state
+                && let Some(d) = view.details()
+            {
+                names.push(d.name().to_string());
+            }
+            CallbackProgression::Continue
+        });
+        names.sort();
+        names.dedup();
+        names
     }
 
     /// Dead nodes whose resources were removed when this node started.

@@ -190,6 +190,7 @@ fn other_contract_version_is_refused_naming_both() {
         BusOptions {
             prefix: Some(prefix("version")),
             contract_version: 7,
+            ..BusOptions::default()
         },
     )
     .unwrap();

@@ -1,0 +1,39 @@
+//! `diver bench ...`: benchmarks that print human tables or one JSON object.
+
+pub mod ipc;
+pub mod nodes;
+
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    #[command(subcommand)]
+    what: Bench,
+}
+
+#[derive(clap::Subcommand)]
+enum Bench {
+    /// One-way latency of iceoryx2 (WaitSet wake-up) vs zenoh (loopback TCP) between two
+    /// processes, plus the CPU use of an idle subscriber.
+    Ipc(ipc::IpcArgs),
+    /// Publish synthetic frames at a fixed rate (a stand-in node for launch files).
+    Source(nodes::SourceArgs),
+    /// Subscribe to a topic and log its rate.
+    Sink(nodes::SinkArgs),
+}
+
+pub fn run(args: BenchArgs) -> anyhow::Result<()> {
+    match args.what {
+        Bench::Ipc(a) => ipc::run(a),
+        Bench::Source(a) => nodes::source(a),
+        Bench::Sink(a) => nodes::sink(a),
+    }
+}
+
+/// p50 / p99 of a sample of durations in µs.
+pub fn percentiles(v: &mut [f64]) -> (f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    let at = |q: f64| v[((v.len() as f64 - 1.0) * q).round() as usize];
+    (at(0.5), at(0.99))
+}

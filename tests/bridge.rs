@@ -1,0 +1,133 @@
+//! The remote path: a real launch (synthetic source → bridge) watched over zenoh from Python
+//! and from `diver monitor`; the bridge is read-only.
+
+mod common;
+
+use std::time::Duration;
+
+use common::*;
+use diver_bus::{Bus, BusOptions, topics};
+use zenoh::Wait;
+
+fn bench_launch(test: &str, port: u16) -> std::path::PathBuf {
+    let dir = tmpdir(test);
+    let path = dir.join("launch.toml");
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/examples/launch/bench.toml"
+    ))
+    .unwrap()
+    .replace("tcp/127.0.0.1:7447", &format!("tcp/127.0.0.1:{port}"));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[test]
+fn python_client_and_monitor_receive_over_zenoh() {
+    let port = free_port();
+    let path = bench_launch("pyclient", port);
+    let mut launch = Running::spawn({
+        let mut c = diver("pyclient");
+        c.arg("launch")
+            .arg(&path)
+            .arg("--session-dir")
+            .arg(path.parent().unwrap().join("s"));
+        c
+    });
+    launch.wait_for("bridge listening", Duration::from_secs(30));
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    // diver monitor: the dashboard sees the topic and the live nodes.
+    let out = diver("pyclient")
+        .args(["monitor", "--connect", &endpoint, "--for", "3s"])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}");
+    let last = text.rsplit("diver monitor").next().unwrap_or("");
+    assert!(last.contains("scene"), "{text}");
+    assert!(
+        last.contains("nodes alive:") && last.contains("source") && last.contains("sink"),
+        "{text}"
+    );
+    // diver monitor echo decodes the tensors.
+    let out = diver("pyclient")
+        .args([
+            "monitor",
+            "--connect",
+            &endpoint,
+            "--for",
+            "10s",
+            "echo",
+            "scene",
+            "--once",
+        ])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("x            F32  [6, 2]"), "{text}");
+    if require_python(&["zenoh", "numpy", "safetensors"]) {
+        let out = std::process::Command::new("python3")
+            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/examples/monitor.py"))
+            .args(["--connect", &endpoint, "--count", "3", "--timeout", "20"])
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "{text}{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(
+            text.contains("scene seq=")
+                && text.contains("x float32 [6, 2]")
+                && text.contains("data uint8 [4096]"),
+            "{text}"
+        );
+    }
+    kill(launch.child.id() as i32, 2);
+    let status = launch
+        .wait_exit(Duration::from_secs(15))
+        .expect("launch did not stop");
+    assert!(status.success());
+}
+
+#[test]
+fn remote_put_never_reaches_the_bus() {
+    let port = free_port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let bus = Bus::with_options(
+        "test_readonly",
+        BusOptions {
+            prefix: Some(prefix("readonly")),
+            ..BusOptions::default()
+        },
+    )
+    .unwrap();
+    let mut sub = bus.subscriber(&topics::SCENE).unwrap();
+    let mut bridge = Running::spawn({
+        let mut c = diver("readonly");
+        c.args(["bridge", "--endpoint", &endpoint, "--topic", "scene=0"]);
+        c
+    });
+    bridge.wait_for("bridge listening", Duration::from_secs(30));
+    let session = zenoh::open(diver_zenoh_config(&endpoint)).wait().unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    for _ in 0..20 {
+        session.put("diver/scene", vec![0u8; 4096]).wait().unwrap();
+        session.put("diver/weights", vec![1u8; 64]).wait().unwrap();
+    }
+    let got = sub.recv_timeout(Duration::from_millis(1500)).unwrap();
+    assert!(got.is_none(), "a remote put reached the bus");
+    assert_eq!(sub.stats().received + sub.stats().rejected, 0);
+    drop(session);
+}
+
+fn diver_zenoh_config(endpoint: &str) -> zenoh::Config {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"peer\"").unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    c.insert_json5("connect/endpoints", &format!("[\"{endpoint}\"]"))
+        .unwrap();
+    c
+}

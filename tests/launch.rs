@@ -1,0 +1,197 @@
+//! The launcher against real processes: config errors, restart policy, kill -9 of nodes and
+//! of the launcher, clean stops.
+
+mod common;
+
+use std::time::Duration;
+
+use common::*;
+
+fn write(dir: &std::path::Path, name: &str, text: &str) -> std::path::PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+#[test]
+fn malformed_launch_files_name_line_and_column_and_exit_2() {
+    let dir = tmpdir("malformed");
+    let cases = [
+        (
+            "unknown.toml",
+            "[[node]]\nname = 'a'\ncmd = 'true'\nbogus = 1\n",
+            ":4:1:",
+            "unknown field",
+        ),
+        (
+            "type.toml",
+            "[[node]]\nname = 'a'\ncmd = 'true'\nmax_restarts = 'lots'\n",
+            ":4:16:",
+            "invalid type",
+        ),
+        (
+            "dup.toml",
+            "[[node]]\nname = 'a'\ncmd = 'true'\n[[node]]\nname = 'a'\ncmd = 'true'\n",
+            ":5:8:",
+            "duplicate node name",
+        ),
+        (
+            "cycle.toml",
+            "[[node]]\nname = 'a'\ncmd = 'true'\ndepends_on = ['b']\n[[node]]\nname = 'b'\ncmd = 'true'\ndepends_on = ['a']\n",
+            ":4:",
+            "cycle",
+        ),
+        (
+            "unknown_dep.toml",
+            "[[node]]\nname = 'a'\ncmd = 'true'\ndepends_on = ['zz']\n",
+            ":4:15:",
+            "unknown node 'zz'",
+        ),
+        (
+            "restart.toml",
+            "[[node]]\nname = 'a'\ncmd = 'true'\nrestart = 'sometimes'\n",
+            ":4:",
+            "unknown variant",
+        ),
+        (
+            "topic.toml",
+            "[bridge]\ntopics = [{ name = 'nope' }]\n",
+            ":2:",
+            "unknown topic",
+        ),
+    ];
+    for (file, text, pos, what) in cases {
+        let path = write(&dir, file, text);
+        let out = diver("malformed")
+            .arg("launch")
+            .arg(&path)
+            .arg("--session-dir")
+            .arg(dir.join("s"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{file}: {err}");
+        assert!(
+            err.contains(&format!("{}{pos}", path.display())),
+            "{file}: expected position {pos} in {err}"
+        );
+        assert!(err.contains(what), "{file}: expected '{what}' in {err}");
+    }
+    assert!(!dir.join("s").exists(), "nothing may start on a bad file");
+}
+
+#[test]
+fn failing_node_is_restarted_with_backoff_then_given_up() {
+    let dir = tmpdir("giveup");
+    let path = write(
+        &dir,
+        "l.toml",
+        "[[node]]\nname = 'flaky'\ncmd = 'sh'\nargs = ['-c', 'echo hello; exit 3']\nrestart = 'on-failure'\nmax_restarts = 2\nrestart_delay_ms = 50\n",
+    );
+    let mut run = Running::spawn({
+        let mut c = diver("giveup");
+        c.arg("launch")
+            .arg(&path)
+            .arg("--session-dir")
+            .arg(dir.join("s"));
+        c
+    });
+    let status = run
+        .wait_exit(Duration::from_secs(20))
+        .expect("launcher did not exit");
+    assert!(
+        !status.success(),
+        "a required node gave up: exit must be non-zero"
+    );
+    assert_eq!(run.count("started"), 3, "{}", run.seen.join("\n"));
+    assert!(run.count("exited with status 3") >= 3);
+    assert_eq!(run.count("giving up"), 1);
+    assert_eq!(run.count("[flaky] hello"), 3, "prefixed output");
+    let log = std::fs::read_to_string(dir.join("s/logs/flaky.log")).unwrap();
+    assert_eq!(log.matches("hello").count(), 3);
+}
+
+#[test]
+fn killed_node_is_restarted_and_sigint_stops_everything_cleanly() {
+    let dir = tmpdir("restart");
+    let path = write(
+        &dir,
+        "l.toml",
+        "[[node]]\nname = 'a'\ncmd = 'sleep'\nargs = ['60']\nrestart = 'always'\nrestart_delay_ms = 10\n\
+         [[node]]\nname = 'b'\ncmd = 'sleep'\nargs = ['60']\nstop_timeout_s = 2\nrestart = 'on-failure'\n",
+    );
+    let mut run = Running::spawn({
+        let mut c = diver("restart");
+        c.arg("launch")
+            .arg(&path)
+            .arg("--session-dir")
+            .arg(dir.join("s"));
+        c
+    });
+    let first = pid_in(&run.wait_for("node=a pid=", Duration::from_secs(10)));
+    let b = pid_in(&run.wait_for("node=b pid=", Duration::from_secs(10)));
+    kill(first, 9);
+    run.wait_for("killed by signal 9", Duration::from_secs(10));
+    let line = run.wait_for("generation=2", Duration::from_secs(10));
+    let second = pid_in(&line);
+    assert_ne!(first, second);
+    assert!(!gone(second));
+    kill(run.child.id() as i32, 2); // SIGINT
+    let status = run
+        .wait_exit(Duration::from_secs(10))
+        .expect("launcher did not stop");
+    assert!(
+        status.success(),
+        "clean stop must exit 0: {}",
+        run.seen.join("\n")
+    );
+    std::thread::sleep(Duration::from_millis(100));
+    assert!(gone(second) && gone(b), "children survived the stop");
+}
+
+#[test]
+fn kill_9_of_the_launcher_leaves_no_child() {
+    let dir = tmpdir("orphans");
+    let path = write(
+        &dir,
+        "l.toml",
+        "[[node]]\nname = 'a'\ncmd = 'sleep'\nargs = ['60']\n[[node]]\nname = 'b'\ncmd = 'sh'\nargs = ['-c', 'sleep 60']\n",
+    );
+    let mut run = Running::spawn({
+        let mut c = diver("orphans");
+        c.arg("launch")
+            .arg(&path)
+            .arg("--session-dir")
+            .arg(dir.join("s"));
+        c
+    });
+    let a = pid_in(&run.wait_for("node=a pid=", Duration::from_secs(10)));
+    let b = pid_in(&run.wait_for("node=b pid=", Duration::from_secs(10)));
+    assert!(!gone(a) && !gone(b));
+    kill(run.child.id() as i32, 9);
+    let _ = run.child.wait();
+    let end = std::time::Instant::now() + Duration::from_secs(5);
+    while !(gone(a) && gone(b)) && std::time::Instant::now() < end {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(gone(a), "node a (pid {a}) outlived the launcher");
+    assert!(gone(b), "node b (pid {b}) outlived the launcher");
+}
+
+#[test]
+fn dry_run_prints_the_graph() {
+    let out = diver("dry")
+        .args([
+            "launch",
+            concat!(env!("CARGO_MANIFEST_DIR"), "/examples/launch/bench.toml"),
+            "--dry-run",
+        ])
+        .output()
+        .unwrap();
+    let s = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{s}");
+    assert!(
+        s.contains("1. source") && s.contains("after: source") && s.contains("publishes: [scene]"),
+        "{s}"
+    );
+}
