@@ -51,20 +51,25 @@ pub fn cameras_png(frame: &SceneFrame, path: &Path) -> anyhow::Result<()> {
 pub fn bev_png(frame: &SceneFrame, path: &Path) -> anyhow::Result<()> {
     let root = BitMapBackend::new(path, (600, 800)).into_drawing_area();
     root.fill(&WHITE)?;
+    // No text: plotters' bitmap backend has no font without the `ttf` feature (kept lean).
     let mut chart = ChartBuilder::on(&root)
         .margin(10)
-        .caption(
-            "BEV (ego frame): GT black, references coloured",
-            ("sans-serif", 16),
-        )
-        .x_label_area_size(30)
-        .y_label_area_size(40)
         .build_cartesian_2d(-30f32..30f32, -20f32..60f32)?;
-    chart
-        .configure_mesh()
-        .x_desc("y (left, m) →  mirrored")
-        .y_desc("x (forward, m)")
-        .draw()?;
+    // A 10 m grid.
+    for k in -3..=3 {
+        let x = k as f32 * 10.0;
+        chart.draw_series(std::iter::once(PathElement::new(
+            vec![(x, -20.0), (x, 60.0)],
+            RGBColor(235, 235, 235),
+        )))?;
+    }
+    for k in -2..=6 {
+        let y = k as f32 * 10.0;
+        chart.draw_series(std::iter::once(PathElement::new(
+            vec![(-30.0, y), (30.0, y)],
+            RGBColor(235, 235, 235),
+        )))?;
+    }
     // Plot (−y, x) so that forward is up and left is left.
     let pt = |x: f32, y: f32| (-y, x);
     let polylines = |name: &str| -> anyhow::Result<Vec<Vec<(f32, f32)>>> {

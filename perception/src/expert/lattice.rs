@@ -34,8 +34,8 @@ impl Default for ExpertConfig {
     fn default() -> Self {
         Self {
             k_refs: 6,
-            speed_fractions: vec![0.0, 0.35, 0.6, 0.8, 1.0, 1.2],
-            offsets: vec![-0.8, 0.0, 0.8],
+            speed_fractions: vec![0.0, 0.25, 0.45, 0.65, 0.85, 1.0, 1.2],
+            offsets: vec![-0.6, 0.0, 0.6],
             lateral_time: 3.0,
             max_accel: 2.0,
             max_decel: 6.0,
@@ -255,6 +255,7 @@ fn evaluate(
     let dt = world.cfg.dt;
     let mut collision = false;
     let mut clearance_cost = 0.0;
+    let n_checks = (fine.len() / check_every).max(1) as f64;
     for (c, pred_idx) in (check_every..=fine.len()).step_by(check_every).zip(0..) {
         let p = &fine[c - 1];
         let inflated = OrientedBox::from_pose(
@@ -269,8 +270,8 @@ fn evaluate(
         } else {
             world.ego.speed
         };
-        // Desired clearance grows with speed (a 1 s time gap), checked against every agent.
-        let want = 2.0 + 1.0 * v;
+        // Desired clearance: a 1 s time gap to agents ahead in the candidate's own corridor,
+        // 1 m to agents beside it (passing a slow car is fine, tailgating it is not).
         for pred in predictions {
             let Some(b) = pred.get(pred_idx) else {
                 continue;
@@ -278,9 +279,12 @@ fn evaluate(
             if inflated.overlaps(b) {
                 collision = true;
             }
+            let rel = p.to_local(b.center);
+            let in_corridor = rel.x > 0.0 && rel.y.abs() < 0.5 * (vp.width + b.width) + 0.5;
+            let want = if in_corridor { 2.0 + 1.0 * v } else { 1.0 };
             let gap = inflated.distance_to_box(b);
             if gap < want {
-                clearance_cost += (want - gap) / want * (1.0 / (1.0 + t));
+                clearance_cost += (want - gap) / want / (1.0 + 0.3 * t) / n_checks;
             }
         }
     }
@@ -322,7 +326,7 @@ fn evaluate(
     let accel_cost =
         ((end_v - world.ego.speed) / (world.cfg.horizon as f64 * world.cfg.plan_dt)).powi(2) * 0.05;
     let cost =
-        speed_cost + lane_cost + offset_cost + accel_cost + 0.02 * lat_cost + 3.0 * clearance_cost;
+        speed_cost + lane_cost + offset_cost + accel_cost + 0.02 * lat_cost + 8.0 * clearance_cost;
     Candidate {
         manoeuvre,
         offset,

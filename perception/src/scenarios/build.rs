@@ -10,7 +10,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::catalog::{Catalog, CatalogError, Loaded};
 use super::family::Family;
-use crate::map::{Edge, RoadMap};
+use crate::map::RoadMap;
 use crate::world::agents::BrakeEvent;
 use crate::world::{Agent, Behaviour, Idm, Mobil, Route, VehicleState, World, WorldConfig};
 
@@ -208,13 +208,13 @@ fn try_build(
         }
         Family::LaneChange => {
             let start = rng.random_range(0..map.lanes.len());
-            let (edge, neighbour) = match (
+            let neighbour = match (
                 map.graph.left[start],
                 map.graph.right[start],
                 rng.random_bool(0.5),
             ) {
-                (Some(l), _, true) | (Some(l), None, false) => (Edge::ChangeLeft, l),
-                (_, Some(r), _) => (Edge::ChangeRight, r),
+                (Some(l), _, true) | (Some(l), None, false) => l,
+                (_, Some(r), _) => r,
                 _ => return None,
             };
             let tail = map.graph.follow(neighbour, 140.0, |s| s.len() / 2);
@@ -231,7 +231,6 @@ fn try_build(
             let ego = ego_at(&path, rng.random_range(2.0..5.0), 0.7 * v);
             let mut lanes = vec![start];
             lanes.extend(tail);
-            let _ = edge;
             let mut agents = Vec::new();
             background(&map, rng, &mut agents, &ego, 5, v, &mut next_id);
             (

@@ -68,9 +68,16 @@ impl Reference {
         self.cum[i] + f * (self.cum[i + 1] - self.cum[i])
     }
 
-    /// Reference speed at time `t`.
+    /// Reference speed at time `t`: the speed of the segment being travelled then (the last
+    /// segment's past the end).
     pub fn v_at(&self, t: f64) -> f64 {
-        (self.s_at(t + 0.5 * self.dt) - self.s_at(t - 0.5 * self.dt).max(0.0)) / self.dt
+        let n = self.cum.len();
+        if n < 2 {
+            return 0.0;
+        }
+        let k = ((t - self.t0) / self.dt).max(0.0);
+        let i = (k.floor() as usize).min(n - 2);
+        (self.cum[i + 1] - self.cum[i]) / self.dt
     }
 }
 
@@ -171,6 +178,18 @@ mod tests {
         let (lat, lon) = track(pts, start);
         assert!(lat < 0.3, "cross-track {lat}");
         assert!(lon < 0.5, "along-track {lon}");
+    }
+
+    #[test]
+    fn reference_speed_is_exact_at_plan_start() {
+        // A plan-like reference: 0.5 s waypoints at 10 m/s.
+        let r = Reference::new(
+            2.0,
+            0.5,
+            (0..=6).map(|k| P2::new(5.0 * k as f64, 0.0)).collect(),
+        );
+        assert!((r.v_at(2.0) - 10.0).abs() < 1e-12);
+        assert!((r.s_at(2.25) - 2.5).abs() < 1e-12);
     }
 
     #[test]
