@@ -20,6 +20,7 @@
 //! crate uses `candle_nn::ops::softmax` and its own [`nn::LayerNorm`] throughout.
 
 pub mod anchors;
+pub mod bus_frames;
 pub mod config;
 pub mod decoder;
 pub mod error;
@@ -37,6 +38,7 @@ pub mod traj_pooler;
 pub mod weights;
 
 pub use anchors::{Anchors, kmeans, train_anchors};
+pub use bus_frames::scene_inputs_from_frame;
 pub use config::{DiffusionConfig, PadgConfig, SamplerConfig, TrajNorm};
 pub use error::{PadgError, Result};
 pub use model::{Padg, SceneContext};

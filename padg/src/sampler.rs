@@ -70,12 +70,48 @@ impl Padg {
         Ok((mu, scores))
     }
 
-    /// Truncated DDIM rollout from the context's anchors (deterministic for η = 0).
+    /// Truncated DDIM rollout from the context's anchors (deterministic for η = 0); all noise
+    /// from one generator, row-major over the batch.
     pub fn sample(
         &self,
         ctx: &SceneContext,
         sampler: &SamplerConfig,
         rng: &mut ChaCha8Rng,
+    ) -> Result<Rollout> {
+        let device = ctx.anchors.device().clone();
+        self.sample_with(ctx, sampler, &mut |shape: &[usize]| {
+            gaussian_noise(rng, shape, &device)
+        })
+    }
+
+    /// [`Padg::sample`] with one generator per scene: scene b's noise comes from `rngs[b]`
+    /// alone, so a scene plans the same whether batched or not (up to float reassociation), and
+    /// with B = 1 this equals `sample`.
+    pub fn sample_per_scene(
+        &self,
+        ctx: &SceneContext,
+        sampler: &SamplerConfig,
+        rngs: &mut [ChaCha8Rng],
+    ) -> Result<Rollout> {
+        if rngs.len() != ctx.batch {
+            candle_core::bail!("{} generators for a batch of {}", rngs.len(), ctx.batch);
+        }
+        let device = ctx.anchors.device().clone();
+        self.sample_with(ctx, sampler, &mut |shape: &[usize]| {
+            let per_scene = &shape[1..];
+            let parts = rngs
+                .iter_mut()
+                .map(|rng| gaussian_noise(rng, per_scene, &device))
+                .collect::<Result<Vec<_>>>()?;
+            Tensor::stack(&parts, 0)
+        })
+    }
+
+    fn sample_with(
+        &self,
+        ctx: &SceneContext,
+        sampler: &SamplerConfig,
+        noise: &mut dyn FnMut(&[usize]) -> Result<Tensor>,
     ) -> Result<Rollout> {
         let schedule = schedule_of(self)?;
         let timesteps = schedule
@@ -83,10 +119,9 @@ impl Padg {
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         let anchors = &ctx.anchors;
         let guidance = self.encode_guidance(ctx, anchors, None)?;
-        let device = anchors.device();
         let shape = anchors.dims().to_vec();
         let a0 = schedule.alpha_cumprod(Some(timesteps[0]));
-        let eps = gaussian_noise(rng, &shape, device)?;
+        let eps = noise(&shape)?;
         let mut x = ((anchors * a0.sqrt())? + (eps * (1.0 - a0).sqrt())?)?;
         let mut chain = vec![x.clone()];
         let mut log_probs = Vec::with_capacity(sampler.steps);
@@ -98,7 +133,7 @@ impl Padg {
             let (mu, s) = self.step_mean(ctx, &guidance, &x, timesteps[i], &c)?;
             let std = c.std;
             let next = if sampler.stochastic() {
-                (&mu + (gaussian_noise(rng, &shape, device)? * std)?)?
+                (&mu + (noise(&shape)? * std)?)?
             } else {
                 mu.clone()
             };

@@ -1,0 +1,138 @@
+//! Planner process: runs PADG on scene frames, selects a mode, hot-swaps weights.
+//!
+//! Entry points for the `diver` CLI: [`PlannerArgs`] + [`run`] (`diver planner`),
+//! [`bench::BenchArgs`] + [`bench::bench`] (`diver bench planner [--json]`),
+//! [`train_anchors_to_file`] (`diver train anchors`), and [`Planner::plan`] for
+//! `diver replay --verify planner`.
+
+pub mod bench;
+pub mod planner;
+pub mod process;
+pub mod selection;
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use diver_padg::{Anchors, PadgConfig, SamplerConfig};
+use tracing::info;
+
+pub use bench::{BenchArgs, BenchReport, bench};
+pub use planner::{PlanOutput, Planner, PlannerConfig, PlannerError, WeightsOrigin};
+pub use selection::{ModeScore, SelectionLimits, SelectionWeights};
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct PlannerArgs {
+    /// Start from this safetensors checkpoint (else from the seeded initialisation).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// k-means anchors file from `diver train anchors` (else the default anchor fan).
+    #[arg(long)]
+    pub anchors: Option<PathBuf>,
+    /// PADG config (JSON); defaults to `PadgConfig::default()`.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Base seed: model initialisation and, with the scene sequence, every frame's noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Stochastic rollouts for RL (DDIM η > 0 with a std floor).
+    #[arg(long)]
+    pub stochastic: bool,
+    /// DDIM η of stochastic rollouts.
+    #[arg(long, default_value_t = 1.0)]
+    pub eta: f64,
+    /// Std floor of the stochastic step (normalised units).
+    #[arg(long, default_value_t = 0.04)]
+    pub std_floor: f64,
+    /// Modes M (must match the anchors file when one is given).
+    #[arg(long)]
+    pub modes: Option<usize>,
+    /// Denoising steps.
+    #[arg(long, default_value_t = 2)]
+    pub steps: usize,
+    /// Truncation step the anchors are noised to.
+    #[arg(long, default_value_t = 8)]
+    pub trunc_step: usize,
+    /// Stop after this many plans (tests); default: until SIGINT/SIGTERM.
+    #[arg(long)]
+    pub max_frames: Option<u64>,
+}
+
+/// Builds the planner that `args` describe (config, anchors, weights).
+pub fn planner_from_args(args: &PlannerArgs) -> anyhow::Result<Planner> {
+    let mut model: PadgConfig = match &args.config {
+        Some(path) => {
+            let bytes = std::fs::read(path).with_context(|| format!("read {}", path.display()))?;
+            serde_json::from_slice(&bytes).with_context(|| format!("parse {}", path.display()))?
+        }
+        None => PadgConfig::default(),
+    };
+    let anchors = match &args.anchors {
+        Some(path) => Anchors::load(path).with_context(|| format!("anchors {}", path.display()))?,
+        None => Anchors::default_fan(args.modes.unwrap_or(model.modes), model.horizon, model.dt),
+    };
+    if let Some(m) = args.modes
+        && m != anchors.modes()
+    {
+        anyhow::bail!(
+            "--modes {m} but the anchors file has {} modes",
+            anchors.modes()
+        );
+    }
+    model.modes = anchors.modes();
+    let sampler = SamplerConfig {
+        trunc_step: args.trunc_step,
+        steps: args.steps,
+        eta: if args.stochastic {
+            args.eta.max(f64::MIN_POSITIVE)
+        } else {
+            0.0
+        },
+        std_floor: args.std_floor,
+    };
+    let cfg = PlannerConfig {
+        model,
+        sampler,
+        weights: SelectionWeights::default(),
+        limits: SelectionLimits::default(),
+        seed: args.seed,
+    };
+    let planner = Planner::new(cfg, anchors, args.checkpoint.as_deref())?;
+    match planner.origin() {
+        WeightsOrigin::Checkpoint(path) => info!("weights from checkpoint {path}"),
+        WeightsOrigin::SeededInit(seed) => {
+            info!("no checkpoint: weights from seeded initialisation (seed {seed})")
+        }
+        WeightsOrigin::Message(v) => info!("weights v{v}"),
+    }
+    Ok(planner)
+}
+
+/// `diver planner`: plans every scene frame until SIGINT/SIGTERM.
+pub fn run(args: PlannerArgs) -> anyhow::Result<()> {
+    let mut planner = planner_from_args(&args)?;
+    let bus = diver_bus::Bus::new("planner").context("open the bus")?;
+    process::serve(&bus, &mut planner, args.max_frames)?;
+    Ok(())
+}
+
+/// `diver train anchors`: k-means anchors over expert trajectories (each `T·2` metres), per
+/// command when `commands` is given, written as JSON for `--anchors`.
+pub fn train_anchors_to_file(
+    trajectories: &[Vec<f32>],
+    commands: Option<&[i32]>,
+    modes: usize,
+    horizon: usize,
+    seed: u64,
+    out: &Path,
+) -> anyhow::Result<Anchors> {
+    let anchors = diver_padg::train_anchors(trajectories, commands, modes, horizon, seed)?;
+    anchors.save(out)?;
+    info!(
+        "wrote {} anchors × {} sets from {} trajectories to {}",
+        modes,
+        if anchors.per_command() { 3 } else { 1 },
+        trajectories.len(),
+        out.display()
+    );
+    Ok(anchors)
+}

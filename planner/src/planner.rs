@@ -1,0 +1,261 @@
+//! The planner proper, free of the bus: PADG on one scene (or a batch), selection, and the
+//! atomic weight swap. `diver replay --verify planner` calls [`Planner::plan`] on recorded scenes
+//! with the published seed and must get the published plan bit for bit.
+
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use candle_nn::VarMap;
+use diver_padg::{
+    Anchors, Padg, PadgConfig, SamplerConfig, SceneBatch, SceneInputs, apply_weights, build_seeded,
+    load_checkpoint, load_weights_from_safetensors,
+};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use thiserror::Error;
+
+use crate::selection::{ModeScore, SelectionLimits, SelectionScene, SelectionWeights, select};
+
+#[derive(Debug, Error)]
+pub enum PlannerError {
+    #[error(transparent)]
+    Padg(#[from] diver_padg::PadgError),
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error("weights version {got} is not newer than the live version {live}")]
+    StaleWeights { got: u64, live: u64 },
+    #[error("{0}")]
+    Config(String),
+}
+
+/// Where the live weights came from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum WeightsOrigin {
+    /// `PadgConfig` initialisation from this seed
+    SeededInit(u64),
+    Checkpoint(String),
+    /// a `weights` message of this version
+    Message(u64),
+}
+
+/// One plan, laid out as the `plan` frame's tensors.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanOutput {
+    /// `[M, T, 2]` ego frame, metres
+    pub modes: Vec<f32>,
+    /// `[M]`
+    pub scores: Vec<f32>,
+    pub chosen: usize,
+    /// `[T, 2]`
+    pub trajectory: Vec<f32>,
+    /// `[M]` selection components
+    pub selection: Vec<ModeScore>,
+    /// `[S+1, M, T, 2]` normalised x_T … x_0
+    pub chain: Vec<f32>,
+    /// `[S, M]`
+    pub log_probs: Vec<f32>,
+    /// `[S+1]`
+    pub timesteps: Vec<i32>,
+    pub seed: u64,
+    pub stochastic: bool,
+    pub weights_version: u64,
+}
+
+impl PlanOutput {
+    pub fn n_modes(&self) -> usize {
+        self.scores.len()
+    }
+
+    pub fn horizon(&self) -> usize {
+        self.trajectory.len() / 2
+    }
+
+    pub fn steps(&self) -> usize {
+        self.timesteps.len().saturating_sub(1)
+    }
+}
+
+/// How the planner runs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannerConfig {
+    pub model: PadgConfig,
+    pub sampler: SamplerConfig,
+    pub weights: SelectionWeights,
+    pub limits: SelectionLimits,
+    /// base seed; frame seeds derive from it (see [`Planner::frame_seed`])
+    pub seed: u64,
+}
+
+pub struct Planner {
+    cfg: PlannerConfig,
+    varmap: VarMap,
+    model: Padg,
+    anchors: Anchors,
+    weights_version: u64,
+    origin: WeightsOrigin,
+    device: Device,
+}
+
+/// SplitMix64 finaliser: decorrelates consecutive frame seeds.
+fn splitmix64(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+fn to_vec(t: &Tensor) -> Result<Vec<f32>, PlannerError> {
+    Ok(t.flatten_all()?.to_vec1::<f32>()?)
+}
+
+impl Planner {
+    /// Builds the model from `cfg.seed` (seeded init) and, if given, loads a checkpoint.
+    pub fn new(
+        cfg: PlannerConfig,
+        anchors: Anchors,
+        checkpoint: Option<&Path>,
+    ) -> Result<Self, PlannerError> {
+        if anchors.horizon() != cfg.model.horizon {
+            return Err(PlannerError::Config(format!(
+                "anchors have {} waypoints, the model plans {}",
+                anchors.horizon(),
+                cfg.model.horizon
+            )));
+        }
+        let device = Device::Cpu;
+        let (varmap, model) = build_seeded(&cfg.model, cfg.seed, &device)?;
+        let origin = match checkpoint {
+            Some(path) => {
+                load_checkpoint(&varmap, path)?;
+                WeightsOrigin::Checkpoint(path.display().to_string())
+            }
+            None => WeightsOrigin::SeededInit(cfg.seed),
+        };
+        Ok(Self {
+            cfg,
+            varmap,
+            model,
+            anchors,
+            weights_version: 0,
+            origin,
+            device,
+        })
+    }
+
+    pub fn config(&self) -> &PlannerConfig {
+        &self.cfg
+    }
+
+    pub fn weights_version(&self) -> u64 {
+        self.weights_version
+    }
+
+    pub fn origin(&self) -> &WeightsOrigin {
+        &self.origin
+    }
+
+    pub fn varmap(&self) -> &VarMap {
+        &self.varmap
+    }
+
+    /// The seed of the frame with this scene sequence number: a pure function of the base seed
+    /// and the sequence, published in `plan_info[0]`.
+    pub fn frame_seed(&self, scene_sequence: u64) -> u64 {
+        splitmix64(self.cfg.seed ^ splitmix64(scene_sequence))
+    }
+
+    /// Validates and installs new weights, or leaves the live ones untouched and says why.
+    /// Validation happens entirely before the first variable is written.
+    pub fn swap_weights(&mut self, safetensors: &[u8], version: u64) -> Result<(), PlannerError> {
+        if version <= self.weights_version {
+            return Err(PlannerError::StaleWeights {
+                got: version,
+                live: self.weights_version,
+            });
+        }
+        let weights = load_weights_from_safetensors(safetensors, &self.varmap)?;
+        apply_weights(&self.varmap, &weights)?;
+        self.weights_version = version;
+        self.origin = WeightsOrigin::Message(version);
+        Ok(())
+    }
+
+    /// Plans one scene with the given seed.
+    pub fn plan(&self, scene: &SceneInputs, seed: u64) -> Result<PlanOutput, PlannerError> {
+        let mut plans = self.plan_batch(std::slice::from_ref(scene), &[seed])?;
+        plans
+            .pop()
+            .ok_or_else(|| PlannerError::Config("empty plan batch".into()))
+    }
+
+    /// Plans B scenes in one model batch; scene b draws its noise from `seeds[b]` alone, so a
+    /// batched plan equals the same scenes planned one by one up to float reassociation.
+    pub fn plan_batch(
+        &self,
+        scenes: &[SceneInputs],
+        seeds: &[u64],
+    ) -> Result<Vec<PlanOutput>, PlannerError> {
+        if scenes.len() != seeds.len() || scenes.is_empty() {
+            return Err(PlannerError::Config(format!(
+                "{} scenes for {} seeds",
+                scenes.len(),
+                seeds.len()
+            )));
+        }
+        let batch = SceneBatch::from_inputs(&self.cfg.model, scenes, &self.anchors, &self.device)?;
+        let ctx = self.model.encode_scene(&batch)?;
+        let sampler = &self.cfg.sampler;
+        let mut rngs: Vec<ChaCha8Rng> = seeds
+            .iter()
+            .map(|&s| ChaCha8Rng::seed_from_u64(s))
+            .collect();
+        let rollout = self.model.sample_per_scene(&ctx, sampler, &mut rngs)?;
+        let m = ctx.modes;
+        let t = self.cfg.model.horizon;
+        let modes = to_vec(&rollout.modes)?;
+        let scores = to_vec(&rollout.scores)?;
+        let chain = to_vec(&rollout.chain)?;
+        let log_probs = to_vec(&rollout.log_probs)?;
+        let s = rollout.timesteps.len() - 1;
+        let b = scenes.len();
+        let per_mode = t * 2;
+        let timesteps: Vec<i32> = rollout.timesteps.iter().map(|&v| v as i32).collect();
+        let mut out = Vec::with_capacity(b);
+        for (bi, scene) in scenes.iter().enumerate() {
+            let scene_modes = modes[bi * m * per_mode..(bi + 1) * m * per_mode].to_vec();
+            let scene_scores = scores[bi * m..(bi + 1) * m].to_vec();
+            let geometry = SelectionScene::new(scene, self.cfg.model.dt);
+            let (chosen, selection) = select(
+                &geometry,
+                &scene_modes,
+                &scene_scores,
+                &self.cfg.weights,
+                &self.cfg.limits,
+            );
+            let mut scene_chain = Vec::with_capacity((s + 1) * m * per_mode);
+            for k in 0..=s {
+                let base = (k * b + bi) * m * per_mode;
+                scene_chain.extend_from_slice(&chain[base..base + m * per_mode]);
+            }
+            let mut scene_lp = Vec::with_capacity(s * m);
+            for k in 0..s {
+                let base = (k * b + bi) * m;
+                scene_lp.extend_from_slice(&log_probs[base..base + m]);
+            }
+            out.push(PlanOutput {
+                trajectory: scene_modes[chosen * per_mode..(chosen + 1) * per_mode].to_vec(),
+                modes: scene_modes,
+                scores: scene_scores,
+                chosen,
+                selection,
+                chain: scene_chain,
+                log_probs: scene_lp,
+                timesteps: timesteps.clone(),
+                seed: seeds[bi],
+                stochastic: sampler.stochastic(),
+                weights_version: self.weights_version,
+            });
+        }
+        Ok(out)
+    }
+}

@@ -1,0 +1,185 @@
+//! The `diver planner` process: blocks on `scene` frames, plans each, publishes the `plan`
+//! frame; between frames, drains the `weights` topic and swaps valid, newer weights in.
+
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use diver_bus::{Bus, BusError, Frame, Publisher, TensorSpec, TensorsMut, topics};
+use diver_padg::scene_inputs_from_frame;
+use tracing::{debug, info, warn};
+
+use crate::planner::{PlanOutput, Planner, PlannerError};
+
+/// The `plan` frame's tensor layout for M modes, T waypoints and S steps.
+pub fn plan_layout(m: usize, t: usize, s: usize) -> Vec<TensorSpec> {
+    vec![
+        TensorSpec::f32("modes", &[m, t, 2]),
+        TensorSpec::f32("scores", &[m]),
+        TensorSpec::i32("chosen", &[1]),
+        TensorSpec::f32("trajectory", &[t, 2]),
+        TensorSpec::f32("selection", &[m, 5]),
+        TensorSpec::f32("chain", &[s + 1, m, t, 2]),
+        TensorSpec::f32("log_probs", &[s, m]),
+        TensorSpec::i32("timesteps", &[s + 1]),
+        TensorSpec::i64("plan_info", &[4]),
+    ]
+}
+
+/// Writes a plan into a loaned `plan` sample and sends it as the answer to `scene`.
+pub fn publish_plan(
+    publisher: &mut Publisher,
+    plan: &PlanOutput,
+    scene: &diver_bus::FrameHeader,
+) -> Result<u64, diver_bus::BusError> {
+    let layout = plan_layout(plan.n_modes(), plan.horizon(), plan.steps());
+    let mut loan = publisher.loan(&layout)?;
+    {
+        let h = loan.header_mut();
+        h.frame_id = scene.frame_id;
+        h.sim_time_ns = scene.sim_time_ns;
+        h.reply_to = scene.sequence;
+        h.weights_version = plan.weights_version;
+    }
+    loan.f32_mut("modes")?.copy_from_slice(&plan.modes);
+    loan.f32_mut("scores")?.copy_from_slice(&plan.scores);
+    loan.i32_mut("chosen")?[0] = plan.chosen as i32;
+    loan.f32_mut("trajectory")?
+        .copy_from_slice(&plan.trajectory);
+    let selection: Vec<f32> = plan.selection.iter().flat_map(|s| s.as_row()).collect();
+    loan.f32_mut("selection")?.copy_from_slice(&selection);
+    loan.f32_mut("chain")?.copy_from_slice(&plan.chain);
+    loan.f32_mut("log_probs")?.copy_from_slice(&plan.log_probs);
+    loan.i32_mut("timesteps")?.copy_from_slice(&plan.timesteps);
+    loan.i64_mut("plan_info")?.copy_from_slice(&[
+        plan.seed as i64,
+        i64::from(plan.stochastic),
+        plan.weights_version as i64,
+        scene.sequence as i64,
+    ]);
+    loan.send()
+}
+
+/// Outcome of one `weights` message.
+#[derive(Debug, PartialEq)]
+pub enum SwapOutcome {
+    Applied(u64),
+    Rejected(String),
+}
+
+/// Validates and applies one `weights` frame; a rejection is logged and leaves the live weights.
+pub fn handle_weights(planner: &mut Planner, frame: &Frame) -> SwapOutcome {
+    let version = frame.header().weights_version;
+    let bytes = match frame.u8("safetensors") {
+        Ok(t) => t.data,
+        Err(e) => {
+            let reason = format!("weights v{version}: {e}");
+            warn!("rejected {reason}; keeping v{}", planner.weights_version());
+            return SwapOutcome::Rejected(reason);
+        }
+    };
+    match planner.swap_weights(bytes, version) {
+        Ok(()) => {
+            info!("weights v{version} applied ({} bytes)", bytes.len());
+            SwapOutcome::Applied(version)
+        }
+        Err(e) => {
+            let reason = match &e {
+                PlannerError::StaleWeights { .. } => e.to_string(),
+                other => format!("weights v{version}: {other}"),
+            };
+            warn!("rejected {reason}; keeping v{}", planner.weights_version());
+            SwapOutcome::Rejected(reason)
+        }
+    }
+}
+
+/// The planner loop until SIGINT/SIGTERM (or `max_frames` plans, if set).
+pub fn serve(bus: &Bus, planner: &mut Planner, max_frames: Option<u64>) -> anyhow::Result<u64> {
+    let mut scenes = bus.subscriber(&topics::SCENE).context("subscribe scene")?;
+    let mut weights = bus
+        .subscriber(&topics::WEIGHTS)
+        .context("subscribe weights")?;
+    let mut plans = bus.publisher(&topics::PLAN).context("publish plan")?;
+    bus.ready().context("signal readiness")?;
+    info!(
+        "planner ready: M = {}, {} steps from t = {}, {}, weights {:?}",
+        planner.config().model.modes,
+        planner.config().sampler.steps,
+        planner.config().sampler.trunc_step,
+        if planner.config().sampler.stochastic() {
+            "stochastic"
+        } else {
+            "deterministic"
+        },
+        planner.origin()
+    );
+    let mut planned = 0u64;
+    let mut total = Duration::ZERO;
+    while !bus.should_stop() && max_frames.is_none_or(|n| planned < n) {
+        // weights swap strictly between frames
+        loop {
+            match weights.try_recv() {
+                Ok(Some(frame)) => {
+                    handle_weights(planner, &frame);
+                }
+                Ok(None) => break,
+                Err(e) if e.is_frame_error() => warn!("bad weights frame: {e}"),
+                Err(e) => return Err(e).context("receive weights"),
+            }
+        }
+        let frame = match scenes.try_recv() {
+            Ok(Some(frame)) => frame,
+            Ok(None) => {
+                // asleep until a scene or new weights arrive (weights are applied first)
+                match bus.wait_any(&[&scenes, &weights], Duration::from_millis(200)) {
+                    Ok(_) => continue,
+                    Err(BusError::TerminationRequested) => break,
+                    Err(e) => return Err(e).context("wait for scene or weights"),
+                }
+            }
+            Err(e) if e.is_frame_error() => {
+                warn!("bad scene frame: {e}");
+                continue;
+            }
+            Err(e) => return Err(e).context("receive scene"),
+        };
+        let started = Instant::now();
+        let header = *frame.header();
+        let inputs = match scene_inputs_from_frame(&frame.view()) {
+            Ok(s) => s,
+            Err(e) => {
+                warn!("scene {} unreadable: {e}", header.sequence);
+                continue;
+            }
+        };
+        drop(frame);
+        let seed = planner.frame_seed(header.sequence);
+        let plan = match planner.plan(&inputs, seed) {
+            Ok(p) => p,
+            Err(e) => {
+                warn!(
+                    "scene {} (world {}) not planned: {e}",
+                    header.sequence, header.frame_id
+                );
+                continue;
+            }
+        };
+        publish_plan(&mut plans, &plan, &header).context("publish plan")?;
+        planned += 1;
+        total += started.elapsed();
+        debug!(
+            "scene {} world {}: mode {} of {} ({:.1} ms)",
+            header.sequence,
+            header.frame_id,
+            plan.chosen,
+            plan.n_modes(),
+            started.elapsed().as_secs_f64() * 1e3
+        );
+    }
+    info!(
+        "planner stopping after {planned} plans (mean {:.2} ms), weights v{}",
+        total.as_secs_f64() * 1e3 / planned.max(1) as f64,
+        planner.weights_version()
+    );
+    Ok(planned)
+}

@@ -1,0 +1,290 @@
+//! Post-processing selection of one mode (SparseDrive / DiffusionDrive style, PADG §"Reference
+//! GTs-Guided Multi-Mode Trajectories"): each mode is scored by the model's score, a collision
+//! check against the agents' constant-velocity predicted boxes, drivable-area / lane compliance,
+//! and comfort; the best total wins. The components are published per mode (`selection`).
+
+use diver_geom::{OrientedBox, P2, Polyline};
+use diver_padg::SceneInputs;
+use serde::{Deserialize, Serialize};
+
+/// Weights of the selection terms. Collision outweighs all others together (each other term
+/// lies in [0, 1]), so a colliding mode is never chosen while a free one exists.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SelectionWeights {
+    pub model: f32,
+    pub collision: f32,
+    pub compliance: f32,
+    pub comfort: f32,
+}
+
+impl Default for SelectionWeights {
+    fn default() -> Self {
+        Self {
+            model: 1.0,
+            collision: 10.0,
+            compliance: 1.0,
+            comfort: 0.5,
+        }
+    }
+}
+
+/// Thresholds of the geometric checks.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SelectionLimits {
+    /// Ego box centre sits this far ahead of the trajectory point (SparseDrive: 0.5 m).
+    pub ego_box_offset: f32,
+    /// A waypoint is "in lane" within this distance of a lane centreline (m).
+    pub lane_half_width: f32,
+    /// Comfortable longitudinal and lateral acceleration (m/s²) and jerk (m/s³).
+    pub max_accel: f32,
+    pub max_lat_accel: f32,
+    pub max_jerk: f32,
+}
+
+impl Default for SelectionLimits {
+    fn default() -> Self {
+        Self {
+            ego_box_offset: 0.5,
+            lane_half_width: 2.0,
+            max_accel: 4.0,
+            max_lat_accel: 4.0,
+            max_jerk: 8.0,
+        }
+    }
+}
+
+/// Per-mode components, as in the `selection` tensor `[M, 5]`.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ModeScore {
+    /// softmax of the model scores over the modes
+    pub model: f32,
+    /// 1 if the ego box overlaps a predicted agent box at any waypoint
+    pub collision: f32,
+    /// fraction of waypoints on the drivable area and near a lane
+    pub compliance: f32,
+    /// 1 = within all comfort limits, → 0 as they are exceeded
+    pub comfort: f32,
+    pub total: f32,
+}
+
+impl ModeScore {
+    pub fn as_row(&self) -> [f32; 5] {
+        [
+            self.model,
+            self.collision,
+            self.compliance,
+            self.comfort,
+            self.total,
+        ]
+    }
+}
+
+/// A scene's agents and map as geometry, built once per frame.
+pub struct SelectionScene {
+    /// (box at t = 0, velocity) of each valid agent
+    agents: Vec<(OrientedBox, [f64; 2])>,
+    lanes: Vec<Polyline>,
+    edges: Vec<Polyline>,
+    ego_length: f64,
+    ego_width: f64,
+    ego_speed: f64,
+    /// seconds between waypoints
+    dt: f64,
+}
+
+fn polylines(data: &[f32], points: usize) -> Vec<Polyline> {
+    data.chunks_exact(points.max(1) * 3)
+        .filter_map(|line| {
+            Polyline::new(
+                line.chunks_exact(3)
+                    .filter(|q| q[2] > 0.5 && q[0].is_finite() && q[1].is_finite())
+                    .map(|q| P2::new(f64::from(q[0]), f64::from(q[1]))),
+            )
+        })
+        .collect()
+}
+
+impl SelectionScene {
+    pub fn new(scene: &SceneInputs, dt: f32) -> Self {
+        let agents = scene
+            .agents
+            .data
+            .chunks_exact(10)
+            .filter(|a| a[8] > 0.5 && a.iter().all(|v| v.is_finite()))
+            .map(|a| {
+                let b = OrientedBox::new(
+                    P2::new(f64::from(a[0]), f64::from(a[1])),
+                    f64::from(a[2]),
+                    f64::from(a[5]),
+                    f64::from(a[6]),
+                );
+                (b, [f64::from(a[3]), f64::from(a[4])])
+            })
+            .collect();
+        let points = scene.map_lanes.shape.get(1).copied().unwrap_or(1);
+        let edge_points = scene.map_edges.shape.get(1).copied().unwrap_or(1);
+        Self {
+            agents,
+            lanes: polylines(&scene.map_lanes.data, points),
+            edges: polylines(&scene.map_edges.data, edge_points),
+            ego_length: f64::from(scene.ego[6]).max(0.1),
+            ego_width: f64::from(scene.ego[7]).max(0.1),
+            ego_speed: f64::from(scene.ego[3]),
+            dt: f64::from(dt),
+        }
+    }
+
+    /// Heading at each waypoint from the displacement into it (the origin precedes waypoint 0).
+    fn headings(traj: &[[f64; 2]]) -> Vec<f64> {
+        let mut prev = [0.0, 0.0];
+        let mut last = 0.0;
+        traj.iter()
+            .map(|p| {
+                let (dx, dy) = (p[0] - prev[0], p[1] - prev[1]);
+                if dx.hypot(dy) > 1e-3 {
+                    last = dy.atan2(dx);
+                }
+                prev = *p;
+                last
+            })
+            .collect()
+    }
+
+    /// 1 if the ego box meets a predicted agent box at any waypoint, else 0.
+    pub fn collision(&self, traj: &[[f64; 2]], limits: &SelectionLimits) -> f32 {
+        let headings = Self::headings(traj);
+        for (k, (p, &yaw)) in traj.iter().zip(&headings).enumerate() {
+            let t = (k + 1) as f64 * self.dt;
+            let off = f64::from(limits.ego_box_offset);
+            let ego = OrientedBox::new(
+                P2::new(p[0] + off * yaw.cos(), p[1] + off * yaw.sin()),
+                yaw,
+                self.ego_length,
+                self.ego_width,
+            );
+            for (b, v) in &self.agents {
+                let moved = OrientedBox::new(
+                    P2::new(b.center.x + v[0] * t, b.center.y + v[1] * t),
+                    b.yaw,
+                    b.length,
+                    b.width,
+                );
+                if ego.overlaps(&moved) {
+                    return 1.0;
+                }
+            }
+        }
+        0.0
+    }
+
+    /// Fraction of waypoints near a lane centreline and clear of every road edge by half the
+    /// ego width. Without map information every waypoint counts as compliant.
+    pub fn compliance(&self, traj: &[[f64; 2]], limits: &SelectionLimits) -> f32 {
+        if self.lanes.is_empty() && self.edges.is_empty() || traj.is_empty() {
+            return 1.0;
+        }
+        let ok = traj
+            .iter()
+            .filter(|p| {
+                let q = P2::new(p[0], p[1]);
+                let in_lane = self.lanes.is_empty()
+                    || self
+                        .lanes
+                        .iter()
+                        .any(|l| l.distance_to(q) <= f64::from(limits.lane_half_width));
+                let clear = self
+                    .edges
+                    .iter()
+                    .all(|e| e.distance_to(q) > 0.5 * self.ego_width);
+                in_lane && clear
+            })
+            .count();
+        ok as f32 / traj.len() as f32
+    }
+
+    /// `1 / (1 + Σ relative excess)` over longitudinal acceleration, lateral acceleration and
+    /// jerk, from finite differences of the waypoints (starting at the current speed).
+    pub fn comfort(&self, traj: &[[f64; 2]], limits: &SelectionLimits) -> f32 {
+        let dt = self.dt.max(1e-3);
+        let mut pts = vec![[0.0, 0.0]];
+        pts.extend_from_slice(traj);
+        let vel: Vec<[f64; 2]> = pts
+            .windows(2)
+            .map(|w| [(w[1][0] - w[0][0]) / dt, (w[1][1] - w[0][1]) / dt])
+            .collect();
+        let mut speeds = vec![self.ego_speed];
+        speeds.extend(vel.iter().map(|v| v[0].hypot(v[1])));
+        let headings = Self::headings(traj);
+        let accel: Vec<f64> = speeds.windows(2).map(|w| (w[1] - w[0]) / dt).collect();
+        let mut excess = 0.0;
+        for a in &accel {
+            excess += (a.abs() / f64::from(limits.max_accel) - 1.0).max(0.0);
+        }
+        for (w, s) in headings.windows(2).zip(&speeds[2..]) {
+            let mut dyaw = w[1] - w[0];
+            dyaw = (dyaw + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI)
+                - std::f64::consts::PI;
+            let lat = s * dyaw / dt;
+            excess += (lat.abs() / f64::from(limits.max_lat_accel) - 1.0).max(0.0);
+        }
+        for j in accel.windows(2) {
+            let jerk = (j[1] - j[0]) / dt;
+            excess += (jerk.abs() / f64::from(limits.max_jerk) - 1.0).max(0.0);
+        }
+        (1.0 / (1.0 + excess)) as f32
+    }
+}
+
+/// Scores every mode (`modes`: `[M, T, 2]` metres, `scores`: `[M]` model logits) and returns the
+/// index of the best total with all components.
+pub fn select(
+    scene: &SelectionScene,
+    modes: &[f32],
+    scores: &[f32],
+    weights: &SelectionWeights,
+    limits: &SelectionLimits,
+) -> (usize, Vec<ModeScore>) {
+    let m = scores.len().max(1);
+    let horizon = modes.len() / (2 * m);
+    let max = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let exp: Vec<f32> = scores.iter().map(|s| (s - max).exp()).collect();
+    let z: f32 = exp.iter().sum::<f32>().max(f32::MIN_POSITIVE);
+    let rows: Vec<ModeScore> = (0..scores.len())
+        .map(|i| {
+            let traj: Vec<[f64; 2]> = modes[i * horizon * 2..(i + 1) * horizon * 2]
+                .chunks_exact(2)
+                .map(|p| [f64::from(p[0]), f64::from(p[1])])
+                .collect();
+            let finite = traj.iter().all(|p| p[0].is_finite() && p[1].is_finite());
+            let mut s = ModeScore {
+                model: if exp[i].is_finite() { exp[i] / z } else { 0.0 },
+                collision: if finite {
+                    scene.collision(&traj, limits)
+                } else {
+                    1.0
+                },
+                compliance: if finite {
+                    scene.compliance(&traj, limits)
+                } else {
+                    0.0
+                },
+                comfort: if finite {
+                    scene.comfort(&traj, limits)
+                } else {
+                    0.0
+                },
+                total: 0.0,
+            };
+            s.total = weights.model * s.model - weights.collision * s.collision
+                + weights.compliance * s.compliance
+                + weights.comfort * s.comfort;
+            s
+        })
+        .collect();
+    let chosen = rows
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total.total_cmp(&b.1.total).then(b.0.cmp(&a.0)))
+        .map_or(0, |(i, _)| i);
+    (chosen, rows)
+}

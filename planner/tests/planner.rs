@@ -1,0 +1,128 @@
+//! The planner: reproducible plans, checkpoint round trip, atomic weight swap with rejection.
+
+use diver_padg::synthetic::{SyntheticSizes, synthetic_scene};
+use diver_padg::{Anchors, PadgConfig, SamplerConfig, save_checkpoint, weights_to_safetensors};
+use diver_planner::{
+    Planner, PlannerConfig, PlannerError, SelectionLimits, SelectionWeights, WeightsOrigin,
+};
+
+fn config(seed: u64, eta: f64) -> PlannerConfig {
+    PlannerConfig {
+        model: PadgConfig::default(),
+        sampler: SamplerConfig {
+            eta,
+            ..SamplerConfig::default()
+        },
+        weights: SelectionWeights::default(),
+        limits: SelectionLimits::default(),
+        seed,
+    }
+}
+
+fn planner(seed: u64, eta: f64) -> Planner {
+    let cfg = config(seed, eta);
+    let anchors = Anchors::default_fan(cfg.model.modes, cfg.model.horizon, cfg.model.dt);
+    Planner::new(cfg, anchors, None).unwrap()
+}
+
+fn scene(seed: u64) -> diver_padg::SceneInputs {
+    synthetic_scene(&PadgConfig::default(), &SyntheticSizes::default(), seed)
+}
+
+#[test]
+fn plans_are_reproducible_and_shaped_like_the_plan_frame() {
+    for eta in [0.0, 1.0] {
+        let p = planner(3, eta);
+        let s = scene(8);
+        let seed = p.frame_seed(17);
+        assert_eq!(seed, p.frame_seed(17));
+        assert_ne!(seed, p.frame_seed(18));
+        let a = p.plan(&s, seed).unwrap();
+        let b = p.plan(&s, seed).unwrap();
+        assert_eq!(a, b, "same scene + seed must give the same plan");
+        assert_eq!(a.modes.len(), 6 * 6 * 2);
+        assert_eq!(a.chain.len(), 3 * 6 * 6 * 2);
+        assert_eq!(a.log_probs.len(), 2 * 6);
+        assert_eq!(a.timesteps, vec![8, 4, 0]);
+        assert_eq!(a.stochastic, eta > 0.0);
+        assert_eq!(
+            &a.trajectory[..],
+            &a.modes[a.chosen * 12..(a.chosen + 1) * 12]
+        );
+        assert!(a.modes.iter().chain(&a.log_probs).all(|v| v.is_finite()));
+        let batched = p.plan_batch(&[s.clone(), scene(9)], &[seed, 5]).unwrap();
+        for (x, y) in batched[0].modes.iter().zip(&a.modes) {
+            assert!((x - y).abs() < 1e-3, "batched plan differs: {x} vs {y}");
+        }
+    }
+}
+
+#[test]
+fn checkpoint_save_load_gives_identical_plans() {
+    let trained = planner(11, 1.0);
+    let path =
+        std::env::temp_dir().join(format!("planner-ckpt-{}.safetensors", std::process::id()));
+    save_checkpoint(trained.varmap(), &path).unwrap();
+    let cfg = config(99, 1.0);
+    let anchors = Anchors::default_fan(6, 6, 0.5);
+    let loaded = Planner::new(cfg, anchors, Some(&path)).unwrap();
+    let _ = std::fs::remove_file(&path);
+    assert!(matches!(loaded.origin(), WeightsOrigin::Checkpoint(_)));
+    let s = scene(4);
+    assert_eq!(
+        trained.plan(&s, 7).unwrap().modes,
+        loaded.plan(&s, 7).unwrap().modes
+    );
+    assert_ne!(
+        planner(99, 1.0).plan(&s, 7).unwrap().modes,
+        loaded.plan(&s, 7).unwrap().modes
+    );
+}
+
+#[test]
+fn bad_weights_are_rejected_and_the_planner_keeps_planning() {
+    let mut p = planner(1, 0.0);
+    let s = scene(2);
+    let before = p.plan(&s, 3).unwrap();
+    let other = planner(2, 0.0);
+    let good = weights_to_safetensors(other.varmap()).unwrap();
+
+    assert!(matches!(
+        p.swap_weights(b"not safetensors", 1),
+        Err(PlannerError::Padg(_))
+    ));
+    // a model of another size: every name matches, the shapes do not
+    let small = diver_padg::PadgConfig {
+        d_model: 32,
+        n_heads: 2,
+        ..PadgConfig::default()
+    };
+    let (vm, _) = diver_padg::build_seeded(&small, 0, &candle_core::Device::Cpu).unwrap();
+    let wrong_shapes = weights_to_safetensors(&vm).unwrap();
+    let err = p.swap_weights(&wrong_shapes, 1).unwrap_err();
+    assert!(err.to_string().contains("shape"), "{err}");
+    assert_eq!(p.weights_version(), 0);
+    assert_eq!(
+        p.plan(&s, 3).unwrap(),
+        before,
+        "a rejected swap must leave the weights alone"
+    );
+
+    p.swap_weights(&good, 5).unwrap();
+    assert_eq!(p.weights_version(), 5);
+    let swapped = p.plan(&s, 3).unwrap();
+    assert_ne!(swapped.modes, before.modes);
+    assert_eq!(swapped.weights_version, 5);
+    assert_eq!(swapped.modes, other.plan(&s, 3).unwrap().modes);
+
+    let stale = weights_to_safetensors(planner(1, 0.0).varmap()).unwrap();
+    assert!(matches!(
+        p.swap_weights(&stale, 5),
+        Err(PlannerError::StaleWeights { got: 5, live: 5 })
+    ));
+    assert!(matches!(
+        p.swap_weights(&stale, 4),
+        Err(PlannerError::StaleWeights { .. })
+    ));
+    assert_eq!(p.plan(&s, 3).unwrap().modes, swapped.modes);
+}

@@ -1,0 +1,141 @@
+//! The planner process over the bus: plans scene frames, rejects a bad weights message with the
+//! old weights still driving, then applies good newer weights.
+
+use std::time::Duration;
+
+use diver_bus::{Bus, BusOptions, Publisher, Subscriber, TensorSpec, TensorsMut, topics};
+use diver_padg::synthetic::{SyntheticSizes, synthetic_scene};
+use diver_padg::{PadgConfig, SceneInputs, build_seeded, weights_to_safetensors};
+use diver_planner::{PlannerArgs, planner_from_args, process};
+
+fn options(prefix: &str) -> BusOptions {
+    BusOptions {
+        prefix: Some(prefix.to_string()),
+        ..BusOptions::default()
+    }
+}
+
+fn publish_scene(publisher: &mut Publisher, s: &SceneInputs, world: u64) {
+    let t = |name: &str, shape: &[usize]| TensorSpec::f32(name, shape);
+    let specs = [
+        t("ego", &[8]),
+        TensorSpec::i32("command", &[1]),
+        t("target", &[2]),
+        t("agents", &s.agents.shape),
+        t("agent_hist", &s.agent_hist.shape),
+        t("map_lanes", &s.map_lanes.shape),
+        t("map_edges", &s.map_edges.shape),
+        TensorSpec::u8("cameras", &s.cameras.shape),
+        t("cam_k", &s.cam_k.shape),
+        t("cam_t", &s.cam_t.shape),
+        t("gt", &s.gt.shape),
+        t("ref_gts", &s.ref_gts.shape),
+        t("prev_plan", &s.prev_plan.shape),
+        TensorSpec::i32("info", &[8]),
+    ];
+    let mut loan = publisher.loan(&specs).unwrap();
+    loan.header_mut().frame_id = world;
+    loan.f32_mut("ego").unwrap().copy_from_slice(&s.ego);
+    loan.i32_mut("command").unwrap()[0] = s.command;
+    loan.f32_mut("target").unwrap().copy_from_slice(&s.target);
+    for (name, data) in [
+        ("agents", &s.agents.data),
+        ("agent_hist", &s.agent_hist.data),
+        ("map_lanes", &s.map_lanes.data),
+        ("map_edges", &s.map_edges.data),
+        ("cam_k", &s.cam_k.data),
+        ("cam_t", &s.cam_t.data),
+        ("gt", &s.gt.data),
+        ("ref_gts", &s.ref_gts.data),
+        ("prev_plan", &s.prev_plan.data),
+    ] {
+        loan.f32_mut(name).unwrap().copy_from_slice(data);
+    }
+    loan.u8_mut("cameras")
+        .unwrap()
+        .copy_from_slice(&s.cameras.data);
+    loan.i32_mut("info")
+        .unwrap()
+        .copy_from_slice(&[0, 0, 0, 0, world as i32, 0, 0, 6]);
+    loan.send().unwrap();
+}
+
+fn publish_weights(publisher: &mut Publisher, bytes: &[u8], version: u64) {
+    let mut loan = publisher
+        .loan(&[TensorSpec::u8("safetensors", &[bytes.len()])])
+        .unwrap();
+    loan.header_mut().weights_version = version;
+    loan.u8_mut("safetensors").unwrap().copy_from_slice(bytes);
+    loan.send().unwrap();
+}
+
+/// (weights_version header, plan_info, chosen trajectory) of the next plan.
+fn next_plan(sub: &mut Subscriber) -> (u64, Vec<i64>, Vec<f32>) {
+    let frame = sub
+        .recv_timeout(Duration::from_secs(20))
+        .unwrap()
+        .expect("a plan within 20 s");
+    let info = frame.i64("plan_info").unwrap().data.to_vec();
+    let traj = frame.f32("trajectory").unwrap().data.to_vec();
+    assert_eq!(frame.f32("modes").unwrap().shape(), &[6, 6, 2]);
+    assert_eq!(frame.f32("selection").unwrap().shape(), &[6, 5]);
+    assert_eq!(frame.f32("chain").unwrap().shape(), &[3, 6, 6, 2]);
+    (frame.header().weights_version, info, traj)
+}
+
+#[test]
+fn bad_weights_are_rejected_while_planning_continues() {
+    let prefix = format!("plnr{}_", std::process::id());
+    let bus = Bus::with_options("planner-test", options(&prefix)).unwrap();
+    let ready = bus.ready_listener("planner").unwrap();
+    let mut scenes = bus.publisher(&topics::SCENE).unwrap();
+    let mut weights = bus.publisher(&topics::WEIGHTS).unwrap();
+    let mut plans = bus.subscriber(&topics::PLAN).unwrap();
+
+    let thread_prefix = prefix.clone();
+    let planner = std::thread::spawn(move || {
+        let args = PlannerArgs {
+            checkpoint: None,
+            anchors: None,
+            config: None,
+            seed: 0,
+            stochastic: false,
+            eta: 1.0,
+            std_floor: 0.04,
+            modes: None,
+            steps: 2,
+            trunc_step: 8,
+            max_frames: Some(3),
+        };
+        let mut p = planner_from_args(&args).unwrap();
+        let bus = Bus::with_options("planner", options(&thread_prefix)).unwrap();
+        process::serve(&bus, &mut p, args.max_frames).unwrap()
+    });
+    assert!(
+        ready.wait(Duration::from_secs(30)).unwrap(),
+        "planner never became ready"
+    );
+
+    let cfg = PadgConfig::default();
+    let scene = synthetic_scene(&cfg, &SyntheticSizes::default(), 3);
+    publish_weights(&mut weights, b"definitely not safetensors", 5);
+    publish_scene(&mut scenes, &scene, 0);
+    let (v0, info0, traj0) = next_plan(&mut plans);
+    assert_eq!((v0, info0[2]), (0, 0), "bad weights must not be applied");
+
+    let (other, _) = build_seeded(&cfg, 77, &candle_core::Device::Cpu).unwrap();
+    publish_weights(&mut weights, &weights_to_safetensors(&other).unwrap(), 1);
+    publish_scene(&mut scenes, &scene, 0);
+    let (v1, info1, traj1) = next_plan(&mut plans);
+    assert_eq!((v1, info1[2]), (1, 1));
+    assert_ne!(traj1, traj0);
+
+    // older than live: rejected, v1 keeps driving
+    let (stale, _) = build_seeded(&cfg, 78, &candle_core::Device::Cpu).unwrap();
+    publish_weights(&mut weights, &weights_to_safetensors(&stale).unwrap(), 1);
+    publish_scene(&mut scenes, &scene, 0);
+    let (v2, info2, _) = next_plan(&mut plans);
+    assert_eq!((v2, info2[2]), (1, 1));
+    assert_eq!(info2[1], 0, "deterministic");
+    assert_eq!(planner.join().unwrap(), 3);
+}
