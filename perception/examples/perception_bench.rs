@@ -49,7 +49,7 @@ fn main() -> anyhow::Result<()> {
             ..SourceConfig::default()
         };
         let mut src = SceneSource::new(cfg, catalog.clone())?;
-        let r = diver_perception::bench::bench(&mut src, frames.max(n as u64));
+        let r = diver_perception::bench::bench(&mut src, frames.max(n as u64))?;
         println!(
             "N = {n}: {} frames in {:.2} s = {:.1} frames/s",
             r.frames, r.seconds, r.frames_per_s

@@ -14,7 +14,10 @@ pub struct BenchResult {
 
 /// Steps `src` (expert driver) until `frames` frames were produced; world building before the
 /// first step is not timed.
-pub fn bench(src: &mut SceneSource, frames: u64) -> BenchResult {
+pub fn bench(
+    src: &mut SceneSource,
+    frames: u64,
+) -> Result<BenchResult, crate::scenarios::ScenarioError> {
     src.cfg.driver = Driver::Expert;
     let n = src.cfg.worlds;
     let start = Instant::now();
@@ -22,16 +25,13 @@ pub fn bench(src: &mut SceneSource, frames: u64) -> BenchResult {
     while done < frames {
         let f = src.frames();
         done += f.len() as u64;
-        if let Err(e) = src.apply(&vec![None; n]) {
-            tracing::warn!(error = %e, "episode restart failed");
-            break;
-        }
+        src.apply(&vec![None; n])?;
     }
     let seconds = start.elapsed().as_secs_f64();
-    BenchResult {
+    Ok(BenchResult {
         worlds: n,
         frames: done,
         seconds,
         frames_per_s: done as f64 / seconds.max(1e-9),
-    }
+    })
 }

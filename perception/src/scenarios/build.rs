@@ -28,8 +28,9 @@ pub enum ScenarioError {
 
 /// Placement attempts per file before moving to the next file.
 const TRIES_PER_FILE: usize = 40;
-/// Files tried per build.
-const FILES_PER_BUILD: usize = 10;
+/// Files tried per build; a file that fits no placement is rare but exists (e.g. recorded
+/// scenes whose long tracks all start inside another vehicle's box), so all are tried in turn.
+const FILES_PER_BUILD: usize = usize::MAX;
 
 /// Builds a fresh episode of `family` from `seed`.
 pub fn build(
