@@ -30,7 +30,7 @@ fn main() -> anyhow::Result<()> {
                 src.apply(&[None])?;
             }
             let frame = src.frames().remove(0);
-            diver_perception::render::write_all(&src, 0, &frame, &dir, f.name())?;
+            diver_perception::render::write_all(&frame, &dir, f.name())?;
             println!(
                 "rendered {} ({})",
                 f.name(),

@@ -273,7 +273,7 @@ pub fn run(args: PerceptionArgs) -> anyhow::Result<()> {
             for (i, w) in src.worlds().enumerate() {
                 if rendered.insert(w.episode_id) {
                     let tag = format!("ep{:04}_{}", w.episode_id, w.family.name());
-                    crate::render::write_all(&src, i, &frames[i], dir, &tag)?;
+                    crate::render::write_all(&frames[i], dir, &tag)?;
                 }
             }
         }

@@ -6,7 +6,7 @@ use std::path::Path;
 use anyhow::Context;
 use plotters::prelude::*;
 
-use crate::scene::{SceneFrame, SceneSource};
+use crate::scene::SceneFrame;
 
 /// Upscaling of the low-resolution camera images.
 const SCALE: u32 = 4;
@@ -149,14 +149,8 @@ pub fn bev_png(frame: &SceneFrame, path: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Writes `<tag>_cameras.png` and `<tag>_bev.png` for world `world` of `src`.
-pub fn write_all(
-    _src: &SceneSource,
-    _world: usize,
-    frame: &SceneFrame,
-    dir: &Path,
-    tag: &str,
-) -> anyhow::Result<()> {
+/// Writes `<tag>_cameras.png` and `<tag>_bev.png` of `frame` into `dir`.
+pub fn write_all(frame: &SceneFrame, dir: &Path, tag: &str) -> anyhow::Result<()> {
     cameras_png(frame, &dir.join(format!("{tag}_cameras.png")))?;
     bev_png(frame, &dir.join(format!("{tag}_bev.png")))?;
     Ok(())

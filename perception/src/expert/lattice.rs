@@ -13,11 +13,13 @@ use crate::world::World;
 pub struct ExpertConfig {
     /// Number of reference trajectories (K ≥ 6).
     pub k_refs: usize,
-    /// Target speeds as fractions of the route's cruise speed.
+    /// Target speeds as fractions of the route's cruise speed; a negative entry is an
+    /// emergency stop at `max_decel`.
     pub speed_fractions: Vec<f64>,
     /// Lateral offsets (m) from the target lane's centerline.
     pub offsets: Vec<f64>,
-    /// Duration of the lateral move (s).
+    /// Duration of the lateral move at the current speed (s); the move spans
+    /// max(10 m, v·lateral_time) of arc length.
     pub lateral_time: f64,
     /// Largest acceleration / deceleration a profile uses (m/s²).
     pub max_accel: f64,
@@ -34,7 +36,7 @@ impl Default for ExpertConfig {
     fn default() -> Self {
         Self {
             k_refs: 6,
-            speed_fractions: vec![0.0, 0.25, 0.45, 0.65, 0.85, 1.0, 1.2],
+            speed_fractions: vec![-1.0, 0.0, 0.25, 0.45, 0.65, 0.85, 1.0, 1.2],
             offsets: vec![-0.6, 0.0, 0.6],
             lateral_time: 3.0,
             max_accel: 2.0,
@@ -165,17 +167,24 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
     for (lane, path) in target_paths(world) {
         let pr = path.project(pose.position());
         let heading_err = diver_geom::wrap_angle(pose.yaw - path.heading_at(pr.s));
-        let (vs, vd) = (ego.speed * heading_err.cos(), ego.speed * heading_err.sin());
+        let vs = ego.speed * heading_err.cos();
+        // The lateral move is a quintic in arc length (not time), so a stopping candidate
+        // does not keep swerving at walking pace.
+        let slope = heading_err.tan().clamp(-1.0, 1.0);
+        let lateral_len = (vs.max(3.0) * cfg.lateral_time).max(10.0);
         for (si, frac) in cfg.speed_fractions.iter().enumerate() {
-            let v_target = frac * v_des;
-            let a = ((v_target - vs) / 2.0).clamp(-cfg.max_decel, cfg.max_accel);
+            let v_target = frac.max(0.0) * v_des;
+            let a = if *frac < 0.0 {
+                -cfg.max_decel
+            } else {
+                ((v_target - vs) / 2.0).clamp(-cfg.max_decel, cfg.max_accel)
+            };
             for &offset in &cfg.offsets {
                 let mut fine = Vec::with_capacity(n_fine);
                 let (mut s, mut v) = (pr.s, vs.max(0.0));
                 let mut prev = pose.position();
                 let mut yaw = pose.yaw;
-                for k in 1..=n_fine {
-                    let t = k as f64 * dt;
+                for _ in 0..n_fine {
                     let v_next = if a >= 0.0 {
                         (v + a * dt).min(v_target.max(v))
                     } else {
@@ -183,7 +192,7 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
                     };
                     s += 0.5 * (v + v_next) * dt;
                     v = v_next;
-                    let d = quintic(pr.lateral, vd, offset, cfg.lateral_time, t);
+                    let d = quintic(pr.lateral, slope, offset, lateral_len, s - pr.s);
                     let p = path.point_at(s) + path.normal_at(s) * d;
                     if (p - prev).norm() > 1e-3 {
                         yaw = (p.y - prev.y).atan2(p.x - prev.x);

@@ -68,16 +68,40 @@ impl Reference {
         self.cum[i] + f * (self.cum[i + 1] - self.cum[i])
     }
 
-    /// Reference speed at time `t`: the speed of the segment being travelled then (the last
-    /// segment's past the end).
-    pub fn v_at(&self, t: f64) -> f64 {
-        let n = self.cum.len();
-        if n < 2 {
-            return 0.0;
+    /// Segment speeds sit at segment mid-times; between them speed is linear. Returns the
+    /// lower segment index and the fraction towards the next one at time `t`.
+    fn speed_knot(&self, t: f64) -> Option<(usize, f64)> {
+        let segs = self.cum.len().checked_sub(1).filter(|s| *s >= 1)?;
+        let k = (t - self.t0) / self.dt - 0.5;
+        if segs == 1 {
+            return Some((0, 0.0));
         }
-        let k = ((t - self.t0) / self.dt).max(0.0);
-        let i = (k.floor() as usize).min(n - 2);
+        let i = (k.floor().max(0.0) as usize).min(segs - 2);
+        Some((i, (k - i as f64).clamp(0.0, 1.0)))
+    }
+
+    fn seg_speed(&self, i: usize) -> f64 {
         (self.cum[i + 1] - self.cum[i]) / self.dt
+    }
+
+    /// Reference speed at time `t`.
+    pub fn v_at(&self, t: f64) -> f64 {
+        match self.speed_knot(t) {
+            None => 0.0,
+            Some((i, _)) if self.cum.len() == 2 => self.seg_speed(i),
+            Some((i, f)) => self.seg_speed(i) + f * (self.seg_speed(i + 1) - self.seg_speed(i)),
+        }
+    }
+
+    /// Reference acceleration at time `t` (feed-forward): the slope between speed knots.
+    pub fn a_at(&self, t: f64) -> f64 {
+        let k = (t - self.t0) / self.dt - 0.5;
+        match self.speed_knot(t) {
+            Some((i, _)) if self.cum.len() > 2 && k < (self.cum.len() - 2) as f64 => {
+                (self.seg_speed(i + 1) - self.seg_speed(i)) / self.dt
+            }
+            _ => 0.0,
+        }
     }
 }
 
@@ -190,6 +214,19 @@ mod tests {
         );
         assert!((r.v_at(2.0) - 10.0).abs() < 1e-12);
         assert!((r.s_at(2.25) - 2.5).abs() < 1e-12);
+        assert_eq!(r.a_at(2.0), 0.0);
+        // Braking from 10 m/s to a stop within the first second: feed-forward is negative.
+        let b = Reference::new(
+            0.0,
+            0.5,
+            vec![
+                P2::new(0.0, 0.0),
+                P2::new(4.0, 0.0),
+                P2::new(5.0, 0.0),
+                P2::new(5.0, 0.0),
+            ],
+        );
+        assert!((b.v_at(0.25) - 8.0).abs() < 1e-12 && (b.a_at(0.3) + 12.0).abs() < 1e-12);
     }
 
     #[test]
