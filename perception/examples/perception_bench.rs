@@ -51,8 +51,8 @@ fn main() -> anyhow::Result<()> {
         let mut src = SceneSource::new(cfg, catalog.clone())?;
         let r = diver_perception::bench::bench(&mut src, frames.max(n as u64))?;
         println!(
-            "N = {n}: {} frames in {:.2} s = {:.1} frames/s",
-            r.frames, r.seconds, r.frames_per_s
+            "N = {n}: {} frames in {:.2} s = {:.1} frames/s; {} episodes, success {:.2}, driving score {:.2}",
+            r.frames, r.seconds, r.frames_per_s, r.episodes, r.success_rate, r.mean_driving_score
         );
     }
     Ok(())

@@ -10,6 +10,10 @@ pub struct BenchResult {
     pub frames: u64,
     pub seconds: f64,
     pub frames_per_s: f64,
+    /// Episodes finished during the run, their success rate and mean driving score.
+    pub episodes: u64,
+    pub success_rate: f64,
+    pub mean_driving_score: f64,
 }
 
 /// Steps `src` (expert driver) until `frames` frames were produced; world building before the
@@ -22,10 +26,17 @@ pub fn bench(
     let n = src.cfg.worlds;
     let start = Instant::now();
     let mut done = 0u64;
+    let (mut episodes, mut successes, mut score) = (0u64, 0u64, 0.0);
     while done < frames {
         let f = src.frames();
         done += f.len() as u64;
-        src.apply(&vec![None; n])?;
+        for out in src.apply(&vec![None; n])? {
+            if let Some(e) = out.ended {
+                episodes += 1;
+                successes += u64::from(e.success);
+                score += e.driving_score;
+            }
+        }
     }
     let seconds = start.elapsed().as_secs_f64();
     Ok(BenchResult {
@@ -33,5 +44,8 @@ pub fn bench(
         frames: done,
         seconds,
         frames_per_s: done as f64 / seconds.max(1e-9),
+        episodes,
+        success_rate: successes as f64 / episodes.max(1) as f64,
+        mean_driving_score: score / episodes.max(1) as f64,
     })
 }
