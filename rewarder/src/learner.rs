@@ -1,0 +1,529 @@
+//! The learner: PADG as a stochastic policy trained with GRPO plus the matching loss
+//! (paper §"Planning Loss": L_total = λ_match·L_match + λ_RL·L_RL), an AdamW whose state is
+//! checkpointed, and a frozen reference policy π_ref (the initial / imitation weights).
+//!
+//! One update, top to bottom:
+//! 1. rewards r(τ̂ₘ) of every mode; advantages normalised within each scene's group of M·G modes;
+//! 2. the scenes are encoded once; for every stored chain state x_{τᵢ} the current weights give
+//!    the step mean μ_θ (and π_ref gives μ_ref); log π_θ(x_{τᵢ₊₁} | x_{τᵢ}) is the Gaussian
+//!    density of the stored next state, the published log-prob is π_θold's;
+//! 3. L_RL from [`crate::grpo`]; L_match from the Hungarian matching of the x̂₀-predictions of
+//!    noised anchors to the reference GTs; plus a score cross-entropy toward the GT-nearest mode
+//!    (the planning head's classification target, weight `score_weight`);
+//! 4. backward, global-norm clipping, AdamW at the scheduled rate.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{D, DType, Device, Tensor};
+use candle_nn::VarMap;
+use diver_geom::metrics::{DivReport, div_report};
+use diver_geom::nalgebra::Point2;
+use diver_padg::{Anchors, DdimSchedule, Padg, PadgConfig, SamplerConfig, SceneBatch, SceneContext, SceneInputs, build_seeded};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint::{self, CheckpointMeta, RngState};
+use crate::experience::Experience;
+use crate::grpo::{self, GrpoConfig, GrpoStats};
+use crate::matching;
+use crate::optim::{AdamW, AdamWConfig, clip_grad_norm};
+use crate::rewards::{self, ModeReward, RewardConfig};
+use crate::schedule::LrSchedule;
+use crate::scene;
+use crate::{Error, Result};
+
+/// Everything the learner is configured with besides the model itself.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
+pub struct LearnerConfig {
+    pub grpo: GrpoConfig,
+    pub rewards: RewardConfig,
+    pub adamw: AdamWConfig,
+    pub schedule: LrSchedule,
+    /// Global ℓ₂ norm the gradients are clipped to.
+    pub max_grad_norm: f64,
+    /// Weight of the mode-score cross-entropy.
+    pub score_weight: f32,
+    /// The planner's stochastic sampler (must match it: σ of every step comes from here).
+    pub sampler: SamplerConfig,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            grpo: GrpoConfig::default(),
+            rewards: RewardConfig::default(),
+            adamw: AdamWConfig::default(),
+            schedule: LrSchedule::default(),
+            max_grad_norm: 1.0,
+            score_weight: 0.1,
+            sampler: SamplerConfig { eta: 1.0, ..SamplerConfig::default() },
+        }
+    }
+}
+
+/// Which imitation loss an imitation update uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+pub enum ImitationKind {
+    /// The paper's Hungarian matching loss against the reference GTs.
+    Matching,
+    /// The ablation's baseline: L1 of the best mode to the single GT.
+    L1,
+}
+
+/// Mean of every reward term over a batch.
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+pub struct RewardMeans {
+    pub div: f32,
+    pub safe: f32,
+    pub tc: f32,
+    pub lk: f32,
+    pub pdms: f32,
+    pub total: f32,
+}
+
+impl RewardMeans {
+    pub fn of(rows: &[Vec<ModeReward>]) -> Self {
+        let n = rows.iter().map(Vec::len).sum::<usize>().max(1) as f32;
+        let sum = |f: fn(&ModeReward) -> f32| rows.iter().flatten().map(f).sum::<f32>() / n;
+        Self {
+            div: sum(|r| r.div),
+            safe: sum(|r| r.safe),
+            tc: sum(|r| r.tc),
+            lk: sum(|r| r.lk),
+            pdms: sum(|r| r.pdms),
+            total: sum(|r| r.total),
+        }
+    }
+}
+
+/// Div^(t) at 1 s, 2 s, 3 s and their mean, averaged over scenes.
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+pub struct DivMetrics {
+    pub at_1s: f64,
+    pub at_2s: f64,
+    pub at_3s: f64,
+    pub mean: f64,
+}
+
+impl DivMetrics {
+    /// Mean Div^(t) of each scene's modes (metres, ego frame).
+    pub fn of(scenes: &[&[Vec<[f32; 2]>]], dt: f32) -> Self {
+        let n = scenes.len().max(1) as f64;
+        let mut out = Self::default();
+        for modes in scenes {
+            let pts: Vec<Vec<Point2<f64>>> = modes
+                .iter()
+                .map(|m| m.iter().map(|p| Point2::new(f64::from(p[0]), f64::from(p[1]))).collect())
+                .collect();
+            let r: DivReport = div_report(&pts, f64::from(dt));
+            out.at_1s += r.at_1s / n;
+            out.at_2s += r.at_2s / n;
+            out.at_3s += r.at_3s / n;
+            out.mean += r.mean / n;
+        }
+        out
+    }
+}
+
+/// What one GRPO update did.
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+pub struct UpdateReport {
+    pub step: u64,
+    pub lr: f64,
+    pub loss_total: f32,
+    pub loss_match: f32,
+    pub loss_score: f32,
+    pub loss_rl: f32,
+    #[serde(flatten)]
+    pub grpo: GrpoStats,
+    pub grad_norm: f64,
+    pub rewards: RewardMeans,
+    pub div: DivMetrics,
+    /// Mean number of weight versions the rollouts lag behind the learner.
+    pub staleness: f64,
+    pub batch: usize,
+}
+
+/// What one imitation update did.
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+pub struct ImitationReport {
+    pub step: u64,
+    pub lr: f64,
+    pub loss_total: f32,
+    pub loss_imitation: f32,
+    pub loss_score: f32,
+    pub grad_norm: f64,
+}
+
+/// The policy, its frozen reference, the optimiser and the RNG.
+pub struct Learner {
+    cfg: LearnerConfig,
+    model_cfg: PadgConfig,
+    anchors: Anchors,
+    schedule: DdimSchedule,
+    device: Device,
+    varmap: VarMap,
+    model: Padg,
+    ref_varmap: VarMap,
+    reference: Padg,
+    opt: AdamW,
+    rng: ChaCha8Rng,
+    weights_version: u64,
+}
+
+/// A scene and its valid-reference count, the unit of imitation training.
+pub type ImitationScene = (SceneInputs, usize);
+
+impl Learner {
+    /// A fresh learner: weights from `seed`, π_ref a copy of them.
+    pub fn new(model_cfg: PadgConfig, anchors: Anchors, cfg: LearnerConfig, seed: u64) -> Result<Self> {
+        if anchors.modes() != model_cfg.modes || anchors.horizon() != model_cfg.horizon {
+            return Err(Error::Shape(format!(
+                "anchors are {}×{}, model plans {}×{}",
+                anchors.modes(),
+                anchors.horizon(),
+                model_cfg.modes,
+                model_cfg.horizon
+            )));
+        }
+        let device = Device::Cpu;
+        let (varmap, model) = build_seeded(&model_cfg, seed, &device)?;
+        let (ref_varmap, reference) = build_seeded(&model_cfg, seed, &device)?;
+        let opt = AdamW::new(&varmap, cfg.adamw.clone())?;
+        let schedule = DdimSchedule::new(&model_cfg.diffusion)?;
+        let rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6c65_6172_6e65_7231);
+        Ok(Self { cfg, model_cfg, anchors, schedule, device, varmap, model, ref_varmap, reference, opt, rng, weights_version: 0 })
+    }
+
+    /// Starts from given weights (e.g. an imitation checkpoint); π_ref becomes the same weights.
+    pub fn load_initial_weights(&mut self, bytes: &[u8]) -> Result<()> {
+        let w = diver_padg::load_weights_from_safetensors(bytes, &self.varmap)?;
+        checkpoint::apply(&self.varmap, &w)?;
+        checkpoint::apply(&self.ref_varmap, &w)?;
+        Ok(())
+    }
+
+    /// Restores weights, π_ref, optimiser, step, version and RNG from a checkpoint.
+    pub fn resume(model_cfg: PadgConfig, anchors: Anchors, cfg: LearnerConfig, path: &Path) -> Result<Self> {
+        let ck = checkpoint::load(path)?;
+        let mut l = Self::new(model_cfg, anchors, cfg, 0)?;
+        checkpoint::apply(&l.varmap, &ck.weights)?;
+        checkpoint::apply(&l.ref_varmap, &ck.reference)?;
+        l.opt.load_state(&ck.optimizer, ck.meta.step)?;
+        l.rng = ck.meta.rng.restore()?;
+        l.weights_version = ck.meta.weights_version;
+        tracing::info!(path = %ck.path.display(), step = ck.meta.step, "resumed learner");
+        Ok(l)
+    }
+
+    /// Writes a checkpoint under `dir`; returns its folder.
+    pub fn save_checkpoint(&self, dir: &Path) -> Result<PathBuf> {
+        let meta = CheckpointMeta {
+            step: self.step(),
+            weights_version: self.weights_version,
+            rng: RngState::capture(&self.rng),
+            model_config: serde_json::json!({ "padg": self.model_cfg, "learner": self.cfg }),
+        };
+        checkpoint::save(dir, &self.varmap, &self.ref_varmap, &self.opt, &meta)
+    }
+
+    pub fn config(&self) -> &LearnerConfig {
+        &self.cfg
+    }
+
+    pub fn model_config(&self) -> &PadgConfig {
+        &self.model_cfg
+    }
+
+    pub fn varmap(&self) -> &VarMap {
+        &self.varmap
+    }
+
+    /// Updates taken.
+    pub fn step(&self) -> u64 {
+        self.opt.step_count()
+    }
+
+    pub fn weights_version(&self) -> u64 {
+        self.weights_version
+    }
+
+    /// Marks the current weights as a new version (when they are published).
+    pub fn bump_weights_version(&mut self) -> u64 {
+        self.weights_version += 1;
+        self.weights_version
+    }
+
+    /// The policy weights as safetensors bytes (the `weights` payload).
+    pub fn weights_safetensors(&self) -> Result<Vec<u8>> {
+        Ok(diver_padg::weights_to_safetensors(&self.varmap)?)
+    }
+
+    /// Per-mode rewards of one rollout.
+    pub fn rewards(&self, e: &Experience) -> Vec<ModeReward> {
+        rewards::score_modes(&self.cfg.rewards, &e.reward_scene, &e.modes)
+    }
+
+    fn batch(&self, scenes: &[SceneInputs]) -> Result<SceneBatch> {
+        Ok(SceneBatch::from_inputs(&self.model_cfg, scenes, &self.anchors, &self.device)?)
+    }
+
+    /// G stochastic rollouts of each scene under the current weights (offline GRPO, benchmark);
+    /// the G rollouts of a scene are consecutive, forming one group.
+    pub fn sample_rollouts(&mut self, scenes: &[ImitationScene], samplings: usize) -> Result<Vec<Experience>> {
+        let repeated: Vec<&ImitationScene> = scenes.iter().flat_map(|s| std::iter::repeat_n(s, samplings)).collect();
+        let inputs: Vec<SceneInputs> = repeated.iter().map(|(s, _)| s.clone()).collect();
+        let ctx = self.model.encode_scene(&self.batch(&inputs)?)?;
+        let r = self.model.sample(&ctx, &self.cfg.sampler, &mut self.rng)?;
+        let (m, t) = (self.model_cfg.modes, self.model_cfg.horizon);
+        let s = r.timesteps.len() - 1;
+        let modes = r.modes.detach().flatten_all()?.to_vec1::<f32>()?;
+        let chain = r.chain.detach().transpose(0, 1)?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let logp = r.log_probs.detach().transpose(0, 1)?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let per_mode = t * 2;
+        Ok(repeated
+            .iter()
+            .enumerate()
+            .map(|(i, (scene_in, n_ref))| Experience {
+                reward_scene: scene::reward_scene(scene_in, self.model_cfg.dt),
+                scene: scene_in.clone(),
+                n_ref_valid: *n_ref,
+                modes: modes[i * m * per_mode..(i + 1) * m * per_mode]
+                    .chunks_exact(per_mode)
+                    .map(|w| w.chunks_exact(2).map(|p| [p[0], p[1]]).collect())
+                    .collect(),
+                chain: chain[i * (s + 1) * m * per_mode..(i + 1) * (s + 1) * m * per_mode].to_vec(),
+                log_probs: logp[i * s * m..(i + 1) * s * m].to_vec(),
+                timesteps: r.timesteps.clone(),
+                weights_version: self.weights_version,
+            })
+            .collect())
+    }
+
+    /// μ of every step of a stored chain `[S+1, B, M, T, 2]` under `model`: `[S, B, M, T, 2]`,
+    /// and the per-step σ `[S]`. This is the step of `Padg::sample` (DDIM mean of the clipped
+    /// x̂₀-prediction, σ = max(η·σ_DDIM, floor)); a test checks it against `chain_log_prob`.
+    fn step_means(&self, model: &Padg, ctx: &SceneContext, chain: &Tensor, timesteps: &[usize]) -> Result<(Tensor, Tensor)> {
+        let last = timesteps.len() - 1;
+        let guidance = model.encode_guidance(ctx, &ctx.anchors, None)?;
+        let mut means = Vec::with_capacity(last);
+        let mut stds = Vec::with_capacity(last);
+        for i in 0..last {
+            let prev = (i + 1 < last).then(|| timesteps[i + 1]);
+            let x_t = chain.get(i)?;
+            let (x0, _) = model.denoise_guided(ctx, &guidance, &x_t, &vec![timesteps[i]; ctx.batch])?;
+            let x0 = x0.clamp(-1.0f32, 1.0f32)?;
+            let c = self.schedule.step(timesteps[i], prev, &self.cfg.sampler);
+            means.push(((x0 * c.x0_coef)? + (x_t * c.xt_coef)?)?);
+            stds.push(c.std as f32);
+        }
+        Ok((Tensor::stack(&means, 0)?, Tensor::from_vec(stds, last, &self.device)?))
+    }
+
+    /// One GRPO update on a batch of rollouts (B·G of them; each consecutive run of G shares
+    /// a scene and forms one group with its M modes).
+    pub fn grpo_update(&mut self, batch: &[Experience]) -> Result<UpdateReport> {
+        let first = batch.first().ok_or_else(|| Error::Shape("empty GRPO batch".into()))?;
+        let (m, t, s) = first.dims();
+        let g = self.cfg.grpo.samplings.max(1);
+        if batch.len() % g != 0 {
+            return Err(Error::Shape(format!("{} rollouts do not split into groups of {g}", batch.len())));
+        }
+        for e in batch {
+            if e.dims() != (m, t, s) || e.timesteps != first.timesteps || e.chain.len() != (s + 1) * m * t * 2 || e.log_probs.len() != s * m {
+                return Err(Error::Shape("rollouts of one batch differ in M, T, S or timesteps".into()));
+            }
+        }
+        if m != self.model_cfg.modes || t != self.model_cfg.horizon {
+            return Err(Error::Shape(format!("rollouts are {m}×{t}, model plans {}×{}", self.model_cfg.modes, self.model_cfg.horizon)));
+        }
+        let b = batch.len();
+
+        // 1. Rewards and group-normalised advantages.
+        let rewards: Vec<Vec<ModeReward>> = batch.iter().map(|e| self.rewards(e)).collect();
+        let totals: Vec<f32> = rewards.iter().flatten().map(|r| r.total).collect();
+        let adv = grpo::group_advantages(&totals, m * g, self.cfg.grpo.adv_eps)?;
+        let adv = Tensor::from_vec(adv, (b, m), &self.device)?;
+
+        // 2. Log-probs of the stored chains under π_θ, and the KL to π_ref.
+        let scenes: Vec<SceneInputs> = batch.iter().map(|e| e.scene.clone()).collect();
+        let scene_batch = self.batch(&scenes)?;
+        let ctx = self.model.encode_scene(&scene_batch)?;
+        let chain: Vec<f32> = batch.iter().flat_map(|e| e.chain.iter().copied()).collect();
+        let chain = Tensor::from_vec(chain, (b, s + 1, m, t, 2), &self.device)?.transpose(0, 1)?.contiguous()?;
+        let old: Vec<f32> = batch.iter().flat_map(|e| e.log_probs.iter().copied()).collect();
+        let old = Tensor::from_vec(old, (b, s, m), &self.device)?.transpose(0, 1)?.contiguous()?;
+        let (mean, sigma) = self.step_means(&self.model, &ctx, &chain, &first.timesteps)?;
+        let ref_ctx = self.reference.encode_scene(&scene_batch)?;
+        let (mean_ref, _) = self.step_means(&self.reference, &ref_ctx, &chain.detach(), &first.timesteps)?;
+        let next = chain.narrow(0, 1, s)?;
+        let log_probs = grpo::gaussian_log_prob(&next, &mean, &sigma)?;
+        let kl = grpo::gaussian_kl_same_sigma(&mean, &mean_ref.detach(), &sigma)?;
+
+        // 3. L_RL, L_match and the score loss.
+        let (l_rl, stats) = grpo::grpo_loss(&self.cfg.grpo, &log_probs, &old, &adv, &kl)?;
+        let imitation: Vec<ImitationScene> = batch.iter().map(|e| (e.scene.clone(), e.n_ref_valid)).collect();
+        let (l_match, l_score) = self.matching_terms(&ctx, &imitation)?;
+        let total = (grpo::total_loss(&self.cfg.grpo, &l_match, &l_rl)? + l_score.affine(f64::from(self.cfg.score_weight), 0.0)?)?;
+
+        // 4. Backward, clip, AdamW.
+        let (lr, grad_norm) = self.apply_gradients(&total)?;
+        let mode_sets: Vec<&[Vec<[f32; 2]>]> = batch.iter().map(|e| e.modes.as_slice()).collect();
+        let staleness = batch.iter().map(|e| self.weights_version.saturating_sub(e.weights_version) as f64).sum::<f64>() / b as f64;
+        Ok(UpdateReport {
+            step: self.step(),
+            lr,
+            loss_total: total.to_scalar::<f32>()?,
+            loss_match: l_match.to_scalar::<f32>()?,
+            loss_score: l_score.to_scalar::<f32>()?,
+            loss_rl: l_rl.to_scalar::<f32>()?,
+            grpo: stats,
+            grad_norm,
+            rewards: RewardMeans::of(&rewards),
+            div: DivMetrics::of(&mode_sets, self.model_cfg.dt),
+            staleness,
+            batch: b,
+        })
+    }
+
+    /// One imitation update (`diver train il`).
+    pub fn imitation_update(&mut self, scenes: &[ImitationScene], kind: ImitationKind) -> Result<ImitationReport> {
+        let inputs: Vec<SceneInputs> = scenes.iter().map(|(s, _)| s.clone()).collect();
+        let ctx = self.model.encode_scene(&self.batch(&inputs)?)?;
+        let (l_imitation, l_score) = match kind {
+            ImitationKind::Matching => self.matching_terms(&ctx, scenes)?,
+            ImitationKind::L1 => self.baseline_terms(&ctx, scenes)?,
+        };
+        let total = (&l_imitation + l_score.affine(f64::from(self.cfg.score_weight), 0.0)?)?;
+        let (lr, grad_norm) = self.apply_gradients(&total)?;
+        Ok(ImitationReport {
+            step: self.step(),
+            lr,
+            loss_total: total.to_scalar::<f32>()?,
+            loss_imitation: l_imitation.to_scalar::<f32>()?,
+            loss_score: l_score.to_scalar::<f32>()?,
+            grad_norm,
+        })
+    }
+
+    /// The imitation losses without an update (validation curves).
+    pub fn imitation_loss(&mut self, scenes: &[ImitationScene], kind: ImitationKind) -> Result<f32> {
+        let inputs: Vec<SceneInputs> = scenes.iter().map(|(s, _)| s.clone()).collect();
+        let ctx = self.model.encode_scene(&self.batch(&inputs)?)?;
+        let (l, _) = match kind {
+            ImitationKind::Matching => self.matching_terms(&ctx, scenes)?,
+            ImitationKind::L1 => self.baseline_terms(&ctx, scenes)?,
+        };
+        Ok(l.to_scalar::<f32>()?)
+    }
+
+    /// Backward, global-norm clip and one AdamW step; a non-finite gradient skips the update.
+    fn apply_gradients(&mut self, total: &Tensor) -> Result<(f64, f64)> {
+        let mut grads = total.backward()?;
+        let norm = clip_grad_norm(&mut grads, self.opt.vars(), self.cfg.max_grad_norm)?;
+        if !norm.is_finite() {
+            return Err(Error::NonFinite(format!("gradient norm {norm}")));
+        }
+        let lr = self.cfg.schedule.lr(self.opt.step_count());
+        self.opt.step(&grads, lr)?;
+        Ok((lr, norm))
+    }
+
+    /// Reference GTs of each scene: ordered one-to-one with the anchors (Hungarian, so that
+    /// reference m guides mode m) for the reference branch, and padded to a common K for the
+    /// matching loss.
+    fn reference_tensors(&self, scenes: &[ImitationScene]) -> Result<(Tensor, Tensor, Vec<usize>, Tensor)> {
+        let (m, t) = (self.model_cfg.modes, self.model_cfg.horizon);
+        let per = t * 2;
+        let k = scenes.iter().map(|(s, n)| scene::references(s, *n).1.max(s.ref_gts.shape.first().copied().unwrap_or(0))).max().unwrap_or(1).max(1);
+        let mut ordered = Vec::with_capacity(scenes.len() * m * per);
+        let mut padded = vec![0.0f32; scenes.len() * k * per];
+        let mut n_valid = Vec::with_capacity(scenes.len());
+        let mut gt = Vec::with_capacity(scenes.len() * per);
+        for (i, (s, n)) in scenes.iter().enumerate() {
+            let (refs, nv) = scene::references(s, *n);
+            let anchors = self.anchors.for_command(s.command);
+            let order = matching::order_references(anchors, &refs, nv, m, t)?;
+            for r in order {
+                ordered.extend_from_slice(&refs[r * per..(r + 1) * per]);
+            }
+            padded[i * k * per..i * k * per + nv * per].copy_from_slice(&refs[..nv * per]);
+            n_valid.push(nv);
+            gt.extend_from_slice(&s.gt.data);
+        }
+        let dev = &self.device;
+        Ok((
+            Tensor::from_vec(ordered, (scenes.len(), m, t, 2), dev)?,
+            Tensor::from_vec(padded, (scenes.len(), k, t, 2), dev)?,
+            n_valid,
+            Tensor::from_vec(gt, (scenes.len(), t, 2), dev)?,
+        ))
+    }
+
+    /// L_match (metres²) and the score loss of x̂₀-predictions of noised anchors.
+    fn matching_terms(&mut self, ctx: &SceneContext, scenes: &[ImitationScene]) -> Result<(Tensor, Tensor)> {
+        let (ordered, padded, n_valid, gt) = self.reference_tensors(scenes)?;
+        let out = self.model.matching_outputs(ctx, &ordered, &mut self.rng)?;
+        let l_match = matching::matching_loss(&out.x0, &padded, &n_valid)?.loss;
+        let nearest = matching::nearest_mode(&out.x0, &gt)?;
+        Ok((l_match, matching::score_loss(&out.scores, &nearest)?))
+    }
+
+    /// The single-GT baseline: x̂₀ of noised anchors with the anchors as reference, L1 of the
+    /// best mode (metres) and the score loss toward it.
+    fn baseline_terms(&mut self, ctx: &SceneContext, scenes: &[ImitationScene]) -> Result<(Tensor, Tensor)> {
+        let t_max = self.model_cfg.diffusion.train_t_max.clamp(1, self.schedule.train_steps());
+        let steps: Vec<usize> = (0..ctx.batch).map(|_| self.rng.random_range(0..t_max)).collect();
+        let shape = ctx.anchors.dims().to_vec();
+        let (a, na): (Vec<f32>, Vec<f32>) = steps
+            .iter()
+            .map(|&s| {
+                let ac = self.schedule.alpha_cumprod(Some(s));
+                (ac.sqrt() as f32, (1.0 - ac).sqrt() as f32)
+            })
+            .unzip();
+        let per_scene = |v: Vec<f32>| Tensor::from_vec(v, (ctx.batch, 1, 1, 1), &self.device);
+        let n: usize = shape.iter().product();
+        let eps: Vec<f32> = (0..n).map(|_| self.rng.sample::<f32, _>(StandardNormal)).collect();
+        let eps = Tensor::from_vec(eps, shape.as_slice(), &self.device)?;
+        let x_t = (ctx.anchors.broadcast_mul(&per_scene(a)?)? + eps.broadcast_mul(&per_scene(na)?)?)?;
+        let (x0, scores) = self.model.denoise(ctx, &x_t, &steps, &ctx.anchors, None)?;
+        let x0 = self.model.denormalise(&x0)?;
+        let gt: Vec<f32> = scenes.iter().flat_map(|(s, _)| s.gt.data.iter().copied()).collect();
+        let gt = Tensor::from_vec(gt, (scenes.len(), self.model_cfg.horizon, 2), &self.device)?;
+        let l1 = matching::best_mode_l1(&x0, &gt)?;
+        let best: Vec<usize> = l1.targets.iter().map(|v| v[0]).collect();
+        Ok((l1.loss, matching::score_loss(&scores, &best)?))
+    }
+
+    /// Mean squared difference of current and published log-probs of rollouts sampled under
+    /// the current weights: ≈ 0 when learner and planner agree on model and sampler.
+    pub fn log_prob_mismatch(&self, batch: &[Experience]) -> Result<f32> {
+        let first = batch.first().ok_or_else(|| Error::Shape("empty batch".into()))?;
+        let (m, t, s) = first.dims();
+        let b = batch.len();
+        let scenes: Vec<SceneInputs> = batch.iter().map(|e| e.scene.clone()).collect();
+        let ctx = self.model.encode_scene(&self.batch(&scenes)?)?;
+        let chain: Vec<f32> = batch.iter().flat_map(|e| e.chain.iter().copied()).collect();
+        let chain = Tensor::from_vec(chain, (b, s + 1, m, t, 2), &self.device)?.transpose(0, 1)?.contiguous()?;
+        let old: Vec<f32> = batch.iter().flat_map(|e| e.log_probs.iter().copied()).collect();
+        let old = Tensor::from_vec(old, (b, s, m), &self.device)?.transpose(0, 1)?.contiguous()?;
+        let (mean, sigma) = self.step_means(&self.model, &ctx, &chain, &first.timesteps)?;
+        let lp = grpo::gaussian_log_prob(&chain.narrow(0, 1, s)?, &mean, &sigma)?;
+        Ok(lp.sub(&old)?.sqr()?.mean_all()?.to_dtype(DType::F32)?.to_scalar::<f32>()?)
+    }
+
+    /// `Padg::chain_log_prob` of rollouts (tests compare it with the learner's own step means).
+    pub fn padg_chain_log_prob(&self, batch: &[Experience]) -> Result<Tensor> {
+        let first = batch.first().ok_or_else(|| Error::Shape("empty batch".into()))?;
+        let (m, t, s) = first.dims();
+        let scenes: Vec<SceneInputs> = batch.iter().map(|e| e.scene.clone()).collect();
+        let ctx = self.model.encode_scene(&self.batch(&scenes)?)?;
+        let chain: Vec<f32> = batch.iter().flat_map(|e| e.chain.iter().copied()).collect();
+        let chain = Tensor::from_vec(chain, (batch.len(), s + 1, m, t, 2), &self.device)?.transpose(0, 1)?.contiguous()?;
+        Ok(self.model.chain_log_prob(&ctx, &chain, &first.timesteps, &self.cfg.sampler)?.sum(D::Minus1)?)
+    }
+}

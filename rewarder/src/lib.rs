@@ -1,0 +1,32 @@
+//! Rewarder: the DIVER rewards, the Hungarian matching loss, GRPO and the online learner.
+//!
+//! Paper map: [`rewards`] (§"Reinforcement Learning for Trajectory Planning": r_div, r_safe, r_TC,
+//! r_LK, PDMS), [`matching`] (§"Matching Loss for Diverse Trajectories"), [`grpo`] (§"Overview of
+//! Group Relative Policy Optimization" and the total objective).
+
+pub mod bench;
+pub mod checkpoint;
+pub mod curves;
+pub mod error;
+pub mod experience;
+pub mod frames;
+pub mod geometry;
+pub mod grpo;
+pub mod hungarian;
+pub mod ingest;
+pub mod learner;
+pub mod matching;
+pub mod optim;
+pub mod process;
+pub mod rewards;
+pub mod rollout;
+pub mod scene;
+pub mod session;
+pub mod setup;
+pub mod train;
+pub mod schedule;
+
+pub use error::{Error, Result};
+pub use bench::{BenchArgs, BenchReport, bench};
+pub use process::{RewarderArgs, run};
+pub use train::{TrainAnchorsArgs, TrainGrpoArgs, TrainIlArgs, train_anchors, train_grpo, train_il, train_il_on};

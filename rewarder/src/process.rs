@@ -1,0 +1,337 @@
+//! `diver rewarder`: the online learner process.
+//!
+//! A receive thread (its own bus node: iceoryx2 ports are `!Send`) drains `scene` and `plan`
+//! as they arrive, pairs them, validates them, publishes each rollout's per-mode `rewards` and
+//! queues it in a bounded FIFO ([`Ingest`]); when the learner is behind, the oldest rollouts are
+//! dropped and counted, so the lossless topics never push back on inference. The main thread
+//! trains on batches from the FIFO, publishes `metrics` after every update and `weights` every
+//! `--publish-every` updates, and checkpoints to the session directory.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use diver_bus::{Bus, BusError, OwnedFrame, Publisher, TensorSpec, TensorsMut, topics};
+use serde::Serialize;
+
+use crate::curves::Curves;
+use crate::ingest::{Ingest, IngestStats};
+use crate::learner::{Learner, UpdateReport};
+use crate::rewards::{self, REWARD_COLUMNS, RewardConfig};
+use crate::setup::ModelArgs;
+
+/// Options of the learner process.
+#[derive(clap::Args, Debug, Clone)]
+pub struct RewarderArgs {
+    /// Session directory: checkpoints, metrics CSV and PNG curves go under `<dir>/learner`.
+    #[arg(long, default_value = "sessions/latest")]
+    pub session_dir: PathBuf,
+    /// Resume from a checkpoint folder (or a folder whose `latest` names one).
+    #[arg(long, alias = "checkpoint")]
+    pub resume: Option<PathBuf>,
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// Rollouts per GRPO update.
+    #[arg(long, default_value_t = 4)]
+    pub batch: usize,
+    /// Publish the weights every N updates.
+    #[arg(long, default_value_t = 5)]
+    pub publish_every: u64,
+    /// Write a checkpoint (and the curves) every N updates.
+    #[arg(long, default_value_t = 50)]
+    pub checkpoint_every: u64,
+    /// Rollouts kept for training; older ones are dropped (and counted) when full.
+    #[arg(long, default_value_t = 16)]
+    pub buffer: usize,
+    /// Stop after this many updates (default: run until SIGINT/SIGTERM).
+    #[arg(long)]
+    pub max_updates: Option<u64>,
+}
+
+/// One line of the `metrics` topic (and of the metrics CSV).
+#[derive(Debug, Clone, Serialize)]
+pub struct Metrics {
+    #[serde(flatten)]
+    pub update: UpdateReport,
+    pub weights_version: u64,
+    pub updates_per_s: f64,
+    pub scenes_per_s: f64,
+    pub failed_updates: u64,
+    pub ingest: IngestStats,
+}
+
+/// State shared by the receive and training threads.
+struct Shared {
+    ingest: Mutex<Ingest>,
+    arrived: Condvar,
+    stop: AtomicBool,
+}
+
+/// Columns of the learner's metrics CSV.
+const CURVE_COLUMNS: [&str; 17] = [
+    "step", "time_s", "weights_version", "loss_total", "loss_match", "loss_rl", "kl", "clip_fraction",
+    "reward_total", "r_div", "r_safe", "r_tc", "r_lk", "r_pdms", "div_mean", "div_3s", "updates_per_s",
+];
+
+pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
+    let setup = args.model.load()?;
+    let mut learner = match &args.resume {
+        Some(p) => Learner::resume(setup.padg.clone(), setup.anchors.clone(), setup.learner.clone(), p)?,
+        None => setup.new_learner()?,
+    };
+    let out_dir = args.session_dir.join("learner");
+    std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+
+    let bus = Bus::new("rewarder")?;
+    let mut weights_pub = bus.publisher(&topics::WEIGHTS)?;
+    let mut metrics_pub = bus.publisher(&topics::METRICS)?;
+    let shared = Arc::new(Shared {
+        ingest: Mutex::new(Ingest::new(args.buffer, 64, setup.padg.dt)),
+        arrived: Condvar::new(),
+        stop: AtomicBool::new(false),
+    });
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    let rx = {
+        let shared = Arc::clone(&shared);
+        let cfg = learner.config().rewards.clone();
+        std::thread::Builder::new()
+            .name("rewarder-rx".into())
+            .spawn(move || {
+                let r = receive(&shared, &cfg, ready_tx);
+                shared.stop.store(true, Ordering::SeqCst);
+                shared.arrived.notify_all();
+                r
+            })
+            .context("spawning the receive thread")?
+    };
+    // The receive side must be subscribed before we announce readiness.
+    let rx_ready = ready_rx.recv_timeout(Duration::from_secs(30)).is_ok();
+    if !rx_ready {
+        shared.stop.store(true, Ordering::SeqCst);
+        return match rx.join() {
+            Ok(Err(e)) => Err(e.context("receive thread failed to start")),
+            _ => Err(anyhow::anyhow!("receive thread failed to start")),
+        };
+    }
+    // A fresh version at start: the planner only accepts versions above its live one, and this
+    // aligns its weights with the learner's π_θ before the first rollout.
+    learner.bump_weights_version();
+    publish_weights(&mut weights_pub, &learner)?;
+    bus.ready()?;
+    tracing::info!(step = learner.step(), version = learner.weights_version(), "rewarder ready");
+
+    let mut curves = Curves::new(&CURVE_COLUMNS);
+    let started = Instant::now();
+    let mut window: std::collections::VecDeque<(Instant, usize)> = std::collections::VecDeque::new();
+    let mut failed = 0u64;
+    let mut updates_here = 0u64;
+    let result = loop {
+        if bus.should_stop() || shared.stop.load(Ordering::SeqCst) {
+            break Ok(());
+        }
+        if args.max_updates.is_some_and(|m| updates_here >= m) {
+            break Ok(());
+        }
+        let (batch, ingest_stats) = {
+            let guard = shared.ingest.lock().map_err(|_| anyhow::anyhow!("ingest lock poisoned"))?;
+            let (mut guard, _) = shared
+                .arrived
+                .wait_timeout_while(guard, Duration::from_millis(200), |i| i.len() < args.batch && !shared.stop.load(Ordering::SeqCst))
+                .map_err(|_| anyhow::anyhow!("ingest lock poisoned"))?;
+            if guard.len() < args.batch {
+                continue;
+            }
+            (guard.take(args.batch), guard.stats)
+        };
+        let report = match learner.grpo_update(&batch) {
+            Ok(r) => r,
+            Err(e) => {
+                failed += 1;
+                tracing::warn!(error = %e, "GRPO update failed; batch dropped");
+                continue;
+            }
+        };
+        updates_here += 1;
+        let now = Instant::now();
+        window.push_back((now, batch.len()));
+        while window.len() > 20 {
+            window.pop_front();
+        }
+        let (ups, sps) = rates(&window);
+        if learner.step() % args.publish_every.max(1) == 0 {
+            learner.bump_weights_version();
+            publish_weights(&mut weights_pub, &learner)?;
+        }
+        let metrics = Metrics {
+            update: report,
+            weights_version: learner.weights_version(),
+            updates_per_s: ups,
+            scenes_per_s: sps,
+            failed_updates: failed,
+            ingest: ingest_stats,
+        };
+        publish_json(&mut metrics_pub, &metrics, learner.step(), learner.weights_version())?;
+        let r = &report.rewards;
+        curves.push(&[
+            report.step as f64,
+            started.elapsed().as_secs_f64(),
+            learner.weights_version() as f64,
+            f64::from(report.loss_total),
+            f64::from(report.loss_match),
+            f64::from(report.loss_rl),
+            f64::from(report.grpo.kl),
+            f64::from(report.grpo.clip_fraction),
+            f64::from(r.total),
+            f64::from(r.div),
+            f64::from(r.safe),
+            f64::from(r.tc),
+            f64::from(r.lk),
+            f64::from(r.pdms),
+            report.div.mean,
+            report.div.at_3s,
+            ups,
+        ])?;
+        if learner.step() % args.checkpoint_every.max(1) == 0 {
+            checkpoint(&learner, &curves, &out_dir)?;
+        }
+        tracing::info!(
+            step = report.step,
+            loss = report.loss_total,
+            reward = r.total,
+            div = report.div.mean,
+            kl = report.grpo.kl,
+            skipped = ingest_stats.skipped,
+            "update"
+        );
+    };
+    shared.stop.store(true, Ordering::SeqCst);
+    let rx_result = rx.join().map_err(|_| anyhow::anyhow!("receive thread panicked"))?;
+    checkpoint(&learner, &curves, &out_dir)?;
+    if let Ok(ingest) = shared.ingest.lock() {
+        tracing::info!(stats = ?ingest.stats, "rewarder stopped");
+    }
+    result.and(rx_result)
+}
+
+/// Updates/s and scenes/s over the recent window.
+fn rates(window: &std::collections::VecDeque<(Instant, usize)>) -> (f64, f64) {
+    match (window.front(), window.back()) {
+        (Some(a), Some(b)) if window.len() > 1 => {
+            let dt = b.0.duration_since(a.0).as_secs_f64().max(1e-9);
+            let scenes: usize = window.iter().skip(1).map(|w| w.1).sum();
+            ((window.len() - 1) as f64 / dt, scenes as f64 / dt)
+        }
+        _ => (0.0, 0.0),
+    }
+}
+
+/// Checkpoint + metrics CSV + PNG curves.
+fn checkpoint(learner: &Learner, curves: &Curves, out_dir: &Path) -> anyhow::Result<()> {
+    let path = learner.save_checkpoint(&out_dir.join("checkpoints"))?;
+    tracing::info!(path = %path.display(), "checkpoint");
+    if curves.is_empty() {
+        return Ok(());
+    }
+    curves.write_csv(&out_dir.join("metrics.csv"))?;
+    let smooth = (curves.len() / 20).max(1);
+    curves.write_png(&out_dir.join("reward.png"), "mean reward per term", "step", &["reward_total", "r_div", "r_safe", "r_tc", "r_lk"], smooth)?;
+    curves.write_png(&out_dir.join("div.png"), "Div^(t) of the current modes", "step", &["div_mean", "div_3s"], smooth)?;
+    curves.write_png(&out_dir.join("loss.png"), "losses", "step", &["loss_total", "loss_match", "loss_rl"], smooth)?;
+    Ok(())
+}
+
+fn publish_weights(publisher: &mut Publisher, learner: &Learner) -> anyhow::Result<()> {
+    let bytes = learner.weights_safetensors()?;
+    let mut loan = publisher.loan(&[TensorSpec::u8("safetensors", &[bytes.len()])])?;
+    loan.header_mut().weights_version = learner.weights_version();
+    loan.u8_mut("safetensors")?.copy_from_slice(&bytes);
+    loan.send()?;
+    tracing::info!(version = learner.weights_version(), bytes = bytes.len(), "published weights");
+    Ok(())
+}
+
+fn publish_json<T: Serialize>(publisher: &mut Publisher, value: &T, step: u64, version: u64) -> anyhow::Result<()> {
+    let json = serde_json::to_vec(value)?;
+    let mut loan = publisher.loan(&[TensorSpec::u8("json", &[json.len()])])?;
+    loan.header_mut().weights_version = version;
+    loan.header_mut().frame_id = step;
+    loan.u8_mut("json")?.copy_from_slice(&json);
+    loan.send()?;
+    Ok(())
+}
+
+/// Receive loop: scene + plan → Ingest; publishes each accepted rollout's rewards.
+fn receive(shared: &Shared, cfg: &RewardConfig, ready: std::sync::mpsc::Sender<()>) -> anyhow::Result<()> {
+    let bus = Bus::new("rewarder-rx")?;
+    let mut scenes = bus.subscriber(&topics::SCENE)?;
+    let mut plans = bus.subscriber(&topics::PLAN)?;
+    scenes.set_finite_check(true);
+    plans.set_finite_check(true);
+    let mut rewards_pub = bus.publisher(&topics::REWARDS)?;
+    let _ = ready.send(());
+    while !shared.stop.load(Ordering::SeqCst) {
+        match bus.wait_any(&[&scenes, &plans], Duration::from_millis(200)) {
+            Ok(_) => {}
+            Err(BusError::TerminationRequested) => break,
+            Err(e) => return Err(e.into()),
+        }
+        // Scenes first: a plan's scene was sent before it.
+        while let Some(frame) = next(&mut scenes, shared)? {
+            lock(shared)?.push_scene(frame);
+        }
+        while let Some(frame) = next(&mut plans, shared)? {
+            let (header, accepted) = {
+                let header = *frame.header();
+                let mut ingest = lock(shared)?;
+                match ingest.push_plan(frame) {
+                    Ok(exp) => (header, Some(rewards::score_modes(cfg, &exp.reward_scene, &exp.modes))),
+                    Err(e) => {
+                        tracing::debug!(error = %e, "plan not used");
+                        (header, None)
+                    }
+                }
+            };
+            if let Some(rows) = accepted {
+                shared.arrived.notify_all();
+                publish_rewards(&mut rewards_pub, &header, &rows)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+fn lock(shared: &Shared) -> anyhow::Result<std::sync::MutexGuard<'_, Ingest>> {
+    shared.ingest.lock().map_err(|_| anyhow::anyhow!("ingest lock poisoned"))
+}
+
+/// The next valid frame copied out of shared memory; invalid ones are counted and skipped.
+fn next(sub: &mut diver_bus::Subscriber, shared: &Shared) -> anyhow::Result<Option<OwnedFrame>> {
+    loop {
+        match sub.try_recv() {
+            Ok(Some(f)) => return Ok(Some(OwnedFrame::from_parts(*f.header(), f.payload_bytes()))),
+            Ok(None) => return Ok(None),
+            Err(e) if e.is_frame_error() => {
+                tracing::warn!(topic = sub.spec().name, error = %e, "rejected frame");
+                lock(shared)?.count_rejected();
+            }
+            Err(e) => return Err(e.into()),
+        }
+    }
+}
+
+fn publish_rewards(publisher: &mut Publisher, plan: &diver_bus::FrameHeader, rows: &[rewards::ModeReward]) -> anyhow::Result<()> {
+    let json = serde_json::to_vec(&serde_json::json!({ "modes": rows }))?;
+    let mut loan = publisher.loan(&[TensorSpec::f32("rewards", &[rows.len(), REWARD_COLUMNS]), TensorSpec::u8("json", &[json.len()])])?;
+    let h = loan.header_mut();
+    h.frame_id = plan.frame_id;
+    h.reply_to = plan.sequence;
+    h.weights_version = plan.weights_version;
+    h.sim_time_ns = plan.sim_time_ns;
+    let flat: Vec<f32> = rows.iter().flat_map(|r| r.row()).collect();
+    loan.f32_mut("rewards")?.copy_from_slice(&flat);
+    loan.u8_mut("json")?.copy_from_slice(&json);
+    loan.send()?;
+    Ok(())
+}

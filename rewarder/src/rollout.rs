@@ -1,0 +1,140 @@
+//! One rollout as the learner sees it: a scene frame and the plan frame that answers it, copied
+//! out of shared memory, validated (finite values, shapes, pairing) and read into plain vectors.
+
+use diver_bus::{FrameView, OwnedFrame};
+
+use crate::geometry::Point;
+
+/// Why a frame pair was rejected.
+#[derive(Debug, thiserror::Error)]
+pub enum RolloutError {
+    #[error("invalid {which} frame: {source}")]
+    Frame { which: &'static str, source: diver_bus::BusError },
+    #[error("plan (reply_to {reply_to}, frame {plan_frame}) does not answer scene (seq {scene_seq}, frame {scene_frame})")]
+    Unpaired { reply_to: u64, plan_frame: u64, scene_seq: u64, scene_frame: u64 },
+    #[error("inconsistent rollout: {0}")]
+    Inconsistent(String),
+}
+
+type Result<T> = std::result::Result<T, RolloutError>;
+
+/// Sizes of one rollout.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RolloutDims {
+    /// Modes M, waypoints T, stochastic denoising steps S.
+    pub modes: usize,
+    pub waypoints: usize,
+    pub steps: usize,
+}
+
+/// A validated (scene, plan) pair.
+#[derive(Debug)]
+pub struct Rollout {
+    pub scene: OwnedFrame,
+    pub plan: OwnedFrame,
+    pub dims: RolloutDims,
+}
+
+fn view<'a>(frame: &'a OwnedFrame, which: &'static str) -> Result<FrameView<'a>> {
+    frame.view(true).map_err(|source| RolloutError::Frame { which, source })
+}
+
+fn shape_err(which: &'static str) -> impl FnOnce(diver_bus::BusError) -> RolloutError {
+    move |source| RolloutError::Frame { which, source }
+}
+
+impl Rollout {
+    /// Checks pairing (plan.reply_to = scene sequence, same frame id), finiteness of every float
+    /// and the shapes the learner relies on.
+    pub fn new(scene: OwnedFrame, plan: OwnedFrame) -> Result<Self> {
+        let (sh, ph) = (scene.header(), plan.header());
+        if ph.reply_to != sh.sequence || ph.frame_id != sh.frame_id {
+            return Err(RolloutError::Unpaired {
+                reply_to: ph.reply_to,
+                plan_frame: ph.frame_id,
+                scene_seq: sh.sequence,
+                scene_frame: sh.frame_id,
+            });
+        }
+        let dims = {
+            let s = view(&scene, "scene")?;
+            let p = view(&plan, "plan")?;
+            let modes = p.f32("modes").map_err(shape_err("plan"))?;
+            modes.expect_shape("modes", &[None, None, Some(2)]).map_err(shape_err("plan"))?;
+            let (m, t) = (modes.shape()[0], modes.shape()[1]);
+            let chain = p.f32("chain").map_err(shape_err("plan"))?;
+            chain.expect_shape("chain", &[None, Some(m), Some(t), Some(2)]).map_err(shape_err("plan"))?;
+            let steps = chain.shape()[0].checked_sub(1).filter(|s| *s > 0).ok_or_else(|| {
+                RolloutError::Inconsistent("chain has no denoising step".into())
+            })?;
+            p.f32("log_probs")
+                .and_then(|l| l.expect_shape("log_probs", &[Some(steps), Some(m)]))
+                .map_err(shape_err("plan"))?;
+            p.i32("timesteps")
+                .and_then(|l| l.expect_shape("timesteps", &[Some(steps + 1)]))
+                .map_err(shape_err("plan"))?;
+            let checks: [(&str, &[Option<usize>]); 8] = [
+                ("ego", &[Some(8)]),
+                ("target", &[Some(2)]),
+                ("agents", &[None, Some(10)]),
+                ("map_lanes", &[None, None, Some(3)]),
+                ("map_edges", &[None, None, Some(3)]),
+                ("gt", &[Some(t), Some(2)]),
+                ("ref_gts", &[None, Some(t), Some(2)]),
+                ("prev_plan", &[Some(t), Some(2)]),
+            ];
+            for (name, shape) in checks {
+                s.f32(name).and_then(|v| v.expect_shape(name, shape)).map_err(shape_err("scene"))?;
+            }
+            s.i32("info").and_then(|v| v.expect_shape("info", &[Some(8)])).map_err(shape_err("scene"))?;
+            if m < 2 {
+                return Err(RolloutError::Inconsistent(format!("{m} modes: a group needs at least 2")));
+            }
+            RolloutDims { modes: m, waypoints: t, steps }
+        };
+        Ok(Self { scene, plan, dims })
+    }
+
+    /// The scene view (validated in [`Rollout::new`]).
+    pub fn scene_view(&self) -> Result<FrameView<'_>> {
+        view(&self.scene, "scene")
+    }
+
+    /// The plan view (validated in [`Rollout::new`]).
+    pub fn plan_view(&self) -> Result<FrameView<'_>> {
+        view(&self.plan, "plan")
+    }
+
+    fn plan_f32(&self, name: &str) -> Result<Vec<f32>> {
+        Ok(self.plan_view()?.f32(name).map_err(shape_err("plan"))?.data.to_vec())
+    }
+
+    /// The M planned modes (metres, ego frame).
+    pub fn modes(&self) -> Result<Vec<Vec<Point>>> {
+        let flat = self.plan_f32("modes")?;
+        Ok(flat
+            .chunks_exact(2 * self.dims.waypoints)
+            .map(|m| m.chunks_exact(2).map(|p| [p[0], p[1]]).collect())
+            .collect())
+    }
+
+    /// The denoising chain x_T … x_0, [S+1, M, T, 2] flattened (normalised units).
+    pub fn chain(&self) -> Result<Vec<f32>> {
+        self.plan_f32("chain")
+    }
+
+    /// Per-step log-probs under the planner's weights, [S, M] flattened.
+    pub fn log_probs(&self) -> Result<Vec<f32>> {
+        self.plan_f32("log_probs")
+    }
+
+    /// Diffusion timesteps of the chain, [S+1].
+    pub fn timesteps(&self) -> Result<Vec<i32>> {
+        Ok(self.plan_view()?.i32("timesteps").map_err(shape_err("plan"))?.data.to_vec())
+    }
+
+    /// Weights version the planner sampled with.
+    pub fn weights_version(&self) -> u64 {
+        self.plan.header().weights_version
+    }
+}

@@ -1,0 +1,94 @@
+//! Scene frames → the model's bus-free inputs (`diver_padg::SceneInputs`) and the rewards' view
+//! of the scene ([`RewardScene`]).
+
+use diver_bus::{BusError, FrameView};
+use diver_padg::{HostTensor, SceneInputs};
+
+use crate::geometry::{Agent, OrientedBox, Point};
+use crate::rewards::RewardScene;
+
+fn f32_tensor(v: &FrameView<'_>, name: &str) -> Result<HostTensor<f32>, BusError> {
+    let t = v.f32(name)?;
+    Ok(HostTensor::new(t.data.to_vec(), t.shape()))
+}
+
+/// Copies a validated scene frame into [`SceneInputs`].
+pub fn scene_inputs(v: &FrameView<'_>) -> Result<SceneInputs, BusError> {
+    let ego = v.f32("ego")?;
+    ego.expect_shape("ego", &[Some(8)])?;
+    let target = v.f32("target")?;
+    target.expect_shape("target", &[Some(2)])?;
+    let command = v.i32("command")?;
+    command.expect_shape("command", &[Some(1)])?;
+    let info = v.i32("info")?;
+    info.expect_shape("info", &[Some(8)])?;
+    let cameras = v.u8("cameras")?;
+    let mut e = [0.0f32; 8];
+    e.copy_from_slice(ego.data);
+    Ok(SceneInputs {
+        ego: e,
+        command: command.data[0],
+        target: [target.data[0], target.data[1]],
+        agents: f32_tensor(v, "agents")?,
+        agent_hist: f32_tensor(v, "agent_hist")?,
+        map_lanes: f32_tensor(v, "map_lanes")?,
+        map_edges: f32_tensor(v, "map_edges")?,
+        cameras: HostTensor::new(cameras.data.to_vec(), cameras.shape()),
+        cam_k: f32_tensor(v, "cam_k")?,
+        cam_t: f32_tensor(v, "cam_t")?,
+        gt: f32_tensor(v, "gt")?,
+        ref_gts: f32_tensor(v, "ref_gts")?,
+        prev_plan: f32_tensor(v, "prev_plan")?,
+        prev_plan_valid: info.data[5] != 0,
+    })
+}
+
+/// Number of valid reference GTs of a scene frame (`info[7]`), bounded by the tensor.
+pub fn n_ref_valid(v: &FrameView<'_>) -> Result<usize, BusError> {
+    let k = v.f32("ref_gts")?.shape().first().copied().unwrap_or(0);
+    Ok(usize::try_from(v.i32("info")?.data[7]).unwrap_or(0).min(k))
+}
+
+/// Valid points of each `[N, P, 3]` (x, y, valid) polyline; empty polylines dropped.
+fn polylines(t: &HostTensor<f32>) -> Vec<Vec<Point>> {
+    let p = t.shape.get(1).copied().unwrap_or(0).max(1);
+    t.data
+        .chunks_exact(3 * p)
+        .map(|line| line.chunks_exact(3).filter(|q| q[2] > 0.5).map(|q| [q[0], q[1]]).collect::<Vec<_>>())
+        .filter(|line| !line.is_empty())
+        .collect()
+}
+
+/// The rewards' view of a scene; waypoints are `dt` seconds apart.
+pub fn reward_scene(s: &SceneInputs, dt: f32) -> RewardScene {
+    let agents = s
+        .agents
+        .data
+        .chunks_exact(10)
+        .filter(|a| a[8] > 0.5)
+        .map(|a| Agent {
+            pose: OrientedBox { center: [a[0], a[1]], yaw: a[2], length: a[5], width: a[6] },
+            velocity: [a[3], a[4]],
+        })
+        .collect();
+    let prev_plan = s.prev_plan_valid.then(|| s.prev_plan.data.chunks_exact(2).map(|p| [p[0], p[1]]).collect());
+    RewardScene {
+        agents,
+        lanes: polylines(&s.map_lanes),
+        edges: polylines(&s.map_edges),
+        prev_plan,
+        ego_speed: s.ego[3],
+        ego_length: s.ego[6],
+        ego_width: s.ego[7],
+        target: s.target,
+        dt,
+    }
+}
+
+/// Reference GTs of a scene as (flattened [K, T, 2], valid count ≥ 1): the single GT stands in
+/// when perception found no reference.
+pub fn references(s: &SceneInputs, n_valid: usize) -> (Vec<f32>, usize) {
+    let k = s.ref_gts.shape.first().copied().unwrap_or(0);
+    let n = n_valid.min(k);
+    if n == 0 { (s.gt.data.clone(), 1) } else { (s.ref_gts.data.clone(), n) }
+}

@@ -1,0 +1,78 @@
+//! Model, learner configuration and anchors from the command line, shared by the learner
+//! process, the offline trainers and the benchmark.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use diver_padg::{Anchors, PadgConfig};
+
+use crate::learner::{Learner, LearnerConfig};
+
+/// Where the model and its training configuration come from.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct ModelArgs {
+    /// PADG configuration (JSON); must match the planner's. Default: `PadgConfig::default()`.
+    #[arg(long)]
+    pub model_config: Option<PathBuf>,
+    /// Learner configuration (JSON: rewards, grpo, adamw, schedule, sampler, ...).
+    #[arg(long)]
+    pub learner_config: Option<PathBuf>,
+    /// Anchors file (from `diver train anchors`); must match the planner's. Default: a fan.
+    #[arg(long)]
+    pub anchors: Option<PathBuf>,
+    /// Initial weights (safetensors, e.g. from `diver train il`) for the policy and π_ref.
+    #[arg(long)]
+    pub init_weights: Option<PathBuf>,
+    /// Seed of the weight initialisation and of every draw of the learner.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Base learning rate (overrides the configuration).
+    #[arg(long)]
+    pub lr: Option<f64>,
+}
+
+/// Loaded configuration.
+#[derive(Debug, Clone)]
+pub struct Setup {
+    pub padg: PadgConfig,
+    pub learner: LearnerConfig,
+    pub anchors: Anchors,
+    pub init_weights: Option<Vec<u8>>,
+    pub seed: u64,
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &PathBuf) -> anyhow::Result<T> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", path.display()))
+}
+
+impl ModelArgs {
+    pub fn load(&self) -> anyhow::Result<Setup> {
+        let padg: PadgConfig = self.model_config.as_ref().map(read_json).transpose()?.unwrap_or_default();
+        let mut learner: LearnerConfig = self.learner_config.as_ref().map(read_json).transpose()?.unwrap_or_default();
+        if let Some(lr) = self.lr {
+            learner.schedule.base_lr = lr;
+        }
+        let anchors = match &self.anchors {
+            Some(p) => Anchors::load(p).with_context(|| format!("loading anchors {}", p.display()))?,
+            None => Anchors::default_fan(padg.modes, padg.horizon, padg.dt),
+        };
+        let init_weights = self
+            .init_weights
+            .as_ref()
+            .map(|p| std::fs::read(p).with_context(|| format!("reading {}", p.display())))
+            .transpose()?;
+        Ok(Setup { padg, learner, anchors, init_weights, seed: self.seed })
+    }
+}
+
+impl Setup {
+    /// A fresh learner from the seed, or from the initial weights when given.
+    pub fn new_learner(&self) -> anyhow::Result<Learner> {
+        let mut l = Learner::new(self.padg.clone(), self.anchors.clone(), self.learner.clone(), self.seed)?;
+        if let Some(w) = &self.init_weights {
+            l.load_initial_weights(w)?;
+        }
+        Ok(l)
+    }
+}

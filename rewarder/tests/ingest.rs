@@ -1,0 +1,57 @@
+//! The ingest side of the learner process without shared memory: pairing, validation (a NaN
+//! frame is rejected and the next one still accepted) and the bounded FIFO.
+
+mod common;
+
+use diver_rewarder::frames::{PlanParts, plan_frame, scene_frame};
+use diver_rewarder::ingest::Ingest;
+
+fn plan_for(exp: &diver_rewarder::experience::Experience, seq: u64, scene_seq: u64, world: u64, poison: bool) -> diver_bus::OwnedFrame {
+    let (m, t, _) = exp.dims();
+    let mut modes: Vec<f32> = exp.modes.iter().flatten().flat_map(|p| [p[0], p[1]]).collect();
+    if poison {
+        modes[3] = f32::NAN;
+    }
+    let parts = PlanParts { modes: &modes, chain: &exp.chain, log_probs: &exp.log_probs, timesteps: &exp.timesteps, m, t, weights_version: 0 };
+    plan_frame(&parts, seq, scene_seq, world).unwrap()
+}
+
+#[test]
+fn nan_frames_are_rejected_and_ingest_continues() {
+    let mut l = common::learner(4);
+    let scenes = common::scenes(3, 40);
+    let rollouts = l.sample_rollouts(&scenes, 1).unwrap();
+    let mut ingest = Ingest::new(2, 8, 0.5);
+
+    // A scene with a NaN in it is refused outright.
+    let mut bad_scene = scenes[0].0.clone();
+    bad_scene.agents.data[0] = f32::NAN;
+    ingest.push_scene(scene_frame(&bad_scene, 6, 0, 0).unwrap());
+    assert_eq!(ingest.stats.rejected, 1);
+
+    // A good scene answered by a NaN plan: rejected, and the scene is consumed.
+    ingest.push_scene(scene_frame(&scenes[0].0, 6, 1, 0).unwrap());
+    assert!(ingest.push_plan(plan_for(&rollouts[0], 0, 1, 0, true)).is_err());
+    assert_eq!(ingest.stats.rejected, 2);
+    assert!(ingest.is_empty());
+
+    // The learner keeps going: the next pairs are accepted with their rewards intact.
+    for (i, r) in rollouts.iter().enumerate() {
+        let seq = 10 + i as u64;
+        ingest.push_scene(scene_frame(&scenes[i].0, 6, seq, 1).unwrap());
+        let exp = ingest.push_plan(plan_for(r, seq, seq, 1, false)).unwrap();
+        assert_eq!(exp.modes, r.modes);
+        assert_eq!(exp.log_probs, r.log_probs);
+        assert_eq!(exp.chain, r.chain);
+    }
+    // A plan whose scene never came is counted as unpaired.
+    assert!(ingest.push_plan(plan_for(&rollouts[0], 99, 12345, 1, false)).is_err());
+    assert_eq!(ingest.stats.unpaired, 1);
+    // Capacity 2: three accepted, the oldest dropped and counted as skipped.
+    assert_eq!((ingest.stats.accepted, ingest.stats.skipped, ingest.len()), (3, 1, 2));
+    let batch = ingest.take(2);
+    assert_eq!(batch[1].modes, rollouts[2].modes);
+    // The rollouts read back from frames train like the originals.
+    let report = l.grpo_update(&batch).unwrap();
+    assert!(report.loss_total.is_finite());
+}

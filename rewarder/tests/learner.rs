@@ -1,0 +1,95 @@
+//! The learner on a tiny PADG: log-probs agree with the planner's sampler, KL starts at zero,
+//! updates move the weights, a checkpoint resumes bit-identically.
+
+mod common;
+
+use diver_rewarder::checkpoint::var_tensors;
+use diver_rewarder::learner::ImitationKind;
+
+fn weights(l: &diver_rewarder::learner::Learner) -> Vec<(String, Vec<f32>)> {
+    let mut w: Vec<(String, Vec<f32>)> = var_tensors(l.varmap())
+        .unwrap()
+        .into_iter()
+        .map(|(k, t)| (k, t.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+        .collect();
+    w.sort_by(|a, b| a.0.cmp(&b.0));
+    w
+}
+
+#[test]
+fn recomputed_log_probs_match_the_sampler_and_kl_starts_at_zero() {
+    let mut l = common::learner(1);
+    let scenes = common::scenes(2, 10);
+    let rollouts = l.sample_rollouts(&scenes, 2).unwrap();
+    assert_eq!(rollouts.len(), 4);
+    // The learner's own step means give the published log-probs back (same weights).
+    let mismatch = l.log_prob_mismatch(&rollouts).unwrap();
+    assert!(mismatch < 1e-6, "mean squared log-prob mismatch {mismatch}");
+    // …and agree with Padg::chain_log_prob.
+    let padg = l.padg_chain_log_prob(&rollouts).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let published: Vec<f32> = {
+        let (m, _, s) = rollouts[0].dims();
+        (0..s).flat_map(|si| rollouts.iter().map(move |e| (0..m).map(|mi| e.log_probs[si * m + mi]).sum::<f32>())).collect()
+    };
+    for (a, b) in padg.iter().zip(&published) {
+        assert!((a - b).abs() < 1e-3 * (1.0 + b.abs()), "{a} vs {b}");
+    }
+    let mut l2 = common::learner(1);
+    let report = l2.grpo_update(&rollouts[..2]).unwrap();
+    // π_θ = π_ref before the first update: the KL term is exactly zero, ratios are one.
+    assert_eq!(report.grpo.kl, 0.0);
+    assert!((report.grpo.ratio_mean - 1.0).abs() < 1e-4, "{}", report.grpo.ratio_mean);
+    assert_eq!(report.grpo.clip_fraction, 0.0);
+    assert!(report.loss_total.is_finite());
+    let second = l2.grpo_update(&rollouts[2..]).unwrap();
+    assert!(second.grpo.kl > 0.0, "after one update π_θ moved away from π_ref");
+}
+
+#[test]
+fn imitation_updates_reduce_the_matching_loss() {
+    let mut l = common::learner(2);
+    let scenes = common::scenes(2, 20);
+    let before = l.imitation_loss(&scenes, ImitationKind::Matching).unwrap();
+    for _ in 0..15 {
+        l.imitation_update(&scenes, ImitationKind::Matching).unwrap();
+    }
+    let after = l.imitation_loss(&scenes, ImitationKind::Matching).unwrap();
+    assert!(after < before, "matching loss {before} → {after}");
+    let r = l.imitation_update(&scenes, ImitationKind::L1).unwrap();
+    assert!(r.loss_imitation.is_finite() && r.grad_norm > 0.0);
+}
+
+#[test]
+fn checkpoint_resumes_bit_identically() {
+    let dir = common::temp_dir("resume");
+    let scenes = common::scenes(2, 30);
+    let mut a = common::learner(3);
+    let rollouts = a.sample_rollouts(&scenes, 1).unwrap();
+    for _ in 0..2 {
+        a.grpo_update(&rollouts).unwrap();
+    }
+    a.bump_weights_version();
+    let ck = a.save_checkpoint(&dir).unwrap();
+    for _ in 0..2 {
+        a.grpo_update(&rollouts).unwrap();
+        a.imitation_update(&scenes, ImitationKind::Matching).unwrap();
+    }
+    let cfg = a.model_config().clone();
+    let anchors = diver_padg::Anchors::default_fan(cfg.modes, cfg.horizon, cfg.dt);
+    let mut b = diver_rewarder::learner::Learner::resume(cfg, anchors, a.config().clone(), &dir).unwrap();
+    assert!(ck.ends_with("step-00000002"));
+    assert_eq!((b.step(), b.weights_version()), (2, 1));
+    for _ in 0..2 {
+        b.grpo_update(&rollouts).unwrap();
+        b.imitation_update(&scenes, ImitationKind::Matching).unwrap();
+    }
+    assert_eq!(a.step(), b.step());
+    let (wa, wb) = (weights(&a), weights(&b));
+    assert_eq!(wa.len(), wb.len());
+    for ((na, va), (nb, vb)) in wa.iter().zip(&wb) {
+        assert_eq!(na, nb);
+        let same = va.iter().zip(vb).all(|(x, y)| x.to_bits() == y.to_bits());
+        assert!(same, "{na} differs after resume");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
