@@ -48,7 +48,9 @@ pub fn group_advantages(rewards: &[f32], group: usize, eps: f32) -> Result<Vec<f
         let mean = g.iter().sum::<f32>() / n;
         let var = g.iter().map(|r| (r - mean).powi(2)).sum::<f32>() / n;
         let std = var.sqrt();
-        out.extend(g.iter().map(|r| (r - mean) / (std + eps)));
+        let denom = std + eps;
+        // A constant group carries no preference: A = 0 (never 0/0).
+        out.extend(g.iter().map(|r| if denom > 0.0 { (r - mean) / denom } else { 0.0 }));
     }
     Ok(out)
 }
@@ -216,10 +218,10 @@ mod tests {
         let x_t = Tensor::from_vec(randn(&mut rng, numel), shape, &dev).unwrap();
         let sigma = Tensor::from_vec(vec![0.3f64, 0.2], s, &dev).unwrap();
         // x_{t-1} comes from a perturbed "old" policy, so some ratios are clipped and some not.
-        let mu_old = policy.means(&x_t).affine(1.0, 0.03).unwrap();
+        let mu_old = policy.means(&x_t).affine(1.0, 0.03).unwrap().detach();
         let noise = Tensor::from_vec(randn(&mut rng, numel), shape, &dev).unwrap();
         let scaled = noise.broadcast_mul(&sigma.reshape((s, 1, 1, 1, 1)).unwrap()).unwrap();
-        let x_next = (&mu_old + scaled).unwrap();
+        let x_next = (&mu_old + scaled).unwrap().detach();
         let old = gaussian_log_prob(&x_next, &mu_old, &sigma).unwrap();
         let reference = policy.means(&x_t).affine(1.0, -0.05).unwrap().detach();
         let rewards: Vec<f32> = randn(&mut rng, b * n).iter().map(|r| *r as f32).collect();

@@ -184,9 +184,10 @@ mod tests {
         let anchors: Vec<f32> = [0.0, 3.0, -3.0].iter().flat_map(|y| traj(*y, 2)).collect();
         let refs: Vec<f32> = [-2.5, 0.2, 50.0].iter().flat_map(|y| traj(*y, 2)).collect();
         let order = order_references(&anchors, &refs, 2, 3, 2).unwrap();
-        // Columns are [0, 1, 0]: the anchor at y = -3 takes −2.5, y = 0 takes 0.2, y = 3 the
-        // remaining copy of −2.5.
-        assert_eq!(order, vec![1, 0, 0]);
+        // Columns are [0, 1, 0] (−2.5 tiled). Per-waypoint gaps summed over the three modes:
+        // (0→0.2, 3→−2.5, −3→−2.5) costs 0.2 + 5.5 + 0.5 = 6.2, (0→−2.5, 3→0.2, −3→−2.5) costs
+        // 2.5 + 2.8 + 0.5 = 5.8: the optimum is the second.
+        assert_eq!(order, vec![0, 1, 0]);
         assert!(order_references(&anchors, &refs, 0, 3, 2).is_err());
     }
 
