@@ -102,7 +102,9 @@ impl TrajPooler {
         })
     }
 
-    /// Sampled features `F_2D` `[B·M, T·heights·levels, d]` and a seen-mask `[B·M, 1, samples]`.
+    /// Gathered bilinear taps `[B·M, levels·points·taps, d]` and their weights
+    /// `[B·M, levels·points, taps]` (0 for taps off the map or points no camera sees), both
+    /// level-major; `taps` = 4 corners × cameras, camera shares averaged.
     fn sample_features(
         &self,
         traj: &[f32],
@@ -115,22 +117,19 @@ impl TrajPooler {
         let points_per_mode = self.horizon * self.heights.len();
         let n_modes = traj.len() / (self.horizon * 2);
         let taps_per_point = n_cams * 4;
-        let mut per_level = Vec::with_capacity(levels.len());
-        let mut seen = vec![0.0f32; n_modes * points_per_mode * levels.len()];
+        let per_level = points_per_mode * taps_per_point;
+        let mut gathered = Vec::with_capacity(levels.len());
+        let mut weight = vec![0.0f32; n_modes * levels.len() * per_level];
         for (li, level) in levels.iter().enumerate() {
-            let mut index = vec![0u32; n_modes * points_per_mode * taps_per_point];
-            let mut weight = vec![0.0f32; index.len()];
+            let mut index = vec![0u32; n_modes * per_level];
             for bm in 0..n_modes {
                 let b = bm / modes;
                 for t in 0..self.horizon {
-                    let (x, y) = (
-                        traj[(bm * self.horizon + t) * 2],
-                        traj[(bm * self.horizon + t) * 2 + 1],
-                    );
+                    let w = (bm * self.horizon + t) * 2;
+                    let (x, y) = (traj[w], traj[w + 1]);
                     for (hi, &z) in self.heights.iter().enumerate() {
-                        let point = (bm * self.horizon + t) * self.heights.len() + hi;
-                        let mut taps_seen: Vec<(usize, [(u32, f32); 4])> =
-                            Vec::with_capacity(n_cams);
+                        let point = t * self.heights.len() + hi;
+                        let mut seen: Vec<(usize, [(u32, f32); 4])> = Vec::with_capacity(n_cams);
                         for c in 0..n_cams {
                             let image = b * n_cams + c;
                             let Some([u, v]) = cameras[image].project([x, y, z]) else {
@@ -141,40 +140,37 @@ impl TrajPooler {
                                 feature_coord(v, level.stride),
                             );
                             if let Some(taps) = bilinear_taps(level, image, fx, fy) {
-                                taps_seen.push((c, taps));
+                                seen.push((c, taps));
                             }
                         }
-                        if taps_seen.is_empty() {
-                            continue;
-                        }
-                        let share = 1.0 / taps_seen.len() as f32;
-                        for (c, taps) in taps_seen {
-                            for (k, (row, w)) in taps.into_iter().enumerate() {
+                        let share = 1.0 / seen.len().max(1) as f32;
+                        for (c, taps) in seen {
+                            for (k, (row, wt)) in taps.into_iter().enumerate() {
                                 let slot = (point * n_cams + c) * 4 + k;
-                                index[slot] = row;
-                                weight[slot] = w * share;
+                                index[bm * per_level + slot] = row;
+                                weight[(bm * levels.len() + li) * per_level + slot] = wt * share;
                             }
                         }
-                        let local = point - bm * points_per_mode;
-                        seen[(bm * levels.len() + li) * points_per_mode + local] = 1.0;
                     }
                 }
             }
             let n = index.len();
             let index = Tensor::from_vec(index, n, device)?;
-            let weight = Tensor::from_vec(weight, (n, 1), device)?;
             let d = level.flat.dim(1)?;
-            let gathered = level.flat.index_select(&index, 0)?.broadcast_mul(&weight)?;
-            per_level.push(
-                gathered
-                    .reshape((n_modes, points_per_mode, taps_per_point, d))?
-                    .sum(2)?,
+            gathered.push(
+                level
+                    .flat
+                    .index_select(&index, 0)?
+                    .reshape((n_modes, per_level, d))?,
             );
         }
-        let features = Tensor::cat(&per_level, 1)?; // [B·M, levels·points, d], level-major
-        let samples = points_per_mode * levels.len();
-        let seen = Tensor::from_vec(seen, (n_modes, 1, samples), device)?;
-        Ok((features, seen))
+        let gathered = Tensor::cat(&gathered, 1)?;
+        let weight = Tensor::from_vec(
+            weight,
+            (n_modes, levels.len() * points_per_mode, taps_per_point),
+            device,
+        )?;
+        Ok((gathered, weight))
     }
 
     /// `f_traj`: `[B·M, d]`; `traj`: absolute ego-frame waypoints in metres `[B·M·T·2]` (host);
@@ -188,13 +184,18 @@ impl TrajPooler {
         cameras: &[Camera],
         n_cams: usize,
     ) -> Result<Tensor> {
-        let (features, seen) =
+        let (gathered, taps) =
             self.sample_features(traj, modes, levels, cameras, n_cams, f_traj.device())?;
-        // α over the samples, level-major to match `features`
+        let n = f_traj.dim(0)?;
+        // α over the samples, reordered level-major to match the taps
         let alpha =
             candle_nn::ops::softmax(&self.attn.forward(f_traj)?, D::Minus1)?.unsqueeze(1)?;
-        let alpha = self.reorder_level_major(&alpha, levels.len())?.mul(&seen)?;
-        let pooled = alpha.matmul(&features)?.squeeze(1)?; // [B·M, d]
+        let alpha = self.reorder_level_major(&alpha, levels.len())?.squeeze(1)?;
+        // Σ_samples α · Σ_taps w · F: one coefficient per gathered row, then one matmul
+        let coef = taps
+            .broadcast_mul(&alpha.unsqueeze(2)?)?
+            .reshape((n, 1, ()))?;
+        let pooled = coef.matmul(&gathered)?.squeeze(1)?; // [B·M, d]
         f_traj + self.mlp.forward(&pooled)?
     }
 
