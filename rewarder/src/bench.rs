@@ -44,7 +44,12 @@ pub fn bench(args: &BenchArgs) -> anyhow::Result<BenchReport> {
     let mut learner = setup.new_learner()?;
     let sizes = SyntheticSizes::default();
     let scenes: Vec<ImitationScene> = (0..args.batch)
-        .map(|i| (synthetic_scene(&setup.padg, &sizes, 1000 + i as u64), sizes.ref_gts))
+        .map(|i| {
+            (
+                synthetic_scene(&setup.padg, &sizes, 1000 + i as u64),
+                sizes.ref_gts,
+            )
+        })
         .collect();
     let t0 = Instant::now();
     let rollouts = learner.sample_rollouts(&scenes, 1)?;
@@ -59,7 +64,10 @@ pub fn bench(args: &BenchArgs) -> anyhow::Result<BenchReport> {
     let secs = t1.elapsed().as_secs_f64();
     let n = args.updates.max(1) as f64;
     let (m, t, s) = rollouts[0].dims();
-    let parameters = crate::optim::sorted_vars(learner.varmap())?.iter().map(|(_, v)| v.elem_count()).sum();
+    let parameters = crate::optim::sorted_vars(learner.varmap())?
+        .iter()
+        .map(|(_, v)| v.elem_count())
+        .sum();
     Ok(BenchReport {
         updates_per_s: n / secs,
         scenes_per_s: n * args.batch as f64 / secs,
@@ -81,7 +89,13 @@ pub fn print_report(r: &BenchReport, json: bool) -> anyhow::Result<()> {
     } else {
         println!(
             "learner: {:.2} updates/s, {:.2} scenes/s ({:.1} ms/update, batch {}, M {}, S {}, {} params)",
-            r.updates_per_s, r.scenes_per_s, r.update_ms, r.batch, r.modes, r.denoising_steps, r.parameters
+            r.updates_per_s,
+            r.scenes_per_s,
+            r.update_ms,
+            r.batch,
+            r.modes,
+            r.denoising_steps,
+            r.parameters
         );
     }
     Ok(())

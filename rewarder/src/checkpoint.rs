@@ -27,14 +27,24 @@ pub struct RngState {
 
 impl RngState {
     pub fn capture(rng: &ChaCha8Rng) -> Self {
-        Self { seed: rng.get_seed().to_vec(), stream: rng.get_stream(), word_pos: rng.get_word_pos().to_string() }
+        Self {
+            seed: rng.get_seed().to_vec(),
+            stream: rng.get_stream(),
+            word_pos: rng.get_word_pos().to_string(),
+        }
     }
 
     pub fn restore(&self) -> Result<ChaCha8Rng> {
         use rand::SeedableRng;
-        let seed: [u8; 32] =
-            self.seed.as_slice().try_into().map_err(|_| Error::Checkpoint("rng seed is not 32 bytes".into()))?;
-        let pos: u128 = self.word_pos.parse().map_err(|_| Error::Checkpoint("rng word position".into()))?;
+        let seed: [u8; 32] = self
+            .seed
+            .as_slice()
+            .try_into()
+            .map_err(|_| Error::Checkpoint("rng seed is not 32 bytes".into()))?;
+        let pos: u128 = self
+            .word_pos
+            .parse()
+            .map_err(|_| Error::Checkpoint("rng word position".into()))?;
         let mut rng = ChaCha8Rng::from_seed(seed);
         rng.set_stream(self.stream);
         rng.set_word_pos(pos);
@@ -63,16 +73,28 @@ pub struct Checkpoint {
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
-    move |e| Error::Io { path: path.to_path_buf(), source: e }
+    move |e| Error::Io {
+        path: path.to_path_buf(),
+        source: e,
+    }
 }
 
 /// The variables of a map as a name → tensor map.
 pub fn var_tensors(varmap: &VarMap) -> Result<HashMap<String, Tensor>> {
-    Ok(sorted_vars(varmap)?.into_iter().map(|(k, v)| (k, v.as_tensor().clone())).collect())
+    Ok(sorted_vars(varmap)?
+        .into_iter()
+        .map(|(k, v)| (k, v.as_tensor().clone()))
+        .collect())
 }
 
 /// Writes a checkpoint under `dir` and points `dir/latest` at it; returns its folder.
-pub fn save(dir: &Path, weights: &VarMap, reference: &VarMap, optimizer: &AdamW, meta: &CheckpointMeta) -> Result<PathBuf> {
+pub fn save(
+    dir: &Path,
+    weights: &VarMap,
+    reference: &VarMap,
+    optimizer: &AdamW,
+    meta: &CheckpointMeta,
+) -> Result<PathBuf> {
     std::fs::create_dir_all(dir).map_err(io(dir))?;
     let name = format!("step-{:08}", meta.step);
     let tmp = dir.join(format!(".{name}.tmp"));
@@ -83,7 +105,10 @@ pub fn save(dir: &Path, weights: &VarMap, reference: &VarMap, optimizer: &AdamW,
     std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
     candle_core::safetensors::save(&var_tensors(weights)?, tmp.join("weights.safetensors"))?;
     candle_core::safetensors::save(&var_tensors(reference)?, tmp.join("reference.safetensors"))?;
-    candle_core::safetensors::save(&optimizer.state_tensors(), tmp.join("optimizer.safetensors"))?;
+    candle_core::safetensors::save(
+        &optimizer.state_tensors(),
+        tmp.join("optimizer.safetensors"),
+    )?;
     let json = serde_json::to_vec_pretty(meta).map_err(|e| Error::Checkpoint(e.to_string()))?;
     let state = tmp.join("state.json");
     std::fs::write(&state, json).map_err(io(&state))?;
@@ -110,17 +135,23 @@ pub fn resolve(path: &Path) -> Result<PathBuf> {
     if dir.join("state.json").is_file() {
         Ok(dir)
     } else {
-        Err(Error::Checkpoint(format!("{} names no checkpoint", latest.display())))
+        Err(Error::Checkpoint(format!(
+            "{} names no checkpoint",
+            latest.display()
+        )))
     }
 }
 
 /// Reads the checkpoint at (or latest under) `path`.
 pub fn load(path: &Path) -> Result<Checkpoint> {
     let dir = resolve(path)?;
-    let read = |f: &str| -> Result<HashMap<String, Tensor>> { Ok(candle_core::safetensors::load(dir.join(f), &Device::Cpu)?) };
+    let read = |f: &str| -> Result<HashMap<String, Tensor>> {
+        Ok(candle_core::safetensors::load(dir.join(f), &Device::Cpu)?)
+    };
     let state = dir.join("state.json");
     let bytes = std::fs::read(&state).map_err(io(&state))?;
-    let meta: CheckpointMeta = serde_json::from_slice(&bytes).map_err(|e| Error::Checkpoint(format!("{}: {e}", state.display())))?;
+    let meta: CheckpointMeta = serde_json::from_slice(&bytes)
+        .map_err(|e| Error::Checkpoint(format!("{}: {e}", state.display())))?;
     Ok(Checkpoint {
         weights: read("weights.safetensors")?,
         reference: read("reference.safetensors")?,
@@ -133,9 +164,15 @@ pub fn load(path: &Path) -> Result<Checkpoint> {
 /// Sets every variable of `varmap` from `tensors` (same names and shapes required).
 pub fn apply(varmap: &VarMap, tensors: &HashMap<String, Tensor>) -> Result<()> {
     for (name, var) in sorted_vars(varmap)? {
-        let t = tensors.get(&name).ok_or_else(|| Error::Checkpoint(format!("weights lack {name}")))?;
+        let t = tensors
+            .get(&name)
+            .ok_or_else(|| Error::Checkpoint(format!("weights lack {name}")))?;
         if t.dims() != var.dims() {
-            return Err(Error::Checkpoint(format!("{name}: shape {:?}, model has {:?}", t.dims(), var.dims())));
+            return Err(Error::Checkpoint(format!(
+                "{name}: shape {:?}, model has {:?}",
+                t.dims(),
+                var.dims()
+            )));
         }
         var.set(&t.to_dtype(var.dtype())?)?;
     }

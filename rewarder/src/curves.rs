@@ -19,18 +19,28 @@ pub struct Curves {
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
-    move |e| Error::Io { path: path.to_path_buf(), source: e }
+    move |e| Error::Io {
+        path: path.to_path_buf(),
+        source: e,
+    }
 }
 
 impl Curves {
     pub fn new(columns: &[&str]) -> Self {
-        Self { columns: columns.iter().map(|c| c.to_string()).collect(), rows: Vec::new() }
+        Self {
+            columns: columns.iter().map(|c| c.to_string()).collect(),
+            rows: Vec::new(),
+        }
     }
 
     /// Appends a row (values in column order).
     pub fn push(&mut self, values: &[f64]) -> Result<()> {
         if values.len() != self.columns.len() {
-            return Err(Error::Shape(format!("{} values for {} curve columns", values.len(), self.columns.len())));
+            return Err(Error::Shape(format!(
+                "{} values for {} curve columns",
+                values.len(),
+                self.columns.len()
+            )));
         }
         self.rows.push(values.to_vec());
         Ok(())
@@ -45,7 +55,10 @@ impl Curves {
     }
 
     fn column(&self, name: &str) -> Result<usize> {
-        self.columns.iter().position(|c| c == name).ok_or_else(|| Error::Shape(format!("no curve column {name}")))
+        self.columns
+            .iter()
+            .position(|c| c == name)
+            .ok_or_else(|| Error::Shape(format!("no curve column {name}")))
     }
 
     /// Writes all rows as CSV with a header line.
@@ -60,18 +73,35 @@ impl Curves {
     }
 
     /// Plots `ys` against `x` (a moving average over `smooth` rows, 1 = raw) into a PNG.
-    pub fn write_png(&self, path: &Path, title: &str, x: &str, ys: &[&str], smooth: usize) -> Result<()> {
+    pub fn write_png(
+        &self,
+        path: &Path,
+        title: &str,
+        x: &str,
+        ys: &[&str],
+        smooth: usize,
+    ) -> Result<()> {
         let xi = self.column(x)?;
         let series: Vec<(String, Vec<(f64, f64)>)> = ys
             .iter()
             .map(|y| {
                 let yi = self.column(y)?;
-                let raw: Vec<(f64, f64)> = self.rows.iter().map(|r| (r[xi], r[yi])).filter(|(a, b)| a.is_finite() && b.is_finite()).collect();
+                let raw: Vec<(f64, f64)> = self
+                    .rows
+                    .iter()
+                    .map(|r| (r[xi], r[yi]))
+                    .filter(|(a, b)| a.is_finite() && b.is_finite())
+                    .collect();
                 Ok((y.to_string(), moving_average(&raw, smooth.max(1))))
             })
             .collect::<Result<_>>()?;
         let pts = series.iter().flat_map(|(_, s)| s.iter());
-        let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+        let (mut x0, mut x1, mut y0, mut y1) = (
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        );
         for (a, b) in pts {
             x0 = x0.min(*a);
             x1 = x1.max(*a);
@@ -103,7 +133,9 @@ impl Curves {
         let mut legend = Vec::with_capacity(series.len());
         for (i, (name, s)) in series.into_iter().enumerate() {
             let color = Palette99::pick(i).to_rgba();
-            chart.draw_series(LineSeries::new(s, color.stroke_width(2))).map_err(|e| plot(e.to_string()))?;
+            chart
+                .draw_series(LineSeries::new(s, color.stroke_width(2)))
+                .map_err(|e| plot(e.to_string()))?;
             legend.push(serde_json::json!({ "name": name, "rgb": [color.0, color.1, color.2] }));
         }
         root.present().map_err(|e| plot(e.to_string()))?;
@@ -149,12 +181,16 @@ mod tests {
         }
         assert!(c.push(&[1.0]).is_err());
         c.write_csv(&dir.join("c.csv")).unwrap();
-        c.write_png(&dir.join("c.png"), "loss", "step", &["loss"], 3).unwrap();
+        c.write_png(&dir.join("c.png"), "loss", "step", &["loss"], 3)
+            .unwrap();
         let csv = std::fs::read_to_string(dir.join("c.csv")).unwrap();
         assert!(csv.starts_with("step,loss\n0,1\n"));
         let png = std::fs::read(dir.join("c.png")).unwrap();
         assert_eq!(&png[1..4], b"PNG");
-        assert_eq!(moving_average(&[(0.0, 1.0), (1.0, 3.0), (2.0, 5.0)], 2), vec![(0.0, 1.0), (1.0, 2.0), (2.0, 4.0)]);
+        assert_eq!(
+            moving_average(&[(0.0, 1.0), (1.0, 3.0), (2.0, 5.0)], 2),
+            vec![(0.0, 1.0), (1.0, 2.0), (2.0, 4.0)]
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

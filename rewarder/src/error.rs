@@ -23,7 +23,10 @@ pub enum Error {
     #[error("checkpoint: {0}")]
     Checkpoint(String),
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("lock poisoned: {0}")]
     Poisoned(&'static str),
 }

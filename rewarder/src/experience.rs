@@ -38,13 +38,19 @@ impl Experience {
     /// Reads a validated bus rollout; `dt` is the waypoint spacing.
     pub fn from_rollout(r: &Rollout, dt: f32) -> Result<Self, RolloutError> {
         let sv = r.scene_view()?;
-        let bad = |source| RolloutError::Frame { which: "scene", source };
+        let bad = |source| RolloutError::Frame {
+            which: "scene",
+            source,
+        };
         let scene = scene::scene_inputs(&sv).map_err(bad)?;
         let n_ref_valid = scene::n_ref_valid(&sv).map_err(bad)?;
         let timesteps = r
             .timesteps()?
             .into_iter()
-            .map(|t| usize::try_from(t).map_err(|_| RolloutError::Inconsistent(format!("negative timestep {t}"))))
+            .map(|t| {
+                usize::try_from(t)
+                    .map_err(|_| RolloutError::Inconsistent(format!("negative timestep {t}")))
+            })
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Self {
             reward_scene: scene::reward_scene(&scene, dt),

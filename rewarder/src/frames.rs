@@ -6,7 +6,12 @@ use diver_bus::{BusError, FrameLayout, OwnedFrame, TensorSpec, TensorsMut};
 use diver_padg::SceneInputs;
 
 /// A `scene` frame with sequence `seq` for world `frame_id`.
-pub fn scene_frame(s: &SceneInputs, n_ref_valid: usize, seq: u64, frame_id: u64) -> Result<OwnedFrame, BusError> {
+pub fn scene_frame(
+    s: &SceneInputs,
+    n_ref_valid: usize,
+    seq: u64,
+    frame_id: u64,
+) -> Result<OwnedFrame, BusError> {
     let specs = [
         TensorSpec::f32("ego", &[8]),
         TensorSpec::i32("command", &[1]),
@@ -67,7 +72,12 @@ pub struct PlanParts<'a> {
 }
 
 /// A `plan` frame answering scene `scene_seq` of world `frame_id`.
-pub fn plan_frame(p: &PlanParts<'_>, seq: u64, scene_seq: u64, frame_id: u64) -> Result<OwnedFrame, BusError> {
+pub fn plan_frame(
+    p: &PlanParts<'_>,
+    seq: u64,
+    scene_seq: u64,
+    frame_id: u64,
+) -> Result<OwnedFrame, BusError> {
     let s = p.timesteps.len().saturating_sub(1);
     let specs = [
         TensorSpec::f32("modes", &[p.m, p.t, 2]),
@@ -87,12 +97,14 @@ pub fn plan_frame(p: &PlanParts<'_>, seq: u64, scene_seq: u64, frame_id: u64) ->
     h.reply_to = scene_seq;
     h.weights_version = p.weights_version;
     f.f32_mut("modes")?.copy_from_slice(p.modes);
-    f.f32_mut("trajectory")?.copy_from_slice(&p.modes[..p.t * 2]);
+    f.f32_mut("trajectory")?
+        .copy_from_slice(&p.modes[..p.t * 2]);
     f.f32_mut("chain")?.copy_from_slice(p.chain);
     f.f32_mut("log_probs")?.copy_from_slice(p.log_probs);
     for (d, t) in f.i32_mut("timesteps")?.iter_mut().zip(p.timesteps) {
         *d = *t as i32;
     }
-    f.i64_mut("plan_info")?.copy_from_slice(&[0, 1, p.weights_version as i64, scene_seq as i64]);
+    f.i64_mut("plan_info")?
+        .copy_from_slice(&[0, 1, p.weights_version as i64, scene_seq as i64]);
     Ok(f)
 }

@@ -108,10 +108,11 @@ impl OrientedBox {
         let (bf, bl) = other.axes();
         [af, al, bf, bl].iter().all(|axis| {
             let project = |cs: &[Point; 4]| {
-                cs.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), c| {
-                    let v = dot(*c, *axis);
-                    (lo.min(v), hi.max(v))
-                })
+                cs.iter()
+                    .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), c| {
+                        let v = dot(*c, *axis);
+                        (lo.min(v), hi.max(v))
+                    })
             };
             let (a_lo, a_hi) = project(&a_corners);
             let (b_lo, b_hi) = project(&b_corners);
@@ -122,9 +123,9 @@ impl OrientedBox {
     /// Whether any edge of the box crosses or touches the polyline.
     pub fn crosses_polyline(&self, line: &[Point]) -> bool {
         let cs = self.corners();
-        line.windows(2).any(|w| {
-            (0..4).any(|i| segments_intersect(cs[i], cs[(i + 1) % 4], w[0], w[1]))
-        }) || line.iter().any(|p| self.distance_to_point(*p) == 0.0)
+        line.windows(2)
+            .any(|w| (0..4).any(|i| segments_intersect(cs[i], cs[(i + 1) % 4], w[0], w[1])))
+            || line.iter().any(|p| self.distance_to_point(*p) == 0.0)
     }
 }
 
@@ -183,15 +184,29 @@ mod tests {
 
     #[test]
     fn box_point_distance_and_overlap() {
-        let b = OrientedBox { center: [10.0, 0.0], yaw: 0.0, length: 4.0, width: 2.0 };
+        let b = OrientedBox {
+            center: [10.0, 0.0],
+            yaw: 0.0,
+            length: 4.0,
+            width: 2.0,
+        };
         assert_eq!(b.distance_to_point([10.0, 0.5]), 0.0);
         assert!((b.distance_to_point([15.0, 0.0]) - 3.0).abs() < 1e-6);
         assert!((b.distance_to_point([15.0, 5.0]) - 5.0).abs() < 1e-6);
-        let rotated = OrientedBox { yaw: std::f32::consts::FRAC_PI_2, ..b };
+        let rotated = OrientedBox {
+            yaw: std::f32::consts::FRAC_PI_2,
+            ..b
+        };
         assert!((rotated.distance_to_point([10.0, 4.0]) - 2.0).abs() < 1e-5);
-        let other = OrientedBox { center: [13.5, 0.0], ..b };
+        let other = OrientedBox {
+            center: [13.5, 0.0],
+            ..b
+        };
         assert!(b.intersects(&other));
-        let far = OrientedBox { center: [14.5, 0.0], ..b };
+        let far = OrientedBox {
+            center: [14.5, 0.0],
+            ..b
+        };
         assert!(!b.intersects(&far));
     }
 
@@ -200,27 +215,57 @@ mod tests {
         let line = vec![[0.0, 2.0], [10.0, 2.0]];
         assert!((point_polyline_distance([5.0, 0.0], &line) - 2.0).abs() < 1e-6);
         assert!((point_polyline_distance([13.0, 6.0], &line) - 5.0).abs() < 1e-6);
-        assert!(segments_intersect([0.0, 0.0], [2.0, 2.0], [0.0, 2.0], [2.0, 0.0]));
-        assert!(!segments_intersect([0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]));
-        let b = OrientedBox { center: [5.0, 1.5], yaw: 0.0, length: 4.0, width: 2.0 };
+        assert!(segments_intersect(
+            [0.0, 0.0],
+            [2.0, 2.0],
+            [0.0, 2.0],
+            [2.0, 0.0]
+        ));
+        assert!(!segments_intersect(
+            [0.0, 0.0],
+            [1.0, 0.0],
+            [0.0, 1.0],
+            [1.0, 1.0]
+        ));
+        let b = OrientedBox {
+            center: [5.0, 1.5],
+            yaw: 0.0,
+            length: 4.0,
+            width: 2.0,
+        };
         assert!(b.crosses_polyline(&line));
-        let clear = OrientedBox { center: [5.0, 0.0], ..b };
+        let clear = OrientedBox {
+            center: [5.0, 0.0],
+            ..b
+        };
         assert!(!clear.crosses_polyline(&line));
     }
 
     #[test]
     fn distance_field_moves_agents() {
         let agents = [Agent {
-            pose: OrientedBox { center: [10.0, 0.0], yaw: 0.0, length: 4.0, width: 2.0 },
+            pose: OrientedBox {
+                center: [10.0, 0.0],
+                yaw: 0.0,
+                length: 4.0,
+                width: 2.0,
+            },
             velocity: [2.0, 0.0],
         }];
         let edges = vec![vec![[-50.0, 5.0], [50.0, 5.0]]];
-        let field = DistanceField { agents: &agents, edges: &edges, predict_agents: true };
+        let field = DistanceField {
+            agents: &agents,
+            edges: &edges,
+            predict_agents: true,
+        };
         // At t = 1 s the box spans x ∈ [10, 14]: the point (16, 0) is 2 m from it.
         assert!((field.distance([16.0, 0.0], 1.0) - 2.0).abs() < 1e-6);
         // The road edge is nearer than the agent for a point far behind it.
         assert!((field.distance([-20.0, 1.0], 0.0) - 4.0).abs() < 1e-6);
-        let frozen = DistanceField { predict_agents: false, ..field };
+        let frozen = DistanceField {
+            predict_agents: false,
+            ..field
+        };
         assert!((frozen.distance([16.0, 0.0], 1.0) - 4.0).abs() < 1e-6);
     }
 }

@@ -33,14 +33,24 @@ pub struct GrpoConfig {
 
 impl Default for GrpoConfig {
     fn default() -> Self {
-        Self { clip_eps: 0.2, beta: 0.04, adv_eps: 1e-4, lambda_match: 1.0, lambda_rl: 1.0, samplings: 1 }
+        Self {
+            clip_eps: 0.2,
+            beta: 0.04,
+            adv_eps: 1e-4,
+            lambda_match: 1.0,
+            lambda_rl: 1.0,
+            samplings: 1,
+        }
     }
 }
 
 /// Aᵢ = (rᵢ − mean_g)/(std_g + ε) over consecutive groups of `group` rewards (population std).
 pub fn group_advantages(rewards: &[f32], group: usize, eps: f32) -> Result<Vec<f32>> {
-    if group == 0 || rewards.len() % group != 0 {
-        return Err(Error::Shape(format!("{} rewards do not split into groups of {group}", rewards.len())));
+    if group == 0 || !rewards.len().is_multiple_of(group) {
+        return Err(Error::Shape(format!(
+            "{} rewards do not split into groups of {group}",
+            rewards.len()
+        )));
     }
     let mut out = Vec::with_capacity(rewards.len());
     for g in rewards.chunks_exact(group) {
@@ -50,7 +60,10 @@ pub fn group_advantages(rewards: &[f32], group: usize, eps: f32) -> Result<Vec<f
         let std = var.sqrt();
         let denom = std + eps;
         // A constant group carries no preference: A = 0 (never 0/0).
-        out.extend(g.iter().map(|r| if denom > 0.0 { (r - mean) / denom } else { 0.0 }));
+        out.extend(
+            g.iter()
+                .map(|r| if denom > 0.0 { (r - mean) / denom } else { 0.0 }),
+        );
     }
     Ok(out)
 }
@@ -117,7 +130,10 @@ pub fn grpo_loss(
 
     let host = |t: &Tensor| t.detach().to_dtype(DType::F32);
     let ratio_host = host(&ratio)?.flatten_all()?.to_vec1::<f32>()?;
-    let clipped_n = ratio_host.iter().filter(|w| (*w - 1.0).abs() > cfg.clip_eps).count();
+    let clipped_n = ratio_host
+        .iter()
+        .filter(|w| (*w - 1.0).abs() > cfg.clip_eps)
+        .count();
     let n = ratio_host.len().max(1) as f32;
     let stats = GrpoStats {
         policy_loss: host(&policy)?.to_scalar::<f32>()?,
@@ -130,7 +146,8 @@ pub fn grpo_loss(
 
 /// L_total = λ_match·L_match + λ_RL·L_RL.
 pub fn total_loss(cfg: &GrpoConfig, l_match: &Tensor, l_rl: &Tensor) -> Result<Tensor> {
-    Ok((l_match.affine(f64::from(cfg.lambda_match), 0.0)? + l_rl.affine(f64::from(cfg.lambda_rl), 0.0)?)?)
+    Ok((l_match.affine(f64::from(cfg.lambda_match), 0.0)?
+        + l_rl.affine(f64::from(cfg.lambda_rl), 0.0)?)?)
 }
 
 #[cfg(test)]
@@ -158,12 +175,27 @@ mod tests {
         let x = Tensor::from_vec(vec![1.0f32, 2.0, 0.0, 0.5], (1, 1, 1, 2, 2), &dev).unwrap();
         let mu = Tensor::from_vec(vec![0.0f32, 2.0, 1.0, 0.5], (1, 1, 1, 2, 2), &dev).unwrap();
         let sigma = Tensor::from_vec(vec![0.5f32], 1, &dev).unwrap();
-        let lp = gaussian_log_prob(&x, &mu, &sigma).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let lp = gaussian_log_prob(&x, &mu, &sigma)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         let want = -0.5 * (4.0 + 4.0) - 4.0 * 0.5f32.ln() - 2.0 * (2.0 * std::f32::consts::PI).ln();
         assert!((lp[0] - want).abs() < 1e-5, "{} vs {want}", lp[0]);
-        let kl = gaussian_kl_same_sigma(&mu, &mu, &sigma).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let kl = gaussian_kl_same_sigma(&mu, &mu, &sigma)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         assert_eq!(kl, vec![0.0]);
-        let kl = gaussian_kl_same_sigma(&x, &mu, &sigma).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let kl = gaussian_kl_same_sigma(&x, &mu, &sigma)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         assert!((kl[0] - 2.0 / 0.5).abs() < 1e-5);
     }
 
@@ -179,7 +211,12 @@ mod tests {
             let dims = x_t.dims().to_vec();
             let flat = x_t.reshape(((), 2)).unwrap();
             let wt = self.w.as_tensor().t().unwrap();
-            flat.matmul(&wt).unwrap().broadcast_add(self.b.as_tensor()).unwrap().reshape(dims).unwrap()
+            flat.matmul(&wt)
+                .unwrap()
+                .broadcast_add(self.b.as_tensor())
+                .unwrap()
+                .reshape(dims)
+                .unwrap()
         }
     }
 
@@ -209,7 +246,11 @@ mod tests {
         let dev = Device::Cpu;
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let (s, b, n, t) = (2usize, 2usize, 4usize, 3usize);
-        let cfg = GrpoConfig { clip_eps: 0.2, beta: 0.1, ..GrpoConfig::default() };
+        let cfg = GrpoConfig {
+            clip_eps: 0.2,
+            beta: 0.1,
+            ..GrpoConfig::default()
+        };
         let w = Var::from_vec(vec![0.9f64, 0.05, -0.1, 1.1], (2, 2), &dev).unwrap();
         let bias = Var::from_vec(vec![0.02f64, -0.03], 2, &dev).unwrap();
         let policy = TinyPolicy { w, b: bias };
@@ -220,33 +261,66 @@ mod tests {
         // x_{t-1} comes from a perturbed "old" policy, so some ratios are clipped and some not.
         let mu_old = policy.means(&x_t).affine(1.0, 0.03).unwrap().detach();
         let noise = Tensor::from_vec(randn(&mut rng, numel), shape, &dev).unwrap();
-        let scaled = noise.broadcast_mul(&sigma.reshape((s, 1, 1, 1, 1)).unwrap()).unwrap();
+        let scaled = noise
+            .broadcast_mul(&sigma.reshape((s, 1, 1, 1, 1)).unwrap())
+            .unwrap();
         let x_next = (&mu_old + scaled).unwrap().detach();
         let old = gaussian_log_prob(&x_next, &mu_old, &sigma).unwrap();
         let reference = policy.means(&x_t).affine(1.0, -0.05).unwrap().detach();
         let rewards: Vec<f32> = randn(&mut rng, b * n).iter().map(|r| *r as f32).collect();
-        let adv: Vec<f64> = group_advantages(&rewards, n, 1e-4).unwrap().iter().map(|a| f64::from(*a)).collect();
+        let adv: Vec<f64> = group_advantages(&rewards, n, 1e-4)
+            .unwrap()
+            .iter()
+            .map(|a| f64::from(*a))
+            .collect();
         let adv = Tensor::from_vec(adv, (b, n), &dev).unwrap();
-        let r = Rollout { x_t, x_next, sigma, old, reference, adv };
+        let r = Rollout {
+            x_t,
+            x_next,
+            sigma,
+            old,
+            reference,
+            adv,
+        };
 
         let (loss, stats) = loss_at(&policy, &r, &cfg);
-        assert!(stats.clip_fraction > 0.0 && stats.clip_fraction < 1.0, "{stats:?}");
+        assert!(
+            stats.clip_fraction > 0.0 && stats.clip_fraction < 1.0,
+            "{stats:?}"
+        );
         assert!(stats.kl > 0.0);
         let grads = loss.backward().unwrap();
         for var in [&policy.w, &policy.b] {
-            let g = grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
-            let base = var.as_tensor().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f64>()
+                .unwrap();
+            let base = var
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f64>()
+                .unwrap();
             for i in 0..base.len() {
                 let h = 1e-6;
                 let eval = |delta: f64| {
                     let mut v = base.clone();
                     v[i] += delta;
-                    var.set(&Tensor::from_vec(v, var.shape(), &dev).unwrap()).unwrap();
+                    var.set(&Tensor::from_vec(v, var.shape(), &dev).unwrap())
+                        .unwrap();
                     loss_at(&policy, &r, &cfg).0.to_scalar::<f64>().unwrap()
                 };
                 let fd = (eval(h) - eval(-h)) / (2.0 * h);
-                var.set(&Tensor::from_vec(base.clone(), var.shape(), &dev).unwrap()).unwrap();
-                assert!((fd - g[i]).abs() < 1e-6 * (1.0 + fd.abs()), "param {i}: fd {fd} vs autograd {}", g[i]);
+                var.set(&Tensor::from_vec(base.clone(), var.shape(), &dev).unwrap())
+                    .unwrap();
+                assert!(
+                    (fd - g[i]).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "param {i}: fd {fd} vs autograd {}",
+                    g[i]
+                );
             }
         }
     }

@@ -15,7 +15,11 @@ pub enum AssignError {
     #[error("cost matrix has {rows} rows but only {cols} columns (need rows ≤ columns)")]
     TooFewColumns { rows: usize, cols: usize },
     #[error("cost matrix holds {got} values, expected {rows}×{cols}")]
-    Shape { rows: usize, cols: usize, got: usize },
+    Shape {
+        rows: usize,
+        cols: usize,
+        got: usize,
+    },
     #[error("cost at ({row}, {col}) is not finite: {value}")]
     NotFinite { row: usize, col: usize, value: f32 },
 }
@@ -24,7 +28,11 @@ pub enum AssignError {
 /// `costs` is row-major `rows × cols`, `rows ≤ cols`; every row gets a distinct column.
 pub fn assign(costs: &[f32], rows: usize, cols: usize) -> Result<Vec<usize>, AssignError> {
     if costs.len() != rows * cols {
-        return Err(AssignError::Shape { rows, cols, got: costs.len() });
+        return Err(AssignError::Shape {
+            rows,
+            cols,
+            got: costs.len(),
+        });
     }
     if rows > cols {
         return Err(AssignError::TooFewColumns { rows, cols });
@@ -33,16 +41,26 @@ pub fn assign(costs: &[f32], rows: usize, cols: usize) -> Result<Vec<usize>, Ass
         return Ok(Vec::new());
     }
     if let Some(i) = costs.iter().position(|c| !c.is_finite()) {
-        return Err(AssignError::NotFinite { row: i / cols, col: i % cols, value: costs[i] });
+        return Err(AssignError::NotFinite {
+            row: i / cols,
+            col: i % cols,
+            value: costs[i],
+        });
     }
-    let matrix = Matrix::from_fn(rows, cols, |(r, c)| (f64::from(costs[r * cols + c]) * COST_SCALE).round() as i64);
+    let matrix = Matrix::from_fn(rows, cols, |(r, c)| {
+        (f64::from(costs[r * cols + c]) * COST_SCALE).round() as i64
+    });
     let (_, assignment) = kuhn_munkres_min(&matrix);
     Ok(assignment)
 }
 
 /// Summed cost of an assignment.
 pub fn assignment_cost(costs: &[f32], cols: usize, assignment: &[usize]) -> f32 {
-    assignment.iter().enumerate().map(|(r, c)| costs[r * cols + c]).sum()
+    assignment
+        .iter()
+        .enumerate()
+        .map(|(r, c)| costs[r * cols + c])
+        .sum()
 }
 
 #[cfg(test)]
@@ -53,7 +71,15 @@ mod tests {
 
     /// Minimum over all injective row → column maps, by exhaustive search.
     fn brute_force(costs: &[f32], rows: usize, cols: usize) -> f32 {
-        fn go(r: usize, rows: usize, cols: usize, used: &mut Vec<bool>, costs: &[f32], acc: f32, best: &mut f32) {
+        fn go(
+            r: usize,
+            rows: usize,
+            cols: usize,
+            used: &mut Vec<bool>,
+            costs: &[f32],
+            acc: f32,
+            best: &mut f32,
+        ) {
             if r == rows {
                 *best = best.min(acc);
                 return;
@@ -61,7 +87,15 @@ mod tests {
             for c in 0..cols {
                 if !used[c] {
                     used[c] = true;
-                    go(r + 1, rows, cols, used, costs, acc + costs[r * cols + c], best);
+                    go(
+                        r + 1,
+                        rows,
+                        cols,
+                        used,
+                        costs,
+                        acc + costs[r * cols + c],
+                        best,
+                    );
                     used[c] = false;
                 }
             }
@@ -94,8 +128,14 @@ mod tests {
             let a = assign(&costs, 4, 7).unwrap();
             assert!((assignment_cost(&costs, 7, &a) - brute_force(&costs, 4, 7)).abs() < 1e-4);
         }
-        assert_eq!(assign(&[0.0; 6], 3, 2), Err(AssignError::TooFewColumns { rows: 3, cols: 2 }));
-        assert!(matches!(assign(&[0.0, f32::NAN], 1, 2), Err(AssignError::NotFinite { .. })));
+        assert_eq!(
+            assign(&[0.0; 6], 3, 2),
+            Err(AssignError::TooFewColumns { rows: 3, cols: 2 })
+        );
+        assert!(matches!(
+            assign(&[0.0, f32::NAN], 1, 2),
+            Err(AssignError::NotFinite { .. })
+        ));
         assert_eq!(assign(&[], 0, 0), Ok(vec![]));
     }
 }

@@ -66,7 +66,11 @@ impl Ingest {
         self.pending.insert(key, frame);
         while self.pending.len() > self.max_pending {
             // Evict the oldest scene (smallest sequence).
-            let oldest = self.pending.iter().min_by_key(|((_, seq), _)| *seq).map(|(k, _)| *k);
+            let oldest = self
+                .pending
+                .iter()
+                .min_by_key(|((_, seq), _)| *seq)
+                .map(|(k, _)| *k);
             if let Some(k) = oldest {
                 self.pending.remove(&k);
             }
@@ -101,7 +105,9 @@ impl Ingest {
         }
         self.buffer.push_back(exp);
         self.stats.accepted += 1;
-        self.buffer.back().ok_or_else(|| RolloutError::Inconsistent("empty buffer".into()))
+        self.buffer
+            .back()
+            .ok_or_else(|| RolloutError::Inconsistent("empty buffer".into()))
     }
 
     /// Counts a frame the transport refused before it reached us.

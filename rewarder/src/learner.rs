@@ -18,7 +18,10 @@ use candle_core::{D, DType, Device, Tensor};
 use candle_nn::VarMap;
 use diver_geom::metrics::{DivReport, div_report};
 use diver_geom::nalgebra::Point2;
-use diver_padg::{Anchors, DdimSchedule, Padg, PadgConfig, SamplerConfig, SceneBatch, SceneContext, SceneInputs, build_seeded};
+use diver_padg::{
+    Anchors, DdimSchedule, Padg, PadgConfig, SamplerConfig, SceneBatch, SceneContext, SceneInputs,
+    build_seeded,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -30,8 +33,8 @@ use crate::grpo::{self, GrpoConfig, GrpoStats};
 use crate::matching;
 use crate::optim::{AdamW, AdamWConfig, clip_grad_norm};
 use crate::rewards::{self, ModeReward, RewardConfig};
-use crate::schedule::LrSchedule;
 use crate::scene;
+use crate::schedule::LrSchedule;
 use crate::{Error, Result};
 
 /// Everything the learner is configured with besides the model itself.
@@ -59,7 +62,10 @@ impl Default for LearnerConfig {
             schedule: LrSchedule::default(),
             max_grad_norm: 1.0,
             score_weight: 0.1,
-            sampler: SamplerConfig { eta: 1.0, ..SamplerConfig::default() },
+            sampler: SamplerConfig {
+                eta: 1.0,
+                ..SamplerConfig::default()
+            },
         }
     }
 }
@@ -116,7 +122,11 @@ impl DivMetrics {
         for modes in scenes {
             let pts: Vec<Vec<Point2<f64>>> = modes
                 .iter()
-                .map(|m| m.iter().map(|p| Point2::new(f64::from(p[0]), f64::from(p[1]))).collect())
+                .map(|m| {
+                    m.iter()
+                        .map(|p| Point2::new(f64::from(p[0]), f64::from(p[1])))
+                        .collect()
+                })
                 .collect();
             let r: DivReport = div_report(&pts, f64::from(dt));
             out.at_1s += r.at_1s / n;
@@ -179,7 +189,12 @@ pub type ImitationScene = (SceneInputs, usize);
 
 impl Learner {
     /// A fresh learner: weights from `seed`, π_ref a copy of them.
-    pub fn new(model_cfg: PadgConfig, anchors: Anchors, cfg: LearnerConfig, seed: u64) -> Result<Self> {
+    pub fn new(
+        model_cfg: PadgConfig,
+        anchors: Anchors,
+        cfg: LearnerConfig,
+        seed: u64,
+    ) -> Result<Self> {
         if anchors.modes() != model_cfg.modes || anchors.horizon() != model_cfg.horizon {
             return Err(Error::Shape(format!(
                 "anchors are {}×{}, model plans {}×{}",
@@ -195,7 +210,20 @@ impl Learner {
         let opt = AdamW::new(&varmap, cfg.adamw.clone())?;
         let schedule = DdimSchedule::new(&model_cfg.diffusion)?;
         let rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6c65_6172_6e65_7231);
-        Ok(Self { cfg, model_cfg, anchors, schedule, device, varmap, model, ref_varmap, reference, opt, rng, weights_version: 0 })
+        Ok(Self {
+            cfg,
+            model_cfg,
+            anchors,
+            schedule,
+            device,
+            varmap,
+            model,
+            ref_varmap,
+            reference,
+            opt,
+            rng,
+            weights_version: 0,
+        })
     }
 
     /// Starts from given weights (e.g. an imitation checkpoint); π_ref becomes the same weights.
@@ -207,7 +235,12 @@ impl Learner {
     }
 
     /// Restores weights, π_ref, optimiser, step, version and RNG from a checkpoint.
-    pub fn resume(model_cfg: PadgConfig, anchors: Anchors, cfg: LearnerConfig, path: &Path) -> Result<Self> {
+    pub fn resume(
+        model_cfg: PadgConfig,
+        anchors: Anchors,
+        cfg: LearnerConfig,
+        path: &Path,
+    ) -> Result<Self> {
         let ck = checkpoint::load(path)?;
         let mut l = Self::new(model_cfg, anchors, cfg, 0)?;
         checkpoint::apply(&l.varmap, &ck.weights)?;
@@ -268,21 +301,45 @@ impl Learner {
     }
 
     fn batch(&self, scenes: &[SceneInputs]) -> Result<SceneBatch> {
-        Ok(SceneBatch::from_inputs(&self.model_cfg, scenes, &self.anchors, &self.device)?)
+        Ok(SceneBatch::from_inputs(
+            &self.model_cfg,
+            scenes,
+            &self.anchors,
+            &self.device,
+        )?)
     }
 
     /// G stochastic rollouts of each scene under the current weights (offline GRPO, benchmark);
     /// the G rollouts of a scene are consecutive, forming one group.
-    pub fn sample_rollouts(&mut self, scenes: &[ImitationScene], samplings: usize) -> Result<Vec<Experience>> {
-        let repeated: Vec<&ImitationScene> = scenes.iter().flat_map(|s| std::iter::repeat_n(s, samplings)).collect();
+    pub fn sample_rollouts(
+        &mut self,
+        scenes: &[ImitationScene],
+        samplings: usize,
+    ) -> Result<Vec<Experience>> {
+        let repeated: Vec<&ImitationScene> = scenes
+            .iter()
+            .flat_map(|s| std::iter::repeat_n(s, samplings))
+            .collect();
         let inputs: Vec<SceneInputs> = repeated.iter().map(|(s, _)| s.clone()).collect();
         let ctx = self.model.encode_scene(&self.batch(&inputs)?)?;
         let r = self.model.sample(&ctx, &self.cfg.sampler, &mut self.rng)?;
         let (m, t) = (self.model_cfg.modes, self.model_cfg.horizon);
         let s = r.timesteps.len() - 1;
         let modes = r.modes.detach().flatten_all()?.to_vec1::<f32>()?;
-        let chain = r.chain.detach().transpose(0, 1)?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let logp = r.log_probs.detach().transpose(0, 1)?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let chain = r
+            .chain
+            .detach()
+            .transpose(0, 1)?
+            .contiguous()?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let logp = r
+            .log_probs
+            .detach()
+            .transpose(0, 1)?
+            .contiguous()?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
         let per_mode = t * 2;
         Ok(repeated
             .iter()
@@ -306,7 +363,13 @@ impl Learner {
     /// μ of every step of a stored chain `[S+1, B, M, T, 2]` under `model`: `[S, B, M, T, 2]`,
     /// and the per-step σ `[S]`. This is the step of `Padg::sample` (DDIM mean of the clipped
     /// x̂₀-prediction, σ = max(η·σ_DDIM, floor)); a test checks it against `chain_log_prob`.
-    fn step_means(&self, model: &Padg, ctx: &SceneContext, chain: &Tensor, timesteps: &[usize]) -> Result<(Tensor, Tensor)> {
+    fn step_means(
+        &self,
+        model: &Padg,
+        ctx: &SceneContext,
+        chain: &Tensor,
+        timesteps: &[usize],
+    ) -> Result<(Tensor, Tensor)> {
         let last = timesteps.len() - 1;
         let guidance = model.encode_guidance(ctx, &ctx.anchors, None)?;
         let mut means = Vec::with_capacity(last);
@@ -314,31 +377,49 @@ impl Learner {
         for i in 0..last {
             let prev = (i + 1 < last).then(|| timesteps[i + 1]);
             let x_t = chain.get(i)?;
-            let (x0, _) = model.denoise_guided(ctx, &guidance, &x_t, &vec![timesteps[i]; ctx.batch])?;
+            let (x0, _) =
+                model.denoise_guided(ctx, &guidance, &x_t, &vec![timesteps[i]; ctx.batch])?;
             let x0 = x0.clamp(-1.0f32, 1.0f32)?;
             let c = self.schedule.step(timesteps[i], prev, &self.cfg.sampler);
             means.push(((x0 * c.x0_coef)? + (x_t * c.xt_coef)?)?);
             stds.push(c.std as f32);
         }
-        Ok((Tensor::stack(&means, 0)?, Tensor::from_vec(stds, last, &self.device)?))
+        Ok((
+            Tensor::stack(&means, 0)?,
+            Tensor::from_vec(stds, last, &self.device)?,
+        ))
     }
 
     /// One GRPO update on a batch of rollouts (B·G of them; each consecutive run of G shares
     /// a scene and forms one group with its M modes).
     pub fn grpo_update(&mut self, batch: &[Experience]) -> Result<UpdateReport> {
-        let first = batch.first().ok_or_else(|| Error::Shape("empty GRPO batch".into()))?;
+        let first = batch
+            .first()
+            .ok_or_else(|| Error::Shape("empty GRPO batch".into()))?;
         let (m, t, s) = first.dims();
         let g = self.cfg.grpo.samplings.max(1);
-        if batch.len() % g != 0 {
-            return Err(Error::Shape(format!("{} rollouts do not split into groups of {g}", batch.len())));
+        if !batch.len().is_multiple_of(g) {
+            return Err(Error::Shape(format!(
+                "{} rollouts do not split into groups of {g}",
+                batch.len()
+            )));
         }
         for e in batch {
-            if e.dims() != (m, t, s) || e.timesteps != first.timesteps || e.chain.len() != (s + 1) * m * t * 2 || e.log_probs.len() != s * m {
-                return Err(Error::Shape("rollouts of one batch differ in M, T, S or timesteps".into()));
+            if e.dims() != (m, t, s)
+                || e.timesteps != first.timesteps
+                || e.chain.len() != (s + 1) * m * t * 2
+                || e.log_probs.len() != s * m
+            {
+                return Err(Error::Shape(
+                    "rollouts of one batch differ in M, T, S or timesteps".into(),
+                ));
             }
         }
         if m != self.model_cfg.modes || t != self.model_cfg.horizon {
-            return Err(Error::Shape(format!("rollouts are {m}×{t}, model plans {}×{}", self.model_cfg.modes, self.model_cfg.horizon)));
+            return Err(Error::Shape(format!(
+                "rollouts are {m}×{t}, model plans {}×{}",
+                self.model_cfg.modes, self.model_cfg.horizon
+            )));
         }
         let b = batch.len();
 
@@ -353,26 +434,42 @@ impl Learner {
         let scene_batch = self.batch(&scenes)?;
         let ctx = self.model.encode_scene(&scene_batch)?;
         let chain: Vec<f32> = batch.iter().flat_map(|e| e.chain.iter().copied()).collect();
-        let chain = Tensor::from_vec(chain, (b, s + 1, m, t, 2), &self.device)?.transpose(0, 1)?.contiguous()?;
-        let old: Vec<f32> = batch.iter().flat_map(|e| e.log_probs.iter().copied()).collect();
-        let old = Tensor::from_vec(old, (b, s, m), &self.device)?.transpose(0, 1)?.contiguous()?;
+        let chain = Tensor::from_vec(chain, (b, s + 1, m, t, 2), &self.device)?
+            .transpose(0, 1)?
+            .contiguous()?;
+        let old: Vec<f32> = batch
+            .iter()
+            .flat_map(|e| e.log_probs.iter().copied())
+            .collect();
+        let old = Tensor::from_vec(old, (b, s, m), &self.device)?
+            .transpose(0, 1)?
+            .contiguous()?;
         let (mean, sigma) = self.step_means(&self.model, &ctx, &chain, &first.timesteps)?;
         let ref_ctx = self.reference.encode_scene(&scene_batch)?;
-        let (mean_ref, _) = self.step_means(&self.reference, &ref_ctx, &chain.detach(), &first.timesteps)?;
+        let (mean_ref, _) =
+            self.step_means(&self.reference, &ref_ctx, &chain.detach(), &first.timesteps)?;
         let next = chain.narrow(0, 1, s)?;
         let log_probs = grpo::gaussian_log_prob(&next, &mean, &sigma)?;
         let kl = grpo::gaussian_kl_same_sigma(&mean, &mean_ref.detach(), &sigma)?;
 
         // 3. L_RL, L_match and the score loss.
         let (l_rl, stats) = grpo::grpo_loss(&self.cfg.grpo, &log_probs, &old, &adv, &kl)?;
-        let imitation: Vec<ImitationScene> = batch.iter().map(|e| (e.scene.clone(), e.n_ref_valid)).collect();
+        let imitation: Vec<ImitationScene> = batch
+            .iter()
+            .map(|e| (e.scene.clone(), e.n_ref_valid))
+            .collect();
         let (l_match, l_score) = self.matching_terms(&ctx, &imitation)?;
-        let total = (grpo::total_loss(&self.cfg.grpo, &l_match, &l_rl)? + l_score.affine(f64::from(self.cfg.score_weight), 0.0)?)?;
+        let total = (grpo::total_loss(&self.cfg.grpo, &l_match, &l_rl)?
+            + l_score.affine(f64::from(self.cfg.score_weight), 0.0)?)?;
 
         // 4. Backward, clip, AdamW.
         let (lr, grad_norm) = self.apply_gradients(&total)?;
         let mode_sets: Vec<&[Vec<[f32; 2]>]> = batch.iter().map(|e| e.modes.as_slice()).collect();
-        let staleness = batch.iter().map(|e| self.weights_version.saturating_sub(e.weights_version) as f64).sum::<f64>() / b as f64;
+        let staleness = batch
+            .iter()
+            .map(|e| self.weights_version.saturating_sub(e.weights_version) as f64)
+            .sum::<f64>()
+            / b as f64;
         Ok(UpdateReport {
             step: self.step(),
             lr,
@@ -390,7 +487,11 @@ impl Learner {
     }
 
     /// One imitation update (`diver train il`).
-    pub fn imitation_update(&mut self, scenes: &[ImitationScene], kind: ImitationKind) -> Result<ImitationReport> {
+    pub fn imitation_update(
+        &mut self,
+        scenes: &[ImitationScene],
+        kind: ImitationKind,
+    ) -> Result<ImitationReport> {
         let inputs: Vec<SceneInputs> = scenes.iter().map(|(s, _)| s.clone()).collect();
         let ctx = self.model.encode_scene(&self.batch(&inputs)?)?;
         let (l_imitation, l_score) = match kind {
@@ -410,7 +511,11 @@ impl Learner {
     }
 
     /// The imitation losses without an update (validation curves).
-    pub fn imitation_loss(&mut self, scenes: &[ImitationScene], kind: ImitationKind) -> Result<f32> {
+    pub fn imitation_loss(
+        &mut self,
+        scenes: &[ImitationScene],
+        kind: ImitationKind,
+    ) -> Result<f32> {
         let inputs: Vec<SceneInputs> = scenes.iter().map(|(s, _)| s.clone()).collect();
         let ctx = self.model.encode_scene(&self.batch(&inputs)?)?;
         let (l, _) = match kind {
@@ -435,10 +540,22 @@ impl Learner {
     /// Reference GTs of each scene: ordered one-to-one with the anchors (Hungarian, so that
     /// reference m guides mode m) for the reference branch, and padded to a common K for the
     /// matching loss.
-    fn reference_tensors(&self, scenes: &[ImitationScene]) -> Result<(Tensor, Tensor, Vec<usize>, Tensor)> {
+    fn reference_tensors(
+        &self,
+        scenes: &[ImitationScene],
+    ) -> Result<(Tensor, Tensor, Vec<usize>, Tensor)> {
         let (m, t) = (self.model_cfg.modes, self.model_cfg.horizon);
         let per = t * 2;
-        let k = scenes.iter().map(|(s, n)| scene::references(s, *n).1.max(s.ref_gts.shape.first().copied().unwrap_or(0))).max().unwrap_or(1).max(1);
+        let k = scenes
+            .iter()
+            .map(|(s, n)| {
+                scene::references(s, *n)
+                    .1
+                    .max(s.ref_gts.shape.first().copied().unwrap_or(0))
+            })
+            .max()
+            .unwrap_or(1)
+            .max(1);
         let mut ordered = Vec::with_capacity(scenes.len() * m * per);
         let mut padded = vec![0.0f32; scenes.len() * k * per];
         let mut n_valid = Vec::with_capacity(scenes.len());
@@ -464,7 +581,11 @@ impl Learner {
     }
 
     /// L_match (metres²) and the score loss of x̂₀-predictions of noised anchors.
-    fn matching_terms(&mut self, ctx: &SceneContext, scenes: &[ImitationScene]) -> Result<(Tensor, Tensor)> {
+    fn matching_terms(
+        &mut self,
+        ctx: &SceneContext,
+        scenes: &[ImitationScene],
+    ) -> Result<(Tensor, Tensor)> {
         let (ordered, padded, n_valid, gt) = self.reference_tensors(scenes)?;
         let out = self.model.matching_outputs(ctx, &ordered, &mut self.rng)?;
         let l_match = matching::matching_loss(&out.x0, &padded, &n_valid)?.loss;
@@ -474,9 +595,19 @@ impl Learner {
 
     /// The single-GT baseline: x̂₀ of noised anchors with the anchors as reference, L1 of the
     /// best mode (metres) and the score loss toward it.
-    fn baseline_terms(&mut self, ctx: &SceneContext, scenes: &[ImitationScene]) -> Result<(Tensor, Tensor)> {
-        let t_max = self.model_cfg.diffusion.train_t_max.clamp(1, self.schedule.train_steps());
-        let steps: Vec<usize> = (0..ctx.batch).map(|_| self.rng.random_range(0..t_max)).collect();
+    fn baseline_terms(
+        &mut self,
+        ctx: &SceneContext,
+        scenes: &[ImitationScene],
+    ) -> Result<(Tensor, Tensor)> {
+        let t_max = self
+            .model_cfg
+            .diffusion
+            .train_t_max
+            .clamp(1, self.schedule.train_steps());
+        let steps: Vec<usize> = (0..ctx.batch)
+            .map(|_| self.rng.random_range(0..t_max))
+            .collect();
         let shape = ctx.anchors.dims().to_vec();
         let (a, na): (Vec<f32>, Vec<f32>) = steps
             .iter()
@@ -487,12 +618,18 @@ impl Learner {
             .unzip();
         let per_scene = |v: Vec<f32>| Tensor::from_vec(v, (ctx.batch, 1, 1, 1), &self.device);
         let n: usize = shape.iter().product();
-        let eps: Vec<f32> = (0..n).map(|_| self.rng.sample::<f32, _>(StandardNormal)).collect();
+        let eps: Vec<f32> = (0..n)
+            .map(|_| self.rng.sample::<f32, _>(StandardNormal))
+            .collect();
         let eps = Tensor::from_vec(eps, shape.as_slice(), &self.device)?;
-        let x_t = (ctx.anchors.broadcast_mul(&per_scene(a)?)? + eps.broadcast_mul(&per_scene(na)?)?)?;
+        let x_t =
+            (ctx.anchors.broadcast_mul(&per_scene(a)?)? + eps.broadcast_mul(&per_scene(na)?)?)?;
         let (x0, scores) = self.model.denoise(ctx, &x_t, &steps, &ctx.anchors, None)?;
         let x0 = self.model.denormalise(&x0)?;
-        let gt: Vec<f32> = scenes.iter().flat_map(|(s, _)| s.gt.data.iter().copied()).collect();
+        let gt: Vec<f32> = scenes
+            .iter()
+            .flat_map(|(s, _)| s.gt.data.iter().copied())
+            .collect();
         let gt = Tensor::from_vec(gt, (scenes.len(), self.model_cfg.horizon, 2), &self.device)?;
         let l1 = matching::best_mode_l1(&x0, &gt)?;
         let best: Vec<usize> = l1.targets.iter().map(|v| v[0]).collect();
@@ -502,28 +639,49 @@ impl Learner {
     /// Mean squared difference of current and published log-probs of rollouts sampled under
     /// the current weights: ≈ 0 when learner and planner agree on model and sampler.
     pub fn log_prob_mismatch(&self, batch: &[Experience]) -> Result<f32> {
-        let first = batch.first().ok_or_else(|| Error::Shape("empty batch".into()))?;
+        let first = batch
+            .first()
+            .ok_or_else(|| Error::Shape("empty batch".into()))?;
         let (m, t, s) = first.dims();
         let b = batch.len();
         let scenes: Vec<SceneInputs> = batch.iter().map(|e| e.scene.clone()).collect();
         let ctx = self.model.encode_scene(&self.batch(&scenes)?)?;
         let chain: Vec<f32> = batch.iter().flat_map(|e| e.chain.iter().copied()).collect();
-        let chain = Tensor::from_vec(chain, (b, s + 1, m, t, 2), &self.device)?.transpose(0, 1)?.contiguous()?;
-        let old: Vec<f32> = batch.iter().flat_map(|e| e.log_probs.iter().copied()).collect();
-        let old = Tensor::from_vec(old, (b, s, m), &self.device)?.transpose(0, 1)?.contiguous()?;
+        let chain = Tensor::from_vec(chain, (b, s + 1, m, t, 2), &self.device)?
+            .transpose(0, 1)?
+            .contiguous()?;
+        let old: Vec<f32> = batch
+            .iter()
+            .flat_map(|e| e.log_probs.iter().copied())
+            .collect();
+        let old = Tensor::from_vec(old, (b, s, m), &self.device)?
+            .transpose(0, 1)?
+            .contiguous()?;
         let (mean, sigma) = self.step_means(&self.model, &ctx, &chain, &first.timesteps)?;
         let lp = grpo::gaussian_log_prob(&chain.narrow(0, 1, s)?, &mean, &sigma)?;
-        Ok(lp.sub(&old)?.sqr()?.mean_all()?.to_dtype(DType::F32)?.to_scalar::<f32>()?)
+        Ok(lp
+            .sub(&old)?
+            .sqr()?
+            .mean_all()?
+            .to_dtype(DType::F32)?
+            .to_scalar::<f32>()?)
     }
 
     /// `Padg::chain_log_prob` of rollouts (tests compare it with the learner's own step means).
     pub fn padg_chain_log_prob(&self, batch: &[Experience]) -> Result<Tensor> {
-        let first = batch.first().ok_or_else(|| Error::Shape("empty batch".into()))?;
+        let first = batch
+            .first()
+            .ok_or_else(|| Error::Shape("empty batch".into()))?;
         let (m, t, s) = first.dims();
         let scenes: Vec<SceneInputs> = batch.iter().map(|e| e.scene.clone()).collect();
         let ctx = self.model.encode_scene(&self.batch(&scenes)?)?;
         let chain: Vec<f32> = batch.iter().flat_map(|e| e.chain.iter().copied()).collect();
-        let chain = Tensor::from_vec(chain, (batch.len(), s + 1, m, t, 2), &self.device)?.transpose(0, 1)?.contiguous()?;
-        Ok(self.model.chain_log_prob(&ctx, &chain, &first.timesteps, &self.cfg.sampler)?.sum(D::Minus1)?)
+        let chain = Tensor::from_vec(chain, (batch.len(), s + 1, m, t, 2), &self.device)?
+            .transpose(0, 1)?
+            .contiguous()?;
+        Ok(self
+            .model
+            .chain_log_prob(&ctx, &chain, &first.timesteps, &self.cfg.sampler)?
+            .sum(D::Minus1)?)
     }
 }

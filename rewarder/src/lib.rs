@@ -21,12 +21,14 @@ pub mod process;
 pub mod rewards;
 pub mod rollout;
 pub mod scene;
+pub mod schedule;
 pub mod session;
 pub mod setup;
 pub mod train;
-pub mod schedule;
 
-pub use error::{Error, Result};
 pub use bench::{BenchArgs, BenchReport, bench};
+pub use error::{Error, Result};
 pub use process::{RewarderArgs, run};
-pub use train::{TrainAnchorsArgs, TrainGrpoArgs, TrainIlArgs, train_anchors, train_grpo, train_il, train_il_on};
+pub use train::{
+    TrainAnchorsArgs, TrainGrpoArgs, TrainIlArgs, train_anchors, train_grpo, train_il, train_il_on,
+};

@@ -54,7 +54,9 @@ pub fn matching_loss(pred: &Tensor, refs: &Tensor, n_valid: &[usize]) -> Result<
     for bi in 0..b {
         let nv = n_valid[bi];
         if nv == 0 || nv > k {
-            return Err(Error::Shape(format!("matching: scene {bi} has {nv} valid references of {k}")));
+            return Err(Error::Shape(format!(
+                "matching: scene {bi} has {nv} valid references of {k}"
+            )));
         }
         let cols = reference_columns(nv, m);
         let mut costs = Vec::with_capacity(m * cols.len());
@@ -71,7 +73,10 @@ pub fn matching_loss(pred: &Tensor, refs: &Tensor, n_valid: &[usize]) -> Result<
         targets.push(chosen);
     }
     let idx = Tensor::from_vec(gather, b * m, pred.device())?;
-    let target = refs.reshape((b * k, stride))?.index_select(&idx, 0)?.detach();
+    let target = refs
+        .reshape((b * k, stride))?
+        .index_select(&idx, 0)?
+        .detach();
     let diff = pred.reshape((b * m, stride))?.sub(&target)?;
     let loss = diff.sqr()?.sum(D::Minus1)?.mean_all()?;
     Ok(ImitationLoss { loss, targets })
@@ -80,7 +85,13 @@ pub fn matching_loss(pred: &Tensor, refs: &Tensor, n_valid: &[usize]) -> Result<
 /// Order of the references that guides each mode: Hungarian assignment (ℓ₂, metres) of the M
 /// anchors `[M, T, 2]` to the `n_valid` references `[K, T, 2]` (tiled when fewer than M).
 /// Returns, for each mode, the index of its reference.
-pub fn order_references(anchors: &[f32], refs: &[f32], n_valid: usize, m: usize, t: usize) -> Result<Vec<usize>> {
+pub fn order_references(
+    anchors: &[f32],
+    refs: &[f32],
+    n_valid: usize,
+    m: usize,
+    t: usize,
+) -> Result<Vec<usize>> {
     let per = 2 * t;
     if anchors.len() != m * per || refs.len() < n_valid * per || n_valid == 0 {
         return Err(Error::Shape(format!(
@@ -94,7 +105,10 @@ pub fn order_references(anchors: &[f32], refs: &[f32], n_valid: usize, m: usize,
     for mi in 0..m {
         let a = points(&anchors[mi * per..(mi + 1) * per]);
         for &ri in &cols {
-            costs.push(trajectory_distance(&a, &points(&refs[ri * per..(ri + 1) * per])));
+            costs.push(trajectory_distance(
+                &a,
+                &points(&refs[ri * per..(ri + 1) * per]),
+            ));
         }
     }
     let assignment = hungarian::assign(&costs, m, cols.len())?;
@@ -113,7 +127,10 @@ pub fn best_mode_l1(pred: &Tensor, gt: &Tensor) -> Result<ImitationLoss> {
     let best = per_mode.detach().argmin(D::Minus1)?.to_dtype(DType::U32)?; // [B]
     let best_host = best.to_vec1::<u32>()?;
     let loss = per_mode.gather(&best.unsqueeze(1)?, 1)?.mean_all()?;
-    Ok(ImitationLoss { loss, targets: best_host.into_iter().map(|i| vec![i as usize]).collect() })
+    Ok(ImitationLoss {
+        loss,
+        targets: best_host.into_iter().map(|i| vec![i as usize]).collect(),
+    })
 }
 
 /// Cross-entropy of the mode scores [B, M] (logits) toward one mode per scene.
@@ -168,7 +185,10 @@ mod tests {
     fn matching_tiles_few_references() {
         let dev = Device::Cpu;
         // Four modes, two valid references (y = 0 and y = 4) of K = 3.
-        let pred: Vec<f32> = [0.0, 0.5, 3.5, 4.0].iter().flat_map(|y| traj(*y, 1)).collect();
+        let pred: Vec<f32> = [0.0, 0.5, 3.5, 4.0]
+            .iter()
+            .flat_map(|y| traj(*y, 1))
+            .collect();
         let refs: Vec<f32> = [0.0, 4.0, 99.0].iter().flat_map(|y| traj(*y, 1)).collect();
         let pred = Tensor::from_vec(pred, (1, 4, 1, 2), &dev).unwrap();
         let refs = Tensor::from_vec(refs, (1, 3, 1, 2), &dev).unwrap();
@@ -203,7 +223,10 @@ mod tests {
         assert!((out.loss.to_scalar::<f32>().unwrap() - 0.25).abs() < 1e-6);
         assert_eq!(nearest_mode(&pred, &gt).unwrap(), vec![1]);
         let scores = Tensor::from_vec(vec![0.0f32, 0.0, 0.0], (1, 3), &dev).unwrap();
-        let ce = score_loss(&scores, &[1]).unwrap().to_scalar::<f32>().unwrap();
+        let ce = score_loss(&scores, &[1])
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!((ce - 3f32.ln()).abs() < 1e-5);
     }
 }

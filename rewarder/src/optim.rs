@@ -25,7 +25,12 @@ pub struct AdamWConfig {
 
 impl Default for AdamWConfig {
     fn default() -> Self {
-        Self { beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01 }
+        Self {
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.01,
+        }
     }
 }
 
@@ -46,7 +51,10 @@ pub struct AdamW {
 
 /// All variables of a map, sorted by name.
 pub fn sorted_vars(varmap: &VarMap) -> Result<Vec<(String, Var)>> {
-    let data = varmap.data().lock().map_err(|_| Error::Poisoned("varmap"))?;
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| Error::Poisoned("varmap"))?;
     let mut vars: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
     vars.sort_by(|a, b| a.0.cmp(&b.0));
     Ok(vars)
@@ -62,7 +70,11 @@ impl AdamW {
                 Ok(Slot { name, var, m, v })
             })
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self { cfg, slots, step: 0 })
+        Ok(Self {
+            cfg,
+            slots,
+            step: 0,
+        })
     }
 
     /// Updates taken so far.
@@ -83,7 +95,9 @@ impl AdamW {
         let bias1 = 1.0 - c.beta1.powi(t);
         let bias2 = 1.0 - c.beta2.powi(t);
         for slot in &mut self.slots {
-            let Some(g) = grads.get(slot.var.as_tensor()) else { continue };
+            let Some(g) = grads.get(slot.var.as_tensor()) else {
+                continue;
+            };
             slot.m = ((&slot.m * c.beta1)? + (g * (1.0 - c.beta1))?)?;
             slot.v = ((&slot.v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
             let m_hat = (&slot.m / bias1)?;
@@ -110,11 +124,17 @@ impl AdamW {
     pub fn load_state(&mut self, state: &HashMap<String, Tensor>, step: u64) -> Result<()> {
         for s in &mut self.slots {
             let get = |k: String| {
-                state.get(&k).cloned().ok_or_else(|| Error::Checkpoint(format!("optimizer state lacks {k}")))
+                state
+                    .get(&k)
+                    .cloned()
+                    .ok_or_else(|| Error::Checkpoint(format!("optimizer state lacks {k}")))
             };
             let (m, v) = (get(format!("m.{}", s.name))?, get(format!("v.{}", s.name))?);
             if m.dims() != s.var.dims() || v.dims() != s.var.dims() {
-                return Err(Error::Checkpoint(format!("optimizer state of {} has the wrong shape", s.name)));
+                return Err(Error::Checkpoint(format!(
+                    "optimizer state of {} has the wrong shape",
+                    s.name
+                )));
             }
             s.m = m;
             s.v = v;
@@ -126,11 +146,20 @@ impl AdamW {
 
 /// Rescales all gradients so that their global ℓ₂ norm is at most `max_norm`; returns the norm
 /// before clipping (non-finite norms are returned unclipped so the caller can skip the update).
-pub fn clip_grad_norm<'a>(grads: &mut GradStore, vars: impl Iterator<Item = &'a Var> + Clone, max_norm: f64) -> Result<f64> {
+pub fn clip_grad_norm<'a>(
+    grads: &mut GradStore,
+    vars: impl Iterator<Item = &'a Var> + Clone,
+    max_norm: f64,
+) -> Result<f64> {
     let mut sq = 0.0f64;
     for var in vars.clone() {
         if let Some(g) = grads.get(var.as_tensor()) {
-            sq += f64::from(g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()?);
+            sq += f64::from(
+                g.sqr()?
+                    .sum_all()?
+                    .to_dtype(candle_core::DType::F32)?
+                    .to_scalar::<f32>()?,
+            );
         }
     }
     let norm = sq.sqrt();
@@ -155,7 +184,9 @@ mod tests {
     #[test]
     fn adamw_first_step_matches_closed_form() {
         let varmap = VarMap::new();
-        let x = varmap.get((2,), "x", Init::Const(1.0), DType::F32, &Device::Cpu).unwrap();
+        let x = varmap
+            .get((2,), "x", Init::Const(1.0), DType::F32, &Device::Cpu)
+            .unwrap();
         let mut opt = AdamW::new(&varmap, AdamWConfig::default()).unwrap();
         // Loss = Σ 3·x → grad 3; first Adam step moves by lr·(m̂/√v̂) = lr·sign(g).
         let loss = (x.affine(3.0, 0.0).unwrap()).sum_all().unwrap();
@@ -170,9 +201,16 @@ mod tests {
     #[test]
     fn clipping_bounds_the_global_norm() {
         let varmap = VarMap::new();
-        let a = varmap.get((1,), "a", Init::Const(0.0), DType::F32, &Device::Cpu).unwrap();
-        let b = varmap.get((1,), "b", Init::Const(0.0), DType::F32, &Device::Cpu).unwrap();
-        let loss = (a.affine(3.0, 0.0).unwrap() + b.affine(4.0, 0.0).unwrap()).unwrap().sum_all().unwrap();
+        let a = varmap
+            .get((1,), "a", Init::Const(0.0), DType::F32, &Device::Cpu)
+            .unwrap();
+        let b = varmap
+            .get((1,), "b", Init::Const(0.0), DType::F32, &Device::Cpu)
+            .unwrap();
+        let loss = (a.affine(3.0, 0.0).unwrap() + b.affine(4.0, 0.0).unwrap())
+            .unwrap()
+            .sum_all()
+            .unwrap();
         let mut grads = loss.backward().unwrap();
         let opt = AdamW::new(&varmap, AdamWConfig::default()).unwrap();
         let norm = clip_grad_norm(&mut grads, opt.vars(), 1.0).unwrap();

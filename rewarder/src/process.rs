@@ -71,14 +71,34 @@ struct Shared {
 
 /// Columns of the learner's metrics CSV.
 const CURVE_COLUMNS: [&str; 17] = [
-    "step", "time_s", "weights_version", "loss_total", "loss_match", "loss_rl", "kl", "clip_fraction",
-    "reward_total", "r_div", "r_safe", "r_tc", "r_lk", "r_pdms", "div_mean", "div_3s", "updates_per_s",
+    "step",
+    "time_s",
+    "weights_version",
+    "loss_total",
+    "loss_match",
+    "loss_rl",
+    "kl",
+    "clip_fraction",
+    "reward_total",
+    "r_div",
+    "r_safe",
+    "r_tc",
+    "r_lk",
+    "r_pdms",
+    "div_mean",
+    "div_3s",
+    "updates_per_s",
 ];
 
 pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
     let setup = args.model.load()?;
     let mut learner = match &args.resume {
-        Some(p) => Learner::resume(setup.padg.clone(), setup.anchors.clone(), setup.learner.clone(), p)?,
+        Some(p) => Learner::resume(
+            setup.padg.clone(),
+            setup.anchors.clone(),
+            setup.learner.clone(),
+            p,
+        )?,
         None => setup.new_learner()?,
     };
     let out_dir = args.session_dir.join("learner");
@@ -120,11 +140,16 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
     learner.bump_weights_version();
     publish_weights(&mut weights_pub, &learner)?;
     bus.ready()?;
-    tracing::info!(step = learner.step(), version = learner.weights_version(), "rewarder ready");
+    tracing::info!(
+        step = learner.step(),
+        version = learner.weights_version(),
+        "rewarder ready"
+    );
 
     let mut curves = Curves::new(&CURVE_COLUMNS);
     let started = Instant::now();
-    let mut window: std::collections::VecDeque<(Instant, usize)> = std::collections::VecDeque::new();
+    let mut window: std::collections::VecDeque<(Instant, usize)> =
+        std::collections::VecDeque::new();
     let mut failed = 0u64;
     let mut updates_here = 0u64;
     let result = loop {
@@ -135,10 +160,15 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
             break Ok(());
         }
         let (batch, ingest_stats) = {
-            let guard = shared.ingest.lock().map_err(|_| anyhow::anyhow!("ingest lock poisoned"))?;
+            let guard = shared
+                .ingest
+                .lock()
+                .map_err(|_| anyhow::anyhow!("ingest lock poisoned"))?;
             let (mut guard, _) = shared
                 .arrived
-                .wait_timeout_while(guard, Duration::from_millis(200), |i| i.len() < args.batch && !shared.stop.load(Ordering::SeqCst))
+                .wait_timeout_while(guard, Duration::from_millis(200), |i| {
+                    i.len() < args.batch && !shared.stop.load(Ordering::SeqCst)
+                })
                 .map_err(|_| anyhow::anyhow!("ingest lock poisoned"))?;
             if guard.len() < args.batch {
                 continue;
@@ -160,7 +190,7 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
             window.pop_front();
         }
         let (ups, sps) = rates(&window);
-        if learner.step() % args.publish_every.max(1) == 0 {
+        if learner.step().is_multiple_of(args.publish_every.max(1)) {
             learner.bump_weights_version();
             publish_weights(&mut weights_pub, &learner)?;
         }
@@ -172,7 +202,12 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
             failed_updates: failed,
             ingest: ingest_stats,
         };
-        publish_json(&mut metrics_pub, &metrics, learner.step(), learner.weights_version())?;
+        publish_json(
+            &mut metrics_pub,
+            &metrics,
+            learner.step(),
+            learner.weights_version(),
+        )?;
         let r = &report.rewards;
         curves.push(&[
             report.step as f64,
@@ -193,7 +228,7 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
             report.div.at_3s,
             ups,
         ])?;
-        if learner.step() % args.checkpoint_every.max(1) == 0 {
+        if learner.step().is_multiple_of(args.checkpoint_every.max(1)) {
             checkpoint(&learner, &curves, &out_dir)?;
         }
         tracing::info!(
@@ -207,7 +242,9 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
         );
     };
     shared.stop.store(true, Ordering::SeqCst);
-    let rx_result = rx.join().map_err(|_| anyhow::anyhow!("receive thread panicked"))?;
+    let rx_result = rx
+        .join()
+        .map_err(|_| anyhow::anyhow!("receive thread panicked"))?;
     checkpoint(&learner, &curves, &out_dir)?;
     if let Ok(ingest) = shared.ingest.lock() {
         tracing::info!(stats = ?ingest.stats, "rewarder stopped");
@@ -236,9 +273,27 @@ fn checkpoint(learner: &Learner, curves: &Curves, out_dir: &Path) -> anyhow::Res
     }
     curves.write_csv(&out_dir.join("metrics.csv"))?;
     let smooth = (curves.len() / 20).max(1);
-    curves.write_png(&out_dir.join("reward.png"), "mean reward per term", "step", &["reward_total", "r_div", "r_safe", "r_tc", "r_lk"], smooth)?;
-    curves.write_png(&out_dir.join("div.png"), "Div^(t) of the current modes", "step", &["div_mean", "div_3s"], smooth)?;
-    curves.write_png(&out_dir.join("loss.png"), "losses", "step", &["loss_total", "loss_match", "loss_rl"], smooth)?;
+    curves.write_png(
+        &out_dir.join("reward.png"),
+        "mean reward per term",
+        "step",
+        &["reward_total", "r_div", "r_safe", "r_tc", "r_lk"],
+        smooth,
+    )?;
+    curves.write_png(
+        &out_dir.join("div.png"),
+        "Div^(t) of the current modes",
+        "step",
+        &["div_mean", "div_3s"],
+        smooth,
+    )?;
+    curves.write_png(
+        &out_dir.join("loss.png"),
+        "losses",
+        "step",
+        &["loss_total", "loss_match", "loss_rl"],
+        smooth,
+    )?;
     Ok(())
 }
 
@@ -248,11 +303,20 @@ fn publish_weights(publisher: &mut Publisher, learner: &Learner) -> anyhow::Resu
     loan.header_mut().weights_version = learner.weights_version();
     loan.u8_mut("safetensors")?.copy_from_slice(&bytes);
     loan.send()?;
-    tracing::info!(version = learner.weights_version(), bytes = bytes.len(), "published weights");
+    tracing::info!(
+        version = learner.weights_version(),
+        bytes = bytes.len(),
+        "published weights"
+    );
     Ok(())
 }
 
-fn publish_json<T: Serialize>(publisher: &mut Publisher, value: &T, step: u64, version: u64) -> anyhow::Result<()> {
+fn publish_json<T: Serialize>(
+    publisher: &mut Publisher,
+    value: &T,
+    step: u64,
+    version: u64,
+) -> anyhow::Result<()> {
     let json = serde_json::to_vec(value)?;
     let mut loan = publisher.loan(&[TensorSpec::u8("json", &[json.len()])])?;
     loan.header_mut().weights_version = version;
@@ -263,7 +327,11 @@ fn publish_json<T: Serialize>(publisher: &mut Publisher, value: &T, step: u64, v
 }
 
 /// Receive loop: scene + plan → Ingest; publishes each accepted rollout's rewards.
-fn receive(shared: &Shared, cfg: &RewardConfig, ready: std::sync::mpsc::Sender<()>) -> anyhow::Result<()> {
+fn receive(
+    shared: &Shared,
+    cfg: &RewardConfig,
+    ready: std::sync::mpsc::Sender<()>,
+) -> anyhow::Result<()> {
     let bus = Bus::new("rewarder-rx")?;
     let mut scenes = bus.subscriber(&topics::SCENE)?;
     let mut plans = bus.subscriber(&topics::PLAN)?;
@@ -286,7 +354,10 @@ fn receive(shared: &Shared, cfg: &RewardConfig, ready: std::sync::mpsc::Sender<(
                 let header = *frame.header();
                 let mut ingest = lock(shared)?;
                 match ingest.push_plan(frame) {
-                    Ok(exp) => (header, Some(rewards::score_modes(cfg, &exp.reward_scene, &exp.modes))),
+                    Ok(exp) => (
+                        header,
+                        Some(rewards::score_modes(cfg, &exp.reward_scene, &exp.modes)),
+                    ),
                     Err(e) => {
                         tracing::debug!(error = %e, "plan not used");
                         (header, None)
@@ -303,7 +374,10 @@ fn receive(shared: &Shared, cfg: &RewardConfig, ready: std::sync::mpsc::Sender<(
 }
 
 fn lock(shared: &Shared) -> anyhow::Result<std::sync::MutexGuard<'_, Ingest>> {
-    shared.ingest.lock().map_err(|_| anyhow::anyhow!("ingest lock poisoned"))
+    shared
+        .ingest
+        .lock()
+        .map_err(|_| anyhow::anyhow!("ingest lock poisoned"))
 }
 
 /// The next valid frame copied out of shared memory; invalid ones are counted and skipped.
@@ -321,9 +395,16 @@ fn next(sub: &mut diver_bus::Subscriber, shared: &Shared) -> anyhow::Result<Opti
     }
 }
 
-fn publish_rewards(publisher: &mut Publisher, plan: &diver_bus::FrameHeader, rows: &[rewards::ModeReward]) -> anyhow::Result<()> {
+fn publish_rewards(
+    publisher: &mut Publisher,
+    plan: &diver_bus::FrameHeader,
+    rows: &[rewards::ModeReward],
+) -> anyhow::Result<()> {
     let json = serde_json::to_vec(&serde_json::json!({ "modes": rows }))?;
-    let mut loan = publisher.loan(&[TensorSpec::f32("rewards", &[rows.len(), REWARD_COLUMNS]), TensorSpec::u8("json", &[json.len()])])?;
+    let mut loan = publisher.loan(&[
+        TensorSpec::f32("rewards", &[rows.len(), REWARD_COLUMNS]),
+        TensorSpec::u8("json", &[json.len()]),
+    ])?;
     let h = loan.header_mut();
     h.frame_id = plan.frame_id;
     h.reply_to = plan.sequence;

@@ -9,9 +9,19 @@ use crate::geometry::Point;
 #[derive(Debug, thiserror::Error)]
 pub enum RolloutError {
     #[error("invalid {which} frame: {source}")]
-    Frame { which: &'static str, source: diver_bus::BusError },
-    #[error("plan (reply_to {reply_to}, frame {plan_frame}) does not answer scene (seq {scene_seq}, frame {scene_frame})")]
-    Unpaired { reply_to: u64, plan_frame: u64, scene_seq: u64, scene_frame: u64 },
+    Frame {
+        which: &'static str,
+        source: diver_bus::BusError,
+    },
+    #[error(
+        "plan (reply_to {reply_to}, frame {plan_frame}) does not answer scene (seq {scene_seq}, frame {scene_frame})"
+    )]
+    Unpaired {
+        reply_to: u64,
+        plan_frame: u64,
+        scene_seq: u64,
+        scene_frame: u64,
+    },
     #[error("inconsistent rollout: {0}")]
     Inconsistent(String),
 }
@@ -36,7 +46,9 @@ pub struct Rollout {
 }
 
 fn view<'a>(frame: &'a OwnedFrame, which: &'static str) -> Result<FrameView<'a>> {
-    frame.view(true).map_err(|source| RolloutError::Frame { which, source })
+    frame
+        .view(true)
+        .map_err(|source| RolloutError::Frame { which, source })
 }
 
 fn shape_err(which: &'static str) -> impl FnOnce(diver_bus::BusError) -> RolloutError {
@@ -60,13 +72,18 @@ impl Rollout {
             let s = view(&scene, "scene")?;
             let p = view(&plan, "plan")?;
             let modes = p.f32("modes").map_err(shape_err("plan"))?;
-            modes.expect_shape("modes", &[None, None, Some(2)]).map_err(shape_err("plan"))?;
+            modes
+                .expect_shape("modes", &[None, None, Some(2)])
+                .map_err(shape_err("plan"))?;
             let (m, t) = (modes.shape()[0], modes.shape()[1]);
             let chain = p.f32("chain").map_err(shape_err("plan"))?;
-            chain.expect_shape("chain", &[None, Some(m), Some(t), Some(2)]).map_err(shape_err("plan"))?;
-            let steps = chain.shape()[0].checked_sub(1).filter(|s| *s > 0).ok_or_else(|| {
-                RolloutError::Inconsistent("chain has no denoising step".into())
-            })?;
+            chain
+                .expect_shape("chain", &[None, Some(m), Some(t), Some(2)])
+                .map_err(shape_err("plan"))?;
+            let steps = chain.shape()[0]
+                .checked_sub(1)
+                .filter(|s| *s > 0)
+                .ok_or_else(|| RolloutError::Inconsistent("chain has no denoising step".into()))?;
             p.f32("log_probs")
                 .and_then(|l| l.expect_shape("log_probs", &[Some(steps), Some(m)]))
                 .map_err(shape_err("plan"))?;
@@ -84,13 +101,23 @@ impl Rollout {
                 ("prev_plan", &[Some(t), Some(2)]),
             ];
             for (name, shape) in checks {
-                s.f32(name).and_then(|v| v.expect_shape(name, shape)).map_err(shape_err("scene"))?;
+                s.f32(name)
+                    .and_then(|v| v.expect_shape(name, shape))
+                    .map_err(shape_err("scene"))?;
             }
-            s.i32("info").and_then(|v| v.expect_shape("info", &[Some(8)])).map_err(shape_err("scene"))?;
+            s.i32("info")
+                .and_then(|v| v.expect_shape("info", &[Some(8)]))
+                .map_err(shape_err("scene"))?;
             if m < 2 {
-                return Err(RolloutError::Inconsistent(format!("{m} modes: a group needs at least 2")));
+                return Err(RolloutError::Inconsistent(format!(
+                    "{m} modes: a group needs at least 2"
+                )));
             }
-            RolloutDims { modes: m, waypoints: t, steps }
+            RolloutDims {
+                modes: m,
+                waypoints: t,
+                steps,
+            }
         };
         Ok(Self { scene, plan, dims })
     }
@@ -106,7 +133,12 @@ impl Rollout {
     }
 
     fn plan_f32(&self, name: &str) -> Result<Vec<f32>> {
-        Ok(self.plan_view()?.f32(name).map_err(shape_err("plan"))?.data.to_vec())
+        Ok(self
+            .plan_view()?
+            .f32(name)
+            .map_err(shape_err("plan"))?
+            .data
+            .to_vec())
     }
 
     /// The M planned modes (metres, ego frame).
@@ -130,7 +162,12 @@ impl Rollout {
 
     /// Diffusion timesteps of the chain, [S+1].
     pub fn timesteps(&self) -> Result<Vec<i32>> {
-        Ok(self.plan_view()?.i32("timesteps").map_err(shape_err("plan"))?.data.to_vec())
+        Ok(self
+            .plan_view()?
+            .i32("timesteps")
+            .map_err(shape_err("plan"))?
+            .data
+            .to_vec())
     }
 
     /// Weights version the planner sampled with.

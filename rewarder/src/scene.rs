@@ -54,7 +54,12 @@ fn polylines(t: &HostTensor<f32>) -> Vec<Vec<Point>> {
     let p = t.shape.get(1).copied().unwrap_or(0).max(1);
     t.data
         .chunks_exact(3 * p)
-        .map(|line| line.chunks_exact(3).filter(|q| q[2] > 0.5).map(|q| [q[0], q[1]]).collect::<Vec<_>>())
+        .map(|line| {
+            line.chunks_exact(3)
+                .filter(|q| q[2] > 0.5)
+                .map(|q| [q[0], q[1]])
+                .collect::<Vec<_>>()
+        })
         .filter(|line| !line.is_empty())
         .collect()
 }
@@ -67,11 +72,22 @@ pub fn reward_scene(s: &SceneInputs, dt: f32) -> RewardScene {
         .chunks_exact(10)
         .filter(|a| a[8] > 0.5)
         .map(|a| Agent {
-            pose: OrientedBox { center: [a[0], a[1]], yaw: a[2], length: a[5], width: a[6] },
+            pose: OrientedBox {
+                center: [a[0], a[1]],
+                yaw: a[2],
+                length: a[5],
+                width: a[6],
+            },
             velocity: [a[3], a[4]],
         })
         .collect();
-    let prev_plan = s.prev_plan_valid.then(|| s.prev_plan.data.chunks_exact(2).map(|p| [p[0], p[1]]).collect());
+    let prev_plan = s.prev_plan_valid.then(|| {
+        s.prev_plan
+            .data
+            .chunks_exact(2)
+            .map(|p| [p[0], p[1]])
+            .collect()
+    });
     RewardScene {
         agents,
         lanes: polylines(&s.map_lanes),
@@ -90,5 +106,9 @@ pub fn reward_scene(s: &SceneInputs, dt: f32) -> RewardScene {
 pub fn references(s: &SceneInputs, n_valid: usize) -> (Vec<f32>, usize) {
     let k = s.ref_gts.shape.first().copied().unwrap_or(0);
     let n = n_valid.min(k);
-    if n == 0 { (s.gt.data.clone(), 1) } else { (s.ref_gts.data.clone(), n) }
+    if n == 0 {
+        (s.gt.data.clone(), 1)
+    } else {
+        (s.ref_gts.data.clone(), n)
+    }
 }

@@ -15,7 +15,12 @@ pub struct LrSchedule {
 
 impl Default for LrSchedule {
     fn default() -> Self {
-        Self { base_lr: 1e-4, warmup_steps: 20, decay_steps: 0, min_ratio: 0.1 }
+        Self {
+            base_lr: 1e-4,
+            warmup_steps: 20,
+            decay_steps: 0,
+            min_ratio: 0.1,
+        }
     }
 }
 
@@ -40,14 +45,22 @@ mod tests {
 
     #[test]
     fn warmup_then_cosine() {
-        let s = LrSchedule { base_lr: 1.0, warmup_steps: 4, decay_steps: 10, min_ratio: 0.1 };
+        let s = LrSchedule {
+            base_lr: 1.0,
+            warmup_steps: 4,
+            decay_steps: 10,
+            min_ratio: 0.1,
+        };
         assert_eq!(s.lr(0), 0.25);
         assert_eq!(s.lr(3), 1.0);
         assert!((s.lr(4) - 1.0).abs() < 1e-12);
         assert!((s.lr(9) - (0.1 + 0.9 * 0.5)).abs() < 1e-12);
         assert!((s.lr(14) - 0.1).abs() < 1e-12);
         assert!((s.lr(1000) - 0.1).abs() < 1e-12);
-        let constant = LrSchedule { decay_steps: 0, ..s };
+        let constant = LrSchedule {
+            decay_steps: 0,
+            ..s
+        };
         assert_eq!(constant.lr(500), 1.0);
     }
 }

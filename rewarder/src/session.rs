@@ -42,9 +42,13 @@ impl FrameSource for Vec<(String, OwnedFrame)> {
 
 /// Reads the exact-channel frames of `topics` from a session MCAP.
 pub fn read_frames(path: &Path, topics: &[String]) -> Result<Vec<(String, OwnedFrame)>> {
-    let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.to_path_buf(), source: e })?;
-    let stream = mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
-        .map_err(|e| Error::Session(format!("{}: {e}", path.display())))?;
+    let bytes = std::fs::read(path).map_err(|e| Error::Io {
+        path: path.to_path_buf(),
+        source: e,
+    })?;
+    let stream =
+        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
+            .map_err(|e| Error::Session(format!("{}: {e}", path.display())))?;
     let mut out = Vec::new();
     for msg in stream {
         let msg = match msg {
@@ -54,7 +58,9 @@ pub fn read_frames(path: &Path, topics: &[String]) -> Result<Vec<(String, OwnedF
                 break;
             }
         };
-        if msg.channel.message_encoding != FRAME_ENCODING || !topics.iter().any(|t| *t == msg.channel.topic) {
+        if msg.channel.message_encoding != FRAME_ENCODING
+            || !topics.iter().any(|t| *t == msg.channel.topic)
+        {
             continue;
         }
         if msg.data.len() < HEADER_BYTES {
@@ -77,7 +83,9 @@ pub fn imitation_scenes(frames: &[(String, OwnedFrame)]) -> (Vec<ImitationScene>
         if topic != "scene" {
             continue;
         }
-        let parsed = f.view(true).and_then(|v| Ok((scene::scene_inputs(&v)?, scene::n_ref_valid(&v)?)));
+        let parsed = f
+            .view(true)
+            .and_then(|v| Ok((scene::scene_inputs(&v)?, scene::n_ref_valid(&v)?)));
         match parsed {
             Ok(s) => out.push(s),
             Err(_) => rejected += 1,

@@ -48,13 +48,25 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &PathBuf) -> anyhow::Result<T
 
 impl ModelArgs {
     pub fn load(&self) -> anyhow::Result<Setup> {
-        let padg: PadgConfig = self.model_config.as_ref().map(read_json).transpose()?.unwrap_or_default();
-        let mut learner: LearnerConfig = self.learner_config.as_ref().map(read_json).transpose()?.unwrap_or_default();
+        let padg: PadgConfig = self
+            .model_config
+            .as_ref()
+            .map(read_json)
+            .transpose()?
+            .unwrap_or_default();
+        let mut learner: LearnerConfig = self
+            .learner_config
+            .as_ref()
+            .map(read_json)
+            .transpose()?
+            .unwrap_or_default();
         if let Some(lr) = self.lr {
             learner.schedule.base_lr = lr;
         }
         let anchors = match &self.anchors {
-            Some(p) => Anchors::load(p).with_context(|| format!("loading anchors {}", p.display()))?,
+            Some(p) => {
+                Anchors::load(p).with_context(|| format!("loading anchors {}", p.display()))?
+            }
             None => Anchors::default_fan(padg.modes, padg.horizon, padg.dt),
         };
         let init_weights = self
@@ -62,14 +74,25 @@ impl ModelArgs {
             .as_ref()
             .map(|p| std::fs::read(p).with_context(|| format!("reading {}", p.display())))
             .transpose()?;
-        Ok(Setup { padg, learner, anchors, init_weights, seed: self.seed })
+        Ok(Setup {
+            padg,
+            learner,
+            anchors,
+            init_weights,
+            seed: self.seed,
+        })
     }
 }
 
 impl Setup {
     /// A fresh learner from the seed, or from the initial weights when given.
     pub fn new_learner(&self) -> anyhow::Result<Learner> {
-        let mut l = Learner::new(self.padg.clone(), self.anchors.clone(), self.learner.clone(), self.seed)?;
+        let mut l = Learner::new(
+            self.padg.clone(),
+            self.anchors.clone(),
+            self.learner.clone(),
+            self.seed,
+        )?;
         if let Some(w) = &self.init_weights {
             l.load_initial_weights(w)?;
         }

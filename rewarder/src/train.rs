@@ -96,18 +96,28 @@ pub struct TrainSummary {
 
 fn bar(steps: u64, what: &str) -> ProgressBar {
     let pb = ProgressBar::new(steps);
-    let style = ProgressStyle::with_template("{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} {msg}")
-        .unwrap_or_else(|_| ProgressStyle::default_bar());
+    let style =
+        ProgressStyle::with_template("{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar());
     pb.set_style(style);
     pb.set_prefix(what.to_string());
     pb
 }
 
-fn session_frames(paths: &[PathBuf], topics: &[&str]) -> anyhow::Result<Vec<(String, diver_bus::OwnedFrame)>> {
+fn session_frames(
+    paths: &[PathBuf],
+    topics: &[&str],
+) -> anyhow::Result<Vec<(String, diver_bus::OwnedFrame)>> {
     let mut all = Vec::new();
     for p in paths {
-        let mut src = McapSession { path: p.clone(), topics: topics.iter().map(|t| t.to_string()).collect() };
-        all.extend(src.frames().with_context(|| format!("reading {}", p.display()))?);
+        let mut src = McapSession {
+            path: p.clone(),
+            topics: topics.iter().map(|t| t.to_string()).collect(),
+        };
+        all.extend(
+            src.frames()
+                .with_context(|| format!("reading {}", p.display()))?,
+        );
     }
     Ok(all)
 }
@@ -117,24 +127,37 @@ fn session_frames(paths: &[PathBuf], topics: &[&str]) -> anyhow::Result<Vec<(Str
 fn uniform_scenes(scenes: Vec<ImitationScene>) -> Vec<ImitationScene> {
     let mut groups: BTreeMap<Vec<usize>, Vec<ImitationScene>> = BTreeMap::new();
     for s in scenes {
-        let key = [&s.0.agents.shape, &s.0.map_lanes.shape, &s.0.map_edges.shape, &s.0.ref_gts.shape]
-            .iter()
-            .flat_map(|v| v.iter().copied())
-            .chain(s.0.cameras.shape.iter().copied())
-            .collect();
+        let key = [
+            &s.0.agents.shape,
+            &s.0.map_lanes.shape,
+            &s.0.map_edges.shape,
+            &s.0.ref_gts.shape,
+        ]
+        .iter()
+        .flat_map(|v| v.iter().copied())
+        .chain(s.0.cameras.shape.iter().copied())
+        .collect();
         groups.entry(key).or_default().push(s);
     }
     let n_groups = groups.len();
-    let best = groups.into_values().max_by_key(Vec::len).unwrap_or_default();
+    let best = groups
+        .into_values()
+        .max_by_key(Vec::len)
+        .unwrap_or_default();
     if n_groups > 1 {
-        tracing::warn!(groups = n_groups, kept = best.len(), "scenes of different sizes: training on the largest group");
+        tracing::warn!(
+            groups = n_groups,
+            kept = best.len(),
+            "scenes of different sizes: training on the largest group"
+        );
     }
     best
 }
 
 fn write_weights(learner: &Learner, out: &Path) -> anyhow::Result<PathBuf> {
     let path = out.join("weights.safetensors");
-    std::fs::write(&path, learner.weights_safetensors()?).with_context(|| format!("writing {}", path.display()))?;
+    std::fs::write(&path, learner.weights_safetensors()?)
+        .with_context(|| format!("writing {}", path.display()))?;
     learner.save_checkpoint(&out.join("checkpoints"))?;
     Ok(path)
 }
@@ -149,20 +172,37 @@ pub fn train_il(args: &TrainIlArgs) -> anyhow::Result<TrainSummary> {
 }
 
 /// `diver train il` on scenes from any source (e.g. expert-driven worlds run in-process).
-pub fn train_il_on(args: &TrainIlArgs, scenes: Vec<ImitationScene>) -> anyhow::Result<TrainSummary> {
+pub fn train_il_on(
+    args: &TrainIlArgs,
+    scenes: Vec<ImitationScene>,
+) -> anyhow::Result<TrainSummary> {
     let mut setup = args.model.load()?;
     if setup.learner.schedule.decay_steps == 0 {
-        setup.learner.schedule.decay_steps = args.steps.saturating_sub(setup.learner.schedule.warmup_steps);
+        setup.learner.schedule.decay_steps = args
+            .steps
+            .saturating_sub(setup.learner.schedule.warmup_steps);
     }
     let mut scenes = uniform_scenes(scenes);
-    anyhow::ensure!(scenes.len() >= 2, "need at least 2 scenes, got {}", scenes.len());
+    anyhow::ensure!(
+        scenes.len() >= 2,
+        "need at least 2 scenes, got {}",
+        scenes.len()
+    );
     let mut rng = ChaCha8Rng::seed_from_u64(args.model.seed);
     scenes.shuffle(&mut rng);
     let n_val = ((scenes.len() as f64 * args.val_fraction).round() as usize).min(scenes.len() - 1);
     let val: Vec<ImitationScene> = scenes.drain(..n_val).collect();
     let mut learner = setup.new_learner()?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let mut curves = Curves::new(&["step", "loss", "loss_imitation", "loss_score", "val_loss", "lr"]);
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let mut curves = Curves::new(&[
+        "step",
+        "loss",
+        "loss_imitation",
+        "loss_score",
+        "val_loss",
+        "lr",
+    ]);
     let pb = bar(args.steps, "train il");
     let mut order: Vec<usize> = (0..scenes.len()).collect();
     let mut cursor = order.len();
@@ -172,27 +212,53 @@ pub fn train_il_on(args: &TrainIlArgs, scenes: Vec<ImitationScene>) -> anyhow::R
             order.shuffle(&mut rng);
             cursor = 0;
         }
-        let batch: Vec<ImitationScene> = order[cursor..(cursor + args.batch).min(order.len())].iter().map(|&i| scenes[i].clone()).collect();
+        let batch: Vec<ImitationScene> = order[cursor..(cursor + args.batch).min(order.len())]
+            .iter()
+            .map(|&i| scenes[i].clone())
+            .collect();
         cursor += args.batch;
         let r = learner.imitation_update(&batch, args.loss)?;
         if step == 0 {
             first = r.loss_imitation;
         }
         last = r.loss_imitation;
-        if !val.is_empty() && (step % args.eval_every.max(1) == 0 || step + 1 == args.steps) {
-            let chunk: Vec<ImitationScene> = val.iter().take(args.batch.max(1) * 2).cloned().collect();
+        if !val.is_empty()
+            && (step.is_multiple_of(args.eval_every.max(1)) || step + 1 == args.steps)
+        {
+            let chunk: Vec<ImitationScene> =
+                val.iter().take(args.batch.max(1) * 2).cloned().collect();
             val_loss = f64::from(learner.imitation_loss(&chunk, args.loss)?);
         }
-        curves.push(&[step as f64, f64::from(r.loss_total), f64::from(r.loss_imitation), f64::from(r.loss_score), val_loss, r.lr])?;
+        curves.push(&[
+            step as f64,
+            f64::from(r.loss_total),
+            f64::from(r.loss_imitation),
+            f64::from(r.loss_score),
+            val_loss,
+            r.lr,
+        ])?;
         pb.set_message(format!("loss {:.4} val {:.4}", r.loss_imitation, val_loss));
         pb.inc(1);
     }
     pb.finish();
     curves.write_csv(&args.out.join("il_curves.csv"))?;
     let smooth = (curves.len() / 50).max(1);
-    curves.write_png(&args.out.join("il_loss.png"), "imitation loss", "step", &["loss_imitation", "val_loss"], smooth)?;
+    curves.write_png(
+        &args.out.join("il_loss.png"),
+        "imitation loss",
+        "step",
+        &["loss_imitation", "val_loss"],
+        smooth,
+    )?;
     let weights = write_weights(&learner, &args.out)?;
-    Ok(TrainSummary { steps: args.steps, scenes: scenes.len() + val.len(), rejected_frames: 0, first_loss: first, last_loss: last, weights })
+    Ok(TrainSummary {
+        steps: args.steps,
+        scenes: scenes.len() + val.len(),
+        rejected_frames: 0,
+        first_loss: first,
+        last_loss: last,
+        weights,
+    })
 }
 
 /// `diver train anchors`: k-means over the GTs of recorded scenes.
@@ -224,25 +290,62 @@ pub fn train_grpo(args: &TrainGrpoArgs) -> anyhow::Result<TrainSummary> {
     let frames = session_frames(&args.session, &["scene", "plan"])?;
     let (scenes, rejected_scenes) = session::imitation_scenes(&frames);
     let scenes = uniform_scenes(scenes);
-    let recorded = if args.recorded_plans { session::rollouts(frames, setup.padg.dt) } else { (Vec::new(), 0) };
-    setup.learner.grpo.samplings = if args.recorded_plans { 1 } else { args.samplings.max(1) };
+    let recorded = if args.recorded_plans {
+        session::rollouts(frames, setup.padg.dt)
+    } else {
+        (Vec::new(), 0)
+    };
+    setup.learner.grpo.samplings = if args.recorded_plans {
+        1
+    } else {
+        args.samplings.max(1)
+    };
     let mut learner = setup.new_learner()?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     anyhow::ensure!(
-        if args.recorded_plans { !recorded.0.is_empty() } else { !scenes.is_empty() },
+        if args.recorded_plans {
+            !recorded.0.is_empty()
+        } else {
+            !scenes.is_empty()
+        },
         "the session holds no usable {}",
-        if args.recorded_plans { "scene + plan pairs" } else { "scenes" }
+        if args.recorded_plans {
+            "scene + plan pairs"
+        } else {
+            "scenes"
+        }
     );
-    let mut curves = Curves::new(&["step", "loss", "loss_rl", "loss_match", "kl", "clip_fraction", "reward", "r_div", "r_safe", "r_tc", "r_lk", "div_mean"]);
+    let mut curves = Curves::new(&[
+        "step",
+        "loss",
+        "loss_rl",
+        "loss_match",
+        "kl",
+        "clip_fraction",
+        "reward",
+        "r_div",
+        "r_safe",
+        "r_tc",
+        "r_lk",
+        "div_mean",
+    ]);
     let mut rng = ChaCha8Rng::seed_from_u64(args.model.seed ^ 0x6772_706f);
     let pb = bar(args.steps, "train grpo");
     let (mut first, mut last) = (f32::NAN, f32::NAN);
     for step in 0..args.steps {
         let batch = if args.recorded_plans {
-            let idx: Vec<usize> = (0..recorded.0.len()).collect::<Vec<_>>().choose_multiple(&mut rng, args.batch).copied().collect();
+            let idx: Vec<usize> = (0..recorded.0.len())
+                .collect::<Vec<_>>()
+                .choose_multiple(&mut rng, args.batch)
+                .copied()
+                .collect();
             idx.iter().map(|&i| recorded.0[i].clone()).collect()
         } else {
-            let chosen: Vec<ImitationScene> = scenes.choose_multiple(&mut rng, args.batch).cloned().collect();
+            let chosen: Vec<ImitationScene> = scenes
+                .choose_multiple(&mut rng, args.batch)
+                .cloned()
+                .collect();
             learner.sample_rollouts(&chosen, args.samplings.max(1))?
         };
         let r = learner.grpo_update(&batch)?;
@@ -265,15 +368,36 @@ pub fn train_grpo(args: &TrainGrpoArgs) -> anyhow::Result<TrainSummary> {
             f64::from(w.lk),
             r.div.mean,
         ])?;
-        pb.set_message(format!("reward {:.3} div {:.3} kl {:.4}", w.total, r.div.mean, r.grpo.kl));
+        pb.set_message(format!(
+            "reward {:.3} div {:.3} kl {:.4}",
+            w.total, r.div.mean, r.grpo.kl
+        ));
         pb.inc(1);
     }
     pb.finish();
     curves.write_csv(&args.out.join("grpo_curves.csv"))?;
     let smooth = (curves.len() / 20).max(1);
-    curves.write_png(&args.out.join("grpo_reward.png"), "mean reward per term", "step", &["reward", "r_div", "r_safe", "r_tc", "r_lk"], smooth)?;
-    curves.write_png(&args.out.join("grpo_div.png"), "Div^(t)", "step", &["div_mean"], smooth)?;
-    curves.write_png(&args.out.join("grpo_loss.png"), "losses", "step", &["loss", "loss_rl", "loss_match", "kl"], smooth)?;
+    curves.write_png(
+        &args.out.join("grpo_reward.png"),
+        "mean reward per term",
+        "step",
+        &["reward", "r_div", "r_safe", "r_tc", "r_lk"],
+        smooth,
+    )?;
+    curves.write_png(
+        &args.out.join("grpo_div.png"),
+        "Div^(t)",
+        "step",
+        &["div_mean"],
+        smooth,
+    )?;
+    curves.write_png(
+        &args.out.join("grpo_loss.png"),
+        "losses",
+        "step",
+        &["loss", "loss_rl", "loss_match", "kl"],
+        smooth,
+    )?;
     let weights = write_weights(&learner, &args.out)?;
     Ok(TrainSummary {
         steps: args.steps,

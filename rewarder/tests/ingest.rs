@@ -6,13 +6,32 @@ mod common;
 use diver_rewarder::frames::{PlanParts, plan_frame, scene_frame};
 use diver_rewarder::ingest::Ingest;
 
-fn plan_for(exp: &diver_rewarder::experience::Experience, seq: u64, scene_seq: u64, world: u64, poison: bool) -> diver_bus::OwnedFrame {
+fn plan_for(
+    exp: &diver_rewarder::experience::Experience,
+    seq: u64,
+    scene_seq: u64,
+    world: u64,
+    poison: bool,
+) -> diver_bus::OwnedFrame {
     let (m, t, _) = exp.dims();
-    let mut modes: Vec<f32> = exp.modes.iter().flatten().flat_map(|p| [p[0], p[1]]).collect();
+    let mut modes: Vec<f32> = exp
+        .modes
+        .iter()
+        .flatten()
+        .flat_map(|p| [p[0], p[1]])
+        .collect();
     if poison {
         modes[3] = f32::NAN;
     }
-    let parts = PlanParts { modes: &modes, chain: &exp.chain, log_probs: &exp.log_probs, timesteps: &exp.timesteps, m, t, weights_version: 0 };
+    let parts = PlanParts {
+        modes: &modes,
+        chain: &exp.chain,
+        log_probs: &exp.log_probs,
+        timesteps: &exp.timesteps,
+        m,
+        t,
+        weights_version: 0,
+    };
     plan_frame(&parts, seq, scene_seq, world).unwrap()
 }
 
@@ -31,7 +50,11 @@ fn nan_frames_are_rejected_and_ingest_continues() {
 
     // A good scene answered by a NaN plan: rejected, and the scene is consumed.
     ingest.push_scene(scene_frame(&scenes[0].0, 6, 1, 0).unwrap());
-    assert!(ingest.push_plan(plan_for(&rollouts[0], 0, 1, 0, true)).is_err());
+    assert!(
+        ingest
+            .push_plan(plan_for(&rollouts[0], 0, 1, 0, true))
+            .is_err()
+    );
     assert_eq!(ingest.stats.rejected, 2);
     assert!(ingest.is_empty());
 
@@ -45,10 +68,17 @@ fn nan_frames_are_rejected_and_ingest_continues() {
         assert_eq!(exp.chain, r.chain);
     }
     // A plan whose scene never came is counted as unpaired.
-    assert!(ingest.push_plan(plan_for(&rollouts[0], 99, 12345, 1, false)).is_err());
+    assert!(
+        ingest
+            .push_plan(plan_for(&rollouts[0], 99, 12345, 1, false))
+            .is_err()
+    );
     assert_eq!(ingest.stats.unpaired, 1);
     // Capacity 2: three accepted, the oldest dropped and counted as skipped.
-    assert_eq!((ingest.stats.accepted, ingest.stats.skipped, ingest.len()), (3, 1, 2));
+    assert_eq!(
+        (ingest.stats.accepted, ingest.stats.skipped, ingest.len()),
+        (3, 1, 2)
+    );
     let batch = ingest.take(2);
     assert_eq!(batch[1].modes, rollouts[2].modes);
     // The rollouts read back from frames train like the originals.

@@ -26,10 +26,22 @@ fn recomputed_log_probs_match_the_sampler_and_kl_starts_at_zero() {
     let mismatch = l.log_prob_mismatch(&rollouts).unwrap();
     assert!(mismatch < 1e-6, "mean squared log-prob mismatch {mismatch}");
     // …and agree with Padg::chain_log_prob.
-    let padg = l.padg_chain_log_prob(&rollouts).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let padg = l
+        .padg_chain_log_prob(&rollouts)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     let published: Vec<f32> = {
         let (m, _, s) = rollouts[0].dims();
-        (0..s).flat_map(|si| rollouts.iter().map(move |e| (0..m).map(|mi| e.log_probs[si * m + mi]).sum::<f32>())).collect()
+        (0..s)
+            .flat_map(|si| {
+                rollouts
+                    .iter()
+                    .map(move |e| (0..m).map(|mi| e.log_probs[si * m + mi]).sum::<f32>())
+            })
+            .collect()
     };
     for (a, b) in padg.iter().zip(&published) {
         assert!((a - b).abs() < 1e-3 * (1.0 + b.abs()), "{a} vs {b}");
@@ -38,11 +50,18 @@ fn recomputed_log_probs_match_the_sampler_and_kl_starts_at_zero() {
     let report = l2.grpo_update(&rollouts[..2]).unwrap();
     // π_θ = π_ref before the first update: the KL term is exactly zero, ratios are one.
     assert_eq!(report.grpo.kl, 0.0);
-    assert!((report.grpo.ratio_mean - 1.0).abs() < 1e-4, "{}", report.grpo.ratio_mean);
+    assert!(
+        (report.grpo.ratio_mean - 1.0).abs() < 1e-4,
+        "{}",
+        report.grpo.ratio_mean
+    );
     assert_eq!(report.grpo.clip_fraction, 0.0);
     assert!(report.loss_total.is_finite());
     let second = l2.grpo_update(&rollouts[2..]).unwrap();
-    assert!(second.grpo.kl > 0.0, "after one update π_θ moved away from π_ref");
+    assert!(
+        second.grpo.kl > 0.0,
+        "after one update π_θ moved away from π_ref"
+    );
 }
 
 #[test]
@@ -51,7 +70,8 @@ fn imitation_updates_reduce_the_matching_loss() {
     let scenes = common::scenes(2, 20);
     let before = l.imitation_loss(&scenes, ImitationKind::Matching).unwrap();
     for _ in 0..15 {
-        l.imitation_update(&scenes, ImitationKind::Matching).unwrap();
+        l.imitation_update(&scenes, ImitationKind::Matching)
+            .unwrap();
     }
     let after = l.imitation_loss(&scenes, ImitationKind::Matching).unwrap();
     assert!(after < before, "matching loss {before} → {after}");
@@ -72,16 +92,19 @@ fn checkpoint_resumes_bit_identically() {
     let ck = a.save_checkpoint(&dir).unwrap();
     for _ in 0..2 {
         a.grpo_update(&rollouts).unwrap();
-        a.imitation_update(&scenes, ImitationKind::Matching).unwrap();
+        a.imitation_update(&scenes, ImitationKind::Matching)
+            .unwrap();
     }
     let cfg = a.model_config().clone();
     let anchors = diver_padg::Anchors::default_fan(cfg.modes, cfg.horizon, cfg.dt);
-    let mut b = diver_rewarder::learner::Learner::resume(cfg, anchors, a.config().clone(), &dir).unwrap();
+    let mut b =
+        diver_rewarder::learner::Learner::resume(cfg, anchors, a.config().clone(), &dir).unwrap();
     assert!(ck.ends_with("step-00000002"));
     assert_eq!((b.step(), b.weights_version()), (2, 1));
     for _ in 0..2 {
         b.grpo_update(&rollouts).unwrap();
-        b.imitation_update(&scenes, ImitationKind::Matching).unwrap();
+        b.imitation_update(&scenes, ImitationKind::Matching)
+            .unwrap();
     }
     assert_eq!(a.step(), b.step());
     let (wa, wb) = (weights(&a), weights(&b));

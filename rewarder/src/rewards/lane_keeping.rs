@@ -35,7 +35,10 @@ mod tests {
     fn run_length_rule() {
         let lanes = vec![vec![[-10.0, 0.0], [100.0, 0.0]]];
         let at = |ys: &[f32]| -> Vec<Point> {
-            ys.iter().enumerate().map(|(k, y)| [k as f32 * 2.0, *y]).collect()
+            ys.iter()
+                .enumerate()
+                .map(|(k, y)| [k as f32 * 2.0, *y])
+                .collect()
         };
         // 0.5 exactly is not "> τ": arr = [0,1,1,0,1,1,1,1] → l = 4 ≤ δ → r = 1.
         let t = at(&[0.5, 0.6, 2.0, 0.1, 0.9, 1.0, 3.0, 0.7]);

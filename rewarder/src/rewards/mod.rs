@@ -95,7 +95,11 @@ impl ModeReward {
 }
 
 /// Rewards of all M modes of one scene (`modes[m]` has T waypoints).
-pub fn score_modes(cfg: &RewardConfig, scene: &RewardScene, modes: &[Vec<Point>]) -> Vec<ModeReward> {
+pub fn score_modes(
+    cfg: &RewardConfig,
+    scene: &RewardScene,
+    modes: &[Vec<Point>],
+) -> Vec<ModeReward> {
     let div = diversity::per_mode(modes);
     let progress_ref = pdms::max_progress(scene, modes);
     modes
@@ -116,7 +120,16 @@ pub fn score_modes(cfg: &RewardConfig, scene: &RewardScene, modes: &[Vec<Point>]
                 + cfg.lambda_tc * tc
                 + cfg.lambda_lk * lk
                 + cfg.lambda_pdms * pdms;
-            ModeReward { div, safe, tc, lk, pdms, total, lk_run, pdms_components }
+            ModeReward {
+                div,
+                safe,
+                tc,
+                lk,
+                pdms,
+                total,
+                lk_run,
+                pdms_components,
+            }
         })
         .collect()
 }
@@ -127,7 +140,10 @@ mod tests {
 
     #[test]
     fn total_is_the_weighted_sum() {
-        let cfg = RewardConfig { lambda_pdms: 0.2, ..RewardConfig::default() };
+        let cfg = RewardConfig {
+            lambda_pdms: 0.2,
+            ..RewardConfig::default()
+        };
         let scene = RewardScene {
             lanes: vec![vec![[-10.0, 0.0], [50.0, 0.0]]],
             edges: vec![vec![[-10.0, -1.5], [50.0, -1.5]]],

@@ -105,7 +105,12 @@ fn wrap(a: f32) -> f32 {
 }
 
 /// All sub-metrics of one mode; `progress_ref` is [`max_progress`] of its group.
-pub fn components(cfg: &PdmsConfig, scene: &RewardScene, traj: &[Point], progress_ref: f32) -> PdmsComponents {
+pub fn components(
+    cfg: &PdmsConfig,
+    scene: &RewardScene,
+    traj: &[Point],
+    progress_ref: f32,
+) -> PdmsComponents {
     let yaws = headings(traj);
     let ego_at = |k: usize, center: Point| OrientedBox {
         center,
@@ -121,8 +126,10 @@ pub fn components(cfg: &PdmsConfig, scene: &RewardScene, traj: &[Point], progres
     let mut path = vec![[0.0, 0.0]];
     path.extend_from_slice(traj);
     let crosses_edge = scene.edges.iter().any(|e| {
-        path.windows(2).any(|s| e.windows(2).any(|w| segments_intersect(s[0], s[1], w[0], w[1])))
-            || (0..traj.len()).any(|k| ego_at(k, traj[k]).crosses_polyline(e))
+        path.windows(2).any(|s| {
+            e.windows(2)
+                .any(|w| segments_intersect(s[0], s[1], w[0], w[1]))
+        }) || (0..traj.len()).any(|k| ego_at(k, traj[k]).crosses_polyline(e))
     });
     let off_lanes = !scene.lanes.is_empty()
         && traj.iter().any(|p| {
@@ -137,7 +144,10 @@ pub fn components(cfg: &PdmsConfig, scene: &RewardScene, traj: &[Point], progres
 
     // Velocities by finite differences, the first from the origin; v₋₁ is the ego's own speed.
     let dt = scene.dt.max(1e-3);
-    let vel: Vec<Point> = path.windows(2).map(|s| [(s[1][0] - s[0][0]) / dt, (s[1][1] - s[0][1]) / dt]).collect();
+    let vel: Vec<Point> = path
+        .windows(2)
+        .map(|s| [(s[1][0] - s[0][0]) / dt, (s[1][1] - s[0][1]) / dt])
+        .collect();
 
     let steps = (cfg.ttc_horizon / cfg.ttc_step.max(1e-3)).round() as usize;
     let ttc = !(0..traj.len()).any(|k| {
@@ -182,7 +192,13 @@ pub fn components(cfg: &PdmsConfig, scene: &RewardScene, traj: &[Point], progres
     }
 
     let b = |x: bool| if x { 1.0 } else { 0.0 };
-    PdmsComponents { nc: b(nc), dac: b(dac), ttc: b(ttc), ep, comfort: b(comfortable) }
+    PdmsComponents {
+        nc: b(nc),
+        dac: b(dac),
+        ttc: b(ttc),
+        ep,
+        comfort: b(comfortable),
+    }
 }
 
 #[cfg(test)]
@@ -193,7 +209,10 @@ mod tests {
     fn road() -> RewardScene {
         RewardScene {
             lanes: vec![vec![[-10.0, 0.0], [100.0, 0.0]]],
-            edges: vec![vec![[-10.0, -2.0], [100.0, -2.0]], vec![[-10.0, 5.0], [100.0, 5.0]]],
+            edges: vec![
+                vec![[-10.0, -2.0], [100.0, -2.0]],
+                vec![[-10.0, 5.0], [100.0, 5.0]],
+            ],
             ego_speed: 10.0,
             ego_length: 4.0,
             ego_width: 1.8,
@@ -212,7 +231,16 @@ mod tests {
     fn clean_cruise_scores_one() {
         let scene = road();
         let c = components(&PdmsConfig::default(), &scene, &cruise(), 30.0);
-        assert_eq!(c, PdmsComponents { nc: 1.0, dac: 1.0, ttc: 1.0, ep: 1.0, comfort: 1.0 });
+        assert_eq!(
+            c,
+            PdmsComponents {
+                nc: 1.0,
+                dac: 1.0,
+                ttc: 1.0,
+                ep: 1.0,
+                comfort: 1.0
+            }
+        );
         assert_eq!(c.score(), 1.0);
         // Half the best progress: EP = 0.5 → (5 + 2 + 2.5)/12.
         let c = components(&PdmsConfig::default(), &scene, &cruise(), 60.0);
@@ -226,7 +254,12 @@ mod tests {
         let mut scene = road();
         // A stopped car at x = 20: ego boxes at x = 20 overlap it → NC = 0 (and TTC = 0).
         scene.agents.push(Agent {
-            pose: OrientedBox { center: [20.0, 0.0], yaw: 0.0, length: 4.0, width: 1.8 },
+            pose: OrientedBox {
+                center: [20.0, 0.0],
+                yaw: 0.0,
+                length: 4.0,
+                width: 1.8,
+            },
             velocity: [0.0, 0.0],
         });
         let c = components(&cfg, &scene, &cruise(), 30.0);
@@ -235,13 +268,19 @@ mod tests {
         // The same car at x = 35.5, stopping at x = 27.5 (boxes 4 m apart): no collision, but
         // projected at 10 m/s for 1 s the ego reaches it → TTC = 0 only.
         scene.agents[0].pose.center = [35.5, 0.0];
-        let stop: Vec<Point> = [5.0, 10.0, 15.0, 20.0, 25.0, 27.5].iter().map(|x| [*x, 0.0]).collect();
+        let stop: Vec<Point> = [5.0, 10.0, 15.0, 20.0, 25.0, 27.5]
+            .iter()
+            .map(|x| [*x, 0.0])
+            .collect();
         let c = components(&cfg, &scene, &stop, 30.0);
         assert_eq!((c.nc, c.ttc, c.dac), (1.0, 0.0, 1.0));
         // Swerving across the right road edge → DAC = 0; a 10 m/s² brake → comfort 0.
         let off: Vec<Point> = (1..=6).map(|k| [5.0 * k as f32, -0.6 * k as f32]).collect();
         assert_eq!(components(&cfg, &road(), &off, 30.0).dac, 0.0);
-        let brake: Vec<Point> = [5.0, 7.5, 7.5, 7.5, 7.5, 7.5].iter().map(|x| [*x, 0.0]).collect();
+        let brake: Vec<Point> = [5.0, 7.5, 7.5, 7.5, 7.5, 7.5]
+            .iter()
+            .map(|x| [*x, 0.0])
+            .collect();
         assert_eq!(components(&cfg, &road(), &brake, 30.0).comfort, 0.0);
         assert_eq!(components(&cfg, &road(), &cruise(), 30.0).comfort, 1.0);
     }

@@ -1,0 +1,17 @@
+//! `cargo run -p diver-rewarder --example bench_learner -- [--json]`: the learner benchmark
+//! without the `diver` binary.
+
+use clap::Parser;
+use diver_rewarder::bench::{BenchArgs, bench, print_report};
+
+#[derive(Parser)]
+struct Cli {
+    #[command(flatten)]
+    bench: BenchArgs,
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    let report = bench(&cli.bench)?;
+    print_report(&report, cli.bench.json)
+}
