@@ -25,6 +25,10 @@ pub struct GrpoConfig {
     pub beta: f32,
     /// ε of the advantage normalisation (keeps constant-reward groups at A = 0).
     pub adv_eps: f32,
+    /// L_match is in m² (tens from a random initialisation), L_RL is O(1). Default 0: the
+    /// online learner is meant to start from imitation weights (`--init-weights`); from a
+    /// random init even λ_match = 0.02 pulls the modes onto the references faster than GRPO
+    /// spreads them and the reward falls (measured, see the report). Set > 0 to keep it.
     pub lambda_match: f32,
     pub lambda_rl: f32,
     /// Repeated samplings G per scene (group size M·G); the online learner sees G = 1.

@@ -47,8 +47,10 @@ pub struct LearnerConfig {
     pub schedule: LrSchedule,
     /// Global ℓ₂ norm the gradients are clipped to.
     pub max_grad_norm: f64,
-    /// Weight of the mode-score cross-entropy.
+    /// Weight of the mode-score cross-entropy in GRPO updates (0: not computed).
     pub score_weight: f32,
+    /// Weight of the mode-score cross-entropy in imitation updates.
+    pub imitation_score_weight: f32,
     /// The planner's stochastic sampler (must match it: σ of every step comes from here).
     pub sampler: SamplerConfig,
 }
@@ -61,7 +63,8 @@ impl Default for LearnerConfig {
             adamw: AdamWConfig::default(),
             schedule: LrSchedule::default(),
             max_grad_norm: 1.0,
-            score_weight: 0.1,
+            score_weight: 0.0,
+            imitation_score_weight: 0.1,
             sampler: SamplerConfig {
                 eta: 1.0,
                 ..SamplerConfig::default()
@@ -458,7 +461,13 @@ impl Learner {
             .iter()
             .map(|e| (e.scene.clone(), e.n_ref_valid))
             .collect();
-        let (l_match, l_score) = self.matching_terms(&ctx, &imitation)?;
+        let (l_match, l_score) = if self.cfg.grpo.lambda_match > 0.0 || self.cfg.score_weight > 0.0
+        {
+            self.matching_terms(&ctx, &imitation)?
+        } else {
+            let zero = Tensor::new(0f32, &self.device)?;
+            (zero.clone(), zero)
+        };
         let total = (grpo::total_loss(&self.cfg.grpo, &l_match, &l_rl)?
             + l_score.affine(f64::from(self.cfg.score_weight), 0.0)?)?;
 
@@ -498,7 +507,8 @@ impl Learner {
             ImitationKind::Matching => self.matching_terms(&ctx, scenes)?,
             ImitationKind::L1 => self.baseline_terms(&ctx, scenes)?,
         };
-        let total = (&l_imitation + l_score.affine(f64::from(self.cfg.score_weight), 0.0)?)?;
+        let total =
+            (&l_imitation + l_score.affine(f64::from(self.cfg.imitation_score_weight), 0.0)?)?;
         let (lr, grad_norm) = self.apply_gradients(&total)?;
         Ok(ImitationReport {
             step: self.step(),
