@@ -19,7 +19,10 @@ fn main() -> anyhow::Result<()> {
     let anchors = Anchors::default_fan(cfg.modes, cfg.horizon, cfg.dt);
     let mut lc = LearnerConfig::default();
     lc.grpo.samplings = 2;
-    lc.schedule.base_lr = 3e-4;
+    lc.schedule.base_lr = std::env::var("LR")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1e-4);
     // Optional third argument: λ_match (0 = pure GRPO).
     if let Some(l) = args.next() {
         lc.grpo.lambda_match = l.parse()?;
