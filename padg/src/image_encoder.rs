@@ -50,9 +50,9 @@ impl ImageEncoder {
     /// `images`: `[N, 3, H, W]` → one [`FeatureLevel`] per stride in
     /// [`PadgConfig::FEATURE_STRIDES`].
     pub fn forward(&self, images: &Tensor) -> Result<Vec<FeatureLevel>> {
-        let s1 = self.stages[0].forward(images)?.silu()?;
-        let s2 = self.stages[1].forward(&s1)?.silu()?;
-        let s3 = self.stages[2].forward(&s2)?.silu()?;
+        let s1 = conv3x3_s2(images, &self.stages[0])?.silu()?;
+        let s2 = conv3x3_s2(&s1, &self.stages[1])?.silu()?;
+        let s3 = conv3x3_s2(&s2, &self.stages[2])?.silu()?;
         [(&s2, &self.proj[0]), (&s3, &self.proj[1])]
             .into_iter()
             .zip(PadgConfig::FEATURE_STRIDES)
@@ -64,4 +64,44 @@ impl ImageEncoder {
             })
             .collect()
     }
+}
+
+/// A 3×3, stride-2, pad-1 convolution as im2col + one matmul: candle 0.11's CPU `conv2d` is a
+/// direct loop (~1 GFLOP/s here), while its matmul runs at tens of GFLOP/s. Same weights and the
+/// same output as `Conv2d::forward` (up to float summation order), gradients included.
+/// `[N, C, H, W]` → `[N, C_out, ⌈H/2⌉, ⌈W/2⌉]`.
+pub fn conv3x3_s2(x: &Tensor, conv: &Conv2d) -> Result<Tensor> {
+    let (n, c, h, w) = x.dims4()?;
+    let (ho, wo) = (h.div_ceil(2), w.div_ceil(2));
+    // pad to an even size 2·(out+1) so rows/cols split into (pair index, parity)
+    let x = x
+        .pad_with_zeros(2, 1, 2 * (ho + 1) - h - 1)?
+        .pad_with_zeros(3, 1, 2 * (wo + 1) - w - 1)?
+        .reshape((n, c, ho + 1, 2, wo + 1, 2))?;
+    let mut taps = Vec::with_capacity(9);
+    for dy in 0..3 {
+        for dx in 0..3 {
+            // padded row 2·i + dy = pair (i + dy/2), parity dy%2
+            let t = x
+                .narrow(3, dy % 2, 1)?
+                .narrow(5, dx % 2, 1)?
+                .narrow(2, dy / 2, ho)?
+                .narrow(4, dx / 2, wo)?
+                .reshape((n, c, ho, wo))?;
+            taps.push(t);
+        }
+    }
+    // [N, C, 9, Ho, Wo] → [N·Ho·Wo, C·9], matching the weight layout [C_out, C, 3, 3]
+    let cols = Tensor::stack(&taps, 2)?
+        .permute((0, 3, 4, 1, 2))?
+        .reshape((n * ho * wo, c * 9))?;
+    let weight = conv.weight();
+    let c_out = weight.dim(0)?;
+    let mut y = cols.matmul(&weight.reshape((c_out, c * 9))?.t()?)?;
+    if let Some(bias) = conv.bias() {
+        y = y.broadcast_add(bias)?;
+    }
+    y.reshape((n, ho, wo, c_out))?
+        .permute((0, 3, 1, 2))?
+        .contiguous()
 }

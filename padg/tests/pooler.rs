@@ -54,3 +54,37 @@ fn known_point_hits_expected_feature_location() {
         "outside the map"
     );
 }
+
+#[test]
+fn im2col_conv_matches_candle_conv2d() {
+    use candle_core::Module;
+    use candle_nn::{Conv2dConfig, VarBuilder, VarMap, conv2d};
+    use diver_padg::image_encoder::conv3x3_s2;
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, candle_core::DType::F32, &Device::Cpu);
+    let cfg = Conv2dConfig {
+        padding: 1,
+        stride: 2,
+        ..Default::default()
+    };
+    let conv = conv2d(3, 5, 3, cfg, vb.pp("c")).unwrap();
+    for (h, w) in [(8, 12), (7, 9), (48, 96)] {
+        let n = 2 * 3 * h * w;
+        let x: Vec<f32> = (0..n)
+            .map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0)
+            .collect();
+        let x = Tensor::from_vec(x, (2, 3, h, w), &Device::Cpu).unwrap();
+        let want = conv.forward(&x).unwrap();
+        let got = conv3x3_s2(&x, &conv).unwrap();
+        assert_eq!(got.dims(), want.dims(), "{h}x{w}");
+        let diff = (got - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-4, "{h}x{w}: max diff {diff}");
+    }
+}
