@@ -9,6 +9,7 @@ mod bridge;
 mod launch;
 mod monitor;
 mod topics_cmd;
+mod verify;
 mod wire;
 
 #[global_allocator]
@@ -30,6 +31,26 @@ enum Command {
     Bench(bench::BenchArgs),
     /// List the bus topic table (names, schema ids, QoS, sizes).
     Topics(topics_cmd::TopicsArgs),
+    /// The perception process: closed-loop worlds on CommonRoad maps, publishing scene frames.
+    Perception(diver_perception::PerceptionArgs),
+    /// List the scenario families, or show what was read from one CommonRoad file.
+    Scenarios(diver_perception::scenarios_cli::ScenariosArgs),
+    /// The planner process: PADG on every scene frame, weights hot-swapped between frames.
+    Planner(diver_planner::PlannerArgs),
+    /// The learner process: rewards, matching loss and GRPO on the live rollouts; publishes weights.
+    Rewarder(diver_rewarder::RewarderArgs),
+    /// Offline training: imitation, anchors, GRPO on a recorded session.
+    Train(TrainArgs),
+    /// The recorder process: every bus topic into <session dir>/session.mcap.
+    Recorder(diver_recorder::RecorderArgs),
+    /// Record standalone (same as `recorder`).
+    Record(diver_recorder::RecorderArgs),
+    /// Describe a session file: channels, schemas, counts, duration, metadata, attachments.
+    Info(diver_recorder::InfoArgs),
+    /// Rebuild an indexed MCAP file from an unfinished one (after kill -9).
+    Recover(diver_recorder::RecoverArgs),
+    /// Republish a recorded session onto the bus (or verify the planner against it).
+    Replay(diver_recorder::ReplayArgs),
     /// Mirror bus topics to zenoh (read-only) with liveliness per live node.
     Bridge(bridge::BridgeArgs),
     /// Watch a running pipeline over zenoh.
@@ -37,6 +58,22 @@ enum Command {
     /// (internal) the subscriber side of `diver bench ipc`.
     #[command(hide = true)]
     BenchIpcPeer(bench::ipc::PeerArgs),
+}
+
+#[derive(clap::Args)]
+struct TrainArgs {
+    #[command(subcommand)]
+    what: Train,
+}
+
+#[derive(Subcommand)]
+enum Train {
+    /// Imitation learning (matching loss or the L1 baseline) from recorded expert sessions.
+    Il(diver_rewarder::TrainIlArgs),
+    /// k-means anchors over the expert trajectories of recorded sessions.
+    Anchors(diver_rewarder::TrainAnchorsArgs),
+    /// Offline GRPO on a recorded session.
+    Grpo(diver_rewarder::TrainGrpoArgs),
 }
 
 fn init_tracing() {
@@ -51,6 +88,15 @@ fn init_tracing() {
 }
 
 fn main() -> std::process::ExitCode {
+    // candle reads /proc/cpuinfo on every op unless the thread count is fixed (10 → 24 ms/plan);
+    // set it before any thread exists.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1);
+        // SAFETY: first statement of main, no other thread is running yet.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", n.to_string()) };
+    }
     init_tracing();
     let cli = Cli::parse();
     let result = match cli.command {
@@ -61,6 +107,29 @@ fn main() -> std::process::ExitCode {
         Command::Bench(a) => bench::run(a),
         Command::Topics(a) => topics_cmd::run(a),
         Command::Bridge(a) => bridge::run(a),
+        Command::Perception(a) => diver_perception::run(a),
+        Command::Scenarios(a) => diver_perception::scenarios_cli::run(a),
+        Command::Recorder(a) | Command::Record(a) => diver_recorder::run(a),
+        Command::Info(a) => diver_recorder::run_info(a),
+        Command::Recover(a) => diver_recorder::run_recover(a),
+        Command::Replay(a) if a.verify.is_some() => verify::run(&a),
+        Command::Replay(a) => diver_recorder::run_replay(a),
+        Command::Planner(a) => diver_planner::run(a),
+        Command::Rewarder(mut a) => {
+            // Under the launcher the learner writes into the session directory.
+            if a.session_dir == std::path::Path::new("sessions/latest")
+                && let Some(dir) = std::env::var_os("DIVER_SESSION_DIR")
+            {
+                a.session_dir = dir.into();
+            }
+            diver_rewarder::run(a)
+        }
+        Command::Train(t) => match t.what {
+            Train::Il(a) => diver_rewarder::train_il(&a).map(|s| println!("{s:?}")),
+            Train::Anchors(a) => diver_rewarder::train_anchors(&a)
+                .map(|p| println!("anchors written to {}", p.display())),
+            Train::Grpo(a) => diver_rewarder::train_grpo(&a).map(|s| println!("{s:?}")),
+        },
         Command::Monitor(a) => monitor::run(a),
         Command::BenchIpcPeer(a) => bench::ipc::run_peer(a),
     };

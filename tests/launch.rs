@@ -195,3 +195,37 @@ fn dry_run_prints_the_graph() {
         "{s}"
     );
 }
+
+#[test]
+fn required_dependency_failing_at_startup_fails_the_launch() {
+    let dir = tmpdir("startfail");
+    let path = write(
+        &dir,
+        "l.toml",
+        "[[node]]\nname = 'dep'\ncmd = 'sh'\nargs = ['-c', 'exit 4']\nwait_ready = true\n\
+         [[node]]\nname = 'after'\ncmd = 'sleep'\nargs = ['60']\ndepends_on = ['dep']\n",
+    );
+    let mut run = Running::spawn({
+        let mut c = diver("startfail");
+        c.arg("launch")
+            .arg(&path)
+            .arg("--session-dir")
+            .arg(dir.join("s"));
+        c
+    });
+    let status = run
+        .wait_exit(Duration::from_secs(20))
+        .expect("launcher did not exit");
+    assert!(!status.success(), "{}", run.seen.join("\n"));
+    assert_eq!(
+        run.count("node=after"),
+        0,
+        "a dependent started after its dependency failed"
+    );
+    assert_eq!(
+        run.count("required node 'dep' exited with status 4"),
+        1,
+        "{}",
+        run.seen.join("\n")
+    );
+}

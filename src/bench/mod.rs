@@ -14,6 +14,10 @@ enum Bench {
     /// One-way latency of iceoryx2 (WaitSet wake-up) vs zenoh (loopback TCP) between two
     /// processes, plus the CPU use of an idle subscriber.
     Ipc(ipc::IpcArgs),
+    /// Planner latency (M = 20, 2 steps, batch 1), batch-8 throughput and GFLOP/s.
+    Planner(diver_planner::BenchArgs),
+    /// GRPO learner updates/s and scenes/s at the default sizes.
+    Learner(diver_rewarder::BenchArgs),
     /// Publish synthetic frames at a fixed rate (a stand-in node for launch files).
     Source(nodes::SourceArgs),
     /// Subscribe to a topic and log its rate.
@@ -23,6 +27,11 @@ enum Bench {
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     match args.what {
         Bench::Ipc(a) => ipc::run(a),
+        Bench::Planner(a) => diver_planner::bench(a).map(|_| ()),
+        Bench::Learner(a) => {
+            let r = diver_rewarder::bench(&a)?;
+            diver_rewarder::bench::print_report(&r, a.json)
+        }
         Bench::Source(a) => nodes::source(a),
         Bench::Sink(a) => nodes::sink(a),
     }

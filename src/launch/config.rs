@@ -198,6 +198,7 @@ pub const DIVER_NODES: &[(&str, &[&str], &[&str])] = &[
         &["scene", "plan"],
     ),
     ("recorder", &[], &["*"]),
+    ("record", &[], &["*"]),
     ("replay", &["*"], &[]),
     ("bridge", &[], &["*"]),
     ("bench", &["(per args)"], &["(per args)"]),

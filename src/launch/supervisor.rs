@@ -42,6 +42,11 @@ struct NodeRun {
     ready: Option<ReadyListener>,
 }
 
+enum Startup {
+    Ready,
+    Abort(Outcome),
+}
+
 /// Why the launch ended.
 #[derive(Debug, PartialEq, Eq)]
 pub enum Outcome {
@@ -223,30 +228,59 @@ impl Supervisor {
         Ok(())
     }
 
-    /// Waits for a node's ready event while still reacting to signals and early exits.
-    fn wait_ready(&mut self, idx: usize) -> Result<bool> {
-        let Some(listener) = self.nodes[idx].ready.take() else {
-            return Ok(true);
-        };
+    /// Waits for a node's ready event while still reacting to signals, exits (by the restart
+    /// policy: a restarted node is waited for again) and due restarts of other nodes.
+    fn wait_ready(&mut self, idx: usize) -> Result<Startup> {
         let name = self.nodes[idx].cfg.name.get_ref().clone();
         let deadline =
             Instant::now() + Duration::from_secs_f64(self.nodes[idx].cfg.ready_timeout_s);
         loop {
-            if listener.wait(Duration::from_millis(100))? {
-                tracing::info!(node = %name, "ready");
-                return Ok(true);
+            if self.nodes[idx].done {
+                // Gave up on it (or it finished): dependents start anyway unless it was required.
+                return Ok(Startup::Ready);
             }
-            match self.rx.try_recv() {
-                Ok(Event::Signal(_)) => return Ok(false),
-                Ok(ev @ Event::Exited { .. }) => {
-                    let _ = self.tx.send(ev);
-                    return Ok(false);
+            if let Some(listener) = &self.nodes[idx].ready
+                && listener.wait(Duration::from_millis(100))?
+            {
+                self.nodes[idx].ready = None;
+                tracing::info!(node = %name, "ready");
+                return Ok(Startup::Ready);
+            }
+            if self.nodes[idx].ready.is_none() && self.nodes[idx].pid.is_some() {
+                return Ok(Startup::Ready);
+            }
+            match self
+                .rx
+                .recv_timeout(Duration::from_millis(if self.nodes[idx].ready.is_some() {
+                    0
+                } else {
+                    100
+                })) {
+                Ok(Event::Signal(_)) => return Ok(Startup::Abort(Outcome::Clean)),
+                Ok(Event::Exited {
+                    node,
+                    generation,
+                    status,
+                }) => {
+                    if generation == self.nodes[node].generation
+                        && let Some(o) = self.on_exit(node, status)
+                    {
+                        return Ok(Startup::Abort(o));
+                    }
                 }
                 Err(_) => {}
             }
-            if Instant::now() > deadline {
-                tracing::warn!(node = %name, "not ready after {:?}; starting dependents anyway", self.nodes[idx].cfg.ready_timeout_s);
-                return Ok(true);
+            let now = Instant::now();
+            for i in 0..self.nodes.len() {
+                if self.nodes[i].restart_at.is_some_and(|t| now >= t) {
+                    self.nodes[i].restart_at = None;
+                    self.spawn(i)?;
+                }
+            }
+            if now > deadline {
+                tracing::warn!(node = %name, "not ready after {:?} s; starting dependents anyway", self.nodes[idx].cfg.ready_timeout_s);
+                self.nodes[idx].ready = None;
+                return Ok(Startup::Ready);
             }
         }
     }
@@ -279,11 +313,15 @@ impl Supervisor {
                         .position(|n| n.cfg.name.get_ref() == d.get_ref())
                 })
                 .collect();
-            let mut ok = true;
+            let mut abort = None;
             for d in deps {
-                ok &= self.wait_ready(d)?;
+                if let Startup::Abort(o) = self.wait_ready(d)? {
+                    abort = Some(o);
+                    break;
+                }
             }
-            if !ok {
+            if let Some(o) = abort {
+                outcome = o;
                 stopping = true;
                 break;
             }

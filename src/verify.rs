@@ -1,0 +1,128 @@
+//! `diver replay FILE --verify planner`: the recorder's verification driven by the real planner.
+//! The planner is rebuilt from the planner node of the recorded launch file (same flags, so the
+//! same model config, sampler and base seed), then for every recorded scene it loads the
+//! weights version that produced the recorded plan and replans with the recorded seed.
+
+use anyhow::{Context, Result, bail};
+use clap::Parser;
+use diver_bus::{FrameLayout, OwnedFrame, TensorsMut};
+use diver_planner::{PlannerArgs, planner_from_args, process::plan_layout};
+use diver_recorder::{RecordedScene, ReplayArgs};
+
+#[derive(Parser)]
+struct PlannerCli {
+    #[command(flatten)]
+    args: PlannerArgs,
+}
+
+/// The planner flags of the recorded launch file, or the defaults.
+fn recorded_planner_args(scene: &RecordedScene<'_>) -> Result<PlannerArgs> {
+    let argv: Vec<String> = match scene
+        .metadata
+        .get("diver.launch")
+        .and_then(|m| m.get("toml"))
+    {
+        Some(text) => {
+            let launch = crate::launch::config::LaunchFile::parse(
+                std::path::Path::new("recorded launch.toml"),
+                text.clone(),
+            )
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+            launch
+                .nodes
+                .iter()
+                .find(|n| n.cmd == "planner")
+                .map(|n| n.args.clone())
+                .unwrap_or_default()
+        }
+        None => Vec::new(),
+    };
+    let cli = PlannerCli::try_parse_from(std::iter::once("planner".to_string()).chain(argv))
+        .context("planner flags of the recorded launch file")?;
+    Ok(cli.args)
+}
+
+fn plan_frame(
+    plan: &diver_planner::PlanOutput,
+    scene: &diver_bus::FrameHeader,
+) -> Result<OwnedFrame> {
+    let layout = FrameLayout::new(&plan_layout(plan.n_modes(), plan.horizon(), plan.steps()))?;
+    let mut f = OwnedFrame::with_layout(&layout);
+    {
+        let h = f.header_mut();
+        h.schema_id = diver_bus::topics::PLAN.schema_id;
+        h.frame_id = scene.frame_id;
+        h.sim_time_ns = scene.sim_time_ns;
+        h.reply_to = scene.sequence;
+        h.weights_version = plan.weights_version;
+    }
+    f.f32_mut("modes")?.copy_from_slice(&plan.modes);
+    f.f32_mut("scores")?.copy_from_slice(&plan.scores);
+    f.i32_mut("chosen")?[0] = plan.chosen as i32;
+    f.f32_mut("trajectory")?.copy_from_slice(&plan.trajectory);
+    let selection: Vec<f32> = plan.selection.iter().flat_map(|s| s.as_row()).collect();
+    f.f32_mut("selection")?.copy_from_slice(&selection);
+    f.f32_mut("chain")?.copy_from_slice(&plan.chain);
+    f.f32_mut("log_probs")?.copy_from_slice(&plan.log_probs);
+    f.i32_mut("timesteps")?.copy_from_slice(&plan.timesteps);
+    f.i64_mut("plan_info")?.copy_from_slice(&[
+        plan.seed as i64,
+        i64::from(plan.stochastic),
+        plan.weights_version as i64,
+        scene.sequence as i64,
+    ]);
+    Ok(f)
+}
+
+pub fn run(args: &ReplayArgs) -> Result<()> {
+    let what = args.verify.as_deref().unwrap_or("");
+    if what != "planner" {
+        bail!("--verify {what}: only `planner` can be verified");
+    }
+    let mut planner: Option<(PlannerArgs, diver_planner::Planner)> = None;
+    let mut oracle = |scene: &RecordedScene<'_>| -> Result<OwnedFrame> {
+        // A planner restart in the recording goes back to the initial weights: start afresh.
+        let stale = planner
+            .as_ref()
+            .is_some_and(|(_, p)| scene.weights_version < p.weights_version());
+        if planner.is_none() || stale {
+            let mut pa = recorded_planner_args(scene)?;
+            pa.stochastic = scene.plan_info[1] != 0;
+            let p = planner_from_args(&pa)?;
+            planner = Some((pa, p));
+        }
+        let Some((_, p)) = planner.as_mut() else {
+            bail!("planner not built");
+        };
+        if scene.weights_version > p.weights_version() {
+            let Some(bytes) = scene.weights else {
+                bail!(
+                    "weights v{} are not in the recording",
+                    scene.weights_version
+                );
+            };
+            p.swap_weights(bytes, scene.weights_version)
+                .with_context(|| format!("loading recorded weights v{}", scene.weights_version))?;
+        }
+        let view = scene.scene.view(false)?;
+        let inputs = diver_padg::scene_inputs_from_frame(&view)?;
+        let plan = p.plan(&inputs, scene.plan_info[0] as u64)?;
+        plan_frame(&plan, view.header())
+    };
+    let report = diver_recorder::verify(&args.file, &mut oracle)?;
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    println!(
+        "verify planner: {} frames compared, {} mismatches{}",
+        report.frames_compared,
+        report.mismatches,
+        if report.unanswered > 0 {
+            format!(", {} scenes without a recorded plan", report.unanswered)
+        } else {
+            String::new()
+        }
+    );
+    if report.mismatches > 0 || report.frames_compared == 0 {
+        bail!("planner verification failed");
+    }
+    Ok(())
+}

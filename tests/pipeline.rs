@@ -1,0 +1,96 @@
+//! The whole pipeline as a user runs it: the default launch.toml (recorder, planner, rewarder,
+//! perception on the real data, bridge) for a short session; then the recording is described,
+//! and the planner is verified against it bit for bit.
+
+mod common;
+
+use std::time::Duration;
+
+use common::*;
+
+#[test]
+fn default_launch_trains_online_records_and_replays_bit_identically() {
+    let data = std::env::var("DIVER_DATA")
+        .unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data").to_string());
+    assert!(
+        std::path::Path::new(&data).join("commonroad").is_dir(),
+        "the pipeline test needs the CommonRoad data at {data} (set DIVER_DATA)"
+    );
+    let dir = tmpdir("pipeline");
+    let port = free_port();
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/launch.toml"))
+        .unwrap()
+        .replace("tcp/127.0.0.1:7447", &format!("tcp/127.0.0.1:{port}"))
+        .replace("\"--publish-every\", \"4\"", "\"--publish-every\", \"2\"");
+    let path = dir.join("launch.toml");
+    std::fs::write(&path, text).unwrap();
+    let session = dir.join("s");
+    let mut run = Running::spawn({
+        let mut c = diver("pipeline");
+        c.env("DIVER_DATA", &data)
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .arg("launch")
+            .arg(&path)
+            .arg("--for")
+            .arg("25s")
+            .arg("--session-dir")
+            .arg(&session);
+        c
+    });
+    let status = run
+        .wait_exit(Duration::from_secs(120))
+        .expect("launch did not end");
+    assert!(status.success(), "{}", run.seen.join("\n"));
+    // The learner's weights reached the planner, which swapped them in between frames.
+    assert!(
+        run.count("weights v2 applied") == 1,
+        "{}",
+        run.seen.join("\n")
+    );
+    assert!(run.count("perception stopped") == 1);
+    let mcap = session.join("session.mcap");
+    let out = diver("pipeline")
+        .arg("info")
+        .arg(&mcap)
+        .arg("--json")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let info: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let text = info.to_string();
+    for topic in [
+        "\"scene\"",
+        "\"plan\"",
+        "\"weights\"",
+        "\"rewards\"",
+        "\"metrics\"",
+        "foxglove.SceneUpdate",
+    ] {
+        assert!(text.contains(topic), "{topic} missing from {text}");
+    }
+    let out = diver("pipeline")
+        .arg("replay")
+        .arg(&mcap)
+        .args(["--verify", "planner"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains(" 0 mismatches"), "{stdout}");
+    let compared: u64 = stdout
+        .split("verify planner: ")
+        .nth(1)
+        .and_then(|s| s.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap();
+    assert!(compared >= 50, "only {compared} frames compared");
+    assert!(session.join("learner/metrics.csv").is_file());
+}
