@@ -85,16 +85,21 @@ pub struct TensorEntry {
     pub len: u64,
 }
 
+impl TensorEntry {
+    /// An unused row.
+    pub const EMPTY: TensorEntry = TensorEntry {
+        name: [0; MAX_NAME],
+        dtype: 0,
+        rank: 0,
+        shape: [0; MAX_RANK],
+        offset: 0,
+        len: 0,
+    };
+}
+
 impl Default for TensorEntry {
     fn default() -> Self {
-        TensorEntry {
-            name: [0; MAX_NAME],
-            dtype: 0,
-            rank: 0,
-            shape: [0; MAX_RANK],
-            offset: 0,
-            len: 0,
-        }
+        TensorEntry::EMPTY
     }
 }
 
@@ -148,22 +153,27 @@ pub struct FrameHeader {
 pub const HEADER_BYTES: usize = std::mem::size_of::<FrameHeader>();
 const _: () = assert!(HEADER_BYTES == 72 + 72 * MAX_TENSORS);
 
+impl FrameHeader {
+    /// A header with an empty tensor table.
+    pub const EMPTY: FrameHeader = FrameHeader {
+        contract_version: CONTRACT_VERSION,
+        schema_id: 0,
+        sequence: 0,
+        sim_time_ns: 0,
+        wall_time_ns: 0,
+        frame_id: 0,
+        weights_version: 0,
+        reply_to: u64::MAX,
+        payload_len: 0,
+        n_tensors: 0,
+        reserved: 0,
+        tensors: [TensorEntry::EMPTY; MAX_TENSORS],
+    };
+}
+
 impl Default for FrameHeader {
     fn default() -> Self {
-        FrameHeader {
-            contract_version: CONTRACT_VERSION,
-            schema_id: 0,
-            sequence: 0,
-            sim_time_ns: 0,
-            wall_time_ns: 0,
-            frame_id: 0,
-            weights_version: 0,
-            reply_to: u64::MAX,
-            payload_len: 0,
-            n_tensors: 0,
-            reserved: 0,
-            tensors: [TensorEntry::default(); MAX_TENSORS],
-        }
+        FrameHeader::EMPTY
     }
 }
 

@@ -248,6 +248,15 @@ impl<'a> FrameView<'a> {
         self.header
     }
 
+    /// A frame without tensors.
+    pub fn empty() -> FrameView<'static> {
+        static EMPTY: FrameHeader = FrameHeader::EMPTY;
+        FrameView {
+            header: &EMPTY,
+            payload: &[],
+        }
+    }
+
     /// The payload bytes in use.
     pub fn payload_bytes(&self) -> &'a [u8] {
         &self.payload[..self.header.payload_len as usize]

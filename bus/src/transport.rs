@@ -499,7 +499,9 @@ impl Publisher {
                 got: header.schema_id,
             });
         }
-        let used = &payload[..header.payload_len as usize];
+        let used = payload
+            .get(..header.payload_len as usize)
+            .unwrap_or(payload);
         let mut loan = self.loan_raw(used.len())?;
         let (h, p) = loan.raw_parts_mut();
         *h = *header;
@@ -697,13 +699,12 @@ impl Frame {
         self.sample.user_header()
     }
 
-    /// The validated view (validation ran in `try_recv`; this only re-checks the table).
+    /// The validated view (validation ran in `try_recv`; this re-checks the table because a
+    /// misbehaving publisher could still write into shared memory after sending). A table
+    /// that no longer checks out reads as an empty frame: every lookup is `MissingTensor`.
     pub fn view(&self) -> FrameView<'_> {
-        // Validation already passed on receive and the sample is immutable, so this holds.
-        match FrameView::new(self.sample.user_header(), self.sample.payload(), false) {
-            Ok(v) => v,
-            Err(_) => unreachable!("frame validated on receive"),
-        }
+        FrameView::new(self.sample.user_header(), self.sample.payload(), false)
+            .unwrap_or_else(|_| FrameView::empty())
     }
 
     pub fn header_bytes(&self) -> &[u8] {
@@ -711,7 +712,8 @@ impl Frame {
     }
 
     pub fn payload_bytes(&self) -> &[u8] {
-        &self.sample.payload()[..self.header().payload_len as usize]
+        let p = self.sample.payload();
+        p.get(..self.header().payload_len as usize).unwrap_or(p)
     }
 
     pub fn f32(&self, name: &str) -> Result<crate::TensorView<'_, f32>> {
