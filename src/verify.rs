@@ -5,8 +5,9 @@
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
-use diver_bus::{FrameLayout, OwnedFrame, TensorsMut};
-use diver_planner::{PlannerArgs, planner_from_args, process::plan_layout};
+use diver_bus::{FrameLayout, OwnedFrame};
+use diver_planner::process::{plan_layout, stamp_plan_header, write_plan};
+use diver_planner::{PlannerArgs, planner_from_args};
 use diver_recorder::{RecordedScene, ReplayArgs};
 
 #[derive(Parser)]
@@ -48,29 +49,9 @@ fn plan_frame(
 ) -> Result<OwnedFrame> {
     let layout = FrameLayout::new(&plan_layout(plan.n_modes(), plan.horizon(), plan.steps()))?;
     let mut f = OwnedFrame::with_layout(&layout);
-    {
-        let h = f.header_mut();
-        h.schema_id = diver_bus::topics::PLAN.schema_id;
-        h.frame_id = scene.frame_id;
-        h.sim_time_ns = scene.sim_time_ns;
-        h.reply_to = scene.sequence;
-        h.weights_version = plan.weights_version;
-    }
-    f.f32_mut("modes")?.copy_from_slice(&plan.modes);
-    f.f32_mut("scores")?.copy_from_slice(&plan.scores);
-    f.i32_mut("chosen")?[0] = plan.chosen as i32;
-    f.f32_mut("trajectory")?.copy_from_slice(&plan.trajectory);
-    let selection: Vec<f32> = plan.selection.iter().flat_map(|s| s.as_row()).collect();
-    f.f32_mut("selection")?.copy_from_slice(&selection);
-    f.f32_mut("chain")?.copy_from_slice(&plan.chain);
-    f.f32_mut("log_probs")?.copy_from_slice(&plan.log_probs);
-    f.i32_mut("timesteps")?.copy_from_slice(&plan.timesteps);
-    f.i64_mut("plan_info")?.copy_from_slice(&[
-        plan.seed as i64,
-        i64::from(plan.stochastic),
-        plan.weights_version as i64,
-        scene.sequence as i64,
-    ]);
+    f.header_mut().schema_id = diver_bus::topics::PLAN.schema_id;
+    stamp_plan_header(f.header_mut(), plan, scene);
+    write_plan(&mut f, plan, scene.sequence)?;
     Ok(f)
 }
 

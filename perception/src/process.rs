@@ -192,7 +192,17 @@ fn await_plans(
         if bus.should_stop() {
             return Ok(None);
         }
-        let Some(frame) = sub.recv_timeout(Duration::from_millis(100))? else {
+        let received = match sub.recv_timeout(Duration::from_millis(100)) {
+            Ok(f) => f,
+            // SIGINT/SIGTERM while holding for a plan: a clean stop, not an error.
+            Err(diver_bus::BusError::TerminationRequested) => return Ok(None),
+            Err(e) if e.is_frame_error() => {
+                tracing::warn!("rejected a plan frame: {e}");
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        let Some(frame) = received else {
             if waited.elapsed() >= timeout {
                 let missing: Vec<usize> = plans
                     .iter()

@@ -25,6 +25,43 @@ pub fn plan_layout(m: usize, t: usize, s: usize) -> Vec<TensorSpec> {
     ]
 }
 
+/// Fills the tensors of a `plan` frame (a loaned sample or an owned frame) laid out by
+/// [`plan_layout`]; `scene_sequence` is the sequence of the scene it answers.
+pub fn write_plan(
+    t: &mut impl TensorsMut,
+    plan: &PlanOutput,
+    scene_sequence: u64,
+) -> Result<(), diver_bus::BusError> {
+    t.f32_mut("modes")?.copy_from_slice(&plan.modes);
+    t.f32_mut("scores")?.copy_from_slice(&plan.scores);
+    t.i32_mut("chosen")?[0] = plan.chosen as i32;
+    t.f32_mut("trajectory")?.copy_from_slice(&plan.trajectory);
+    let selection: Vec<f32> = plan.selection.iter().flat_map(|s| s.as_row()).collect();
+    t.f32_mut("selection")?.copy_from_slice(&selection);
+    t.f32_mut("chain")?.copy_from_slice(&plan.chain);
+    t.f32_mut("log_probs")?.copy_from_slice(&plan.log_probs);
+    t.i32_mut("timesteps")?.copy_from_slice(&plan.timesteps);
+    t.i64_mut("plan_info")?.copy_from_slice(&[
+        plan.seed as i64,
+        i64::from(plan.stochastic),
+        plan.weights_version as i64,
+        scene_sequence as i64,
+    ]);
+    Ok(())
+}
+
+/// Sets the header fields that tie a plan to the scene it answers.
+pub fn stamp_plan_header(
+    h: &mut diver_bus::FrameHeader,
+    plan: &PlanOutput,
+    scene: &diver_bus::FrameHeader,
+) {
+    h.frame_id = scene.frame_id;
+    h.sim_time_ns = scene.sim_time_ns;
+    h.reply_to = scene.sequence;
+    h.weights_version = plan.weights_version;
+}
+
 /// Writes a plan into a loaned `plan` sample and sends it as the answer to `scene`.
 pub fn publish_plan(
     publisher: &mut Publisher,
@@ -33,29 +70,8 @@ pub fn publish_plan(
 ) -> Result<u64, diver_bus::BusError> {
     let layout = plan_layout(plan.n_modes(), plan.horizon(), plan.steps());
     let mut loan = publisher.loan(&layout)?;
-    {
-        let h = loan.header_mut();
-        h.frame_id = scene.frame_id;
-        h.sim_time_ns = scene.sim_time_ns;
-        h.reply_to = scene.sequence;
-        h.weights_version = plan.weights_version;
-    }
-    loan.f32_mut("modes")?.copy_from_slice(&plan.modes);
-    loan.f32_mut("scores")?.copy_from_slice(&plan.scores);
-    loan.i32_mut("chosen")?[0] = plan.chosen as i32;
-    loan.f32_mut("trajectory")?
-        .copy_from_slice(&plan.trajectory);
-    let selection: Vec<f32> = plan.selection.iter().flat_map(|s| s.as_row()).collect();
-    loan.f32_mut("selection")?.copy_from_slice(&selection);
-    loan.f32_mut("chain")?.copy_from_slice(&plan.chain);
-    loan.f32_mut("log_probs")?.copy_from_slice(&plan.log_probs);
-    loan.i32_mut("timesteps")?.copy_from_slice(&plan.timesteps);
-    loan.i64_mut("plan_info")?.copy_from_slice(&[
-        plan.seed as i64,
-        i64::from(plan.stochastic),
-        plan.weights_version as i64,
-        scene.sequence as i64,
-    ]);
+    stamp_plan_header(loan.header_mut(), plan, scene);
+    write_plan(&mut loan, plan, scene.sequence)?;
     loan.send()
 }
 

@@ -167,24 +167,6 @@ fn bench_iceoryx2(args: &IpcArgs, prefix: &str) -> Result<(Latencies, f64)> {
     parse_result(&line)
 }
 
-fn zenoh_config(listen: Option<&str>, connect: Option<&str>) -> Result<zenoh::Config> {
-    let mut c = zenoh::Config::default();
-    let set = |c: &mut zenoh::Config, k: &str, v: &str| {
-        c.insert_json5(k, v)
-            .map_err(|e| anyhow!("zenoh config {k}={v}: {e}"))
-    };
-    set(&mut c, "mode", "\"peer\"")?;
-    set(&mut c, "scouting/multicast/enabled", "false")?;
-    set(&mut c, "transport/unicast/open_timeout", "1000")?;
-    let list = |e: Option<&str>| match e {
-        Some(e) => format!("[\"{e}\"]"),
-        None => "[]".into(),
-    };
-    set(&mut c, "listen/endpoints", &list(listen))?;
-    set(&mut c, "connect/endpoints", &list(connect))?;
-    Ok(c)
-}
-
 fn free_port() -> Result<u16> {
     let l = std::net::TcpListener::bind("127.0.0.1:0")?;
     Ok(l.local_addr()?.port())
@@ -194,7 +176,7 @@ fn bench_zenoh(args: &IpcArgs, prefix: &str) -> Result<Latencies> {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
     let peer = PeerProc::spawn(&["--transport", "zenoh", "--endpoint", &endpoint], prefix)?;
     peer.expect("ready", Duration::from_secs(20))?;
-    let session = zenoh::open(zenoh_config(None, Some(&endpoint))?)
+    let session = zenoh::open(crate::wire::zenoh_config(&[], &[&endpoint])?)
         .wait()
         .map_err(|e| anyhow!("zenoh open: {e}"))?;
     let publisher = session
@@ -380,7 +362,7 @@ fn peer_iceoryx2() -> Result<()> {
 }
 
 fn peer_zenoh(endpoint: &str) -> Result<()> {
-    let session = zenoh::open(zenoh_config(Some(endpoint), None)?)
+    let session = zenoh::open(crate::wire::zenoh_config(&[endpoint], &[])?)
         .wait()
         .map_err(|e| anyhow!("zenoh open: {e}"))?;
     let lat = Arc::new(Mutex::new(Latencies::new()));
