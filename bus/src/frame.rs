@@ -145,11 +145,8 @@ fn find<'h>(entries: &'h [TensorEntry], name: &str) -> Result<&'h TensorEntry> {
         .ok_or_else(|| BusError::MissingTensor(name.to_string()))
 }
 
-fn typed_mut<'a, T: Element>(
-    entries: &[TensorEntry],
-    payload: &'a mut [u8],
-    name: &str,
-) -> Result<&'a mut [T]> {
+/// Finds a tensor by name and checks that it holds `T`.
+fn find_typed<'h, T: Element>(entries: &'h [TensorEntry], name: &str) -> Result<&'h TensorEntry> {
     let e = find(entries, name)?;
     let got = DType::from_u32(e.dtype).ok_or_else(|| BusError::InvalidFrame("dtype".into()))?;
     if got != T::DTYPE {
@@ -159,6 +156,15 @@ fn typed_mut<'a, T: Element>(
             want: T::DTYPE,
         });
     }
+    Ok(e)
+}
+
+fn typed_mut<'a, T: Element>(
+    entries: &[TensorEntry],
+    payload: &'a mut [u8],
+    name: &str,
+) -> Result<&'a mut [T]> {
+    let e = find_typed::<T>(entries, name)?;
     let bytes = &mut payload[e.offset as usize..(e.offset + e.len) as usize];
     bytemuck::try_cast_slice_mut(bytes)
         .map_err(|err| BusError::InvalidFrame(format!("tensor '{name}': {err:?}")))
@@ -263,15 +269,7 @@ impl<'a> FrameView<'a> {
     }
 
     pub fn tensor<T: Element>(&self, name: &str) -> Result<TensorView<'a, T>> {
-        let e = find(self.header.entries(), name)?;
-        let got = DType::from_u32(e.dtype).ok_or_else(|| BusError::InvalidFrame("dtype".into()))?;
-        if got != T::DTYPE {
-            return Err(BusError::WrongDType {
-                tensor: name.into(),
-                got,
-                want: T::DTYPE,
-            });
-        }
+        let e = find_typed::<T>(self.header.entries(), name)?;
         let bytes = &self.payload[e.offset as usize..(e.offset + e.len) as usize];
         let data = bytemuck::try_cast_slice(bytes)
             .map_err(|err| BusError::InvalidFrame(format!("tensor '{name}': {err:?}")))?;
