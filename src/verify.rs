@@ -69,6 +69,20 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
         if planner.is_none() || stale {
             let mut pa = recorded_planner_args(scene)?;
             pa.stochastic = scene.plan_info[1] != 0;
+            // A relative --checkpoint was relative to the launch's working directory; when it
+            // is not here, the recorded weights version replaces it anyway.
+            if let Some(ck) = pa.checkpoint.as_ref()
+                && !ck.exists()
+            {
+                if scene.weights_version == 0 {
+                    bail!(
+                        "the recorded planner started from {} (not found here) and the plan was made before any recorded weights version",
+                        ck.display()
+                    );
+                }
+                tracing::warn!(checkpoint = %ck.display(), "recorded checkpoint not found; the recorded weights replace it");
+                pa.checkpoint = None;
+            }
             let p = planner_from_args(&pa)?;
             planner = Some((pa, p));
         }

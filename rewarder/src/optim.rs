@@ -98,8 +98,12 @@ impl AdamW {
             let Some(g) = grads.get(slot.var.as_tensor()) else {
                 continue;
             };
-            slot.m = ((&slot.m * c.beta1)? + (g * (1.0 - c.beta1))?)?;
-            slot.v = ((&slot.v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
+            // A variable's gradient still carries its backward op, which references the forward
+            // graph; moments built from it would chain every step's graph to the next (a leak
+            // of ~44 MB per update, measured). The moments hold values only.
+            let g = g.detach();
+            slot.m = ((&slot.m * c.beta1)? + (&g * (1.0 - c.beta1))?)?.detach();
+            slot.v = ((&slot.v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?.detach();
             let m_hat = (&slot.m / bias1)?;
             let v_hat = (&slot.v / bias2)?;
             let update = m_hat.div(&(v_hat.sqrt()? + c.eps)?)?;
@@ -167,7 +171,7 @@ pub fn clip_grad_norm<'a>(
         let scale = max_norm / (norm + 1e-6);
         for var in vars {
             if let Some(g) = grads.get(var.as_tensor()) {
-                let scaled = (g * scale)?;
+                let scaled = (g.detach() * scale)?;
                 grads.insert(var.as_tensor(), scaled);
             }
         }
@@ -196,6 +200,30 @@ mod tests {
         let want = 1.0 * (1.0 - 0.1 * 0.01) - 0.1 * 3.0 / (3.0 + 1e-8);
         assert!((got[0] - want as f32).abs() < 1e-6, "{got:?} vs {want}");
         assert_eq!(opt.step_count(), 1);
+    }
+
+    /// The moments must not hold the backward graph: if they did, each step's graph would stay
+    /// alive through the next step's moments and memory would grow with every update.
+    #[test]
+    fn moments_hold_no_graph() {
+        let varmap = VarMap::new();
+        let x = varmap
+            .get((3,), "x", Init::Const(0.5), DType::F32, &Device::Cpu)
+            .unwrap();
+        let mut opt = AdamW::new(&varmap, AdamWConfig::default()).unwrap();
+        for _ in 0..3 {
+            let loss = x.sqr().unwrap().exp().unwrap().sum_all().unwrap();
+            let mut grads = loss.backward().unwrap();
+            assert!(
+                grads.get(&x).unwrap().track_op(),
+                "candle's grads carry ops"
+            );
+            clip_grad_norm(&mut grads, opt.vars(), 1e-3).unwrap();
+            opt.step(&grads, 0.01).unwrap();
+            for (name, t) in opt.state_tensors() {
+                assert!(!t.track_op(), "{name} still references a graph");
+            }
+        }
     }
 
     #[test]
