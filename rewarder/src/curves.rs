@@ -1,8 +1,9 @@
 //! Training curves: a CSV of every logged value and PNG line plots of chosen columns.
 //!
-//! plotters is built lean (bitmap backend + line series, no font feature), so it cannot draw
-//! text: each PNG carries grid and lines only, and a `<png>.json` sidecar names the title, the
-//! series in colour order and the axis ranges.
+//! plotters is built lean (bitmap backend, line series and the pure-Rust `ab_glyph` text
+//! renderer, no system font lookup): the one font it draws with, DejaVu Sans Mono, is compiled
+//! in, so every PNG has its title, axis labels and a legend on any machine. A `<png>.json`
+//! sidecar repeats the title, series colours and axis ranges for scripts.
 
 use std::io::Write;
 use std::path::Path;
@@ -10,6 +11,17 @@ use std::path::Path;
 use plotters::prelude::*;
 
 use crate::{Error, Result};
+
+/// The plots' font (DejaVu Sans Mono, free licence in `assets/DejaVuSansMono.LICENSE`).
+static FONT: &[u8] = include_bytes!("../assets/DejaVuSansMono.ttf");
+const FAMILY: &str = "diver-mono";
+
+/// Registers the font with plotters once per process.
+fn font_ready() -> bool {
+    static REGISTERED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *REGISTERED
+        .get_or_init(|| plotters::style::register_font(FAMILY, FontStyle::Normal, FONT).is_ok())
+}
 
 /// Rows of named values, one row per logged step.
 #[derive(Debug, Clone, Default)]
@@ -118,25 +130,56 @@ impl Curves {
         let plot = |e: String| Error::Checkpoint(format!("plot {}: {e}", path.display()));
         let root = BitMapBackend::new(path, (900, 540)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| plot(e.to_string()))?;
-        let mut chart = ChartBuilder::on(&root)
-            .margin(16)
+        let text = font_ready();
+        let mut builder = ChartBuilder::on(&root);
+        builder.margin(16);
+        if text {
+            builder
+                .caption(title, (FAMILY, 22))
+                .x_label_area_size(40)
+                .y_label_area_size(70);
+        }
+        let mut chart = builder
             .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
             .map_err(|e| plot(e.to_string()))?;
-        chart
-            .configure_mesh()
-            .x_labels(0)
-            .y_labels(0)
-            .light_line_style(RGBColor(235, 235, 235))
-            .bold_line_style(RGBColor(200, 200, 200))
-            .draw()
-            .map_err(|e| plot(e.to_string()))?;
+        let smoothing = if smooth > 1 {
+            format!("{x} (moving average over {smooth})")
+        } else {
+            x.to_string()
+        };
+        let mut mesh = chart.configure_mesh();
+        mesh.light_line_style(RGBColor(235, 235, 235))
+            .bold_line_style(RGBColor(200, 200, 200));
+        if text {
+            mesh.x_desc(smoothing)
+                .label_style((FAMILY, 14))
+                .axis_desc_style((FAMILY, 15));
+        } else {
+            mesh.x_labels(0).y_labels(0);
+        }
+        mesh.draw().map_err(|e| plot(e.to_string()))?;
         let mut legend = Vec::with_capacity(series.len());
         for (i, (name, s)) in series.into_iter().enumerate() {
             let color = Palette99::pick(i).to_rgba();
-            chart
+            let drawn = chart
                 .draw_series(LineSeries::new(s, color.stroke_width(2)))
                 .map_err(|e| plot(e.to_string()))?;
+            if text {
+                drawn.label(name.clone()).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3))
+                });
+            }
             legend.push(serde_json::json!({ "name": name, "rgb": [color.0, color.1, color.2] }));
+        }
+        if text {
+            chart
+                .configure_series_labels()
+                .label_font((FAMILY, 14))
+                .background_style(WHITE.mix(0.85))
+                .border_style(RGBColor(180, 180, 180))
+                .position(SeriesLabelPosition::UpperLeft)
+                .draw()
+                .map_err(|e| plot(e.to_string()))?;
         }
         root.present().map_err(|e| plot(e.to_string()))?;
         let side = serde_json::json!({

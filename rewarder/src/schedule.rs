@@ -16,7 +16,10 @@ pub struct LrSchedule {
 impl Default for LrSchedule {
     fn default() -> Self {
         Self {
-            base_lr: 1e-4,
+            // Online GRPO from imitation weights: 5e-5 rises steadily for minutes; 1e-4 (with
+            // β = 0.04) jumps in ~100 updates and then stalls (measured, rewarder/README.md).
+            // `diver train il` uses its own default, `IL_DEFAULT_LR`.
+            base_lr: 5e-5,
             warmup_steps: 20,
             decay_steps: 0,
             min_ratio: 0.1,

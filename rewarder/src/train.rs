@@ -18,7 +18,11 @@ use crate::learner::{ImitationKind, ImitationScene, Learner};
 use crate::session::{self, FrameSource, McapSession};
 use crate::setup::ModelArgs;
 
-/// `diver train il`.
+/// Imitation learns from scratch at a rate ten times the online GRPO default (5e-5); this is
+/// the rate `models/padg-il.safetensors` was trained with.
+pub const IL_DEFAULT_LR: f64 = 5e-4;
+
+/// `diver train il` (learning rate 5e-4 unless `--lr` or `--learner-config` says otherwise).
 #[derive(clap::Args, Debug, Clone)]
 pub struct TrainIlArgs {
     /// Recorded session(s) (MCAP) whose scene frames carry the expert GT and reference GTs.
@@ -177,6 +181,9 @@ pub fn train_il_on(
     scenes: Vec<ImitationScene>,
 ) -> anyhow::Result<TrainSummary> {
     let mut setup = args.model.load()?;
+    if args.model.lr.is_none() && args.model.learner_config.is_none() {
+        setup.learner.schedule.base_lr = IL_DEFAULT_LR;
+    }
     if setup.learner.schedule.decay_steps == 0 {
         setup.learner.schedule.decay_steps = args
             .steps
