@@ -237,6 +237,17 @@ impl Learner {
         Ok(())
     }
 
+    /// π_ref ← the current weights: the imitation result becomes the policy the KL keeps
+    /// GRPO near when imitation and RL run in one learner.
+    pub fn reset_reference(&mut self) -> Result<()> {
+        let current: std::collections::HashMap<String, Tensor> =
+            crate::optim::sorted_vars(&self.varmap)?
+                .into_iter()
+                .map(|(name, var)| (name, var.as_tensor().detach()))
+                .collect();
+        checkpoint::apply(&self.ref_varmap, &current)
+    }
+
     /// Restores weights, π_ref, optimiser, step, version and RNG from a checkpoint.
     pub fn resume(
         model_cfg: PadgConfig,

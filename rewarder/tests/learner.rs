@@ -116,3 +116,46 @@ fn checkpoint_resumes_bit_identically() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The point of the learner: GRPO on the diversity reward spreads the modes that imitation
+/// pulled onto the references. As in the pipeline, imitation comes first and becomes π_ref;
+/// fresh rollouts of the same scenes are scored before and after on-policy GRPO updates
+/// (λ_div only, so the signal is the one the paper adds to imitation), and the mean r_div
+/// must rise clearly.
+#[test]
+fn grpo_updates_raise_the_diversity_reward() {
+    let cfg = common::tiny_config();
+    let anchors = diver_padg::Anchors::default_fan(cfg.modes, cfg.horizon, cfg.dt);
+    let mut lc = diver_rewarder::learner::LearnerConfig::default();
+    lc.schedule.base_lr = 1e-3;
+    lc.schedule.warmup_steps = 2;
+    lc.rewards.lambda_div = 1.0;
+    lc.rewards.lambda_safe = 0.0;
+    lc.rewards.lambda_tc = 0.0;
+    lc.rewards.lambda_lk = 0.0;
+    lc.grpo.samplings = 2;
+    let mut l = diver_rewarder::learner::Learner::new(cfg, anchors, lc, 5).unwrap();
+    let scenes = common::scenes(2, 40);
+    for _ in 0..40 {
+        l.imitation_update(&scenes, ImitationKind::Matching)
+            .unwrap();
+    }
+    l.reset_reference().unwrap();
+    let mean_div = |l: &mut diver_rewarder::learner::Learner| {
+        let rollouts = l.sample_rollouts(&scenes, 4).unwrap();
+        let rows: Vec<_> = rollouts.iter().map(|e| l.rewards(e)).collect();
+        diver_rewarder::learner::RewardMeans::of(&rows).div
+    };
+    let before = mean_div(&mut l);
+    for _ in 0..60 {
+        let batch = l.sample_rollouts(&scenes, 2).unwrap();
+        let r = l.grpo_update(&batch).unwrap();
+        assert!(r.loss_total.is_finite() && r.grpo.kl.is_finite());
+    }
+    let after = mean_div(&mut l);
+    eprintln!("mean r_div {before:.3} m → {after:.3} m");
+    assert!(
+        after > before * 1.2,
+        "mean r_div {before:.3} m → {after:.3} m after 60 GRPO updates"
+    );
+}
