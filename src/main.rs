@@ -76,6 +76,46 @@ enum Train {
     Grpo(diver_rewarder::TrainGrpoArgs),
 }
 
+/// `diver train il --expert-frames N`: perception's expert-driven worlds in this process
+/// (the binary is where the perception and rewarder crates may meet).
+fn train_il_on_expert(
+    args: &diver_rewarder::TrainIlArgs,
+    n: u64,
+) -> anyhow::Result<diver_rewarder::TrainSummary> {
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: diver_perception::PerceptionArgs,
+    }
+    let seed = args.model.seed.to_string();
+    let cli = <Cli as clap::Parser>::try_parse_from([
+        "perception",
+        "--worlds",
+        "2",
+        "--scenario",
+        "all",
+        "--seed",
+        seed.as_str(),
+    ])?;
+    let pb = indicatif::ProgressBar::new(n);
+    if let Ok(style) = indicatif::ProgressStyle::with_template(
+        "{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len}",
+    ) {
+        pb.set_style(style);
+    }
+    pb.set_prefix("expert frames");
+    let frames = diver_perception::process::expert_frames(&cli.args, n, |k| pb.set_position(k))?;
+    pb.finish_and_clear();
+    let frames: Vec<(String, diver_bus::OwnedFrame)> = frames
+        .into_iter()
+        .map(|f| ("scene".to_string(), f))
+        .collect();
+    let (scenes, rejected) = diver_rewarder::session::imitation_scenes(&frames);
+    let mut summary = diver_rewarder::train_il_on(args, scenes)?;
+    summary.rejected_frames += rejected;
+    Ok(summary)
+}
+
 fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
         tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn")
@@ -125,7 +165,11 @@ fn main() -> std::process::ExitCode {
             diver_rewarder::run(a)
         }
         Command::Train(t) => match t.what {
-            Train::Il(a) => diver_rewarder::train_il(&a).map(|s| println!("{s:?}")),
+            Train::Il(a) => match a.expert_frames {
+                Some(n) => train_il_on_expert(&a, n),
+                None => diver_rewarder::train_il(&a),
+            }
+            .map(|s| println!("{s:?}")),
             Train::Anchors(a) => diver_rewarder::train_anchors(&a)
                 .map(|p| println!("anchors written to {}", p.display())),
             Train::Grpo(a) => diver_rewarder::train_grpo(&a).map(|s| println!("{s:?}")),

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use diver_bus::{Bus, TensorSpec, TensorsMut, topics};
+use diver_bus::{Bus, FrameLayout, OwnedFrame, TensorSpec, TensorsMut, topics};
 use diver_geom::P2;
 
 use crate::scenarios::{Catalog, Family};
@@ -114,18 +114,60 @@ fn specs(frame: &SceneFrame) -> Vec<TensorSpec> {
         .collect()
 }
 
+/// Copies a scene's tensors into a loaned sample or an owned frame laid out by [`specs`].
+fn fill_scene(out: &mut impl TensorsMut, frame: &SceneFrame) -> anyhow::Result<()> {
+    for t in &frame.tensors {
+        match &t.data {
+            TensorData::F32(v) => out.f32_mut(t.name)?.copy_from_slice(v),
+            TensorData::I32(v) => out.i32_mut(t.name)?.copy_from_slice(v),
+            TensorData::U8(v) => out.u8_mut(t.name)?.copy_from_slice(v),
+        }
+    }
+    Ok(())
+}
+
 fn publish_scene(publisher: &mut diver_bus::Publisher, frame: &SceneFrame) -> anyhow::Result<u64> {
     let mut loan = publisher.loan(&specs(frame))?;
     loan.header_mut().sim_time_ns = frame.sim_time_ns;
     loan.header_mut().frame_id = frame.world as u64;
-    for t in &frame.tensors {
-        match &t.data {
-            TensorData::F32(v) => loan.f32_mut(t.name)?.copy_from_slice(v),
-            TensorData::I32(v) => loan.i32_mut(t.name)?.copy_from_slice(v),
-            TensorData::U8(v) => loan.u8_mut(t.name)?.copy_from_slice(v),
-        }
-    }
+    fill_scene(&mut loan, frame)?;
     Ok(loan.send()?)
+}
+
+/// `n` scene frames of expert-driven worlds, in memory and in the bus layout (what
+/// `examples/launch/expert.toml` would record), for imitation learning without a session file.
+/// The expert drives every ego, so no planner is involved.
+pub fn expert_frames(
+    args: &PerceptionArgs,
+    n: u64,
+    mut progress: impl FnMut(u64),
+) -> anyhow::Result<Vec<OwnedFrame>> {
+    let mut args = args.clone();
+    args.driver = Driver::Expert;
+    let mut src = source(&args)?;
+    let worlds = src.worlds().count();
+    let mut out = Vec::with_capacity(n as usize);
+    let mut sequence = 0u64;
+    while (out.len() as u64) < n {
+        for f in src.frames() {
+            if out.len() as u64 >= n {
+                break;
+            }
+            let layout = FrameLayout::new(&specs(&f))?;
+            let mut owned = OwnedFrame::with_layout(&layout);
+            let h = owned.header_mut();
+            h.schema_id = topics::SCENE.schema_id;
+            h.sequence = sequence;
+            h.sim_time_ns = f.sim_time_ns;
+            h.frame_id = f.world as u64;
+            sequence += 1;
+            fill_scene(&mut owned, &f)?;
+            out.push(owned);
+        }
+        src.apply(&vec![None; worlds])?;
+        progress(out.len() as u64);
+    }
+    Ok(out)
 }
 
 fn publish_json(

@@ -30,5 +30,6 @@ pub use bench::{BenchArgs, BenchReport, bench};
 pub use error::{Error, Result};
 pub use process::{RewarderArgs, run};
 pub use train::{
-    TrainAnchorsArgs, TrainGrpoArgs, TrainIlArgs, train_anchors, train_grpo, train_il, train_il_on,
+    TrainAnchorsArgs, TrainGrpoArgs, TrainIlArgs, TrainSummary, train_anchors, train_grpo,
+    train_il, train_il_on,
 };

@@ -26,8 +26,12 @@ pub const IL_DEFAULT_LR: f64 = 5e-4;
 #[derive(clap::Args, Debug, Clone)]
 pub struct TrainIlArgs {
     /// Recorded session(s) (MCAP) whose scene frames carry the expert GT and reference GTs.
-    #[arg(long, required = true)]
+    #[arg(long, required_unless_present = "expert_frames")]
     pub session: Vec<PathBuf>,
+    /// Instead of a session: run expert-driven perception worlds in-process for this many
+    /// scene frames (2 worlds, every scenario family, seeded by `--seed`).
+    #[arg(long, conflicts_with = "session")]
+    pub expert_frames: Option<u64>,
     /// Imitation loss: the paper's matching loss, or the L1 single-GT baseline.
     #[arg(long, value_enum, default_value = "matching")]
     pub loss: ImitationKind,
@@ -168,6 +172,10 @@ fn write_weights(learner: &Learner, out: &Path) -> anyhow::Result<PathBuf> {
 
 /// `diver train il` on recorded sessions.
 pub fn train_il(args: &TrainIlArgs) -> anyhow::Result<TrainSummary> {
+    anyhow::ensure!(
+        !args.session.is_empty(),
+        "train il needs --session FILE (or --expert-frames N from the diver binary)"
+    );
     let frames = session_frames(&args.session, &["scene"])?;
     let (scenes, rejected) = session::imitation_scenes(&frames);
     let mut s = train_il_on(args, scenes)?;
