@@ -14,7 +14,8 @@ pub enum PadgError {
     Weights(String),
     #[error("anchors: {0}")]
     Anchors(String),
-    #[error("{path}: {source}")]
+    /// The I/O error is the source (printed once by `{:#}` chains), not part of the message.
+    #[error("{path}")]
     Io {
         path: String,
         #[source]
