@@ -99,7 +99,15 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
             setup.learner.clone(),
             p,
         )?,
-        None => setup.new_learner()?,
+        None => {
+            if setup.init_weights.is_none() {
+                tracing::warn!(
+                    "no --init-weights: GRPO starts from the seeded random initialisation, whose \
+                     modes are noise; start from imitation (e.g. models/padg-il.safetensors)"
+                );
+            }
+            setup.new_learner()?
+        }
     };
     let out_dir = args.session_dir.join("learner");
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
