@@ -123,6 +123,32 @@ pub fn save(
     Ok(out)
 }
 
+/// Deletes all but the newest `keep` checkpoints under `dir` (never the one `latest` names);
+/// `keep = 0` keeps everything. Returns how many were deleted. An online run checkpoints every
+/// few seconds (4.6 MB each at the default size), so without this a session grows by ~1.6 GB/h.
+pub fn prune(dir: &Path, keep: usize) -> Result<usize> {
+    if keep == 0 {
+        return Ok(0);
+    }
+    let latest = std::fs::read_to_string(dir.join("latest")).unwrap_or_default();
+    let mut steps: Vec<(u64, PathBuf)> = std::fs::read_dir(dir)
+        .map_err(io(dir))?
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let name = e.file_name().into_string().ok()?;
+            let step = name.strip_prefix("step-")?.parse::<u64>().ok()?;
+            (name != latest.trim()).then(|| (step, e.path()))
+        })
+        .collect();
+    steps.sort();
+    let keep_older = keep.saturating_sub(usize::from(!latest.trim().is_empty()));
+    let n_delete = steps.len().saturating_sub(keep_older);
+    for (_, path) in &steps[..n_delete] {
+        std::fs::remove_dir_all(path).map_err(io(path))?;
+    }
+    Ok(n_delete)
+}
+
 /// Resolves `path` to a checkpoint folder: itself if it holds `state.json`, else the one its
 /// `latest` file names.
 pub fn resolve(path: &Path) -> Result<PathBuf> {
@@ -177,4 +203,42 @@ pub fn apply(varmap: &VarMap, tensors: &HashMap<String, Tensor>) -> Result<()> {
         var.set(&t.to_dtype(var.dtype())?)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn prune_keeps_the_newest_and_latest() {
+        let dir = std::env::temp_dir().join(format!("diver-prune-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        for step in [10u64, 20, 30, 40, 50, 60] {
+            std::fs::create_dir_all(dir.join(format!("step-{step:08}"))).unwrap();
+        }
+        std::fs::create_dir_all(dir.join(".step-00000070.tmp")).unwrap();
+        std::fs::write(dir.join("latest"), "step-00000060").unwrap();
+        assert_eq!(prune(&dir, 0).unwrap(), 0);
+        assert_eq!(prune(&dir, 3).unwrap(), 3);
+        let mut left: Vec<String> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        left.sort();
+        assert_eq!(
+            left,
+            [
+                ".step-00000070.tmp",
+                "latest",
+                "step-00000040",
+                "step-00000050",
+                "step-00000060"
+            ]
+        );
+        // `latest` survives even when it is not the highest step (a resumed, older run).
+        std::fs::write(dir.join("latest"), "step-00000040").unwrap();
+        assert_eq!(prune(&dir, 1).unwrap(), 2);
+        assert!(dir.join("step-00000040").is_dir());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

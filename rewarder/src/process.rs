@@ -42,6 +42,9 @@ pub struct RewarderArgs {
     /// Write a checkpoint (and the curves) every N updates.
     #[arg(long, default_value_t = 50)]
     pub checkpoint_every: u64,
+    /// Checkpoints kept in the session (the newest N and `latest`); 0 keeps all.
+    #[arg(long, default_value_t = 5)]
+    pub keep_checkpoints: usize,
     /// Rollouts kept for training; older ones are dropped (and counted) when full.
     #[arg(long, default_value_t = 16)]
     pub buffer: usize,
@@ -237,7 +240,7 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
             ups,
         ])?;
         if learner.step().is_multiple_of(args.checkpoint_every.max(1)) {
-            checkpoint(&learner, &curves, &out_dir)?;
+            checkpoint(&learner, &curves, &out_dir, args.keep_checkpoints)?;
         }
         tracing::info!(
             step = report.step,
@@ -253,7 +256,7 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
     let rx_result = rx
         .join()
         .map_err(|_| anyhow::anyhow!("receive thread panicked"))?;
-    checkpoint(&learner, &curves, &out_dir)?;
+    checkpoint(&learner, &curves, &out_dir, args.keep_checkpoints)?;
     if let Ok(ingest) = shared.ingest.lock() {
         tracing::info!(stats = ?ingest.stats, "rewarder stopped");
     }
@@ -273,9 +276,16 @@ fn rates(window: &std::collections::VecDeque<(Instant, usize)>) -> (f64, f64) {
 }
 
 /// Checkpoint + metrics CSV + PNG curves.
-fn checkpoint(learner: &Learner, curves: &Curves, out_dir: &Path) -> anyhow::Result<()> {
-    let path = learner.save_checkpoint(&out_dir.join("checkpoints"))?;
-    tracing::info!(path = %path.display(), "checkpoint");
+fn checkpoint(
+    learner: &Learner,
+    curves: &Curves,
+    out_dir: &Path,
+    keep: usize,
+) -> anyhow::Result<()> {
+    let dir = out_dir.join("checkpoints");
+    let path = learner.save_checkpoint(&dir)?;
+    let pruned = crate::checkpoint::prune(&dir, keep)?;
+    tracing::info!(path = %path.display(), pruned, "checkpoint");
     if curves.is_empty() {
         return Ok(());
     }
