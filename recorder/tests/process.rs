@@ -284,9 +284,14 @@ fn start_offset_resends_static_topics_first() {
     let b = bus("offset", "replay");
     let maps = collect("offset", &topics::MAP, Duration::from_millis(800));
     let scene_rx = collect("offset", &topics::SCENE, Duration::from_millis(800));
+    // iceoryx2 delivers to a subscriber only after the subscriber has connected to the new
+    // publisher (on its next receive); until then a full buffer silently drops the rest
+    // (`NoConnectedReceiverAndBufferIsFull`). An as-fast-as-possible replay of 20 frames into a
+    // buffer of 8 hit that 1 time in 6 (8 received); the delay lets the subscriber connect.
     let args = ReplayArgs {
         start_offset: 1.0,
         as_fast_as_possible: true,
+        delay: 0.3,
         ..replay_args(file)
     };
     let report = diver_recorder::replay(&b, &args).unwrap();
@@ -295,7 +300,15 @@ fn start_offset_resends_static_topics_first() {
     assert_eq!(maps.len(), 1);
     assert_eq!(maps[0].payload(), map().payload());
     let got = scene_rx.recv().unwrap();
-    assert_eq!(got.len() as u64, scenes / 2, "steps 10..20 of 2 worlds");
+    assert_eq!(
+        got.len() as u64,
+        scenes / 2,
+        "steps 10..20 of 2 worlds; published {:?}; received sim times {:?}",
+        report.published,
+        got.iter()
+            .map(|f| f.header().sim_time_ns / 500_000_000)
+            .collect::<Vec<_>>()
+    );
     assert_eq!(got[0].header().sim_time_ns, 10 * 500_000_000);
 }
 
