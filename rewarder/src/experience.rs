@@ -5,7 +5,7 @@
 use diver_padg::SceneInputs;
 
 use crate::geometry::Point;
-use crate::rewards::RewardScene;
+use crate::rewards::{ModeReward, RewardScene};
 use crate::rollout::{Rollout, RolloutError};
 use crate::scene;
 
@@ -25,6 +25,9 @@ pub struct Experience {
     /// `[S+1]` diffusion timesteps of the chain.
     pub timesteps: Vec<usize>,
     pub weights_version: u64,
+    /// Per-mode rewards, when whoever ingested the rollout already scored it (the learner's
+    /// receive thread publishes them) under the learner's reward configuration.
+    pub rewards: Option<Vec<ModeReward>>,
 }
 
 impl Experience {
@@ -61,6 +64,7 @@ impl Experience {
             log_probs: r.log_probs()?,
             timesteps,
             weights_version: r.weights_version(),
+            rewards: None,
         })
     }
 }

@@ -79,7 +79,7 @@ impl Ingest {
 
     /// A plan frame arrived: pair it with its scene, validate, buffer. Returns the accepted
     /// rollout's index in the buffer's newest position, or why it was refused.
-    pub fn push_plan(&mut self, plan: OwnedFrame) -> Result<&Experience, RolloutError> {
+    pub fn push_plan(&mut self, plan: OwnedFrame) -> Result<&mut Experience, RolloutError> {
         self.stats.plans += 1;
         let key = (plan.header().frame_id, plan.header().reply_to);
         let Some(scene) = self.pending.remove(&key) else {
@@ -106,7 +106,7 @@ impl Ingest {
         self.buffer.push_back(exp);
         self.stats.accepted += 1;
         self.buffer
-            .back()
+            .back_mut()
             .ok_or_else(|| RolloutError::Inconsistent("empty buffer".into()))
     }
 

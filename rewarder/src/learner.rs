@@ -309,9 +309,11 @@ impl Learner {
         Ok(diver_padg::weights_to_safetensors(&self.varmap)?)
     }
 
-    /// Per-mode rewards of one rollout.
+    /// Per-mode rewards of one rollout (the ones scored at ingest, else computed now).
     pub fn rewards(&self, e: &Experience) -> Vec<ModeReward> {
-        rewards::score_modes(&self.cfg.rewards, &e.reward_scene, &e.modes)
+        e.rewards
+            .clone()
+            .unwrap_or_else(|| rewards::score_modes(&self.cfg.rewards, &e.reward_scene, &e.modes))
     }
 
     fn batch(&self, scenes: &[SceneInputs]) -> Result<SceneBatch> {
@@ -370,6 +372,7 @@ impl Learner {
                 log_probs: logp[i * s * m..(i + 1) * s * m].to_vec(),
                 timesteps: r.timesteps.clone(),
                 weights_version: self.weights_version,
+                rewards: None,
             })
             .collect())
     }
@@ -402,6 +405,25 @@ impl Learner {
             Tensor::stack(&means, 0)?,
             Tensor::from_vec(stds, last, &self.device)?,
         ))
+    }
+
+    /// The stored chains `[S+1, B, M, T, 2]` and published log-probs `[S, B, M]` of rollouts
+    /// whose dims the caller has checked to agree, step-major as `step_means` wants them.
+    fn stored_chains(&self, batch: &[Experience]) -> Result<(Tensor, Tensor)> {
+        let (m, t, s) = batch.first().map_or((0, 0, 0), Experience::dims);
+        let b = batch.len();
+        let chain: Vec<f32> = batch.iter().flat_map(|e| e.chain.iter().copied()).collect();
+        let chain = Tensor::from_vec(chain, (b, s + 1, m, t, 2), &self.device)?
+            .transpose(0, 1)?
+            .contiguous()?;
+        let old: Vec<f32> = batch
+            .iter()
+            .flat_map(|e| e.log_probs.iter().copied())
+            .collect();
+        let old = Tensor::from_vec(old, (b, s, m), &self.device)?
+            .transpose(0, 1)?
+            .contiguous()?;
+        Ok((chain, old))
     }
 
     /// One GRPO update on a batch of rollouts (B·G of them; each consecutive run of G shares
@@ -447,17 +469,7 @@ impl Learner {
         let scenes: Vec<SceneInputs> = batch.iter().map(|e| e.scene.clone()).collect();
         let scene_batch = self.batch(&scenes)?;
         let ctx = self.model.encode_scene(&scene_batch)?;
-        let chain: Vec<f32> = batch.iter().flat_map(|e| e.chain.iter().copied()).collect();
-        let chain = Tensor::from_vec(chain, (b, s + 1, m, t, 2), &self.device)?
-            .transpose(0, 1)?
-            .contiguous()?;
-        let old: Vec<f32> = batch
-            .iter()
-            .flat_map(|e| e.log_probs.iter().copied())
-            .collect();
-        let old = Tensor::from_vec(old, (b, s, m), &self.device)?
-            .transpose(0, 1)?
-            .contiguous()?;
+        let (chain, old) = self.stored_chains(batch)?;
         let (mean, sigma) = self.step_means(&self.model, &ctx, &chain, &first.timesteps)?;
         let ref_ctx = self.reference.encode_scene(&scene_batch)?;
         let (mean_ref, _) =
@@ -663,21 +675,10 @@ impl Learner {
         let first = batch
             .first()
             .ok_or_else(|| Error::Shape("empty batch".into()))?;
-        let (m, t, s) = first.dims();
-        let b = batch.len();
+        let s = first.dims().2;
         let scenes: Vec<SceneInputs> = batch.iter().map(|e| e.scene.clone()).collect();
         let ctx = self.model.encode_scene(&self.batch(&scenes)?)?;
-        let chain: Vec<f32> = batch.iter().flat_map(|e| e.chain.iter().copied()).collect();
-        let chain = Tensor::from_vec(chain, (b, s + 1, m, t, 2), &self.device)?
-            .transpose(0, 1)?
-            .contiguous()?;
-        let old: Vec<f32> = batch
-            .iter()
-            .flat_map(|e| e.log_probs.iter().copied())
-            .collect();
-        let old = Tensor::from_vec(old, (b, s, m), &self.device)?
-            .transpose(0, 1)?
-            .contiguous()?;
+        let (chain, old) = self.stored_chains(batch)?;
         let (mean, sigma) = self.step_means(&self.model, &ctx, &chain, &first.timesteps)?;
         let lp = grpo::gaussian_log_prob(&chain.narrow(0, 1, s)?, &mean, &sigma)?;
         Ok(lp
@@ -693,13 +694,9 @@ impl Learner {
         let first = batch
             .first()
             .ok_or_else(|| Error::Shape("empty batch".into()))?;
-        let (m, t, s) = first.dims();
         let scenes: Vec<SceneInputs> = batch.iter().map(|e| e.scene.clone()).collect();
         let ctx = self.model.encode_scene(&self.batch(&scenes)?)?;
-        let chain: Vec<f32> = batch.iter().flat_map(|e| e.chain.iter().copied()).collect();
-        let chain = Tensor::from_vec(chain, (batch.len(), s + 1, m, t, 2), &self.device)?
-            .transpose(0, 1)?
-            .contiguous()?;
+        let (chain, _) = self.stored_chains(batch)?;
         Ok(self
             .model
             .chain_log_prob(&ctx, &chain, &first.timesteps, &self.cfg.sampler)?

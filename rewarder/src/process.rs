@@ -372,10 +372,12 @@ fn receive(
                 let header = *frame.header();
                 let mut ingest = lock(shared)?;
                 match ingest.push_plan(frame) {
-                    Ok(exp) => (
-                        header,
-                        Some(rewards::score_modes(cfg, &exp.reward_scene, &exp.modes)),
-                    ),
+                    Ok(exp) => {
+                        // Scored once: published here, reused by the update's advantages.
+                        let rows = rewards::score_modes(cfg, &exp.reward_scene, &exp.modes);
+                        exp.rewards = Some(rows.clone());
+                        (header, Some(rows))
+                    }
                     Err(e) => {
                         tracing::debug!(error = %e, "plan not used");
                         (header, None)
