@@ -10,7 +10,8 @@ use diver_bus::{Bus, BusOptions, topics};
 use zenoh::Wait;
 
 fn bench_launch(test: &str, port: u16) -> std::path::PathBuf {
-    let dir = tmpdir(test);
+    let scratch = tmpdir(test);
+    let dir = scratch.path();
     let path = dir.join("launch.toml");
     let text = std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),

@@ -15,7 +15,8 @@ fn write(dir: &std::path::Path, name: &str, text: &str) -> std::path::PathBuf {
 
 #[test]
 fn malformed_launch_files_name_line_and_column_and_exit_2() {
-    let dir = tmpdir("malformed");
+    let scratch = tmpdir("malformed");
+    let dir = scratch.path();
     let cases = [
         (
             "unknown.toml",
@@ -61,7 +62,7 @@ fn malformed_launch_files_name_line_and_column_and_exit_2() {
         ),
     ];
     for (file, text, pos, what) in cases {
-        let path = write(&dir, file, text);
+        let path = write(dir, file, text);
         let out = diver("malformed")
             .arg("launch")
             .arg(&path)
@@ -82,9 +83,10 @@ fn malformed_launch_files_name_line_and_column_and_exit_2() {
 
 #[test]
 fn failing_node_is_restarted_with_backoff_then_given_up() {
-    let dir = tmpdir("giveup");
+    let scratch = tmpdir("giveup");
+    let dir = scratch.path();
     let path = write(
-        &dir,
+        dir,
         "l.toml",
         "[[node]]\nname = 'flaky'\ncmd = 'sh'\nargs = ['-c', 'echo hello; exit 3']\nrestart = 'on-failure'\nmax_restarts = 2\nrestart_delay_ms = 50\n",
     );
@@ -113,9 +115,10 @@ fn failing_node_is_restarted_with_backoff_then_given_up() {
 
 #[test]
 fn killed_node_is_restarted_and_sigint_stops_everything_cleanly() {
-    let dir = tmpdir("restart");
+    let scratch = tmpdir("restart");
+    let dir = scratch.path();
     let path = write(
-        &dir,
+        dir,
         "l.toml",
         "[[node]]\nname = 'a'\ncmd = 'sleep'\nargs = ['60']\nrestart = 'always'\nrestart_delay_ms = 10\n\
          [[node]]\nname = 'b'\ncmd = 'sleep'\nargs = ['60']\nstop_timeout_s = 2\nrestart = 'on-failure'\n",
@@ -151,9 +154,10 @@ fn killed_node_is_restarted_and_sigint_stops_everything_cleanly() {
 
 #[test]
 fn kill_9_of_the_launcher_leaves_no_child() {
-    let dir = tmpdir("orphans");
+    let scratch = tmpdir("orphans");
+    let dir = scratch.path();
     let path = write(
-        &dir,
+        dir,
         "l.toml",
         "[[node]]\nname = 'a'\ncmd = 'sleep'\nargs = ['60']\n[[node]]\nname = 'b'\ncmd = 'sh'\nargs = ['-c', 'sleep 60']\n",
     );
@@ -198,9 +202,10 @@ fn dry_run_prints_the_graph() {
 
 #[test]
 fn required_dependency_failing_at_startup_fails_the_launch() {
-    let dir = tmpdir("startfail");
+    let scratch = tmpdir("startfail");
+    let dir = scratch.path();
     let path = write(
-        &dir,
+        dir,
         "l.toml",
         "[[node]]\nname = 'dep'\ncmd = 'sh'\nargs = ['-c', 'exit 4']\nwait_ready = true\n\
          [[node]]\nname = 'after'\ncmd = 'sleep'\nargs = ['60']\ndepends_on = ['dep']\n",

@@ -16,7 +16,8 @@ fn default_launch_trains_online_records_and_replays_bit_identically() {
         std::path::Path::new(&data).join("commonroad").is_dir(),
         "the pipeline test needs the CommonRoad data at {data} (set DIVER_DATA)"
     );
-    let dir = tmpdir("pipeline");
+    let scratch = tmpdir("pipeline");
+    let dir = scratch.path();
     let port = free_port();
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/launch.toml"))
         .unwrap()

@@ -11,7 +11,8 @@ fn imitation_from_in_process_expert_worlds_writes_loadable_weights() {
         std::path::Path::new(&data).join("commonroad").is_dir(),
         "this test needs the CommonRoad data at {data} (set DIVER_DATA)"
     );
-    let dir = common::tmpdir("train_il");
+    let scratch = common::tmpdir("train_il");
+    let dir = scratch.path();
     let out = common::diver("train_il")
         .env("DIVER_DATA", &data)
         .args([
@@ -59,5 +60,4 @@ fn imitation_from_in_process_expert_worlds_writes_loadable_weights() {
         "{}",
         String::from_utf8_lossy(&none.stderr)
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }

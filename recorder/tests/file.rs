@@ -15,7 +15,8 @@ use prost::Message as _;
 const STEPS: u64 = 20;
 
 fn session(name: &str) -> (std::path::PathBuf, u64) {
-    let dir = tmp_dir(name);
+    let scratch = tmp_dir(name);
+    let dir = scratch.path();
     let path = dir.join("session.mcap");
     let scenes = write_session(&path, STEPS, 100, WriterOptions::default());
     (path, scenes)
@@ -193,7 +194,8 @@ fn unfinished(path: &Path, flushed: u64) -> u64 {
 
 #[test]
 fn unfinished_file_is_read_up_to_the_last_flush_and_recovered() {
-    let dir = tmp_dir("unfinished");
+    let scratch = tmp_dir("unfinished");
+    let dir = scratch.path();
     let killed = dir.join("killed.mcap");
     let flushed = unfinished(&killed, 25);
     let info = diver_recorder::info(&killed).unwrap();

@@ -90,7 +90,8 @@ fn last_json_line(child: &mut Child) -> serde_json::Value {
 
 #[test]
 fn sigint_finishes_the_file_with_every_frame_and_no_drops() {
-    let dir = tmp_dir("sigint");
+    let scratch = tmp_dir("sigint");
+    let dir = scratch.path();
     let out = dir.join("session.mcap");
     let b = bus("sigint", "publisher");
     let mut rec = start_recorder("sigint", &b, &out, &["--flush-ms", "300"]);
@@ -140,7 +141,8 @@ fn sigint_finishes_the_file_with_every_frame_and_no_drops() {
 
 #[test]
 fn sigterm_also_finishes_the_file() {
-    let dir = tmp_dir("sigterm");
+    let scratch = tmp_dir("sigterm");
+    let dir = scratch.path();
     let out = dir.join("session.mcap");
     let b = bus("sigterm", "publisher");
     let mut rec = start_recorder("sigterm", &b, &out, &["--no-foxglove"]);
@@ -162,7 +164,8 @@ fn sigterm_also_finishes_the_file() {
 
 #[test]
 fn kill_9_keeps_everything_up_to_the_last_flush() {
-    let dir = tmp_dir("kill9");
+    let scratch = tmp_dir("kill9");
+    let dir = scratch.path();
     let killed = dir.join("session.mcap");
     let b = bus("kill9", "publisher");
     let mut rec = start_recorder("kill9", &b, &killed, &["--flush-ms", "200"]);
@@ -236,7 +239,8 @@ fn replay_args(file: PathBuf) -> ReplayArgs {
 
 #[test]
 fn replay_at_rate_2_takes_half_the_time_and_is_bit_exact() {
-    let dir = tmp_dir("rate");
+    let scratch = tmp_dir("rate");
+    let dir = scratch.path();
     let file = dir.join("session.mcap");
     let scenes = write_session(&file, 20, 100, WriterOptions::default());
     let b = bus("rate", "replay");
@@ -278,7 +282,8 @@ fn replay_at_rate_2_takes_half_the_time_and_is_bit_exact() {
 
 #[test]
 fn start_offset_resends_static_topics_first() {
-    let dir = tmp_dir("offset");
+    let scratch = tmp_dir("offset");
+    let dir = scratch.path();
     let file = dir.join("session.mcap");
     let scenes = write_session(&file, 20, 100, WriterOptions::default());
     let b = bus("offset", "replay");
@@ -328,7 +333,8 @@ fn spawn_replay(test: &str, file: &Path, extra: &[&str]) -> Child {
 
 #[test]
 fn start_paused_waits_for_space_and_loop_repeats_until_sigint() {
-    let dir = tmp_dir("paused");
+    let scratch = tmp_dir("paused");
+    let dir = scratch.path();
     let file = dir.join("session.mcap");
     write_session(&file, 10, 50, WriterOptions::default());
     let mut paused = spawn_replay(
@@ -359,7 +365,8 @@ fn start_paused_waits_for_space_and_loop_repeats_until_sigint() {
 
 #[test]
 fn duration_and_topic_filters_limit_what_is_published() {
-    let dir = tmp_dir("window");
+    let scratch = tmp_dir("window");
+    let dir = scratch.path();
     let file = dir.join("session.mcap");
     write_session(&file, 20, 100, WriterOptions::default());
     let b = bus("window", "replay");

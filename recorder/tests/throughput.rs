@@ -52,7 +52,8 @@ fn big_scene(seq: u64) -> OwnedFrame {
 #[test]
 #[ignore = "benchmark"]
 fn writer_throughput() {
-    let dir = tmp_dir("tp_writer");
+    let scratch = tmp_dir("tp_writer");
+    let dir = scratch.path();
     let frames: Vec<OwnedFrame> = (0..FRAMES).map(big_scene).collect();
     let mut w = SessionWriter::create(&dir.join("w.mcap"), WriterOptions::default()).unwrap();
     let t = Instant::now();
@@ -76,7 +77,8 @@ fn writer_throughput() {
 #[test]
 #[ignore = "benchmark"]
 fn recorder_process_throughput() {
-    let dir = tmp_dir("tp_proc");
+    let scratch = tmp_dir("tp_proc");
+    let dir = scratch.path();
     let out = dir.join("session.mcap");
     let prefix = format!("dvr_{}_tp_", std::process::id());
     let bus = Bus::with_options(

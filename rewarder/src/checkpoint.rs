@@ -211,16 +211,16 @@ mod tests {
 
     #[test]
     fn prune_keeps_the_newest_and_latest() {
-        let dir = std::env::temp_dir().join(format!("diver-prune-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let scratch = tempfile::tempdir().unwrap();
+        let dir = scratch.path();
         for step in [10u64, 20, 30, 40, 50, 60] {
             std::fs::create_dir_all(dir.join(format!("step-{step:08}"))).unwrap();
         }
         std::fs::create_dir_all(dir.join(".step-00000070.tmp")).unwrap();
         std::fs::write(dir.join("latest"), "step-00000060").unwrap();
-        assert_eq!(prune(&dir, 0).unwrap(), 0);
-        assert_eq!(prune(&dir, 3).unwrap(), 3);
-        let mut left: Vec<String> = std::fs::read_dir(&dir)
+        assert_eq!(prune(dir, 0).unwrap(), 0);
+        assert_eq!(prune(dir, 3).unwrap(), 3);
+        let mut left: Vec<String> = std::fs::read_dir(dir)
             .unwrap()
             .map(|e| e.unwrap().file_name().into_string().unwrap())
             .collect();
@@ -237,8 +237,7 @@ mod tests {
         );
         // `latest` survives even when it is not the highest step (a resumed, older run).
         std::fs::write(dir.join("latest"), "step-00000040").unwrap();
-        assert_eq!(prune(&dir, 1).unwrap(), 2);
+        assert_eq!(prune(dir, 1).unwrap(), 2);
         assert!(dir.join("step-00000040").is_dir());
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -81,7 +81,8 @@ fn imitation_updates_reduce_the_matching_loss() {
 
 #[test]
 fn checkpoint_resumes_bit_identically() {
-    let dir = common::temp_dir("resume");
+    let scratch = common::temp_dir("resume");
+    let dir = scratch.path();
     let scenes = common::scenes(2, 30);
     let mut a = common::learner(3);
     let rollouts = a.sample_rollouts(&scenes, 1).unwrap();
@@ -89,7 +90,7 @@ fn checkpoint_resumes_bit_identically() {
         a.grpo_update(&rollouts).unwrap();
     }
     a.bump_weights_version();
-    let ck = a.save_checkpoint(&dir).unwrap();
+    let ck = a.save_checkpoint(dir).unwrap();
     for _ in 0..2 {
         a.grpo_update(&rollouts).unwrap();
         a.imitation_update(&scenes, ImitationKind::Matching)
@@ -98,7 +99,7 @@ fn checkpoint_resumes_bit_identically() {
     let cfg = a.model_config().clone();
     let anchors = diver_padg::Anchors::default_fan(cfg.modes, cfg.horizon, cfg.dt);
     let mut b =
-        diver_rewarder::learner::Learner::resume(cfg, anchors, a.config().clone(), &dir).unwrap();
+        diver_rewarder::learner::Learner::resume(cfg, anchors, a.config().clone(), dir).unwrap();
     assert!(ck.ends_with("step-00000002"));
     assert_eq!((b.step(), b.weights_version()), (2, 1));
     for _ in 0..2 {
@@ -114,7 +115,6 @@ fn checkpoint_resumes_bit_identically() {
         let same = va.iter().zip(vb).all(|(x, y)| x.to_bits() == y.to_bits());
         assert!(same, "{na} differs after resume");
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// The point of the learner: GRPO on the diversity reward spreads the modes that imitation

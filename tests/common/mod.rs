@@ -3,7 +3,6 @@
 #![allow(dead_code)]
 
 use std::io::{BufRead, BufReader};
-use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -12,10 +11,14 @@ pub fn prefix(test: &str) -> String {
     format!("dvl_{}_{test}_", std::process::id())
 }
 
-pub fn tmpdir(test: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("diver-test-{}-{test}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
+/// A scratch folder for one test, removed when it drops; set `DIVER_KEEP_TEST_DIRS=1` to keep it
+/// for a post-mortem. (Each pipeline run writes ~150 MB; 100 leaked folders filled a CI disk.)
+pub fn tmpdir(test: &str) -> tempfile::TempDir {
+    let mut d = tempfile::Builder::new()
+        .prefix(&format!("diver-test-{test}-"))
+        .tempdir()
+        .unwrap();
+    d.disable_cleanup(std::env::var_os("DIVER_KEEP_TEST_DIRS").is_some());
     d
 }
 

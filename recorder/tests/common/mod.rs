@@ -1,7 +1,7 @@
 //! Frames of the bus contract's shapes, a session written from them, and Python helpers.
 #![allow(dead_code)]
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use diver_bus::{FrameLayout, OwnedFrame, TensorSpec, TensorsMut, TopicSpec, topics};
@@ -304,11 +304,15 @@ pub fn write_session(path: &Path, steps: u64, dt_ms: u64, opts: WriterOptions) -
     seq
 }
 
-pub fn tmp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("diver-recorder-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+/// A scratch folder for one test, removed when it drops; set `DIVER_KEEP_TEST_DIRS=1` to keep it
+/// for a post-mortem. (Each pipeline run writes ~150 MB; 100 leaked folders filled a CI disk.)
+pub fn tmp_dir(name: &str) -> tempfile::TempDir {
+    let mut d = tempfile::Builder::new()
+        .prefix(&format!("diver-recorder-{name}-"))
+        .tempdir()
+        .unwrap();
+    d.disable_cleanup(std::env::var_os("DIVER_KEEP_TEST_DIRS").is_some());
+    d
 }
 
 /// Python with the reference MCAP packages, or `None` (test skipped) when they are missing and

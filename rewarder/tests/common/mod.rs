@@ -49,9 +49,13 @@ pub fn learner(seed: u64) -> Learner {
     Learner::new(cfg, anchors, lc, seed).expect("tiny learner builds")
 }
 
-pub fn temp_dir(tag: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("diver-rewarder-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("temp dir");
+/// A scratch folder for one test, removed when it drops; set `DIVER_KEEP_TEST_DIRS=1` to keep it
+/// for a post-mortem. (Each pipeline run writes ~150 MB; 100 leaked folders filled a CI disk.)
+pub fn temp_dir(tag: &str) -> tempfile::TempDir {
+    let mut d = tempfile::Builder::new()
+        .prefix(&format!("diver-rewarder-{tag}-"))
+        .tempdir()
+        .expect("temp dir");
+    d.disable_cleanup(std::env::var_os("DIVER_KEEP_TEST_DIRS").is_some());
     d
 }
