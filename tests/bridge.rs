@@ -9,10 +9,10 @@ use common::*;
 use diver_bus::{Bus, BusOptions, topics};
 use zenoh::Wait;
 
-fn bench_launch(test: &str, port: u16) -> std::path::PathBuf {
+/// The bench launch file on `port`, in a scratch folder that lives as long as the returned guard.
+fn bench_launch(test: &str, port: u16) -> (tempfile::TempDir, std::path::PathBuf) {
     let scratch = tmpdir(test);
-    let dir = scratch.path();
-    let path = dir.join("launch.toml");
+    let path = scratch.path().join("launch.toml");
     let text = std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/examples/launch/bench.toml"
@@ -20,13 +20,13 @@ fn bench_launch(test: &str, port: u16) -> std::path::PathBuf {
     .unwrap()
     .replace("tcp/127.0.0.1:7447", &format!("tcp/127.0.0.1:{port}"));
     std::fs::write(&path, text).unwrap();
-    path
+    (scratch, path)
 }
 
 #[test]
 fn python_client_and_monitor_receive_over_zenoh() {
     let port = free_port();
-    let path = bench_launch("pyclient", port);
+    let (_scratch, path) = bench_launch("pyclient", port);
     let mut launch = Running::spawn({
         let mut c = diver("pyclient");
         c.arg("launch")

@@ -14,17 +14,17 @@ use prost::Message as _;
 
 const STEPS: u64 = 20;
 
-fn session(name: &str) -> (std::path::PathBuf, u64) {
+/// A recorded session in its own scratch folder, which lives as long as the returned guard.
+fn session(name: &str) -> (tempfile::TempDir, std::path::PathBuf, u64) {
     let scratch = tmp_dir(name);
-    let dir = scratch.path();
-    let path = dir.join("session.mcap");
+    let path = scratch.path().join("session.mcap");
     let scenes = write_session(&path, STEPS, 100, WriterOptions::default());
-    (path, scenes)
+    (scratch, path, scenes)
 }
 
 #[test]
 fn exact_channels_return_the_bytes_as_recorded() {
-    let (path, scenes) = session("exact");
+    let (_scratch, path, scenes) = session("exact");
     let mut seen = 0;
     let mut step_of_world = [0u64; 2];
     for r in Frames::open(&path).unwrap() {
@@ -50,7 +50,7 @@ fn exact_channels_return_the_bytes_as_recorded() {
 
 #[test]
 fn info_lists_channels_metadata_and_weights_attachments() {
-    let (path, scenes) = session("info");
+    let (_scratch, path, scenes) = session("info");
     let info = diver_recorder::info(&path).unwrap();
     assert!(info.complete && info.warning.is_none());
     assert_eq!(info.channel("scene").unwrap().messages, scenes);
@@ -82,7 +82,7 @@ fn info_lists_channels_metadata_and_weights_attachments() {
 
 #[test]
 fn foxglove_channels_decode_with_prost() {
-    let (path, _) = session("prost");
+    let (_scratch, path, _) = session("prost");
     let mut schemas: BTreeMap<u16, String> = BTreeMap::new();
     let mut channel_schema: BTreeMap<u16, (String, String)> = BTreeMap::new();
     let mut decoded = 0;
@@ -154,7 +154,7 @@ fn foxglove_channels_decode_with_prost() {
 #[test]
 fn python_reference_reader_decodes_every_foxglove_channel_and_the_exact_scene() {
     let Some(py) = python() else { return };
-    let (path, scenes) = session("python");
+    let (_scratch, path, scenes) = session("python");
     let out = run_py(py, "check_mcap.py", &[&path]);
     let info = diver_recorder::info(&path).unwrap();
     for c in &info.channels {
@@ -223,7 +223,7 @@ fn unfinished_file_is_read_up_to_the_last_flush_and_recovered() {
 
 #[test]
 fn corrupt_bytes_are_an_error_naming_the_offset() {
-    let (path, _) = session("corrupt");
+    let (_scratch, path, _) = session("corrupt");
     let good = std::fs::read(&path).unwrap();
     let mid = good.len() / 2;
     let mut bad = good.clone();
@@ -264,7 +264,7 @@ fn corrupt_bytes_are_an_error_naming_the_offset() {
 
 #[test]
 fn verify_reproduces_recorded_plans_and_catches_a_different_planner() {
-    let (path, scenes) = session("verify");
+    let (_scratch, path, scenes) = session("verify");
     let weights = diver_recorder::verify::weights_by_version(&path).unwrap();
     assert_eq!(weights.keys().copied().collect::<Vec<_>>(), [1, 2]);
     let mut same =
