@@ -6,6 +6,7 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod bridge;
+mod exit_code;
 mod launch;
 mod monitor;
 mod topics_cmd;
@@ -181,7 +182,7 @@ fn main() -> std::process::ExitCode {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
+            exit_code::for_error(&e)
         }
     }
 }

@@ -234,3 +234,43 @@ fn required_dependency_failing_at_startup_fails_the_launch() {
         run.seen.join("\n")
     );
 }
+
+/// A planner whose checkpoint does not exist exits 66 (missing input), and the launcher fails it
+/// at once instead of restarting it into the same error `max_restarts` times.
+#[test]
+fn a_missing_checkpoint_is_not_restarted() {
+    let scratch = tmpdir("noinput");
+    let dir = scratch.path();
+    let path = write(
+        dir,
+        "l.toml",
+        "[[node]]\nname = 'planner'\ncmd = 'planner'\nargs = ['--checkpoint', 'missing.safetensors']\n\
+         restart = 'always'\nrestart_delay_ms = 10\n",
+    );
+    let mut run = Running::spawn({
+        let mut c = diver("noinput");
+        c.arg("launch")
+            .arg(&path)
+            .arg("--session-dir")
+            .arg(dir.join("s"));
+        c
+    });
+    let status = run
+        .wait_exit(Duration::from_secs(30))
+        .expect("launcher did not exit");
+    let seen = run.seen.join("\n");
+    assert!(!status.success(), "{seen}");
+    assert_eq!(run.count("started"), 1, "restarted: {seen}");
+    assert_eq!(run.count("generation=2"), 0, "restarted: {seen}");
+    assert_eq!(
+        run.count("exited with status 66, which says a restart cannot help"),
+        1,
+        "{seen}"
+    );
+    assert_eq!(
+        run.count("required node 'planner' exited with status 66"),
+        1,
+        "{seen}"
+    );
+    assert!(seen.contains("missing.safetensors"), "{seen}");
+}

@@ -57,6 +57,11 @@ fn default_delay() -> u64 {
 fn default_delay_max() -> u64 {
     5_000
 }
+/// Exit statuses that say restarting cannot help (as systemd's `RestartPreventExitStatus`):
+/// 2 usage, and the sysexits 64 usage, 65 data error, 66 missing input, 78 configuration.
+fn default_restart_prevent() -> Vec<i32> {
+    vec![2, 64, 65, 66, 78]
+}
 fn default_stop_timeout() -> f64 {
     5.0
 }
@@ -87,6 +92,10 @@ pub struct NodeConfig {
     pub restart_delay_ms: u64,
     #[serde(default = "default_delay_max")]
     pub restart_delay_max_ms: u64,
+    /// A node exiting with one of these is failed for good at once, whatever `restart` says:
+    /// a missing checkpoint is still missing on the next try.
+    #[serde(default = "default_restart_prevent")]
+    pub restart_prevent_exit_status: Vec<i32>,
     #[serde(default)]
     pub depends_on: Vec<Spanned<String>>,
     #[serde(default = "default_stop_timeout")]

@@ -390,6 +390,17 @@ impl Supervisor {
         let node = &mut self.nodes[idx];
         let name = node.cfg.name.get_ref().clone();
         node.pid = None;
+        let code = status.as_ref().ok().and_then(|s| s.code());
+        let hopeless = code.is_some_and(|c| node.cfg.restart_prevent_exit_status.contains(&c));
+        if hopeless && node.cfg.restart != Restart::Never {
+            tracing::error!(node = %name, "{what}, which says a restart cannot help (restart_prevent_exit_status); not restarting");
+            node.failed_for_good = true;
+            node.done = true;
+            return node
+                .cfg
+                .required
+                .then(|| Outcome::RequiredFailed(format!("required node '{name}' {what}")));
+        }
         let restart = match node.cfg.restart {
             Restart::Never => false,
             Restart::OnFailure => !success,
