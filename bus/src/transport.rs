@@ -283,6 +283,13 @@ impl Bus {
             .notifier_builder()
             .create()
             .map_err(|e| BusError::ipc("create notifier", spec.name, e))?;
+        // A subscriber connects to a new publisher only on its next receive, and until then
+        // iceoryx2 drops what overflows its buffer with no backpressure
+        // (`NoConnectedReceiverAndBufferIsFull`). Waking the subscribers now makes the ones
+        // asleep on this topic connect before the first frame.
+        notifier
+            .notify()
+            .map_err(|e| BusError::ipc("notify", spec.name, e))?;
         Ok(Publisher {
             spec: *spec,
             publisher,

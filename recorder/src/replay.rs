@@ -46,8 +46,8 @@ pub struct ReplayArgs {
     /// Publish as fast as the subscribers take it (lossless topics still apply backpressure).
     #[arg(long)]
     pub as_fast_as_possible: bool,
-    /// Wait this long after opening the publishers before the first frame, so subscribers
-    /// that start at the same time connect first.
+    /// Wait this long (on top of a fixed 100 ms) after opening the publishers before the first
+    /// frame, so subscribers that start at the same time connect first.
     #[arg(long, default_value_t = 0.0)]
     pub delay: f64,
     /// Instead of publishing, re-plan every scene and compare (`planner`); the `diver` binary
@@ -184,6 +184,9 @@ impl Drop for PauseControl {
     }
 }
 
+/// Time for subscribers woken by the new publishers to connect to them before the first frame.
+const CONNECT_GRACE: Duration = Duration::from_millis(100);
+
 /// Longest single sleep, so SIGINT and pause are noticed promptly.
 const SLICE: Duration = Duration::from_millis(50);
 
@@ -215,6 +218,12 @@ pub fn replay(bus: &Bus, args: &ReplayArgs) -> Result<ReplayReport> {
             args.rate
         )));
     }
+    let delay = Duration::try_from_secs_f64(args.delay).map_err(|_| {
+        RecorderError::Invalid(format!(
+            "--delay {} must be a finite number >= 0",
+            args.delay
+        ))
+    })?;
     let filter = TopicFilter::new(&args.topics, &args.exclude)?;
     let (specs, first, warning) = scan(&args.file)?;
     let mut publishers: HashMap<&'static str, Publisher> = HashMap::new();
@@ -222,9 +231,10 @@ pub fn replay(bus: &Bus, args: &ReplayArgs) -> Result<ReplayReport> {
         publishers.insert(spec.name, bus.publisher(spec)?);
     }
     bus.ready()?;
-    if args.delay > 0.0 {
-        std::thread::sleep(Duration::from_secs_f64(args.delay));
-    }
+    // Opening a publisher wakes its subscribers so they connect (see `Bus::publisher`); give
+    // them that moment, or an as-fast-as-possible replay overflows a subscriber that has not
+    // connected yet and iceoryx2 drops the rest silently.
+    std::thread::sleep(CONNECT_GRACE + delay);
     let mut report = ReplayReport {
         warning,
         ..Default::default()

@@ -292,11 +292,12 @@ fn start_offset_resends_static_topics_first() {
     // iceoryx2 delivers to a subscriber only after the subscriber has connected to the new
     // publisher (on its next receive); until then a full buffer silently drops the rest
     // (`NoConnectedReceiverAndBufferIsFull`). An as-fast-as-possible replay of 20 frames into a
-    // buffer of 8 hit that 1 time in 6 (8 received); the delay lets the subscriber connect.
+    // buffer of 8 hit that 1 time in 6 (8 received) before publishers woke their subscribers
+    // and the replay gave them time to connect; no extra delay here.
     let args = ReplayArgs {
         start_offset: 1.0,
         as_fast_as_possible: true,
-        delay: 0.3,
+        delay: 0.0,
         ..replay_args(file)
     };
     let report = diver_recorder::replay(&b, &args).unwrap();
@@ -315,6 +316,28 @@ fn start_offset_resends_static_topics_first() {
             .collect::<Vec<_>>()
     );
     assert_eq!(got[0].header().sim_time_ns, 10 * 500_000_000);
+}
+
+#[test]
+fn a_bad_rate_or_delay_is_refused_before_anything_is_published() {
+    let scratch = tmp_dir("badargs");
+    let file = scratch.path().join("session.mcap");
+    write_session(&file, 2, 100, WriterOptions::default());
+    let b = bus("badargs", "replay");
+    for (rate, delay) in [
+        (0.0, 0.0),
+        (f64::NAN, 0.0),
+        (1.0, -1.0),
+        (1.0, f64::INFINITY),
+    ] {
+        let args = ReplayArgs {
+            rate,
+            delay,
+            ..replay_args(file.clone())
+        };
+        let e = diver_recorder::replay(&b, &args).unwrap_err().to_string();
+        assert!(e.contains("--rate") || e.contains("--delay"), "{e}");
+    }
 }
 
 /// `diver-recorder replay` as a process, stdin piped.
