@@ -13,6 +13,16 @@ fn write(dir: &std::path::Path, name: &str, text: &str) -> std::path::PathBuf {
     p
 }
 
+/// `diver launch PATH` under the test's iceoryx2 prefix, with its session in `dir/s`.
+fn launch(test: &str, path: &std::path::Path, dir: &std::path::Path) -> Running {
+    let mut c = diver(test);
+    c.arg("launch")
+        .arg(path)
+        .arg("--session-dir")
+        .arg(dir.join("s"));
+    Running::spawn(c)
+}
+
 #[test]
 fn malformed_launch_files_name_line_and_column_and_exit_2() {
     let scratch = tmpdir("malformed");
@@ -90,14 +100,7 @@ fn failing_node_is_restarted_with_backoff_then_given_up() {
         "l.toml",
         "[[node]]\nname = 'flaky'\ncmd = 'sh'\nargs = ['-c', 'echo hello; exit 3']\nrestart = 'on-failure'\nmax_restarts = 2\nrestart_delay_ms = 50\n",
     );
-    let mut run = Running::spawn({
-        let mut c = diver("giveup");
-        c.arg("launch")
-            .arg(&path)
-            .arg("--session-dir")
-            .arg(dir.join("s"));
-        c
-    });
+    let mut run = launch("giveup", &path, dir);
     let status = run
         .wait_exit(Duration::from_secs(20))
         .expect("launcher did not exit");
@@ -123,14 +126,7 @@ fn killed_node_is_restarted_and_sigint_stops_everything_cleanly() {
         "[[node]]\nname = 'a'\ncmd = 'sleep'\nargs = ['60']\nrestart = 'always'\nrestart_delay_ms = 10\n\
          [[node]]\nname = 'b'\ncmd = 'sleep'\nargs = ['60']\nstop_timeout_s = 2\nrestart = 'on-failure'\n",
     );
-    let mut run = Running::spawn({
-        let mut c = diver("restart");
-        c.arg("launch")
-            .arg(&path)
-            .arg("--session-dir")
-            .arg(dir.join("s"));
-        c
-    });
+    let mut run = launch("restart", &path, dir);
     let first = pid_in(&run.wait_for("node=a pid=", Duration::from_secs(10)));
     let b = pid_in(&run.wait_for("node=b pid=", Duration::from_secs(10)));
     kill(first, 9);
@@ -161,14 +157,7 @@ fn kill_9_of_the_launcher_leaves_no_child() {
         "l.toml",
         "[[node]]\nname = 'a'\ncmd = 'sleep'\nargs = ['60']\n[[node]]\nname = 'b'\ncmd = 'sh'\nargs = ['-c', 'sleep 60']\n",
     );
-    let mut run = Running::spawn({
-        let mut c = diver("orphans");
-        c.arg("launch")
-            .arg(&path)
-            .arg("--session-dir")
-            .arg(dir.join("s"));
-        c
-    });
+    let mut run = launch("orphans", &path, dir);
     let a = pid_in(&run.wait_for("node=a pid=", Duration::from_secs(10)));
     let b = pid_in(&run.wait_for("node=b pid=", Duration::from_secs(10)));
     assert!(!gone(a) && !gone(b));
@@ -210,14 +199,7 @@ fn required_dependency_failing_at_startup_fails_the_launch() {
         "[[node]]\nname = 'dep'\ncmd = 'sh'\nargs = ['-c', 'exit 4']\nwait_ready = true\n\
          [[node]]\nname = 'after'\ncmd = 'sleep'\nargs = ['60']\ndepends_on = ['dep']\n",
     );
-    let mut run = Running::spawn({
-        let mut c = diver("startfail");
-        c.arg("launch")
-            .arg(&path)
-            .arg("--session-dir")
-            .arg(dir.join("s"));
-        c
-    });
+    let mut run = launch("startfail", &path, dir);
     let status = run
         .wait_exit(Duration::from_secs(20))
         .expect("launcher did not exit");
@@ -247,14 +229,7 @@ fn a_missing_checkpoint_is_not_restarted() {
         "[[node]]\nname = 'planner'\ncmd = 'planner'\nargs = ['--checkpoint', 'missing.safetensors']\n\
          restart = 'always'\nrestart_delay_ms = 10\n",
     );
-    let mut run = Running::spawn({
-        let mut c = diver("noinput");
-        c.arg("launch")
-            .arg(&path)
-            .arg("--session-dir")
-            .arg(dir.join("s"));
-        c
-    });
+    let mut run = launch("noinput", &path, dir);
     let status = run
         .wait_exit(Duration::from_secs(30))
         .expect("launcher did not exit");
