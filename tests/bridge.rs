@@ -38,12 +38,13 @@ fn python_client_and_monitor_receive_over_zenoh() {
     launch.wait_for("bridge listening", Duration::from_secs(30));
     let endpoint = format!("tcp/127.0.0.1:{port}");
     // diver monitor: the dashboard sees the topic and the live nodes.
-    let out = diver("pyclient")
-        .args(["monitor", "--connect", &endpoint, "--for", "3s"])
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{text}");
+    let text = stdout_of_success(diver("pyclient").args([
+        "monitor",
+        "--connect",
+        &endpoint,
+        "--for",
+        "3s",
+    ]));
     let last = text.rsplit("diver monitor").next().unwrap_or("");
     assert!(last.contains("scene"), "{text}");
     assert!(
@@ -67,16 +68,10 @@ fn python_client_and_monitor_receive_over_zenoh() {
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("x            F32  [6, 2]"), "{text}");
     if require_python(&["zenoh", "numpy", "safetensors"]) {
-        let out = std::process::Command::new("python3")
-            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/examples/monitor.py"))
-            .args(["--connect", &endpoint, "--count", "3", "--timeout", "20"])
-            .output()
-            .unwrap();
-        let text = String::from_utf8_lossy(&out.stdout);
-        assert!(
-            out.status.success(),
-            "{text}{}",
-            String::from_utf8_lossy(&out.stderr)
+        let text = stdout_of_success(
+            std::process::Command::new("python3")
+                .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/examples/monitor.py"))
+                .args(["--connect", &endpoint, "--count", "3", "--timeout", "20"]),
         );
         assert!(
             text.contains("scene seq=")

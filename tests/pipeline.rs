@@ -10,12 +10,7 @@ use common::*;
 
 #[test]
 fn default_launch_trains_online_records_and_replays_bit_identically() {
-    let data = std::env::var("DIVER_DATA")
-        .unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data").to_string());
-    assert!(
-        std::path::Path::new(&data).join("commonroad").is_dir(),
-        "the pipeline test needs the CommonRoad data at {data} (set DIVER_DATA)"
-    );
+    let data = data_dir();
     let scratch = tmpdir("pipeline");
     let dir = scratch.path();
     let port = free_port();
@@ -50,18 +45,8 @@ fn default_launch_trains_online_records_and_replays_bit_identically() {
     );
     assert!(run.count("perception stopped") == 1);
     let mcap = session.join("session.mcap");
-    let out = diver("pipeline")
-        .arg("info")
-        .arg(&mcap)
-        .arg("--json")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let info: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let out = stdout_of_success(diver("pipeline").arg("info").arg(&mcap).arg("--json"));
+    let info: serde_json::Value = serde_json::from_str(&out).unwrap();
     let text = info.to_string();
     for topic in [
         "\"scene\"",
@@ -73,17 +58,11 @@ fn default_launch_trains_online_records_and_replays_bit_identically() {
     ] {
         assert!(text.contains(topic), "{topic} missing from {text}");
     }
-    let out = diver("pipeline")
-        .arg("replay")
-        .arg(&mcap)
-        .args(["--verify", "planner"])
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}{}",
-        String::from_utf8_lossy(&out.stderr)
+    let stdout = stdout_of_success(
+        diver("pipeline")
+            .arg("replay")
+            .arg(&mcap)
+            .args(["--verify", "planner"]),
     );
     assert!(stdout.contains(" 0 mismatches"), "{stdout}");
     let compared: u64 = stdout

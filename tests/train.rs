@@ -5,35 +5,24 @@ mod common;
 
 #[test]
 fn imitation_from_in_process_expert_worlds_writes_loadable_weights() {
-    let data = std::env::var("DIVER_DATA")
-        .unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data").to_string());
-    assert!(
-        std::path::Path::new(&data).join("commonroad").is_dir(),
-        "this test needs the CommonRoad data at {data} (set DIVER_DATA)"
-    );
+    let data = common::data_dir();
     let scratch = common::tmpdir("train_il");
     let dir = scratch.path();
-    let out = common::diver("train_il")
-        .env("DIVER_DATA", &data)
-        .args([
-            "train",
-            "il",
-            "--expert-frames",
-            "24",
-            "--steps",
-            "3",
-            "--batch",
-            "4",
-        ])
-        .arg("--out")
-        .arg(dir.join("il"))
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
+    let stdout = common::stdout_of_success(
+        common::diver("train_il")
+            .env("DIVER_DATA", &data)
+            .args([
+                "train",
+                "il",
+                "--expert-frames",
+                "24",
+                "--steps",
+                "3",
+                "--batch",
+                "4",
+            ])
+            .arg("--out")
+            .arg(dir.join("il")),
     );
     assert!(stdout.contains("scenes: 24"), "{stdout}");
     let weights = dir.join("il/weights.safetensors");

@@ -177,3 +177,28 @@ pub fn require_python(modules: &[&str]) -> bool {
     eprintln!("SKIP: python3 lacks {modules:?}; pip install eclipse-zenoh numpy safetensors");
     false
 }
+
+/// The CommonRoad data the data tests read: `$DIVER_DATA`, default `../shared/data` beside the
+/// repository. Missing data fails the test (CI has it) with how to point at it.
+pub fn data_dir() -> String {
+    let data = std::env::var("DIVER_DATA")
+        .unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data").to_string());
+    assert!(
+        std::path::Path::new(&data).join("commonroad").is_dir(),
+        "this test needs the CommonRoad data at {data} (set DIVER_DATA)"
+    );
+    data
+}
+
+/// Runs `cmd` to the end, asserts it exited 0 (showing both streams if not), returns stdout.
+pub fn stdout_of_success(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{cmd:?} failed: {}\n{stdout}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
