@@ -42,13 +42,13 @@ enum Command {
     Rewarder(diver_rewarder::RewarderArgs),
     /// Offline training: imitation, anchors, GRPO on a recorded session.
     Train(TrainArgs),
-    /// The recorder process: every bus topic into <session dir>/session.mcap.
+    /// The recorder process: every bus topic into the next file of <session dir> (session.mcap, session-001.mcap, ...).
     Recorder(diver_recorder::RecorderArgs),
     /// Record standalone (same as `recorder`).
     Record(diver_recorder::RecorderArgs),
-    /// Describe a session file: channels, schemas, counts, duration, metadata, attachments.
+    /// Describe a session file or folder: channels, schemas, counts, duration, metadata, attachments.
     Info(diver_recorder::InfoArgs),
-    /// Rebuild an indexed MCAP file from an unfinished one (after kill -9).
+    /// Rebuild an indexed MCAP file from an unfinished (kill -9) or damaged one.
     Recover(diver_recorder::RecoverArgs),
     /// Republish a recorded session onto the bus (or verify the planner against it).
     Replay(diver_recorder::ReplayArgs),

@@ -1,4 +1,5 @@
-//! `diver replay FILE --verify planner`: the recorder's verification driven by the real planner.
+//! `diver replay FILE|DIR --verify planner`: the recorder's verification driven by the real planner
+//! (a session folder is verified across its files in order).
 //! The planner is rebuilt from the planner node of the recorded launch file (same flags, so the
 //! same model config, sampler and base seed), then for every recorded scene it loads the
 //! weights version that produced the recorded plan and replans with the recorded seed.

@@ -20,7 +20,8 @@ pub enum RecorderError {
         #[source]
         source: mcap::McapError,
     },
-    /// Bytes in the file are not a valid MCAP record (bit rot, overwritten data).
+    /// Bytes in the file are not a valid MCAP record (bit rot, overwritten data). The tolerant
+    /// reader skips such damage (see [`crate::damage::Damage`]) instead of returning this.
     #[error("corrupt MCAP at byte offset {offset} (0x{offset:x}): {why}")]
     Corrupt { offset: u64, why: String },
     /// The file does not start with the MCAP magic.
@@ -47,6 +48,24 @@ pub enum RecorderError {
     /// A protobuf message could not be encoded (buffer sizing bug; never expected).
     #[error("protobuf encode: {0}")]
     Encode(#[from] prost::EncodeError),
+    /// Writing the session file failed part way (disk full, file size limit, I/O error).
+    #[error(
+        "recording stopped: writing '{path}' failed: {cause}. '{path}' stays readable up to its \
+         last flush (byte {flushed_bytes}: {flushed_messages} messages, flushed {since_s:.1} s \
+         before the failure); lost: the {lost_messages} messages written since then and the \
+         frame being written, and the file's summary (a restarted recorder or `diver recover` \
+         rebuilds it)"
+    )]
+    WriteFailed {
+        path: String,
+        cause: String,
+        flushed_bytes: u64,
+        flushed_messages: u64,
+        lost_messages: u64,
+        since_s: f64,
+        #[source]
+        source: Box<RecorderError>,
+    },
     /// Anything else about the file's contents (missing channel, bad JSON, ...).
     #[error("{0}")]
     Invalid(String),

@@ -6,7 +6,8 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use crate::error::Result;
-use crate::reader::{Ending, Item, McapFileReader};
+use crate::files;
+use crate::reader::{Damage, Ending, Item, McapFileReader};
 
 /// One channel's summary.
 #[derive(Debug, Clone, Default, serde::Serialize)]
@@ -41,6 +42,8 @@ pub struct Info {
     pub complete: bool,
     /// Why reading stopped early (unfinished file).
     pub warning: Option<String>,
+    /// Damaged stretches that were skipped (the rest was read).
+    pub damage: Vec<Damage>,
     pub messages: u64,
     pub start_ns: Option<u64>,
     pub end_ns: Option<u64>,
@@ -64,7 +67,9 @@ impl Info {
     }
 }
 
-/// Scans a file. A corrupt record is an error naming its offset; an unfinished file is not.
+/// Scans a file. Damage is skipped and listed in [`Info::damage`]; an unfinished file is read
+/// up to its last complete record; only a file that is not MCAP at all (or unreadable) is an
+/// error.
 pub fn info(path: &Path) -> Result<Info> {
     let mut reader = McapFileReader::open(path)?;
     let mut out = Info {
@@ -155,8 +160,116 @@ pub fn info(path: &Path) -> Result<Info> {
         }
         None => {}
     }
+    out.damage = reader.damage().to_vec();
     out.channels = channels.into_values().collect();
     Ok(out)
+}
+
+/// One topic's totals over a session's files.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct TopicTotal {
+    pub messages: u64,
+    pub bytes: u64,
+}
+
+/// What `diver info` reports for a session folder: each file, and the totals.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct SessionInfo {
+    pub path: String,
+    pub files: Vec<Info>,
+    /// Files of the folder that could not be read at all, with why.
+    pub unreadable: Vec<(String, String)>,
+    pub file_bytes: u64,
+    pub messages: u64,
+    pub start_ns: Option<u64>,
+    pub end_ns: Option<u64>,
+    /// Per topic over all files.
+    pub topics: BTreeMap<String, TopicTotal>,
+    /// Files that are not complete (no footer).
+    pub unfinished: u64,
+    /// Damaged stretches over all files.
+    pub damaged: u64,
+}
+
+impl SessionInfo {
+    pub fn duration_s(&self) -> f64 {
+        match (self.start_ns, self.end_ns) {
+            (Some(a), Some(b)) => (b.saturating_sub(a)) as f64 * 1e-9,
+            _ => 0.0,
+        }
+    }
+}
+
+/// Scans every file of a session folder in order.
+pub fn info_session(dir: &Path) -> Result<SessionInfo> {
+    let mut out = SessionInfo {
+        path: dir.display().to_string(),
+        ..Default::default()
+    };
+    for file in files::inputs(dir)? {
+        let i = match info(&file) {
+            Ok(i) => i,
+            Err(e) => {
+                out.unreadable
+                    .push((file.display().to_string(), e.to_string()));
+                continue;
+            }
+        };
+        out.file_bytes += i.file_bytes;
+        out.messages += i.messages;
+        out.start_ns = match (out.start_ns, i.start_ns) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
+        out.end_ns = match (out.end_ns, i.end_ns) {
+            (Some(a), Some(b)) => Some(a.max(b)),
+            (a, b) => a.or(b),
+        };
+        for c in &i.channels {
+            let t = out.topics.entry(c.topic.clone()).or_default();
+            t.messages += c.messages;
+            t.bytes += c.bytes;
+        }
+        out.unfinished += u64::from(!i.complete);
+        out.damaged += i.damage.len() as u64;
+        out.files.push(i);
+    }
+    Ok(out)
+}
+
+/// Renders a [`SessionInfo`]: each file as [`render`] does, then the session's totals.
+pub fn render_session(info: &SessionInfo) -> String {
+    let mut s = String::new();
+    for (k, f) in info.files.iter().enumerate() {
+        let _ = writeln!(s, "== file {} of {} ==", k + 1, info.files.len());
+        s.push_str(&render(f));
+        s.push('\n');
+    }
+    let _ = writeln!(s, "== session {} ==", info.path);
+    let _ = writeln!(
+        s,
+        "files:       {} ({:.2} MiB), {} unfinished, {} damaged stretches",
+        info.files.len(),
+        mib(info.file_bytes),
+        info.unfinished,
+        info.damaged
+    );
+    for (path, why) in &info.unreadable {
+        let _ = writeln!(s, "WARNING not read: {path}: {why}");
+    }
+    let _ = writeln!(s, "messages:    {}", info.messages);
+    let _ = writeln!(s, "duration:    {:.3} s", info.duration_s());
+    let _ = writeln!(s, "topics:");
+    let width = info.topics.keys().map(String::len).max().unwrap_or(0);
+    for (topic, t) in &info.topics {
+        let _ = writeln!(
+            s,
+            "  {topic:<width$}  {:>8} msgs {:>9.2} MiB",
+            t.messages,
+            mib(t.bytes)
+        );
+    }
+    s
 }
 
 fn secs(ns: u64) -> String {
@@ -187,6 +300,9 @@ pub fn render(info: &Info) -> String {
         None => "unknown".to_string(),
     };
     let _ = writeln!(s, "status:      {status}");
+    for d in &info.damage {
+        let _ = writeln!(s, "WARNING {}", d.describe());
+    }
     let _ = writeln!(s, "messages:    {}", info.messages);
     let _ = writeln!(s, "duration:    {:.3} s", info.duration_s());
     if let (Some(a), Some(b)) = (info.start_ns, info.end_ns) {

@@ -1,19 +1,23 @@
 //! A tolerant, streaming MCAP reader that knows where it is in the file.
 //!
-//! mcap's own readers either need the summary (absent after `kill -9`) or report errors
-//! without a byte offset. This walks the top-level records itself, tracking each record's
-//! offset, and hands record bodies to `mcap::parse_record` / `mcap::read::ChunkReader` (which
-//! also checks chunk CRCs). A file that simply stops (a killed writer: an unfinished chunk, a
-//! half-written record, no footer) ends the stream with a warning at the last complete
-//! record; bytes that cannot be a record are an error naming their offset.
+//! mcap's own readers either need the summary (absent after `kill -9`) or stop at the first
+//! bad record. This walks the top-level records itself, tracking each record's offset, and
+//! hands record bodies to `mcap::parse_record`; it decompresses chunks and checks their CRC
+//! itself. A file that simply stops (a killed writer: an unfinished chunk, a half-written
+//! record, no footer) ends the stream with a warning at the last complete record. Damage in
+//! the middle (a chunk whose CRC fails or that does not decompress, a record that does not
+//! parse, a damaged length field) is skipped and reported as a [`Damage`]: the reader goes on
+//! at the next record (see [`crate::damage`]), so everything intact is read.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::fs::File;
-use std::io::{BufReader, Read};
+use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
 use mcap::records::Record;
 
+pub use crate::damage::Damage;
+use crate::damage::{chunk_sizes_add_up, find_record, is_record_op, parse};
 use crate::error::{RecorderError, Result};
 
 const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
@@ -76,9 +80,11 @@ pub enum Ending {
     Truncated { at: u64, why: String },
 }
 
-/// Streams [`Item`]s out of a file, in file order.
+/// Streams [`Item`]s out of a file, in file order, stepping over damage (see [`Damage`]).
 pub struct McapFileReader {
     path: PathBuf,
+    /// A second handle for positioned reads while resynchronising.
+    file: File,
     source: BufReader<File>,
     file_len: u64,
     offset: u64,
@@ -86,6 +92,14 @@ pub struct McapFileReader {
     in_summary: bool,
     ending: Option<Ending>,
     failed: bool,
+    /// Chunk records met so far (the index of the next one).
+    chunks: u64,
+    /// Damage skipped so far; the last one may still be counting its message indexes.
+    damage: Vec<Damage>,
+    /// The last damage still takes the message index records that follow it.
+    damage_open: bool,
+    /// Log each damage and the ending as a warning.
+    log: bool,
 }
 
 impl McapFileReader {
@@ -95,6 +109,9 @@ impl McapFileReader {
             .metadata()
             .map_err(|e| RecorderError::io("stat", path, e))?
             .len();
+        let scan = file
+            .try_clone()
+            .map_err(|e| RecorderError::io("open", path, e))?;
         let mut source = BufReader::with_capacity(1 << 20, file);
         let mut magic = [0u8; 8];
         let got =
@@ -106,6 +123,7 @@ impl McapFileReader {
         }
         Ok(McapFileReader {
             path: path.to_path_buf(),
+            file: scan,
             source,
             file_len,
             offset: 8,
@@ -113,7 +131,17 @@ impl McapFileReader {
             in_summary: false,
             ending: None,
             failed: false,
+            chunks: 0,
+            damage: Vec::new(),
+            damage_open: false,
+            log: true,
         })
+    }
+
+    /// No warnings in the log (a caller that reads the file twice reports once).
+    pub fn quiet(mut self) -> McapFileReader {
+        self.log = false;
+        self
     }
 
     /// How the file ended; `None` until the stream is exhausted.
@@ -121,28 +149,85 @@ impl McapFileReader {
         self.ending.as_ref()
     }
 
+    /// The damaged stretches skipped so far (complete once the stream is exhausted).
+    pub fn damage(&self) -> &[Damage] {
+        &self.damage
+    }
+
     pub fn path(&self) -> &Path {
         &self.path
     }
 
-    fn truncated(&mut self, why: String) {
-        tracing::warn!(
-            file = %self.path.display(),
-            at = self.offset,
-            "unfinished MCAP: {why}; read everything up to byte {}",
-            self.offset
-        );
-        self.ending = Some(Ending::Truncated {
-            at: self.offset,
-            why,
-        });
+    fn truncated(&mut self, at: u64, why: String) {
+        self.close_damage();
+        if self.log {
+            tracing::warn!(
+                file = %self.path.display(),
+                at,
+                "unfinished MCAP: {why}; read everything up to byte {at}"
+            );
+        }
+        self.ending = Some(Ending::Truncated { at, why });
     }
 
-    fn corrupt(&self, offset: u64, why: impl Into<String>) -> RecorderError {
-        RecorderError::Corrupt {
-            offset,
-            why: why.into(),
+    /// The last damage has taken all its message indexes: log it.
+    fn close_damage(&mut self) {
+        if !self.damage_open {
+            return;
         }
+        self.damage_open = false;
+        if self.log
+            && let Some(d) = self.damage.last()
+        {
+            tracing::warn!(file = %self.path.display(), "{}", d.describe());
+        }
+    }
+
+    fn seek_to(&mut self, at: u64) -> Result<()> {
+        self.source
+            .seek(SeekFrom::Start(at))
+            .map_err(|e| RecorderError::io("seek", &self.path, e))?;
+        self.offset = at;
+        Ok(())
+    }
+
+    /// Records damage from `at` and goes on at the next plausible record after it; with none,
+    /// the file ends at `at` (`why_end` says why when there was nothing to skip to).
+    fn resync(&mut self, at: u64, chunk: Option<u64>, why: String, why_end: String) -> Result<()> {
+        let next = find_record(&self.file, at + 1, self.file_len)
+            .map_err(|e| RecorderError::io("read", &self.path, e))?;
+        match next {
+            Some(next) => {
+                self.skip(at, next, chunk, why, None)?;
+                self.seek_to(next)
+            }
+            None => {
+                self.truncated(at, why_end);
+                Ok(())
+            }
+        }
+    }
+
+    /// Records damage `start..end` (the reader is already at or past `end`).
+    fn skip(
+        &mut self,
+        start: u64,
+        end: u64,
+        chunk: Option<u64>,
+        why: String,
+        log_time: Option<(u64, u64)>,
+    ) -> Result<()> {
+        self.close_damage();
+        self.damage.push(Damage {
+            chunk,
+            start,
+            end,
+            why,
+            messages: None,
+            log_time,
+        });
+        self.damage_open = true;
+        Ok(())
     }
 
     /// Reads the next top-level record and queues its items. Returns false at the end.
@@ -152,85 +237,151 @@ impl McapFileReader {
         let got = read_up_to(&mut self.source, &mut head)
             .map_err(|e| RecorderError::io("read", &self.path, e))?;
         if got == 0 {
-            self.truncated("no footer (the writer did not finish)".into());
+            self.truncated(at, "no footer (the writer did not finish)".into());
             return Ok(false);
         }
         if got < 9 {
-            self.truncated(format!("record header cut off at byte {at}"));
+            self.truncated(at, format!("record header cut off at byte {at}"));
             return Ok(false);
         }
         let op = head[0];
         let mut len_bytes = [0u8; 8];
         len_bytes.copy_from_slice(&head[1..]);
         let len = u64::from_le_bytes(len_bytes);
-        let known = (0x01..=0x0F).contains(&op) || op >= 0x80;
+        let chunk = (op == OP_CHUNK).then_some(self.chunks);
+        if op == OP_CHUNK {
+            self.chunks += 1;
+        }
+        // The header (0x01) opens the file; private records (0x80+) are allowed and ignored.
+        let known = op == 0x01 || is_record_op(op) || op >= 0x80;
         if !known {
-            return Err(self.corrupt(at, format!("byte 0x{op:02x} is not an MCAP opcode")));
+            let why = format!("byte 0x{op:02x} is not an MCAP opcode");
+            self.resync(
+                at,
+                None,
+                why.clone(),
+                format!("{why}, nor is anything after it"),
+            )?;
+            return Ok(self.ending.is_none());
         }
         if op == OP_CHUNK && len == u64::MAX {
-            self.truncated(format!("chunk at byte {at} was never closed"));
+            self.truncated(at, format!("chunk at byte {at} was never closed"));
             return Ok(false);
         }
         let remaining = self.file_len.saturating_sub(at + 9);
         if len > remaining {
-            self.truncated(format!(
-                "record 0x{op:02x} at byte {at} needs {len} bytes, the file has {remaining} left"
-            ));
-            return Ok(false);
+            // A cut-off tail, or a damaged length field with whole records after it.
+            self.resync(
+                at,
+                chunk,
+                format!("record 0x{op:02x} claims {len} bytes, the file has {remaining} left"),
+                format!(
+                    "record 0x{op:02x} at byte {at} needs {len} bytes, the file has {remaining} left"
+                ),
+            )?;
+            return Ok(self.ending.is_none());
         }
         let mut body = vec![0u8; len as usize];
         self.source
             .read_exact(&mut body)
             .map_err(|e| RecorderError::io("read", &self.path, e))?;
         self.offset = at + 9 + len;
-        let record = mcap::parse_record(op, &body)
-            .map_err(|e| self.corrupt(at, format!("record 0x{op:02x}: {e}")))?;
+        let record = match parse(op, &body) {
+            Ok(r) => r,
+            Err(e) => {
+                let why = format!("record 0x{op:02x} does not parse: {e}");
+                self.resync(
+                    at,
+                    chunk,
+                    why.clone(),
+                    format!("{why}, nor does anything after it"),
+                )?;
+                return Ok(self.ending.is_none());
+            }
+        };
         match record {
             Record::Chunk { header, data } => {
-                // The decompressor allocates `uncompressed_size` up front: refuse absurd sizes
-                // (a damaged header) before it does.
+                let times = Some((header.message_start_time, header.message_end_time));
+                if !chunk_sizes_add_up(&header, data.len(), body.len()) {
+                    // The length field disagrees with the chunk's own sizes: one of them is
+                    // damaged, so the record boundary cannot be trusted.
+                    let why = format!(
+                        "chunk length {len} disagrees with its compressed size {}",
+                        header.compressed_size
+                    );
+                    self.resync(at, chunk, why.clone(), format!("{why}, no record after it"))?;
+                    return Ok(self.ending.is_none());
+                }
+                let end = self.offset;
+                // The decompressor would allocate `uncompressed_size` up front: refuse absurd
+                // sizes (a damaged header) before it does.
                 if header.uncompressed_size > MAX_CHUNK
                     || (header.compression.is_empty()
                         && header.uncompressed_size != header.compressed_size)
                 {
-                    return Err(self.corrupt(
-                        at,
-                        format!(
-                            "chunk claims {} uncompressed bytes from {} ({})",
-                            header.uncompressed_size, header.compressed_size, header.compression
-                        ),
-                    ));
+                    let why = format!(
+                        "chunk claims {} uncompressed bytes from {} ({})",
+                        header.uncompressed_size, header.compressed_size, header.compression
+                    );
+                    self.skip(at, end, chunk, why, times)?;
+                    return Ok(true);
                 }
+                let mut items = VecDeque::new();
+                let parsed = decompress_chunk(&header, &data).and_then(|raw| {
+                    parse_chunk_records(&raw, &mut items).map_err(|why| format!("chunk: {why}"))
+                });
+                if let Err(why) = parsed {
+                    self.skip(at, end, chunk, why, times)?;
+                    return Ok(true);
+                }
+                self.close_damage();
                 self.pending.push_back(Item::Chunk {
                     offset: at,
                     compression: header.compression.clone(),
                     compressed: header.compressed_size,
                     uncompressed: header.uncompressed_size,
                 });
-                let raw = decompress_chunk(&header, &data).map_err(|why| self.corrupt(at, why))?;
-                parse_chunk_records(&raw, &mut self.pending)
-                    .map_err(|why| self.corrupt(at, format!("chunk: {why}")))?;
+                self.pending.append(&mut items);
+            }
+            Record::MessageIndex(index) => {
+                if self.damage_open
+                    && let Some(d) = self.damage.last_mut()
+                {
+                    // The damaged chunk's own index: its times replace the header's guess
+                    // only when the header was unreadable.
+                    let keep = d.log_time;
+                    d.count_index(&index.records);
+                    if keep.is_some() {
+                        d.log_time = keep;
+                    }
+                }
             }
             Record::Footer(_) => {
+                self.close_damage();
                 let mut magic = [0u8; 8];
                 let got = read_up_to(&mut self.source, &mut magic)
                     .map_err(|e| RecorderError::io("read", &self.path, e))?;
                 if got < 8 {
-                    self.truncated("closing magic cut off".into());
+                    self.truncated(self.offset, "closing magic cut off".into());
                 } else if &magic != MAGIC {
-                    return Err(self.corrupt(self.offset, "bad closing magic"));
+                    self.truncated(self.offset, "bad closing magic".into());
                 } else {
                     self.ending = Some(Ending::Complete);
                 }
                 return Ok(false);
             }
             rec => {
+                self.close_damage();
                 if op == OP_DATA_END {
                     self.in_summary = true;
-                } else if !self.in_summary
-                    && let Some(item) = to_item(rec)
-                {
-                    self.pending.push_back(item);
+                } else if let Some(item) = to_item(rec) {
+                    // The summary repeats schemas and channels: a reader whose channel record
+                    // was in a damaged chunk still learns it there. Everything else in the
+                    // summary is an index of what was already read.
+                    let summary_ok = matches!(item, Item::Schema { .. } | Item::Channel { .. });
+                    if !self.in_summary || summary_ok {
+                        self.pending.push_back(item);
+                    }
                 }
             }
         }
@@ -323,8 +474,15 @@ fn decompress_chunk(
 ) -> std::result::Result<Vec<u8>, String> {
     let raw = match header.compression.as_str() {
         "" => data.to_vec(),
-        "zstd" => zstd::bulk::decompress(data, header.uncompressed_size as usize)
-            .map_err(|e| format!("chunk does not decompress: {e}"))?,
+        "zstd" => {
+            // Streamed, so a damaged `uncompressed_size` cannot make us allocate it up front;
+            // one byte more than claimed is read to notice a chunk that is longer.
+            let mut raw = Vec::new();
+            zstd::stream::read::Decoder::new(data)
+                .and_then(|d| d.take(header.uncompressed_size + 1).read_to_end(&mut raw))
+                .map_err(|e| format!("chunk does not decompress: {e}"))?;
+            raw
+        }
         other => return Err(format!("unsupported chunk compression '{other}'")),
     };
     if raw.len() as u64 != header.uncompressed_size {
@@ -361,8 +519,8 @@ fn parse_chunk_records(raw: &[u8], out: &mut VecDeque<Item>) -> std::result::Res
             .ok()
             .and_then(|n| raw.get(pos + 9..(pos + 9).checked_add(n)?))
             .ok_or_else(|| format!("record at chunk byte {pos} overruns the chunk"))?;
-        let rec = mcap::parse_record(op, body)
-            .map_err(|e| format!("record 0x{op:02x} at chunk byte {pos}: {e}"))?;
+        let rec =
+            parse(op, body).map_err(|e| format!("record 0x{op:02x} at chunk byte {pos}: {e}"))?;
         if let Some(item) = to_item(rec) {
             out.push_back(item);
         }

@@ -1,6 +1,11 @@
 //! The recorder process (`diver recorder` in a launch, `diver record` standalone): subscribes
 //! losslessly to every bus topic (or a filtered set), one thread asleep in a WaitSet, and writes
 //! `<session dir>/session.mcap` until SIGINT/SIGTERM, then finishes the file with its summary.
+//!
+//! It never writes over a recording: started on a session folder that already has files (a
+//! restart after `kill -9`, a second recorder), it first makes an unfinished file whole in
+//! place and then writes the next file, `session-001.mcap`, `session-002.mcap`, …
+//! (`crate::files`). `--max-file-size`/`--max-duration` start the next file the same way.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -9,6 +14,8 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use anyhow::Context as _;
 use diver_bus::{Bus, BusError, Subscriber, topics};
 
+use crate::error::RecorderError;
+use crate::files::{self, Series};
 use crate::filter::TopicFilter;
 use crate::writer::{SessionWriter, WriteStats, WriterOptions};
 
@@ -26,9 +33,17 @@ pub struct RecorderArgs {
     /// Session directory (default: $DIVER_SESSION_DIR, else sessions/<unix time>).
     #[arg(long)]
     pub session_dir: Option<PathBuf>,
-    /// Write to this file instead of <session dir>/session.mcap.
+    /// Write to this file instead of <session dir>/session.mcap (if it exists: the next of
+    /// its series, FILE-001.mcap, …).
     #[arg(long, short = 'o')]
     pub out: Option<PathBuf>,
+    /// Start the next file of the session once the current one reaches this many bytes
+    /// (checked at each flush, so a file ends up to a chunk larger).
+    #[arg(long, value_name = "BYTES")]
+    pub max_file_size: Option<u64>,
+    /// Start the next file of the session after this many seconds of recording into one.
+    #[arg(long, value_name = "SECONDS")]
+    pub max_duration: Option<f64>,
     /// Record only topics matching these regexes (whole name), e.g. --topics 'scene|plan'.
     #[arg(long, num_args = 1..)]
     pub topics: Vec<String>,
@@ -61,7 +76,12 @@ pub struct RecorderArgs {
 /// What a recording did: written bytes, rates, drops.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct RecordReport {
+    /// The first file written.
     pub path: String,
+    /// Every file written, in order (more than one after a split).
+    pub files: Vec<String>,
+    /// Unfinished files of the session found at start and made whole in place.
+    pub recovered: Vec<String>,
     pub seconds: f64,
     pub stats: WriteStats,
     pub messages_per_s: f64,
@@ -86,17 +106,76 @@ fn now_ns() -> u64 {
         .unwrap_or(0)
 }
 
-/// The output file for these arguments.
-pub fn output_path(args: &RecorderArgs) -> PathBuf {
+/// The series of files these arguments record into.
+pub fn output_series(args: &RecorderArgs) -> Series {
     if let Some(out) = &args.out {
-        return out.clone();
+        return Series::of_file(out);
     }
     let dir = args
         .session_dir
         .clone()
         .or_else(|| std::env::var_os(SESSION_DIR_ENV).map(PathBuf::from))
         .unwrap_or_else(|| PathBuf::from(format!("sessions/{}", now_ns() / 1_000_000_000)));
-    dir.join(SESSION_FILE)
+    Series::in_dir(&dir)
+}
+
+/// The first file these arguments would write if the series were empty.
+pub fn output_path(args: &RecorderArgs) -> PathBuf {
+    match &args.out {
+        Some(out) => out.clone(),
+        None => output_series(args).path(0),
+    }
+}
+
+/// Makes every unfinished file of the series whole in place (a recorder killed before it wrote
+/// the summary). A file that cannot be recovered is left as it was, with a warning.
+fn recover_unfinished(series: &Series) -> anyhow::Result<Vec<String>> {
+    let mut done = Vec::new();
+    for (_, path) in series.existing()? {
+        if files::is_finished(&path)? {
+            continue;
+        }
+        match crate::recover::recover_in_place(&path) {
+            Ok(r) => {
+                tracing::info!(
+                    file = %path.display(),
+                    messages = r.messages,
+                    damaged = r.damage.len(),
+                    "unfinished recording made whole in place before writing the next file"
+                );
+                done.push(path.display().to_string());
+            }
+            Err(e) => tracing::warn!(
+                file = %path.display(),
+                error = %e,
+                "could not recover the unfinished recording; it is left as it was (read it with \
+                 `diver info`/`diver replay`, or retry `diver recover`)"
+            ),
+        }
+    }
+    Ok(done)
+}
+
+/// Opens the next free file of the series (create-new: a file that appeared meanwhile, e.g.
+/// from a second recorder, is skipped, never truncated).
+fn open_next(
+    series: &Series,
+    from: u32,
+    opts: &WriterOptions,
+) -> anyhow::Result<(u32, SessionWriter)> {
+    let mut index = from.max(series.next_index()?);
+    loop {
+        let path = series.path(index);
+        match SessionWriter::create(&path, opts.clone()) {
+            Ok(w) => return Ok((index, w)),
+            Err(RecorderError::Io { source, .. })
+                if source.kind() == std::io::ErrorKind::AlreadyExists && index < u32::MAX =>
+            {
+                index += 1;
+            }
+            Err(e) => return Err(e.into()),
+        }
+    }
 }
 
 /// The git revision of the working directory, if it is a git checkout.
@@ -129,6 +208,7 @@ fn session_metadata(
     writer: &mut SessionWriter,
     args: &RecorderArgs,
     recorded: &[&str],
+    file_index: u32,
 ) -> anyhow::Result<()> {
     writer.write_metadata(
         "diver.session",
@@ -140,6 +220,7 @@ fn session_metadata(
             ),
             ("start_unix_ns".into(), now_ns().to_string()),
             ("topics".into(), recorded.join(",")),
+            ("file_index".into(), file_index.to_string()),
         ]),
     )?;
     writer.write_metadata("diver.git", git_revision())?;
@@ -189,10 +270,56 @@ pub fn run(args: RecorderArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Why the current file ends before the recording does.
+fn split_due(
+    args: &RecorderArgs,
+    writer: &SessionWriter,
+    file_started: Instant,
+) -> Option<&'static str> {
+    if let Some(max) = args.max_file_size {
+        let len = std::fs::metadata(writer.path())
+            .map(|m| m.len())
+            .unwrap_or(0);
+        if len >= max {
+            return Some("max-file-size");
+        }
+    }
+    if let Some(max) = args.max_duration
+        && file_started.elapsed().as_secs_f64() >= max
+    {
+        return Some("max-duration");
+    }
+    None
+}
+
+/// Adds one file's statistics to the session's.
+fn add_stats(total: &mut WriteStats, s: WriteStats) {
+    for (k, v) in s.exact {
+        *total.exact.entry(k).or_insert(0) += v;
+    }
+    total.foxglove += s.foxglove;
+    total.frame_bytes += s.frame_bytes;
+    total.attachments += s.attachments;
+    total.metadata += s.metadata;
+    total.flushes += s.flushes;
+    total.file_bytes += s.file_bytes;
+}
+
 /// The recording loop; returns its report (used by `run` and by tests).
 pub fn record(args: &RecorderArgs) -> anyhow::Result<RecordReport> {
+    // A file size limit (RLIMIT_FSIZE) kills a process with SIGXFSZ by default, silently and
+    // mid-chunk; ignored, the write fails with EFBIG and the recorder says what was lost.
+    // SAFETY: installs SIG_IGN for one signal; no handler code runs.
+    unsafe {
+        libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+    }
     let filter = TopicFilter::new(&args.topics, &args.exclude)?;
-    let path = output_path(args);
+    anyhow::ensure!(args.max_file_size != Some(0), "--max-file-size must be > 0");
+    anyhow::ensure!(
+        args.max_duration.is_none_or(|d| d.is_finite() && d > 0.0),
+        "--max-duration must be a number of seconds > 0"
+    );
+    let series = output_series(args);
     let bus = Bus::new(&args.node)?;
     let mut subs: Vec<Subscriber> = Vec::new();
     for spec in topics::pipeline().filter(|t| filter.accepts(t.name)) {
@@ -200,18 +327,26 @@ pub fn record(args: &RecorderArgs) -> anyhow::Result<RecordReport> {
     }
     anyhow::ensure!(!subs.is_empty(), "no bus topic matches --topics/--exclude");
     let names: Vec<&str> = subs.iter().map(|s| s.spec().name).collect();
-    let opts = WriterOptions {
+    let mut opts = WriterOptions {
         flush_interval: Duration::from_millis(args.flush_ms.max(1)),
         foxglove: !args.no_foxglove,
         zstd_level: args.zstd_level,
         ..Default::default()
     };
-    let mut writer = SessionWriter::create(&path, opts.clone())?;
-    session_metadata(&mut writer, args, &names)?;
-    writer.flush()?;
+    if let Some(max) = args.max_file_size {
+        // Chunks well below the limit, so a file ends close to it.
+        opts.chunk_size = opts.chunk_size.min((max / 4).max(64 << 10));
+    }
+    let recovered = recover_unfinished(&series)?;
+    let (mut index, mut writer) = open_next(&series, 0, &opts)?;
+    let mut files = vec![writer.path().display().to_string()];
+    session_metadata(&mut writer, args, &names, index)?;
+    writer.flush().map_err(|e| writer.explain(e))?;
     bus.ready()?;
-    tracing::info!(path = %path.display(), topics = ?names, "recording");
+    tracing::info!(path = %writer.path().display(), topics = ?names, "recording");
     let started = Instant::now();
+    let mut file_started = started;
+    let mut total = WriteStats::default();
     let deadline = args
         .duration
         .map(|s| started + Duration::from_secs_f64(s.max(0.0)));
@@ -230,17 +365,40 @@ pub fn record(args: &RecorderArgs) -> anyhow::Result<RecordReport> {
         match drain(&mut subs, &mut writer) {
             Ok(()) => {}
             Err(DrainError::Stop) => break,
+            Err(DrainError::Write(e)) => return Err(writer.explain(e).into()),
             Err(DrainError::Other(e)) => return Err(e),
         }
-        writer.tick(now_ns())?;
+        writer.tick(now_ns()).map_err(|e| writer.explain(e))?;
+        if let Some(why) = split_due(args, &writer, file_started) {
+            let carry = writer.carry();
+            let (next, new) = open_next(&series, index + 1, &opts)?;
+            let done = std::mem::replace(&mut writer, new);
+            let done_path = done.path().display().to_string();
+            add_stats(&mut total, done.finish()?);
+            session_metadata(&mut writer, args, &names, next)?;
+            writer
+                .resume(carry, now_ns())
+                .map_err(|e| writer.explain(e))?;
+            writer.flush().map_err(|e| writer.explain(e))?;
+            tracing::info!(finished = %done_path, next = %writer.path().display(), reason = why, "next file of the session");
+            index = next;
+            file_started = Instant::now();
+            files.push(writer.path().display().to_string());
+        }
         if last_status.elapsed() >= STATUS_EVERY {
             last_status = Instant::now();
             let st = writer.stats();
             let secs = started.elapsed().as_secs_f64();
             tracing::info!(
-                messages = st.exact_messages(),
-                msgs_per_s = format!("{:.0}", st.exact_messages() as f64 / secs),
-                mb_per_s = format!("{:.2}", st.frame_bytes as f64 / 1e6 / secs),
+                messages = st.exact_messages() + total.exact_messages(),
+                msgs_per_s = format!(
+                    "{:.0}",
+                    (st.exact_messages() + total.exact_messages()) as f64 / secs
+                ),
+                mb_per_s = format!(
+                    "{:.2}",
+                    (st.frame_bytes + total.frame_bytes) as f64 / 1e6 / secs
+                ),
                 file_mib = format!("{:.1}", st.file_bytes as f64 / 1048576.0),
                 gaps = subs.iter().map(|s| s.stats().gaps).sum::<u64>(),
                 "recording"
@@ -250,10 +408,28 @@ pub fn record(args: &RecorderArgs) -> anyhow::Result<RecordReport> {
     // Whatever is already queued belongs to the session too.
     match drain(&mut subs, &mut writer) {
         Ok(()) | Err(DrainError::Stop) => {}
+        Err(DrainError::Write(e)) => return Err(writer.explain(e).into()),
         Err(DrainError::Other(e)) => return Err(e),
     }
     let seconds = started.elapsed().as_secs_f64();
-    let stats = writer.finish()?;
+    let flushed = writer.flushed();
+    let path = writer.path().to_path_buf();
+    add_stats(
+        &mut total,
+        writer.finish().map_err(|e| {
+            // `finish` consumed the writer; name the same facts `explain` would.
+            RecorderError::WriteFailed {
+                path: path.display().to_string(),
+                cause: e.to_string(),
+                flushed_bytes: flushed.bytes,
+                flushed_messages: flushed.messages,
+                lost_messages: 0,
+                since_s: flushed.at.elapsed().as_secs_f64(),
+                source: Box::new(e),
+            }
+        })?,
+    );
+    let stats = total;
     let mut gaps = BTreeMap::new();
     let mut rejected = BTreeMap::new();
     for s in &subs {
@@ -262,7 +438,9 @@ pub fn record(args: &RecorderArgs) -> anyhow::Result<RecordReport> {
         rejected.insert(s.spec().name.to_string(), st.rejected);
     }
     Ok(RecordReport {
-        path: path.display().to_string(),
+        path: files[0].clone(),
+        files,
+        recovered,
         seconds,
         messages_per_s: stats.exact_messages() as f64 / seconds.max(1e-9),
         frame_mb_per_s: stats.frame_bytes as f64 / 1e6 / seconds.max(1e-9),
@@ -274,6 +452,8 @@ pub fn record(args: &RecorderArgs) -> anyhow::Result<RecordReport> {
 
 enum DrainError {
     Stop,
+    /// Writing failed: the caller explains it with the writer's state.
+    Write(RecorderError),
     Other(anyhow::Error),
 }
 
@@ -285,7 +465,7 @@ fn drain(subs: &mut [Subscriber], writer: &mut SessionWriter) -> Result<(), Drai
             match sub.try_recv() {
                 Ok(Some(frame)) => writer
                     .write_frame(spec, &frame.view(), now_ns())
-                    .map_err(|e| DrainError::Other(e.into()))?,
+                    .map_err(DrainError::Write)?,
                 Ok(None) => break,
                 Err(e) if e.is_frame_error() => {
                     tracing::warn!(topic = spec.name, error = %e, "rejected sample not recorded");

@@ -1,4 +1,4 @@
-//! `diver replay FILE`: republishes the recorded frames onto the bus in log-time order, header
+//! `diver replay FILE|SESSION_DIR`: republishes the recorded frames onto the bus in log-time order, header
 //! and payload exactly as recorded (sequence, sim time, wall time, frame id, weights version),
 //! with ros2-bag-play controls. A launch file can run it in place of perception, so planner
 //! and learner run unchanged on a recorded session.
@@ -15,12 +15,13 @@ use diver_bus::{Bus, Publisher, TopicSpec, topics};
 use crate::error::{RecorderError, Result};
 use crate::filter::TopicFilter;
 use crate::layout;
-use crate::reader::{Item, McapFileReader};
-use crate::session::{Frames, Recorded, RecordedFrame};
+use crate::reader::Item;
+use crate::session::{Frames, Recorded, RecordedFrame, SessionItems};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct ReplayArgs {
-    /// The session file (a killed recording is read up to its last flush).
+    /// The session file, or a session folder (its files in order; a killed recording is read
+    /// up to its last flush, damage is skipped with a warning).
     pub file: PathBuf,
     /// Playback speed factor (2 = twice as fast).
     #[arg(long, default_value_t = 1.0)]
@@ -69,49 +70,53 @@ pub struct ReplayReport {
     pub wall_seconds: f64,
     /// Log-time span played, seconds.
     pub log_seconds: f64,
-    /// The file was unfinished (read up to its last complete chunk).
+    /// A file was unfinished (read up to its last complete chunk) or damaged (skipped).
     pub warning: Option<String>,
 }
 
-/// Channels of exact topics and the first log time, from one pass over the file.
+/// Channels of exact topics and the first log time, from one pass over the session's files.
 fn scan(path: &Path) -> Result<(Vec<&'static TopicSpec>, Option<u64>, Option<String>)> {
-    let mut reader = McapFileReader::open(path)?;
+    let mut items = SessionItems::open(path)?;
     let mut specs = Vec::new();
     let mut first: Option<u64> = None;
+    // (file, channel id) of exact channels: ids are per file.
     let mut exact = std::collections::HashSet::new();
-    for item in reader.by_ref() {
+    for item in items.by_ref() {
         match item? {
-            Item::Channel {
-                id,
-                topic,
-                message_encoding,
-                metadata,
-                ..
-            } if message_encoding == layout::FRAME_ENCODING => {
+            (
+                file,
+                Item::Channel {
+                    id,
+                    topic,
+                    message_encoding,
+                    metadata,
+                    ..
+                },
+            ) if message_encoding == layout::FRAME_ENCODING => {
                 let name = metadata.get(layout::META_BUS_TOPIC).unwrap_or(&topic);
                 if let Ok(spec) = topics::by_name(name)
                     && !specs.contains(&spec)
                 {
                     specs.push(spec);
                 }
-                exact.insert(id);
+                exact.insert((file, id));
             }
-            Item::Message {
-                channel_id,
-                log_time,
-                ..
-            } if exact.contains(&channel_id) => {
+            (
+                file,
+                Item::Message {
+                    channel_id,
+                    log_time,
+                    ..
+                },
+            ) if exact.contains(&(file, channel_id)) => {
                 first = Some(first.map_or(log_time, |f| f.min(log_time)));
             }
             _ => {}
         }
     }
-    let warning = match reader.ending() {
-        Some(crate::reader::Ending::Truncated { at, why }) => {
-            Some(format!("unfinished file: {why}; replaying up to byte {at}"))
-        }
-        _ => None,
-    };
+    let warnings: Vec<String> = items.read().iter().flat_map(|r| r.warnings()).collect();
+    let warning = (!warnings.is_empty())
+        .then(|| format!("replaying what is intact: {}", warnings.join("; ")));
     Ok((specs, first, warning))
 }
 

@@ -4,7 +4,7 @@
 //! loses at most that much.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
-use std::fs::File;
+use std::fs::{File, OpenOptions};
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -91,16 +91,47 @@ pub struct SessionWriter {
     lanes_written: HashMap<u64, u64>,
     map: Option<(OwnedFrame, u64)>,
     weights_attached: BTreeSet<u64>,
+    /// The newest weights attached (version, safetensors): a split's next file starts with them.
+    last_weights: Option<(u64, Vec<u8>)>,
+    /// The newest `config` metadata: a split's next file starts with it.
+    last_config: Option<BTreeMap<String, String>>,
+    /// What was on disk at the last flush.
+    flushed: Flushed,
     stats: WriteStats,
 }
 
+/// The state of the file at its last flush: what a crash or a failed write leaves readable.
+#[derive(Debug, Clone, Copy)]
+pub struct Flushed {
+    /// File size at the flush.
+    pub bytes: u64,
+    /// Messages (exact and Foxglove) written before it.
+    pub messages: u64,
+    pub at: Instant,
+}
+
+/// What the next file of a split session starts with, so it stands alone: the map (for the
+/// Foxglove view; exact channels carry each frame once per session, so the map frame itself is
+/// not repeated), the newest weights attachment (for `--verify`) and the newest config.
+#[derive(Debug, Clone, Default)]
+pub struct Carry {
+    map: Option<OwnedFrame>,
+    weights: Option<(u64, Vec<u8>)>,
+    config: Option<BTreeMap<String, String>>,
+}
+
 impl SessionWriter {
-    /// Creates (truncates) the file and its parent directories.
+    /// Creates the file and its parent directories. An existing file is an error, never
+    /// truncated: a recording is written once (see [`crate::files`] for the next name).
     pub fn create(path: &Path, opts: WriterOptions) -> Result<SessionWriter> {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| RecorderError::io("create dir", dir, e))?;
         }
-        let file = File::create(path).map_err(|e| RecorderError::io("create", path, e))?;
+        let file = OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(path)
+            .map_err(|e| RecorderError::io("create", path, e))?;
         let mcap = WriteOptions::new()
             .profile("diver")
             .library(concat!("diver-recorder ", env!("CARGO_PKG_VERSION")))
@@ -124,6 +155,13 @@ impl SessionWriter {
             lanes_written: HashMap::new(),
             map: None,
             weights_attached: BTreeSet::new(),
+            last_weights: None,
+            last_config: None,
+            flushed: Flushed {
+                bytes: 0,
+                messages: 0,
+                at: Instant::now(),
+            },
             stats: WriteStats::default(),
         })
     }
@@ -258,11 +296,14 @@ impl SessionWriter {
                         bytes.data,
                         log_time,
                     )?;
+                    self.last_weights = Some((version, bytes.data.to_vec()));
                 }
             }
             n if n == topics::CONFIG.name => {
                 if let Ok(json) = view.u8("json") {
-                    self.write_metadata(META_CONFIG, config_metadata(json.data))?;
+                    let fields = config_metadata(json.data);
+                    self.write_metadata(META_CONFIG, fields.clone())?;
+                    self.last_config = Some(fields);
                 }
             }
             _ => {}
@@ -348,6 +389,90 @@ impl SessionWriter {
         self.last_flush = Instant::now();
         self.stats.flushes += 1;
         self.stats.file_bytes = std::fs::metadata(&self.path).map(|m| m.len()).unwrap_or(0);
+        self.flushed = Flushed {
+            bytes: self.stats.file_bytes,
+            messages: self.messages(),
+            at: self.last_flush,
+        };
+        Ok(())
+    }
+
+    /// Messages written so far, exact and Foxglove.
+    pub fn messages(&self) -> u64 {
+        self.stats.exact_messages() + self.stats.foxglove
+    }
+
+    /// What the file held at its last flush.
+    pub fn flushed(&self) -> Flushed {
+        self.flushed
+    }
+
+    /// Turns a failed write into an error that names the file, what stays readable (up to the
+    /// last flush) and what was lost; disk full (ENOSPC) and the file size limit (EFBIG) are
+    /// named as such.
+    pub fn explain(&self, error: RecorderError) -> RecorderError {
+        if matches!(error, RecorderError::WriteFailed { .. }) {
+            return error;
+        }
+        // mcap's I/O error does not print its cause: name the OS error here.
+        let code = os_error(&error);
+        let os = code.map(std::io::Error::from_raw_os_error);
+        let cause = match (code, os) {
+            (Some(libc::ENOSPC), Some(os)) => format!("the disk is full (ENOSPC: {os}) in {error}"),
+            (Some(libc::EFBIG), Some(os)) => {
+                format!("the file size limit was reached (EFBIG: {os}) in {error}")
+            }
+            (_, Some(os)) => format!("{os} in {error}"),
+            _ => error.to_string(),
+        };
+        RecorderError::WriteFailed {
+            path: self.path.display().to_string(),
+            cause,
+            flushed_bytes: self.flushed.bytes,
+            flushed_messages: self.flushed.messages,
+            lost_messages: self.messages().saturating_sub(self.flushed.messages),
+            since_s: self.flushed.at.elapsed().as_secs_f64(),
+            source: Box::new(error),
+        }
+    }
+
+    /// What the next file of a split session needs to stand alone.
+    pub fn carry(&self) -> Carry {
+        Carry {
+            map: self.map.as_ref().map(|(f, _)| f.clone()),
+            weights: self.last_weights.clone(),
+            config: self.last_config.clone(),
+        }
+    }
+
+    /// Starts this (new) file with what the previous file of the session carried: the map view
+    /// at once, the newest weights attachment and config metadata.
+    pub fn resume(&mut self, carry: Carry, now_ns: u64) -> Result<()> {
+        let now = now_ns.max(self.last_log_time);
+        if let Some((version, bytes)) = carry.weights {
+            self.weights_attached.insert(version);
+            self.attach(
+                &weights_attachment_name(version),
+                SAFETENSORS_MEDIA_TYPE,
+                &bytes,
+                now,
+            )?;
+            self.last_weights = Some((version, bytes));
+        }
+        if let Some(fields) = carry.config {
+            self.write_metadata(META_CONFIG, fields.clone())?;
+            self.last_config = Some(fields);
+        }
+        if let Some(map) = carry.map {
+            if self.opts.foxglove
+                && let Ok(view) = map.view(false)
+                && let Some(msg) = viz::map(&view, now)
+            {
+                self.last_log_time = now;
+                self.put_viz(msg, now)?;
+            }
+            self.map = Some((map, now));
+        }
         Ok(())
     }
 
@@ -397,6 +522,26 @@ impl SessionWriter {
         self.stats.file_bytes = std::fs::metadata(&self.path).map(|m| m.len()).unwrap_or(0);
         Ok(self.stats)
     }
+}
+
+/// The OS error code anywhere in an error's chain.
+fn os_error(e: &(dyn std::error::Error + 'static)) -> Option<i32> {
+    let mut cur: Option<&(dyn std::error::Error + 'static)> = Some(e);
+    while let Some(err) = cur {
+        if let Some(code) = err
+            .downcast_ref::<std::io::Error>()
+            .and_then(std::io::Error::raw_os_error)
+        {
+            return Some(code);
+        }
+        if let Some(mcap::McapError::Io(io)) = err.downcast_ref::<mcap::McapError>()
+            && let Some(code) = io.raw_os_error()
+        {
+            return Some(code);
+        }
+        cur = err.source();
+    }
+    None
 }
 
 /// The schema of a visualisation kind: the foxglove crate's FileDescriptorSet for protobuf

@@ -222,9 +222,10 @@ fn unfinished_file_is_read_up_to_the_last_flush_and_recovered() {
 }
 
 #[test]
-fn corrupt_bytes_are_an_error_naming_the_offset() {
+fn corrupt_bytes_are_skipped_and_the_damage_names_the_offset() {
     let (_scratch, path, _) = session("corrupt");
     let good = std::fs::read(&path).unwrap();
+    let whole = diver_recorder::info(&path).unwrap();
     let mid = good.len() / 2;
     let mut bad = good.clone();
     for b in &mut bad[mid..mid + 64] {
@@ -232,18 +233,22 @@ fn corrupt_bytes_are_an_error_naming_the_offset() {
     }
     let bad_path = path.with_file_name("bad.mcap");
     std::fs::write(&bad_path, &bad).unwrap();
-    match diver_recorder::info(&bad_path) {
-        Err(RecorderError::Corrupt { offset, why }) => {
-            assert!(
-                offset as usize <= mid + 64,
-                "offset {offset} after the damage at {mid}"
-            );
-            let msg = RecorderError::Corrupt { offset, why }.to_string();
-            assert!(msg.contains(&offset.to_string()), "{msg}");
-            println!("{msg}");
-        }
-        other => panic!("expected a corrupt-file error, got {other:?}"),
-    }
+    let info = diver_recorder::info(&bad_path).unwrap();
+    let d = info.damage.first().expect("the damage is reported");
+    assert!(
+        d.start as usize <= mid && d.end as usize >= mid + 64,
+        "damage {d:?} does not cover bytes {mid}..{}",
+        mid + 64
+    );
+    let msg = d.describe();
+    assert!(msg.contains(&d.start.to_string()), "{msg}");
+    assert!(
+        info.messages < whole.messages && info.messages > 0,
+        "{}",
+        info.messages
+    );
+    assert!(diver_recorder::info::render(&info).contains("WARNING skipped damaged"));
+    println!("{msg}");
     // Damage anywhere: an error or a tolerant read, never a panic.
     for k in 1..40 {
         let at = good.len() * k / 40;

@@ -1,6 +1,8 @@
 //! Recorded sessions as training data: the recorder's exact MCAP channels hold every frame as
 //! received (`FrameHeader` bytes, then payload), so scenes and plans are read back bit-exact.
-//! Files cut off by a crash are read up to their last complete chunk.
+//! Files cut off by a crash are read up to their last complete chunk. A session is a folder
+//! whose files (`session.mcap`, `session-001.mcap`, … as the recorder numbers them: a restart
+//! or a split starts the next one) are read in order as one session.
 
 use std::path::Path;
 
@@ -21,7 +23,7 @@ pub trait FrameSource {
     fn frames(&mut self) -> Result<Vec<(String, OwnedFrame)>>;
 }
 
-/// Frames of the given topics from a session MCAP.
+/// Frames of the given topics from a session MCAP file or a session folder.
 pub struct McapSession {
     pub path: std::path::PathBuf,
     pub topics: Vec<String>,
@@ -40,8 +42,76 @@ impl FrameSource for Vec<(String, OwnedFrame)> {
     }
 }
 
-/// Reads the exact-channel frames of `topics` from a session MCAP.
+/// The recording files of a session folder in the recorder's order (`session.mcap` = 0, then
+/// `session-NNN.mcap` = NNN), or the file itself. The recorder crate names them
+/// (`diver_recorder::files`); process crates do not depend on each other, so the rule is
+/// repeated here.
+pub fn session_files(path: &Path) -> Result<Vec<std::path::PathBuf>> {
+    if !path.is_dir() {
+        return Ok(vec![path.to_path_buf()]);
+    }
+    let entries = std::fs::read_dir(path).map_err(|e| Error::Io {
+        path: path.to_path_buf(),
+        source: e,
+    })?;
+    let mut files = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(|e| Error::Io {
+            path: path.to_path_buf(),
+            source: e,
+        })?;
+        let name = entry.file_name();
+        let Some(rest) = name
+            .to_str()
+            .and_then(|n| n.strip_prefix("session"))
+            .and_then(|n| n.strip_suffix(".mcap"))
+        else {
+            continue;
+        };
+        let index = match rest.strip_prefix('-') {
+            None if rest.is_empty() => 0,
+            Some(n) if n.len() >= 3 && n.bytes().all(|b| b.is_ascii_digit()) => {
+                match n.parse::<u32>() {
+                    Ok(i) if i > 0 => i,
+                    _ => continue,
+                }
+            }
+            _ => continue,
+        };
+        files.push((index, entry.path()));
+    }
+    files.sort();
+    if files.is_empty() {
+        return Err(Error::Session(format!(
+            "session folder {} holds no session.mcap / session-NNN.mcap",
+            path.display()
+        )));
+    }
+    Ok(files.into_iter().map(|(_, p)| p).collect())
+}
+
+/// Reads the exact-channel frames of `topics` from a session MCAP file, or from every file of
+/// a session folder in order.
 pub fn read_frames(path: &Path, topics: &[String]) -> Result<Vec<(String, OwnedFrame)>> {
+    if !path.is_dir() {
+        return read_file_frames(path, topics);
+    }
+    let mut out = Vec::new();
+    for file in session_files(path)? {
+        match read_file_frames(&file, topics) {
+            Ok(frames) => out.extend(frames),
+            // An empty or never-started file of a folder holds nothing to train on.
+            Err(Error::Session(why)) => {
+                tracing::warn!(file = %file.display(), "session file skipped: {why}")
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(out)
+}
+
+/// Reads the exact-channel frames of `topics` from one MCAP file.
+fn read_file_frames(path: &Path, topics: &[String]) -> Result<Vec<(String, OwnedFrame)>> {
     let bytes = std::fs::read(path).map_err(|e| Error::Io {
         path: path.to_path_buf(),
         source: e,

@@ -12,13 +12,13 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Record bus topics into <session dir>/session.mcap until SIGINT/SIGTERM.
+    /// Record bus topics into the next file of <session dir> until SIGINT/SIGTERM.
     Record(diver_recorder::RecorderArgs),
-    /// Republish a session file onto the bus.
+    /// Republish a session (file or folder) onto the bus.
     Replay(diver_recorder::ReplayArgs),
-    /// Describe a session file.
+    /// Describe a session file or folder.
     Info(diver_recorder::InfoArgs),
-    /// Rebuild an indexed file from an unfinished one.
+    /// Rebuild an indexed file from an unfinished or damaged one.
     Recover(diver_recorder::RecoverArgs),
 }
 
