@@ -190,3 +190,73 @@ pub fn rollouts(frames: Vec<(String, OwnedFrame)>, dt: f32) -> (Vec<Experience>,
     }
     (out, rejected)
 }
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+    use std::io::BufWriter;
+
+    use diver_bus::{FrameLayout, TensorSpec};
+    use mcap::records::MessageHeader;
+
+    use super::*;
+
+    /// A recorder-like file: an exact `scene` channel with frames of these sequences.
+    fn write(path: &Path, seqs: std::ops::Range<u64>) {
+        let file = std::fs::File::create(path).unwrap();
+        let mut w = mcap::WriteOptions::new()
+            .create(BufWriter::new(file))
+            .unwrap();
+        let ch = w
+            .add_channel(0, "scene", FRAME_ENCODING, &BTreeMap::new())
+            .unwrap();
+        let layout = FrameLayout::new(&[TensorSpec::f32("x", &[1])]).unwrap();
+        for s in seqs {
+            let mut f = OwnedFrame::with_layout(&layout);
+            f.header_mut().sequence = s;
+            let mut data = f.header().as_bytes().to_vec();
+            data.extend_from_slice(f.payload());
+            let header = MessageHeader {
+                channel_id: ch,
+                sequence: s as u32,
+                log_time: s,
+                publish_time: s,
+            };
+            w.write_to_known_channel(&header, &data).unwrap();
+        }
+        w.finish().unwrap();
+    }
+
+    #[test]
+    fn a_session_folder_is_read_in_the_recorders_file_order() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        // Written out of order; read by number, not by name or creation time.
+        write(&d.join("session-010.mcap"), 5..6);
+        write(&d.join("session.mcap"), 0..3);
+        write(&d.join("session-001.mcap"), 3..5);
+        write(&d.join("other.mcap"), 100..101);
+        std::fs::write(d.join("session-002.mcap"), b"").unwrap();
+        let files = session_files(d).unwrap();
+        let names: Vec<_> = files
+            .iter()
+            .filter_map(|p| p.file_name()?.to_str().map(str::to_string))
+            .collect();
+        assert_eq!(
+            names,
+            [
+                "session.mcap",
+                "session-001.mcap",
+                "session-002.mcap",
+                "session-010.mcap"
+            ]
+        );
+        let frames = read_frames(d, &["scene".to_string()]).unwrap();
+        let seqs: Vec<u64> = frames.iter().map(|(_, f)| f.header().sequence).collect();
+        assert_eq!(seqs, [0, 1, 2, 3, 4, 5], "the empty file is skipped");
+        let one = read_frames(&d.join("session-001.mcap"), &["scene".to_string()]).unwrap();
+        assert_eq!(one.len(), 2, "a single file still reads");
+        let empty = tempfile::tempdir().unwrap();
+        assert!(read_frames(empty.path(), &["scene".to_string()]).is_err());
+    }
+}
