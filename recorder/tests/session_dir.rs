@@ -311,6 +311,50 @@ fn max_file_size_splits_into_files_that_each_stand_alone() {
 }
 
 #[test]
+fn max_duration_starts_the_next_file_on_time() {
+    let scratch = tmp_dir("duration");
+    let dir = scratch.path().join("session");
+    let b = bus("duration", "publisher");
+    let mut rec = start_recorder(
+        "duration",
+        &b,
+        &dir,
+        &[
+            "--flush-ms",
+            "100",
+            "--max-duration",
+            "0.5",
+            "--no-foxglove",
+        ],
+    );
+    let mut pubs = Publishers::new(&b);
+    let started = Instant::now();
+    pubs.steps(60, Duration::from_millis(25));
+    let seconds = started.elapsed().as_secs_f64();
+    sigint(&mut rec);
+    let files = files_of(&dir);
+    // One file per 0.5 s of recording, give or take the first and the last.
+    let expected = (seconds / 0.5) as usize;
+    assert!(
+        files.len() + 1 >= expected && files.len() <= expected + 2,
+        "{} files over {seconds:.2} s",
+        files.len()
+    );
+    let mut scenes = 0;
+    let mut last_end = 0;
+    for f in &files {
+        let i = diver_recorder::info(f).unwrap();
+        assert!(i.complete, "{}", f.display());
+        if let (Some(a), Some(z)) = (i.start_ns, i.end_ns) {
+            assert!(a >= last_end, "files in time order");
+            last_end = z;
+        }
+        scenes += i.channel("scene").map_or(0, |c| c.messages);
+    }
+    assert_eq!(scenes, pubs.sent);
+}
+
+#[test]
 fn a_second_recorder_never_writes_over_an_existing_file() {
     let scratch = tmp_dir("second");
     let dir = scratch.path().join("session");
