@@ -3,9 +3,9 @@
 //! `<session dir>/session.mcap` until SIGINT/SIGTERM, then finishes the file with its summary.
 //!
 //! It never writes over a recording: started on a session folder that already has files (a
-//! restart after `kill -9`, a second recorder), it first makes an unfinished file whole in
-//! place and then writes the next file, `session-001.mcap`, `session-002.mcap`, …
-//! (`crate::files`). `--max-file-size`/`--max-duration` start the next file the same way.
+//! restart after `kill -9`, a second recorder), it writes the next file (`session-001.mcap`,
+//! `session-002.mcap`, …, see `crate::files`) while a thread makes the unfinished one whole in
+//! place. `--max-file-size`/`--max-duration` start the next file the same way.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -127,21 +127,31 @@ pub fn output_path(args: &RecorderArgs) -> PathBuf {
     }
 }
 
-/// Makes every unfinished file of the series whole in place (a recorder killed before it wrote
-/// the summary). A file that cannot be recovered is left as it was, with a warning.
-fn recover_unfinished(series: &Series) -> anyhow::Result<Vec<String>> {
-    let mut done = Vec::new();
+/// The files of the series that were not finished (a recorder killed before its summary).
+fn unfinished(series: &Series) -> anyhow::Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
     for (_, path) in series.existing()? {
-        if files::is_finished(&path)? {
-            continue;
+        if !files::is_finished(&path)? {
+            out.push(path);
         }
+    }
+    Ok(out)
+}
+
+/// Makes unfinished files whole in place. A file that cannot be recovered is left as it was,
+/// with a warning. Runs in its own thread while the new file records: recovering a large file
+/// takes seconds, and a recorder that does not drain its subscribers meanwhile would hold back
+/// the lossless topics of a running pipeline.
+fn recover_files(paths: Vec<PathBuf>) -> Vec<String> {
+    let mut done = Vec::new();
+    for path in paths {
         match crate::recover::recover_in_place(&path) {
             Ok(r) => {
                 tracing::info!(
                     file = %path.display(),
                     messages = r.messages,
                     damaged = r.damage.len(),
-                    "unfinished recording made whole in place before writing the next file"
+                    "unfinished recording made whole in place"
                 );
                 done.push(path.display().to_string());
             }
@@ -153,7 +163,33 @@ fn recover_unfinished(series: &Series) -> anyhow::Result<Vec<String>> {
             ),
         }
     }
-    Ok(done)
+    done
+}
+
+/// The recovery thread; joined when the recording ends, also when it ends in an error, so a
+/// recovery under way is finished rather than cut off by the exit.
+struct Recovery(Option<std::thread::JoinHandle<Vec<String>>>);
+
+impl Recovery {
+    /// The files made whole.
+    fn join(&mut self) -> Vec<String> {
+        match self.0.take().map(std::thread::JoinHandle::join) {
+            None => Vec::new(),
+            Some(Ok(done)) => done,
+            Some(Err(_)) => {
+                tracing::warn!(
+                    "the recovery thread panicked; the unfinished files are left as they were"
+                );
+                Vec::new()
+            }
+        }
+    }
+}
+
+impl Drop for Recovery {
+    fn drop(&mut self) {
+        self.join();
+    }
 }
 
 /// Opens the next free file of the series (create-new: a file that appeared meanwhile, e.g.
@@ -337,11 +373,23 @@ pub fn record(args: &RecorderArgs) -> anyhow::Result<RecordReport> {
         // Chunks well below the limit, so a file ends close to it.
         opts.chunk_size = opts.chunk_size.min((max / 4).max(64 << 10));
     }
-    let recovered = recover_unfinished(&series)?;
+    let to_recover = unfinished(&series)?;
+    // The next file's index is taken before recovery renames anything: the unfinished files
+    // keep their names, so it cannot collide.
     let (mut index, mut writer) = open_next(&series, 0, &opts)?;
     let mut files = vec![writer.path().display().to_string()];
     session_metadata(&mut writer, args, &names, index)?;
     writer.flush().map_err(|e| writer.explain(e))?;
+    let mut recovery = Recovery(if to_recover.is_empty() {
+        None
+    } else {
+        Some(
+            std::thread::Builder::new()
+                .name("recover".into())
+                .spawn(move || recover_files(to_recover))
+                .context("starting the recovery thread")?,
+        )
+    });
     bus.ready()?;
     tracing::info!(path = %writer.path().display(), topics = ?names, "recording");
     let started = Instant::now();
@@ -430,6 +478,7 @@ pub fn record(args: &RecorderArgs) -> anyhow::Result<RecordReport> {
         })?,
     );
     let stats = total;
+    let recovered = recovery.join();
     let mut gaps = BTreeMap::new();
     let mut rejected = BTreeMap::new();
     for s in &subs {
