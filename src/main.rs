@@ -6,6 +6,7 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod bridge;
+mod eval;
 mod exit_code;
 mod launch;
 mod monitor;
@@ -40,6 +41,8 @@ enum Command {
     Planner(diver_planner::PlannerArgs),
     /// The learner process: rewards, matching loss and GRPO on the live rollouts; publishes weights.
     Rewarder(diver_rewarder::RewarderArgs),
+    /// Evaluate checkpoints (and the expert) on a held-out split: closed and open loop.
+    Eval(eval::EvalArgs),
     /// Offline training: imitation, anchors, GRPO on a recorded session.
     Train(TrainArgs),
     /// The recorder process: every bus topic into <session dir>/session.mcap.
@@ -176,6 +179,7 @@ fn main() -> std::process::ExitCode {
             Train::Grpo(a) => diver_rewarder::train_grpo(&a).map(|s| println!("{s:?}")),
         },
         Command::Monitor(a) => monitor::run(a),
+        Command::Eval(a) => eval::run(a),
         Command::BenchIpcPeer(a) => bench::ipc::run_peer(a),
     };
     match result {

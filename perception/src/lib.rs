@@ -10,6 +10,7 @@ pub mod scenarios;
 pub mod scenarios_cli;
 pub mod scene;
 pub mod sensors;
+pub mod splits;
 pub mod world;
 
 pub use process::{PerceptionArgs, run};

@@ -1,5 +1,6 @@
 //! CommonRoad scenarios: the XML model, its reader and file discovery.
 
+pub mod export;
 pub mod model;
 pub mod reader;
 

@@ -15,6 +15,9 @@ pub struct Scenario {
     pub dynamic_obstacles: Vec<DynamicObstacle>,
     pub static_obstacles: Vec<StaticObstacle>,
     pub planning_problems: Vec<PlanningProblem>,
+    /// What the reader skipped or approximated, one line each naming the element (shapes other
+    /// than rectangles, obstacles it cannot use, elements diver does not model).
+    pub ignored: Vec<String>,
 }
 
 /// A lanelet: both bounds run in the driving direction.

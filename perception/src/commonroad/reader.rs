@@ -77,13 +77,28 @@ pub fn parse_scenario(text: &str, path: &Path) -> Result<Scenario, CommonRoadErr
         dynamic_obstacles: Vec::new(),
         static_obstacles: Vec::new(),
         planning_problems: Vec::new(),
+        ignored: Vec::new(),
     };
+    let mut unmodelled: std::collections::BTreeMap<&str, usize> = Default::default();
     for n in root.children().filter(Node::is_element) {
         match n.tag_name().name() {
             "lanelet" => sc.lanelets.push(cx.lanelet(n)?),
-            "dynamicObstacle" => sc.dynamic_obstacles.push(cx.dynamic_obstacle(n)?),
-            "staticObstacle" => sc.static_obstacles.push(cx.static_obstacle(n)?),
+            // An obstacle diver cannot use is skipped and said so, not a reason to drop the file.
+            "dynamicObstacle" => match cx.dynamic_obstacle(n, &mut sc.ignored) {
+                Ok(o) => sc.dynamic_obstacles.push(o),
+                Err(e) => sc.ignored.push(format!("{e}: obstacle skipped")),
+            },
+            "staticObstacle" => match cx.static_obstacle(n, &mut sc.ignored) {
+                Ok(o) => sc.static_obstacles.push(o),
+                Err(e) => sc.ignored.push(format!("{e}: obstacle skipped")),
+            },
             "planningProblem" => sc.planning_problems.push(cx.planning_problem(n)?),
+            name @ ("trafficSign"
+            | "trafficLight"
+            | "intersection"
+            | "environmentObstacle"
+            | "phantomObstacle"
+            | "area") => *unmodelled.entry(name).or_default() += 1,
             "scenarioTags" => {
                 sc.tags = n
                     .children()
@@ -93,6 +108,12 @@ pub fn parse_scenario(text: &str, path: &Path) -> Result<Scenario, CommonRoadErr
             }
             _ => {}
         }
+    }
+    for (name, count) in unmodelled {
+        sc.ignored.push(format!(
+            "{}: {count} <{name}> element(s) not modelled by diver (ignored)",
+            path.display()
+        ));
     }
     Ok(sc)
 }
@@ -242,6 +263,45 @@ impl<'a, 'i> Cx<'a, 'i> {
         })
     }
 
+    /// Length and width of an obstacle shape: a rectangle as is; a circle or polygon becomes its
+    /// bounding box (said in `ignored`), since diver's agents are oriented boxes.
+    fn shape(
+        &self,
+        n: Node,
+        id: &str,
+        ignored: &mut Vec<String>,
+    ) -> Result<(f64, f64), CommonRoadError> {
+        if child(n, "rectangle").is_none() {
+            let line = self.doc.text_pos_at(n.range().start).row;
+            if let Some(c) = child(n, "circle") {
+                let r = self.num_child(c, "radius")?;
+                if r <= 0.0 {
+                    return Err(self.err(c, "circle radius must be positive"));
+                }
+                ignored.push(format!(
+                    "{}:{line}: obstacle {id}: <circle> shape approximated by its bounding square",
+                    self.file.display()
+                ));
+                return Ok((2.0 * r, 2.0 * r));
+            }
+            if let Some(p) = child(n, "polygon") {
+                let pts = self.points(p)?;
+                let (lo, hi) = diver_geom::polygon::bounds(&pts)
+                    .ok_or_else(|| self.err(p, "polygon without points"))?;
+                let (l, w) = (hi.x - lo.x, hi.y - lo.y);
+                if l <= 0.0 || w <= 0.0 {
+                    return Err(self.err(p, "degenerate polygon shape"));
+                }
+                ignored.push(format!(
+                    "{}:{line}: obstacle {id}: <polygon> shape approximated by its axis-aligned bounding box",
+                    self.file.display()
+                ));
+                return Ok((l, w));
+            }
+        }
+        self.rectangle(n)
+    }
+
     fn rectangle(&self, n: Node) -> Result<(f64, f64), CommonRoadError> {
         let r = self.req(n, "rectangle")?;
         let (l, w) = (self.num_child(r, "length")?, self.num_child(r, "width")?);
@@ -251,14 +311,19 @@ impl<'a, 'i> Cx<'a, 'i> {
         Ok((l, w))
     }
 
-    fn dynamic_obstacle(&self, n: Node) -> Result<DynamicObstacle, CommonRoadError> {
+    fn dynamic_obstacle(
+        &self,
+        n: Node,
+        ignored: &mut Vec<String>,
+    ) -> Result<DynamicObstacle, CommonRoadError> {
+        let id_text = n.attribute("id").unwrap_or("?");
         let kind = self
             .req(n, "type")?
             .text()
             .unwrap_or_default()
             .trim()
             .to_string();
-        let (length, width) = self.rectangle(self.req(n, "shape")?)?;
+        let (length, width) = self.shape(self.req(n, "shape")?, id_text, ignored)?;
         let initial = self.state(self.req(n, "initialState")?)?;
         let trajectory = match child(n, "trajectory") {
             Some(t) => children(t, "state")
@@ -288,14 +353,19 @@ impl<'a, 'i> Cx<'a, 'i> {
         })
     }
 
-    fn static_obstacle(&self, n: Node) -> Result<StaticObstacle, CommonRoadError> {
+    fn static_obstacle(
+        &self,
+        n: Node,
+        ignored: &mut Vec<String>,
+    ) -> Result<StaticObstacle, CommonRoadError> {
+        let id_text = n.attribute("id").unwrap_or("?");
         let kind = self
             .req(n, "type")?
             .text()
             .unwrap_or_default()
             .trim()
             .to_string();
-        let (length, width) = self.rectangle(self.req(n, "shape")?)?;
+        let (length, width) = self.shape(self.req(n, "shape")?, id_text, ignored)?;
         Ok(StaticObstacle {
             id: self.id(n, "id")?,
             kind,
@@ -403,21 +473,34 @@ mod tests {
 
     #[test]
     fn errors_name_file_and_element() {
+        // A broken obstacle is skipped with a line naming file, element and obstacle.
         let broken = MINI.replace("<width>2</width>", "");
-        let e = parse_scenario(&broken, Path::new("b.xml"))
-            .err()
-            .map(|e| e.to_string())
-            .unwrap_or_default();
+        let sc = parse_scenario(&broken, Path::new("b.xml")).unwrap_or_else(|e| panic!("{e}"));
+        assert!(sc.dynamic_obstacles.is_empty());
+        let e = sc.ignored.join("\n");
         assert!(
             e.contains("b.xml") && e.contains("<rectangle>") && e.contains("width"),
             "{e}"
         );
         let bad_num = MINI.replace("<x>1.5</x>", "<x>abc</x>");
-        let e = parse_scenario(&bad_num, Path::new("c.xml"))
-            .err()
-            .map(|e| e.to_string())
-            .unwrap_or_default();
+        let sc = parse_scenario(&bad_num, Path::new("c.xml")).unwrap_or_else(|e| panic!("{e}"));
+        let e = sc.ignored.join("\n");
         assert!(e.contains("c.xml:") && e.contains("<x>"), "{e}");
+        // A circle becomes its bounding square, and says so.
+        let circle = MINI.replace(
+            "<rectangle><length>4</length><width>2</width></rectangle>",
+            "<circle><radius>0.5</radius></circle>",
+        );
+        let sc = parse_scenario(&circle, Path::new("p.xml")).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(sc.dynamic_obstacles[0].length, 1.0);
+        assert!(
+            sc.ignored.join("\n").contains("obstacle 7: <circle>"),
+            "{:?}",
+            sc.ignored
+        );
+        // A malformed lanelet still fails the file: the map is what everything stands on.
+        let bad_lane = MINI.replace("<x>10</x><y>2</y>", "<x>z</x><y>2</y>");
+        assert!(parse_scenario(&bad_lane, Path::new("l.xml")).is_err());
         let xml = parse_scenario("<commonRoad>", Path::new("d.xml"))
             .err()
             .map(|e| e.to_string())

@@ -53,6 +53,7 @@ pub fn straight_road(n_lanes: usize, length: f64, width: f64, segments: usize) -
         lanelets,
         dynamic_obstacles: vec![],
         static_obstacles: vec![],
+        ignored: vec![],
         planning_problems: vec![],
     }
 }

@@ -57,6 +57,19 @@ impl Catalog {
         })
     }
 
+    /// A catalog of exactly these files (a split, or the files a user brings), in the given
+    /// order; `root` is what names are made relative to and what `files_in` folders hang from.
+    pub fn from_files(root: PathBuf, files: Vec<PathBuf>) -> Result<Catalog, CatalogError> {
+        if files.is_empty() {
+            return Err(CatalogError::Empty(root));
+        }
+        Ok(Catalog {
+            root,
+            files,
+            cache: Mutex::new(HashMap::new()),
+        })
+    }
+
     /// Indices of the files in `sub` (a folder relative to `commonroad/`); NGSIM `_S-` files
     /// (initial states only) are skipped for recorded scenes.
     pub fn files_in(&self, sub: &str) -> Vec<usize> {
@@ -73,11 +86,14 @@ impl Catalog {
     }
 
     pub fn name(&self, idx: usize) -> String {
-        self.files
-            .get(idx)
-            .and_then(|f| f.strip_prefix(&self.root).ok())
-            .map(|p| p.display().to_string())
-            .unwrap_or_default()
+        let Some(f) = self.files.get(idx) else {
+            return String::new();
+        };
+        // A file a user brings from outside the data root is named by its path as given.
+        f.strip_prefix(&self.root)
+            .unwrap_or(f)
+            .display()
+            .to_string()
     }
 
     /// Parses (once) and returns file `idx`.
@@ -87,6 +103,9 @@ impl Catalog {
         }
         let path = self.files.get(idx).ok_or(CatalogError::Index(idx))?;
         let scenario = read_scenario(path)?;
+        for line in &scenario.ignored {
+            tracing::debug!("{line}");
+        }
         let mut map = RoadMap::from_scenario(&scenario)?;
         map.name = self.name(idx);
         let loaded = Arc::new(Loaded {

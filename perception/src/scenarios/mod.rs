@@ -3,7 +3,9 @@
 pub mod build;
 pub mod catalog;
 pub mod family;
+pub mod pseudo_ego;
 
 pub use build::{ScenarioError, build, build_on_map};
 pub use catalog::{Catalog, CatalogError, Loaded};
 pub use family::Family;
+pub use pseudo_ego::{PseudoEgo, pseudo_ego_world};

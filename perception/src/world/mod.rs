@@ -4,6 +4,8 @@
 pub mod agents;
 pub mod controller;
 pub mod episode;
+pub mod export;
+pub mod trace;
 pub mod vehicle;
 
 use std::collections::VecDeque;
@@ -16,6 +18,8 @@ use crate::map::RoadMap;
 pub use agents::{Agent, Behaviour, Idm, Mobil, Obstacle};
 pub use controller::{Controller, ControllerParams, Reference};
 pub use episode::{EndReason, EpisodeStats, EpisodeSummary};
+pub use export::ExportedEpisode;
+pub use trace::{AgentState, TraceStep};
 pub use vehicle::{BicycleParams, Control, VehicleState};
 
 /// Timing and vehicle settings shared by all worlds.
@@ -94,6 +98,8 @@ pub struct World {
     pub executed_plan: Option<(f64, Vec<P2>)>,
     prev_accel: f64,
     pub planning_steps: u64,
+    /// Every simulation step, when [`World::start_trace`] was called (export only).
+    pub trace: Option<Vec<TraceStep>>,
 }
 
 impl World {
@@ -137,6 +143,7 @@ impl World {
             executed_plan: None,
             prev_accel: 0.0,
             planning_steps: 0,
+            trace: None,
         }
     }
 
@@ -238,6 +245,12 @@ impl World {
             }
             self.t += dt;
             self.stats.progress_m = self.stats.progress_m.max(self.route_progress());
+            if self.trace.is_some() {
+                let snap = self.snapshot();
+                if let Some(tr) = &mut self.trace {
+                    tr.push(snap);
+                }
+            }
             if let Some(end) = self.check_end() {
                 self.stats.end = Some(end);
                 return Some(end);

@@ -1,0 +1,370 @@
+//! `diver eval`: how well a checkpoint drives and how diverse and feasible its modes are, on a
+//! split it never trained on. Closed loop: the checkpoint drives perception's worlds in this
+//! process (the planner's inference path, deterministic); open loop: one plan per recorded
+//! pseudo-ego against its log. `--export` writes every closed-loop episode as CommonRoad XML for
+//! an independent referee (`tests/referee.rs`).
+
+pub mod checkpoint;
+pub mod episode;
+pub mod report;
+pub mod scenes;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use diver_perception::scenarios::{Catalog, Family};
+use diver_perception::sensors::{CameraRig, DetectionModel, RigConfig};
+use diver_perception::splits::SplitSet;
+use diver_perception::world::WorldConfig;
+use serde::Serialize;
+
+use checkpoint::Checkpoint;
+use episode::{Driver, Job, JobResult, Setup};
+use report::Row;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum DriverArg {
+    /// Each `--checkpoint`, through the planner's inference path.
+    Planner,
+    /// The Frenet-lattice expert (the ceiling).
+    Expert,
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalArgs {
+    /// PADG checkpoint(s) to evaluate, one table row each.
+    #[arg(long, default_value = "models/padg-il.safetensors")]
+    pub checkpoint: Vec<PathBuf>,
+    /// Rows to produce: `planner` (one per checkpoint) and/or `expert`.
+    #[arg(long, value_enum, default_values_t = [DriverArg::Planner])]
+    pub driver: Vec<DriverArg>,
+    /// Split to evaluate on.
+    #[arg(long, default_value = "test")]
+    pub split: String,
+    /// Split file (default: the built-in splits/v1.toml).
+    #[arg(long)]
+    pub splits: Option<PathBuf>,
+    /// Evaluate these CommonRoad files (or every *.xml under these folders) instead of the
+    /// split's files: closed loop around a pseudo-ego per file, open loop where it has a log.
+    #[arg(long, num_args = 1..)]
+    pub scenarios: Vec<PathBuf>,
+    /// Family seeds `A..B` (half-open, inside the split's seed range); default: the first
+    /// `--episodes` seeds of the split.
+    #[arg(long)]
+    pub seeds: Option<String>,
+    /// Closed-loop episodes per scenario family.
+    #[arg(long, default_value_t = 6)]
+    pub episodes: u64,
+    /// Open-loop samples (recorded pseudo-egos at t0).
+    #[arg(long, default_value_t = 60)]
+    pub open_loop: u64,
+    /// Families to run (comma list or `all`).
+    #[arg(long, default_value = "all")]
+    pub scenario: String,
+    /// Episode time limit (s).
+    #[arg(long, default_value_t = 30.0)]
+    pub episode_timeout: f64,
+    /// Worker threads over episodes (changes only the wall time).
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    #[arg(long)]
+    pub md: Option<PathBuf>,
+    /// Write every closed-loop episode as CommonRoad 2020a XML plus index.json here.
+    #[arg(long)]
+    pub export: Option<PathBuf>,
+    /// Data root (holds commonroad/); else $DIVER_DATA, else ../shared/data.
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+}
+
+/// Parses `A..B`.
+fn parse_seeds(s: &str) -> anyhow::Result<(u64, u64)> {
+    let (a, b) = s
+        .split_once("..")
+        .with_context(|| format!("--seeds {s:?}: expected A..B"))?;
+    let a: u64 = a.trim().parse().with_context(|| format!("--seeds {s:?}"))?;
+    let b: u64 = b.trim().parse().with_context(|| format!("--seeds {s:?}"))?;
+    if a >= b {
+        bail!("--seeds {s:?}: empty range");
+    }
+    Ok((a, b))
+}
+
+/// One entry of the export's index.json.
+#[derive(Debug, Serialize)]
+struct IndexEntry {
+    episode: usize,
+    file: String,
+    driver: String,
+    family: String,
+    scene: String,
+    seed: u64,
+    end: diver_perception::world::EndReason,
+    ego_obstacle_id: i64,
+    collision_step: Option<usize>,
+    offroad_step: Option<usize>,
+}
+
+/// What one row drives with.
+enum RowDriver {
+    Expert,
+    Planner(Box<diver_planner::Planner>, Checkpoint),
+}
+
+fn planner_for(ck: &Path) -> anyhow::Result<diver_planner::Planner> {
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: diver_planner::PlannerArgs,
+    }
+    // Exactly the planner process's defaults (deterministic: η = 0, seed 0) but the checkpoint.
+    let mut cli = <Cli as clap::Parser>::try_parse_from(["planner"])?;
+    cli.args.checkpoint = Some(ck.to_path_buf());
+    diver_planner::planner_from_args(&cli.args)
+        .with_context(|| format!("checkpoint {}", ck.display()))
+}
+
+/// Runs `jobs` on `workers` threads; results come back in job order whatever the worker count.
+fn run_jobs(
+    setup: &Setup,
+    driver: Driver,
+    jobs: &[Job],
+    workers: usize,
+    pb: &indicatif::ProgressBar,
+) -> Vec<anyhow::Result<JobResult>> {
+    let next = AtomicUsize::new(0);
+    let slots: Vec<Mutex<Option<anyhow::Result<JobResult>>>> =
+        jobs.iter().map(|_| Mutex::new(None)).collect();
+    std::thread::scope(|s| {
+        for _ in 0..workers.max(1).min(jobs.len().max(1)) {
+            s.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(job) = jobs.get(i) else { break };
+                    let r = episode::run(setup, driver, *job, i as u64);
+                    if let Ok(mut slot) = slots[i].lock() {
+                        *slot = Some(r);
+                    }
+                    pb.inc(1);
+                }
+            });
+        }
+    });
+    slots
+        .into_iter()
+        .map(|m| {
+            m.into_inner()
+                .ok()
+                .flatten()
+                .unwrap_or_else(|| Err(anyhow::anyhow!("job did not run")))
+        })
+        .collect()
+}
+
+fn job_name(job: &Job) -> String {
+    match job {
+        Job::Closed { family, seed } => format!("closed-loop {} seed {seed}", family.name()),
+        Job::Open { seed } => format!("open-loop recorded seed {seed}"),
+        Job::FileClosed { index } => format!("closed-loop scenario file #{index}"),
+        Job::FileOpen { index } => format!("open-loop scenario file #{index}"),
+        Job::MapFamily {
+            index,
+            family,
+            seed,
+        } => format!(
+            "closed-loop {} on scenario file #{index} seed {seed}",
+            family.name()
+        ),
+    }
+}
+
+/// `diver eval`.
+pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let data = diver_perception::data_root(args.data.as_deref());
+    let splits = SplitSet::load(args.splits.as_deref())?;
+    let split = splits.get(&args.split)?.clone();
+    let families = diver_perception::process::families(&args.scenario)?;
+    let mut rows_to_run: Vec<RowDriver> = Vec::new();
+    for d in &args.driver {
+        match d {
+            DriverArg::Expert => rows_to_run.push(RowDriver::Expert),
+            DriverArg::Planner => {
+                for path in &args.checkpoint {
+                    let ck = Checkpoint::open(path)?;
+                    ck.check_split(&splits, &args.split)?;
+                    let planner = planner_for(path)?;
+                    rows_to_run.push(RowDriver::Planner(Box::new(planner), ck));
+                }
+            }
+        }
+    }
+    if rows_to_run.is_empty() {
+        bail!("nothing to evaluate: give --driver planner (with --checkpoint) or --driver expert");
+    }
+    let world = WorldConfig {
+        timeout_s: args.episode_timeout,
+        ..WorldConfig::default()
+    };
+    let (catalog, jobs, notes): (Arc<Catalog>, Vec<Job>, Vec<String>) = if args.scenarios.is_empty()
+    {
+        let catalog = Arc::new(
+            split
+                .catalog(&data)
+                .with_context(|| format!("data root {}", data.display()))?,
+        );
+        let (a, b) = match &args.seeds {
+            Some(s) => parse_seeds(s)?,
+            None => (split.seeds.0, split.seeds.0.saturating_add(args.episodes)),
+        };
+        if !(split.contains_seed(a) && split.contains_seed(b - 1)) {
+            bail!(
+                "--seeds {a}..{b} leaves split {}'s seed range [{}, {})",
+                split.name,
+                split.seeds.0,
+                split.seeds.1
+            );
+        }
+        let mut jobs: Vec<Job> = families
+            .iter()
+            .flat_map(|&family| (a..b).map(move |seed| Job::Closed { family, seed }))
+            .collect();
+        if families.contains(&Family::Recorded) {
+            let o = split.seeds.0;
+            jobs.extend((o..o.saturating_add(args.open_loop)).map(|seed| Job::Open { seed }));
+        }
+        (catalog, jobs, Vec::new())
+    } else {
+        scenes::user_jobs(
+            &args,
+            &data,
+            &splits,
+            &rows_to_run_splits(&rows_to_run),
+            &families,
+        )?
+    };
+    for n in &notes {
+        println!("{n}");
+    }
+    let rig = CameraRig::new(&RigConfig::default());
+    let setup = Setup {
+        catalog: &catalog,
+        world,
+        scene: Default::default(),
+        expert: Default::default(),
+        rig: &rig,
+        detector: DetectionModel::default(),
+        export: args.export.is_some(),
+    };
+    let pb = indicatif::ProgressBar::new((jobs.len() * rows_to_run.len()) as u64);
+    if let Ok(style) = indicatif::ProgressStyle::with_template(
+        "{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} episodes, ETA {eta}",
+    ) {
+        pb.set_style(style);
+    }
+    pb.set_prefix("eval");
+    let mut rows = Vec::new();
+    let mut index = Vec::new();
+    if let Some(dir) = &args.export {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    for rd in &rows_to_run {
+        let (driver, ck) = match rd {
+            RowDriver::Expert => (Driver::Expert, None),
+            RowDriver::Planner(p, ck) => (Driver::Planner(p), Some(ck)),
+        };
+        let row_tag = match ck {
+            Some(c) => format!("planner-{}", &c.sha256[..12]),
+            None => "expert".to_string(),
+        };
+        let results = run_jobs(&setup, driver, &jobs, args.workers, &pb);
+        let mut summaries = Vec::new();
+        let mut open = Vec::new();
+        let mut failed = Vec::new();
+        for (i, (job, r)) in jobs.iter().zip(results).enumerate() {
+            match r {
+                Ok(JobResult::Closed(c)) => {
+                    if let (Some(dir), Some((ex, verdict))) = (&args.export, &c.export) {
+                        let file = format!("{row_tag}_{i:05}.xml");
+                        std::fs::write(dir.join(&file), &ex.xml)
+                            .with_context(|| format!("writing {}", dir.join(&file).display()))?;
+                        index.push(IndexEntry {
+                            episode: i,
+                            file,
+                            driver: driver.name().to_string(),
+                            family: c.summary.family.clone(),
+                            scene: c.summary.scene.clone(),
+                            seed: c.summary.seed,
+                            end: c.summary.end,
+                            ego_obstacle_id: ex.ego_id,
+                            collision_step: verdict.collision_step,
+                            offroad_step: verdict.offroad_step,
+                        });
+                    }
+                    summaries.push(c.summary);
+                }
+                Ok(JobResult::Open(o)) => open.push(o),
+                Err(e) => {
+                    let line = format!("{}: {e:#}", job_name(job));
+                    pb.suspend(|| tracing::warn!("not evaluated: {line}"));
+                    failed.push(line);
+                }
+            }
+        }
+        rows.push(Row {
+            driver: driver.name().to_string(),
+            checkpoint: ck.map(|c| c.path.display().to_string()),
+            checkpoint_sha256: ck.map(|c| c.sha256.clone()),
+            split: if args.scenarios.is_empty() {
+                split.name.clone()
+            } else {
+                "scenarios".to_string()
+            },
+            episodes: summaries.len(),
+            closed_loop: report::closed_loop(&summaries),
+            open_loop: report::open_loop(&open),
+            failed,
+        });
+    }
+    pb.finish_and_clear();
+    if let Some(dir) = &args.export {
+        let p = dir.join("index.json");
+        std::fs::write(&p, serde_json::to_vec_pretty(&index)?)
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    let md = report::markdown(&rows);
+    println!("{md}");
+    if let Some(p) = &args.json {
+        let bytes = match rows.as_slice() {
+            [one] => serde_json::to_vec_pretty(one)?,
+            many => serde_json::to_vec_pretty(many)?,
+        };
+        std::fs::write(p, bytes).with_context(|| format!("writing {}", p.display()))?;
+    }
+    if let Some(p) = &args.md {
+        std::fs::write(p, &md).with_context(|| format!("writing {}", p.display()))?;
+    }
+    println!(
+        "wall time {:.1} s ({} jobs × {} rows, {} workers)",
+        started.elapsed().as_secs_f64(),
+        jobs.len(),
+        rows.len(),
+        args.workers
+    );
+    Ok(())
+}
+
+/// The training splits the checkpoints under evaluation name (for `--scenarios` overlap checks).
+fn rows_to_run_splits(rows: &[RowDriver]) -> Vec<String> {
+    rows.iter()
+        .filter_map(|r| match r {
+            RowDriver::Planner(_, ck) => ck.training_split().map(str::to_string),
+            RowDriver::Expert => None,
+        })
+        .collect()
+}

@@ -1,0 +1,220 @@
+//! Aggregates job results into the numbers `diver eval` reports: closed-loop metrics per
+//! family and overall (overall = mean over all episodes), open-loop metrics over all samples.
+//! Field order is fixed and nothing time-dependent goes in, so the JSON is byte-identical for
+//! the same command.
+
+use std::collections::BTreeMap;
+
+use diver_perception::world::{EndReason, EpisodeSummary};
+use serde::Serialize;
+
+use super::episode::OpenResult;
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ClosedLoop {
+    pub episodes: usize,
+    pub driving_score: f64,
+    pub success_rate: f64,
+    pub collision_rate: f64,
+    pub offroad_rate: f64,
+    pub route_completion: f64,
+    pub progress_m: f64,
+    pub comfort: f64,
+    pub mean_episode_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ClosedLoopReport {
+    #[serde(flatten)]
+    pub overall: ClosedLoop,
+    pub per_family: BTreeMap<String, ClosedLoop>,
+}
+
+/// Values at 1 s, 2 s, 3 s (and, for Div, their mean).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct AtTimes {
+    #[serde(rename = "1s")]
+    pub s1: f64,
+    #[serde(rename = "2s")]
+    pub s2: f64,
+    #[serde(rename = "3s")]
+    pub s3: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub avg: Option<f64>,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct OpenLoopReport {
+    pub samples: usize,
+    pub div: AtTimes,
+    pub collision_pct: AtTimes,
+    pub l2_m: AtTimes,
+    /// Share of all modes (over all samples) on the drivable area and collision-free over the
+    /// whole horizon.
+    pub mode_feasibility: f64,
+}
+
+/// One row of the table: one checkpoint (or the expert) on one split.
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    pub driver: String,
+    pub checkpoint: Option<String>,
+    pub checkpoint_sha256: Option<String>,
+    pub split: String,
+    pub episodes: usize,
+    pub closed_loop: ClosedLoopReport,
+    pub open_loop: OpenLoopReport,
+    /// Jobs that could not run (one line each: what and why).
+    pub failed: Vec<String>,
+}
+
+fn closed(eps: &[&EpisodeSummary]) -> ClosedLoop {
+    let n = eps.len();
+    if n == 0 {
+        return ClosedLoop::default();
+    }
+    let mean =
+        |f: &dyn Fn(&EpisodeSummary) -> f64| eps.iter().map(|e| f(e)).sum::<f64>() / n as f64;
+    let rate = |end: EndReason| mean(&|e| f64::from(u8::from(e.end == end)));
+    ClosedLoop {
+        episodes: n,
+        driving_score: mean(&|e| e.driving_score),
+        success_rate: mean(&|e| f64::from(u8::from(e.success))),
+        collision_rate: rate(EndReason::Collision),
+        offroad_rate: rate(EndReason::OffRoad),
+        route_completion: mean(&|e| e.route_completion),
+        progress_m: mean(&|e| e.progress_m),
+        comfort: mean(&|e| e.comfort),
+        mean_episode_s: mean(&|e| e.duration_s),
+    }
+}
+
+pub fn closed_loop(eps: &[EpisodeSummary]) -> ClosedLoopReport {
+    let all: Vec<&EpisodeSummary> = eps.iter().collect();
+    let mut fams: BTreeMap<String, Vec<&EpisodeSummary>> = BTreeMap::new();
+    for e in eps {
+        fams.entry(e.family.clone()).or_default().push(e);
+    }
+    ClosedLoopReport {
+        overall: closed(&all),
+        per_family: fams.into_iter().map(|(k, v)| (k, closed(&v))).collect(),
+    }
+}
+
+pub fn open_loop(samples: &[OpenResult]) -> OpenLoopReport {
+    let n = samples.len();
+    if n == 0 {
+        return OpenLoopReport::default();
+    }
+    let mean = |f: &dyn Fn(&OpenResult) -> f64| samples.iter().map(f).sum::<f64>() / n as f64;
+    let at = |f: &dyn Fn(&OpenResult, usize) -> f64, scale: f64| AtTimes {
+        s1: scale * mean(&|s| f(s, 0)),
+        s2: scale * mean(&|s| f(s, 1)),
+        s3: scale * mean(&|s| f(s, 2)),
+        avg: None,
+    };
+    let mut div = AtTimes {
+        s1: mean(&|s| s.div.at_1s),
+        s2: mean(&|s| s.div.at_2s),
+        s3: mean(&|s| s.div.at_3s),
+        avg: None,
+    };
+    div.avg = Some(mean(&|s| s.div.mean));
+    let modes: usize = samples.iter().map(|s| s.modes).sum();
+    let feasible: usize = samples.iter().map(|s| s.feasible_modes).sum();
+    OpenLoopReport {
+        samples: n,
+        div,
+        collision_pct: at(&|s, i| s.collision[i], 100.0),
+        l2_m: at(&|s, i| s.l2[i], 1.0),
+        mode_feasibility: if modes == 0 {
+            0.0
+        } else {
+            feasible as f64 / modes as f64
+        },
+    }
+}
+
+/// The Markdown tables: one closed-loop row per driver, per-family driving score / success, and
+/// the open-loop metrics.
+pub fn markdown(rows: &[Row]) -> String {
+    let name = |r: &Row| match (&r.checkpoint, &r.checkpoint_sha256) {
+        (Some(c), Some(h)) => format!("{c} (`{}`)", &h[..h.len().min(12)]),
+        _ => r.driver.clone(),
+    };
+    let mut s = String::new();
+    s.push_str("| driver | episodes | driving score | success | collision | off-road | route compl. | progress (m) | comfort | mean length (s) |\n");
+    s.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
+    for r in rows {
+        let c = &r.closed_loop.overall;
+        s.push_str(&format!(
+            "| {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.1} | {:.3} | {:.1} |\n",
+            name(r),
+            c.episodes,
+            c.driving_score,
+            c.success_rate,
+            c.collision_rate,
+            c.offroad_rate,
+            c.route_completion,
+            c.progress_m,
+            c.comfort,
+            c.mean_episode_s
+        ));
+    }
+    let families: Vec<String> = rows
+        .iter()
+        .flat_map(|r| r.closed_loop.per_family.keys().cloned())
+        .collect::<std::collections::BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    s.push_str("\nDriving score / success rate per family:\n\n| driver |");
+    for f in &families {
+        s.push_str(&format!(" {f} |"));
+    }
+    s.push_str("\n|---|");
+    s.push_str(&"---|".repeat(families.len()));
+    s.push('\n');
+    for r in rows {
+        s.push_str(&format!("| {} |", name(r)));
+        for f in &families {
+            match r.closed_loop.per_family.get(f) {
+                Some(c) => s.push_str(&format!(
+                    " {:.3} / {:.3} |",
+                    c.driving_score, c.success_rate
+                )),
+                None => s.push_str(" – |"),
+            }
+        }
+        s.push('\n');
+    }
+    s.push_str("\nOpen loop (recorded NGSIM scenes, pseudo-ego log as GT):\n\n");
+    s.push_str("| driver | samples | L2 1s/2s/3s (m) | collision 1s/2s/3s (%) | Div 1s/2s/3s | Div avg | mode feasibility |\n");
+    s.push_str("|---|---|---|---|---|---|---|\n");
+    for r in rows {
+        let o = &r.open_loop;
+        s.push_str(&format!(
+            "| {} | {} | {:.2} / {:.2} / {:.2} | {:.2} / {:.2} / {:.2} | {:.3} / {:.3} / {:.3} | {:.3} | {:.3} |\n",
+            name(r),
+            o.samples,
+            o.l2_m.s1,
+            o.l2_m.s2,
+            o.l2_m.s3,
+            o.collision_pct.s1,
+            o.collision_pct.s2,
+            o.collision_pct.s3,
+            o.div.s1,
+            o.div.s2,
+            o.div.s3,
+            o.div.avg.unwrap_or(0.0),
+            o.mode_feasibility
+        ));
+    }
+    let failed: Vec<&String> = rows.iter().flat_map(|r| &r.failed).collect();
+    if !failed.is_empty() {
+        s.push_str("\nNot evaluated:\n\n");
+        for f in failed {
+            s.push_str(&format!("- {f}\n"));
+        }
+    }
+    s
+}

@@ -1,0 +1,109 @@
+#!/usr/bin/env python3
+"""Independent referee for `diver eval --export DIR`: loads every exported episode with
+commonroad-io and re-checks diver's verdicts with commonroad-drivability-checker.
+
+- collision: the checker's verdict (ego's driven trajectory vs. all other obstacles, per time
+  step) must agree with diver's on every episode, at the same first time step;
+- road compliance: the checker's verdict (ego box vs. the road-boundary OBB rectangles) must agree
+  with diver's off-road verdict on at least 95 % of the episodes;
+- every file loads without a warning (Python warnings and WARNING log records both count).
+
+Prints one line per episode and a summary; exits 1 on failure. Usage: check.py DIR [--json OUT]
+"""
+import json
+import logging
+import sys
+import warnings
+from pathlib import Path
+
+
+class _Collect(logging.Handler):
+    def __init__(self):
+        super().__init__(level=logging.WARNING)
+        self.records = []
+
+    def emit(self, record):
+        self.records.append(record.getMessage())
+
+
+def rect(pycrcc, obstacle, state):
+    return pycrcc.RectOBB(obstacle.obstacle_shape.length / 2.0, obstacle.obstacle_shape.width / 2.0,
+                          state.orientation, state.position[0], state.position[1])
+
+
+def main():
+    if len(sys.argv) < 2:
+        print(__doc__)
+        return 2
+    root = Path(sys.argv[1])
+    out_json = sys.argv[sys.argv.index("--json") + 1] if "--json" in sys.argv else None
+    from commonroad.common.file_reader import CommonRoadFileReader
+    import commonroad_dc.pycrcc as pycrcc
+    from commonroad_dc.boundary.boundary import create_road_boundary_obstacle
+    from commonroad_dc.collision.collision_detection.pycrcc_collision_dispatch import (
+        create_collision_checker, create_collision_object)
+
+    index = json.loads((root / "index.json").read_text())
+    if not index:
+        print("index.json lists no episodes")
+        return 1
+    handler = _Collect()
+    logging.getLogger().addHandler(handler)
+    failures, road_agree, results = [], 0, []
+    for e in index:
+        path = root / e["file"]
+        handler.records.clear()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            scenario, _ = CommonRoadFileReader(str(path)).open()
+        load_warnings = [str(w.message) for w in caught] + list(handler.records)
+        if load_warnings:
+            failures.append(f"{e['file']}: loading warned: {load_warnings[:3]}")
+        ego = scenario.obstacle_by_id(e["ego_obstacle_id"])
+        if ego is None:
+            failures.append(f"{e['file']}: no obstacle {e['ego_obstacle_id']}")
+            continue
+        scenario.remove_obstacle(ego)
+        states = [ego.initial_state] + list(ego.prediction.trajectory.state_list)
+        # Collision: every time step of the driven trajectory against the other obstacles.
+        cc = create_collision_checker(scenario)
+        collided = cc.collide(create_collision_object(ego.prediction))
+        first_hit = None
+        for st in states:
+            if cc.time_slice(st.time_step).collide(rect(pycrcc, ego, st)):
+                first_hit = st.time_step
+                break
+        # Road compliance: the ego box against the road boundary.
+        _, boundary = create_road_boundary_obstacle(scenario, method="obb_rectangles")
+        first_off = None
+        for st in states:
+            if boundary.collide(rect(pycrcc, ego, st)):
+                first_off = st.time_step
+                break
+        diver_coll, diver_off = e["collision_step"], e["offroad_step"]
+        coll_ok = (diver_coll is None) == (first_hit is None) and (
+            diver_coll is None or diver_coll == first_hit) and collided == (first_hit is not None)
+        road_ok = (diver_off is None) == (first_off is None)
+        road_agree += road_ok
+        if not coll_ok:
+            failures.append(f"{e['file']}: collision: diver {diver_coll}, checker {first_hit} "
+                            f"(trajectory collide {collided})")
+        results.append({"file": e["file"], "diver_collision": diver_coll, "checker_collision": first_hit,
+                        "diver_offroad": diver_off, "checker_offroad": first_off})
+        print(f"{e['file']}: collision diver={diver_coll} checker={first_hit}; "
+              f"off-road diver={diver_off} checker={first_off}{'' if road_ok else '  (road verdicts differ)'}")
+    share = road_agree / len(index)
+    print(f"{len(index)} episodes; collision verdicts agree on "
+          f"{len(index) - sum('collision:' in f for f in failures)}; road compliance agrees on "
+          f"{road_agree} ({100 * share:.1f} %)")
+    if share < 0.95:
+        failures.append(f"road compliance agrees on only {100 * share:.1f} % (< 95 %)")
+    if out_json:
+        Path(out_json).write_text(json.dumps({"episodes": results, "road_agreement": share}, indent=1))
+    for f in failures:
+        print("FAIL", f)
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
