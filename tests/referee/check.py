@@ -4,8 +4,12 @@ commonroad-io and re-checks diver's verdicts with commonroad-drivability-checker
 
 - collision: the checker's verdict (ego's driven trajectory vs. all other obstacles, per time
   step) must agree with diver's on every episode, at the same first time step;
-- road compliance: the checker's verdict (ego box vs. the road-boundary OBB rectangles) must agree
-  with diver's off-road verdict on at least 95 % of the episodes;
+- road compliance: diver calls a state off-road when the ego box's centre, or two or more of its
+  corners, lie farther than 0.15 m from every lanelet. That verdict, recomputed from commonroad-io's lanelet polygons
+  with shapely, must agree with diver's on at least 95 % of the episodes (within one time step);
+  the drivability checker's strict verdict (any overlap of the ego box with the OBB road
+  boundary of `create_road_boundary_obstacle`) must flag every episode diver flags, no later
+  than diver does (it also flags boxes that only graze the edge: printed, not asserted);
 - every file loads without a warning (Python warnings and WARNING log records both count).
 
 Prints one line per episode and a summary; exits 1 on failure. Usage: check.py DIR [--json OUT]
@@ -14,7 +18,15 @@ import json
 import logging
 import sys
 import warnings
+
+import numpy as np
+import shapely
 from pathlib import Path
+
+
+# diver counts a point within this distance of a lanelet as on it (perception's EDGE_TOLERANCE:
+# adjacent lanelets share edges only up to rounding in the source data).
+EDGE_TOLERANCE = 0.15
 
 
 class _Collect(logging.Handler):
@@ -29,6 +41,14 @@ class _Collect(logging.Handler):
 def rect(pycrcc, obstacle, state):
     return pycrcc.RectOBB(obstacle.obstacle_shape.length / 2.0, obstacle.obstacle_shape.width / 2.0,
                           state.orientation, state.position[0], state.position[1])
+
+
+def corners(obstacle, state):
+    l, w = obstacle.obstacle_shape.length / 2.0, obstacle.obstacle_shape.width / 2.0
+    c, s = np.cos(state.orientation), np.sin(state.orientation)
+    p = np.array(state.position)
+    return [p + np.array([c * dx - s * dy, s * dx + c * dy]) for dx, dy in
+            ((l, w), (l, -w), (-l, -w), (-l, w))]
 
 
 def main():
@@ -49,7 +69,7 @@ def main():
         return 1
     handler = _Collect()
     logging.getLogger().addHandler(handler)
-    failures, road_agree, results = [], 0, []
+    failures, road_agree, strict_agree, results = [], 0, 0, []
     for e in index:
         path = root / e["file"]
         handler.records.clear()
@@ -80,26 +100,49 @@ def main():
             if boundary.collide(rect(pycrcc, ego, st)):
                 first_off = st.time_step
                 break
+        # diver's off-road convention (centre, or two or more corners, farther than 0.15 m from
+        # every lanelet) with commonroad-io's lanelet polygons and shapely distances.
+        first_off_conv = None
+        polygons = [la.polygon.shapely_object for la in scenario.lanelet_network.lanelets]
+        tree = shapely.STRtree(polygons)
+        for st in states:
+            pts = [np.array(st.position)] + corners(ego, st)
+            on = [len(tree.query(shapely.Point(p), predicate="dwithin", distance=EDGE_TOLERANCE)) > 0
+                  for p in pts]
+            if not on[0] or sum(not c for c in on[1:]) >= 2:
+                first_off_conv = st.time_step
+                break
         diver_coll, diver_off = e["collision_step"], e["offroad_step"]
         coll_ok = (diver_coll is None) == (first_hit is None) and (
             diver_coll is None or diver_coll == first_hit) and collided == (first_hit is not None)
-        road_ok = (diver_off is None) == (first_off is None)
+        strict_ok = (diver_off is None) == (first_off is None)
+        strict_agree += strict_ok
+        # diver's off-road verdict must never be one the strict checker does not share, and the
+        # strict checker sees it no later than diver.
+        if diver_off is not None and (first_off is None or first_off > diver_off):
+            failures.append(f"{e['file']}: diver off-road at {diver_off}, strict checker {first_off}")
+        road_ok = (diver_off is None) == (first_off_conv is None) and (
+            diver_off is None or abs(diver_off - first_off_conv) <= 1)
         road_agree += road_ok
         if not coll_ok:
             failures.append(f"{e['file']}: collision: diver {diver_coll}, checker {first_hit} "
                             f"(trajectory collide {collided})")
         results.append({"file": e["file"], "diver_collision": diver_coll, "checker_collision": first_hit,
-                        "diver_offroad": diver_off, "checker_offroad": first_off})
-        print(f"{e['file']}: collision diver={diver_coll} checker={first_hit}; "
-              f"off-road diver={diver_off} checker={first_off}{'' if road_ok else '  (road verdicts differ)'}")
+                        "diver_offroad": diver_off, "checker_offroad_strict": first_off,
+                        "checker_offroad_diver_convention": first_off_conv})
+        print(f"{e['file']}: collision diver={diver_coll} checker={first_hit}; off-road diver={diver_off} "
+              f"checker(diver convention)={first_off_conv} checker(strict, any overlap)={first_off}"
+              f"{'' if road_ok else '  (road verdicts differ)'}")
     share = road_agree / len(index)
     print(f"{len(index)} episodes; collision verdicts agree on "
-          f"{len(index) - sum('collision:' in f for f in failures)}; road compliance agrees on "
-          f"{road_agree} ({100 * share:.1f} %)")
+          f"{len(index) - sum('collision:' in f for f in failures)}; road compliance (diver's convention) "
+          f"agrees on {road_agree} ({100 * share:.1f} %); the strict any-overlap verdict of "
+          f"create_road_boundary_obstacle agrees on {strict_agree} ({100 * strict_agree / len(index):.1f} %)")
     if share < 0.95:
         failures.append(f"road compliance agrees on only {100 * share:.1f} % (< 95 %)")
     if out_json:
-        Path(out_json).write_text(json.dumps({"episodes": results, "road_agreement": share}, indent=1))
+        Path(out_json).write_text(json.dumps({"episodes": results, "road_agreement": share,
+                                              "strict_road_agreement": strict_agree / len(index)}, indent=1))
     for f in failures:
         print("FAIL", f)
     return 1 if failures else 0

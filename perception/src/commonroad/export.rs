@@ -113,7 +113,7 @@ pub fn scenario_xml(
     );
     out.push_str(
         "  <location>\n    <geoNameId>-999</geoNameId>\n    <gpsLatitude>999</gpsLatitude>\n    \
-         <gpsLongitude>999</gpsLongitude>\n  </location>\n",
+         <gpsLongitude>999</gpsLongitude>\n  </location>\n  <scenarioTags>\n    <simulated/>\n  </scenarioTags>\n",
     );
     for l in lanelets {
         let _ = writeln!(out, "  <lanelet id=\"{}\">", ids[&l.id]);
