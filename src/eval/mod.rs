@@ -55,11 +55,12 @@ pub struct EvalArgs {
     /// `--episodes` seeds of the split.
     #[arg(long)]
     pub seeds: Option<String>,
-    /// Closed-loop episodes per scenario family.
-    #[arg(long, default_value_t = 6)]
+    /// Closed-loop episodes per scenario family (the default keeps `--split test` with one
+    /// checkpoint and the expert to a few minutes on 2 cores, release build).
+    #[arg(long, default_value_t = 50)]
     pub episodes: u64,
     /// Open-loop samples (recorded pseudo-egos at t0).
-    #[arg(long, default_value_t = 60)]
+    #[arg(long, default_value_t = 300)]
     pub open_loop: u64,
     /// Families to run (comma list or `all`).
     #[arg(long, default_value = "all")]

@@ -187,7 +187,7 @@ pub fn markdown(rows: &[Row]) -> String {
         }
         s.push('\n');
     }
-    s.push_str("\nOpen loop (recorded NGSIM scenes, pseudo-ego log as GT):\n\n");
+    s.push_str("\nOpen loop (recorded scenes at t0, the pseudo-ego's log as GT):\n\n");
     s.push_str("| driver | samples | L2 1s/2s/3s (m) | collision 1s/2s/3s (%) | Div 1s/2s/3s | Div avg | mode feasibility |\n");
     s.push_str("|---|---|---|---|---|---|---|\n");
     for r in rows {
