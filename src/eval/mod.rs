@@ -167,19 +167,20 @@ fn run_jobs(
         .collect()
 }
 
-fn job_name(job: &Job) -> String {
+fn job_name(job: &Job, catalog: &Catalog) -> String {
     match job {
         Job::Closed { family, seed } => format!("closed-loop {} seed {seed}", family.name()),
         Job::Open { seed } => format!("open-loop recorded seed {seed}"),
-        Job::FileClosed { index } => format!("closed-loop scenario file #{index}"),
-        Job::FileOpen { index } => format!("open-loop scenario file #{index}"),
+        Job::FileClosed { index } => format!("closed-loop {}", catalog.name(*index)),
+        Job::FileOpen { index } => format!("open-loop {}", catalog.name(*index)),
         Job::MapFamily {
             index,
             family,
             seed,
         } => format!(
-            "closed-loop {} on scenario file #{index} seed {seed}",
-            family.name()
+            "closed-loop {} on {} seed {seed}",
+            family.name(),
+            catalog.name(*index)
         ),
     }
 }
@@ -311,7 +312,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
                 }
                 Ok(JobResult::Open(o)) => open.push(o),
                 Err(e) => {
-                    let line = format!("{}: {e:#}", job_name(job));
+                    let line = format!("{}: {e:#}", job_name(job, &catalog));
                     pb.suspend(|| tracing::warn!("not evaluated: {line}"));
                     failed.push(line);
                 }
