@@ -38,8 +38,8 @@ pub use frame::{
 };
 pub use topics::{Qos, TopicSpec};
 pub use transport::{
-    Bus, BusOptions, Frame, Loan, NODE_NAME_ENV, PREFIX_ENV, PubStats, Publisher, ReadyListener,
-    SubStats, Subscriber,
+    Bus, BusOptions, DEAD_SWEEP_EVERY, Frame, Loan, NODE_NAME_ENV, PREFIX_ENV, PubStats, Publisher,
+    ReadyListener, SubStats, Subscriber, remove_dead_nodes,
 };
 
 impl BusError {

@@ -158,6 +158,12 @@ impl Bus {
         self.stale_cleaned
     }
 
+    /// Removes the resources of every dead node under this prefix now (see
+    /// [`remove_dead_nodes`]); returns how many were removed.
+    pub fn remove_dead_nodes(&self) -> u64 {
+        remove_dead_nodes(self.node.config())
+    }
+
     /// True once SIGINT/SIGTERM arrived: loops should finish their frame and return.
     pub fn should_stop(&self) -> bool {
         self.node.wait(Duration::ZERO).is_err()
@@ -254,11 +260,19 @@ impl Bus {
 
     /// A publisher for `spec`. Lossless topics block on a full subscriber (counted in
     /// [`PubStats::blocked`]) and drop only after `block_timeout_ms` (counted in `dropped`).
+    ///
+    /// A subscriber whose process was SIGKILLed keeps its full buffer forever: while a delivery
+    /// waits, dead nodes are removed every [`DEAD_SWEEP_EVERY`] (counted in `dead_removed`),
+    /// which disconnects their subscribers and ends the wait at once instead of after
+    /// `block_timeout_ms` on every later frame.
     pub fn publisher(&self, spec: &TopicSpec) -> Result<Publisher> {
         let service = self.open_service(spec)?;
         let stats = Arc::new(PubStats::default());
         let handler_stats = stats.clone();
         let timeout = Duration::from_millis(spec.block_timeout_ms);
+        let config = self.node.config().clone();
+        // Sweeps done in the current delivery's wait (one per DEAD_SWEEP_EVERY).
+        let sweeps = AtomicU64::new(0);
         let publisher = service
             .publisher_builder()
             .initial_max_slice_len(spec.max_payload)
@@ -268,6 +282,17 @@ impl Bus {
             .set_backpressure_handler(move |info: &iceoryx2::port::BackpressureInfo| {
                 if info.retries == 0 {
                     handler_stats.blocked.fetch_add(1, Ordering::Relaxed);
+                    sweeps.store(0, Ordering::Relaxed);
+                }
+                let due = (info.elapsed_time.as_millis() / DEAD_SWEEP_EVERY.as_millis()) as u64;
+                if due > sweeps.load(Ordering::Relaxed) {
+                    sweeps.store(due, Ordering::Relaxed);
+                    let removed = remove_dead_nodes(&config);
+                    if removed > 0 {
+                        handler_stats
+                            .dead_removed
+                            .fetch_add(removed, Ordering::Relaxed);
+                    }
                 }
                 if info.elapsed_time >= timeout {
                     handler_stats.dropped.fetch_add(1, Ordering::Relaxed);
@@ -318,6 +343,7 @@ impl Bus {
             .map_err(|e| BusError::ipc("create waitset", spec.name, e))?;
         Ok(Subscriber {
             spec: *spec,
+            service,
             subscriber,
             listener,
             waitset,
@@ -390,6 +416,36 @@ impl Bus {
     }
 }
 
+/// How long a lossless delivery waits on a full subscriber between two sweeps for dead nodes.
+pub const DEAD_SWEEP_EVERY: Duration = Duration::from_millis(50);
+
+/// Removes the resources of every dead node under `config`'s prefix (a process that died
+/// without closing its ports, e.g. SIGKILL): their subscribers are disconnected from every
+/// publisher, which ends a publisher's wait on their full buffers. Returns how many nodes were
+/// removed. A node is dead when its monitor lock is free, i.e. its process is gone, so a live
+/// but slow (or SIGSTOPped) subscriber is never touched.
+pub fn remove_dead_nodes(config: &Config) -> u64 {
+    let mut removed = 0;
+    let _ = Node::<Ipc>::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            let name = view
+                .details()
+                .as_ref()
+                .map(|d| d.name().to_string())
+                .unwrap_or_default();
+            match view.try_remove_stale_resources() {
+                Ok(()) => {
+                    removed += 1;
+                    tracing::info!(node = name, "removed the resources of a dead node");
+                }
+                Err(e) => tracing::debug!(node = name, error = ?e, "dead node not removed"),
+            }
+        }
+        CallbackProgression::Continue
+    });
+    removed
+}
+
 /// Readiness listener of one node.
 pub struct ReadyListener {
     listener: Listener<Ipc>,
@@ -414,6 +470,8 @@ pub struct PubStats {
     pub blocked: AtomicU64,
     /// Deliveries given up after `block_timeout_ms`.
     pub dropped: AtomicU64,
+    /// Dead nodes removed while a delivery waited on a full subscriber.
+    pub dead_removed: AtomicU64,
 }
 
 /// A typed publisher on one topic.
@@ -432,6 +490,18 @@ impl Publisher {
 
     pub fn stats(&self) -> &PubStats {
         &self.stats
+    }
+
+    /// Connects the subscribers that joined since the last send and hands them the topic's
+    /// history now. iceoryx2 delivers history only when the publisher updates its
+    /// connections (on a send), so a publisher that sends rarely (the learner's weights while
+    /// no rollouts come) calls this between sends: a restarted planner then gets the newest
+    /// weights at once instead of at the next publish.
+    pub fn update_connections(&self) -> Result<()> {
+        use iceoryx2::port::update_connections::UpdateConnections as _;
+        self.publisher
+            .update_connections()
+            .map_err(|e| BusError::ipc("update connections", self.spec.name, e))
     }
 
     /// Loans a sample sized exactly for `specs`; fill it with [`TensorsMut`], then [`Loan::send`].
@@ -558,6 +628,46 @@ impl Loan<'_> {
         publisher.finish_send(sample)
     }
 
+    /// Like [`Loan::send`], returning the header as sent (sequence and wall time stamped), for
+    /// a later [`Loan::resend`].
+    pub fn send_header(mut self) -> Result<FrameHeader> {
+        let seq = self.publisher.sequence;
+        let h = self.sample.user_header_mut();
+        h.sequence = seq;
+        h.wall_time_ns = now_ns();
+        h.contract_version = CONTRACT_VERSION;
+        let header = *h;
+        self.send_stamped()?;
+        Ok(header)
+    }
+
+    /// Sends this loan again as a copy of a frame this publisher already sent: the header's
+    /// sequence and wall time are `original`'s and the publisher's sequence does not advance,
+    /// so subscribers see the same (world, sequence, wall time) twice — a duplicate they can
+    /// recognise — and no gap. Fill the loan with the same tensors first.
+    pub fn resend(mut self, original: &FrameHeader) -> Result<u64> {
+        if original.sequence >= self.publisher.sequence {
+            return Err(BusError::InvalidFrame(format!(
+                "resend of sequence {} on '{}', which this publisher has not sent",
+                original.sequence, self.publisher.spec.name
+            )));
+        }
+        let h = self.sample.user_header_mut();
+        h.sequence = original.sequence;
+        h.wall_time_ns = original.wall_time_ns;
+        h.contract_version = CONTRACT_VERSION;
+        let Loan { sample, publisher } = self;
+        publisher.finish_send(sample)?;
+        Ok(original.sequence)
+    }
+
+    /// Sends a loan whose header is complete, advancing the sequence.
+    fn send_stamped(self) -> Result<u64> {
+        self.publisher.sequence += 1;
+        let Loan { sample, publisher } = self;
+        publisher.finish_send(sample)
+    }
+
     fn send_keep_times(mut self) -> Result<u64> {
         let seq = self.publisher.sequence;
         self.sample.user_header_mut().sequence = seq;
@@ -594,9 +704,13 @@ pub struct SubStats {
     pub gaps: u64,
 }
 
+type PubSubFactory =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>;
+
 /// A typed subscriber on one topic.
 pub struct Subscriber {
     spec: TopicSpec,
+    service: PubSubFactory,
     subscriber: IoxSubscriber<Ipc, [u8], FrameHeader>,
     listener: Listener<Ipc>,
     waitset: WaitSet<Ipc>,
@@ -612,6 +726,12 @@ impl Subscriber {
 
     pub fn stats(&self) -> SubStats {
         self.stats
+    }
+
+    /// Publishers on this topic now (any process, live or not yet cleaned up).
+    pub fn publishers(&self) -> usize {
+        use iceoryx2::service::port_factory::PortFactory as _;
+        self.service.dynamic_config().number_of_publishers()
     }
 
     /// Rejects frames whose f32/f64 tensors hold NaN or infinity.

@@ -362,3 +362,121 @@ unsafe fn libc_kill(pid: i32) {
     }
     unsafe { kill(pid, 9) };
 }
+
+/// A subscriber SIGKILLed with a full buffer would hold a lossless publisher for
+/// `block_timeout_ms` on every frame (and drop them): the publisher's wait removes dead nodes,
+/// which disconnects the dead subscriber and ends the wait at once, with nothing dropped.
+#[test]
+fn a_killed_subscriber_does_not_hold_a_lossless_publisher() {
+    let b = bus("deadsub");
+    let mut p = b.publisher(&topics::TEST_LOSSLESS).unwrap();
+    // Never reads: its buffer (2) is full after two frames.
+    let mut peer = Peer::spawn(
+        "deadsub",
+        &[
+            "sub",
+            "--topic",
+            "test_lossless",
+            "--delay-ms",
+            "60000",
+        ],
+    );
+    peer.wait_ready();
+    let send = |p: &mut diver_bus::Publisher, i: i32| {
+        let mut loan = p.loan(&[TensorSpec::i32("i", &[1])]).unwrap();
+        loan.i32_mut("i").unwrap()[0] = i;
+        loan.send().unwrap();
+    };
+    send(&mut p, 0);
+    send(&mut p, 1);
+    unsafe { libc_kill(peer.child.id() as i32) };
+    let _ = peer.child.wait();
+    let t0 = Instant::now();
+    for i in 2..7 {
+        send(&mut p, i);
+    }
+    let took = t0.elapsed();
+    let s = p.stats();
+    let timeout = Duration::from_millis(topics::TEST_LOSSLESS.block_timeout_ms);
+    assert!(
+        took < timeout,
+        "5 frames after the kill took {took:?} (block timeout {timeout:?})"
+    );
+    assert_eq!(s.dropped.load(std::sync::atomic::Ordering::Relaxed), 0);
+    assert!(s.dead_removed.load(std::sync::atomic::Ordering::Relaxed) >= 1);
+    // A live subscriber that joins afterwards gets every later frame.
+    let mut peer = Peer::spawn("deadsub", &["sub", "--topic", "test_lossless", "--count", "1"]);
+    peer.wait_ready();
+    std::thread::sleep(Duration::from_millis(50));
+    send(&mut p, 7);
+    let (frames, _) = peer.results();
+    assert_eq!(frames[0]["tensors"]["i"]["values"][0], 7);
+}
+
+/// iceoryx2 hands history to a new subscriber only when the publisher updates its connections;
+/// `update_connections` does that without a new send (a restarted planner gets the newest
+/// weights although the learner has not published since).
+#[test]
+fn a_new_subscriber_gets_history_without_a_new_send() {
+    let b = bus("history");
+    let mut p = b.publisher(&topics::TEST_LATEST).unwrap();
+    let mut loan = p.loan(&[TensorSpec::i32("i", &[1])]).unwrap();
+    loan.i32_mut("i").unwrap()[0] = 41;
+    loan.send().unwrap();
+    let mut peer = Peer::spawn(
+        "history",
+        &["sub", "--topic", "test_latest", "--count", "1", "--timeout-ms", "3000"],
+    );
+    peer.wait_ready();
+    for _ in 0..10 {
+        p.update_connections().unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let (frames, stats) = peer.results();
+    assert_eq!(stats["received"], 1, "no history delivered");
+    assert_eq!(frames[0]["tensors"]["i"]["values"][0], 41);
+}
+
+/// A resent frame is the same frame: same sequence and wall time, and the publisher's next
+/// frame continues the sequence without a gap.
+#[test]
+fn a_resend_repeats_sequence_and_wall_time_without_a_gap() {
+    let b = bus("resend");
+    let mut p = b.publisher(&topics::TEST_LOSSLESS).unwrap();
+    let mut sub = b.subscriber(&topics::TEST_LOSSLESS).unwrap();
+    fn loan(p: &mut diver_bus::Publisher, i: i32) -> diver_bus::Loan<'_> {
+        let mut l = p.loan(&[TensorSpec::i32("i", &[1])]).unwrap();
+        l.header_mut().frame_id = 3;
+        l.i32_mut("i").unwrap()[0] = i;
+        l
+    }
+    // A first frame so the subscriber is connected before the ones under test.
+    loan(&mut p, -1).send().unwrap();
+    assert!(sub.recv_timeout(Duration::from_secs(1)).unwrap().is_some());
+    // Received one by one: the topic's buffer holds two and this thread is also the reader.
+    let mut got = Vec::new();
+    let mut take = |sub: &mut diver_bus::Subscriber| {
+        let f = sub
+            .recv_timeout(Duration::from_millis(500))
+            .unwrap()
+            .expect("frame");
+        let h = *f.header();
+        got.push((h.sequence, h.wall_time_ns, h.frame_id, f.i32("i").unwrap().data[0]));
+    };
+    let sent = loan(&mut p, 5).send_header().unwrap();
+    take(&mut sub);
+    std::thread::sleep(Duration::from_millis(2));
+    assert_eq!(loan(&mut p, 5).resend(&sent).unwrap(), sent.sequence);
+    take(&mut sub);
+    loan(&mut p, 6).send().unwrap();
+    take(&mut sub);
+    assert_eq!(got.len(), 3);
+    assert_eq!(got[0], (sent.sequence, sent.wall_time_ns, 3, 5));
+    assert_eq!(got[1], got[0], "the copy differs from the original");
+    assert_eq!(got[2].0, sent.sequence + 1);
+    assert_eq!(sub.stats().gaps, 0);
+    // A publisher cannot "resend" what it never sent.
+    let mut future = sent;
+    future.sequence = 99;
+    assert!(loan(&mut p, 0).resend(&future).is_err());
+}

@@ -1,13 +1,20 @@
 //! The `diver perception` process: runs N worlds, publishes one `scene` frame per world per
 //! planning step, waits for each world's `plan` (lockstep) and advances the worlds with it.
 //! With `--driver expert` the worlds follow the expert's GT and no plans are awaited.
+//!
+//! A scene whose plan has not come within `--resend-timeout-ms` is sent again — the same frame
+//! with the same sequence and wall time — because the planner that received it may have died
+//! with it (a restarted planner never saw it) or be stopped. The planner answers by
+//! `reply_to`, so a copy is harmless: the first plan for the awaited sequence is used, later
+//! ones are counted and ignored. A world that gets no plan for `--plan-give-up-s` ends the
+//! process with an error instead of holding forever.
 
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use diver_bus::{Bus, FrameLayout, OwnedFrame, TensorSpec, TensorsMut, topics};
+use diver_bus::{Bus, FrameHeader, FrameLayout, OwnedFrame, TensorSpec, TensorsMut, topics};
 use diver_geom::P2;
 
 use crate::scenarios::{Catalog, Family};
@@ -31,9 +38,16 @@ pub struct PerceptionArgs {
     pub scenario: String,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// How long to wait for a plan before saying so (the world then keeps holding).
+    /// How long to wait for a plan before saying so (the worlds keep holding, re-sending).
     #[arg(long, default_value_t = 2000)]
     pub plan_timeout_ms: u64,
+    /// Re-send a world's scene when its plan has not come within this many ms (0 = never).
+    #[arg(long, default_value_t = 500)]
+    pub resend_timeout_ms: u64,
+    /// Fail when a world has had no plan for this many seconds despite re-sending (0 = hold
+    /// forever).
+    #[arg(long, default_value_t = 120.0)]
+    pub plan_give_up_s: f64,
     /// Stop after this many frames (all worlds together).
     #[arg(long)]
     pub max_frames: Option<u64>,
@@ -126,12 +140,33 @@ fn fill_scene(out: &mut impl TensorsMut, frame: &SceneFrame) -> anyhow::Result<(
     Ok(())
 }
 
-fn publish_scene(publisher: &mut diver_bus::Publisher, frame: &SceneFrame) -> anyhow::Result<u64> {
+fn loan_scene<'p>(
+    publisher: &'p mut diver_bus::Publisher,
+    frame: &SceneFrame,
+) -> anyhow::Result<diver_bus::Loan<'p>> {
     let mut loan = publisher.loan(&specs(frame))?;
     loan.header_mut().sim_time_ns = frame.sim_time_ns;
     loan.header_mut().frame_id = frame.world as u64;
     fill_scene(&mut loan, frame)?;
-    Ok(loan.send()?)
+    Ok(loan)
+}
+
+/// Publishes a scene; returns its header as sent (for a resend).
+fn publish_scene(
+    publisher: &mut diver_bus::Publisher,
+    frame: &SceneFrame,
+) -> anyhow::Result<FrameHeader> {
+    Ok(loan_scene(publisher, frame)?.send_header()?)
+}
+
+/// Publishes `frame` again as the copy of the scene `sent` (same sequence and wall time).
+fn resend_scene(
+    publisher: &mut diver_bus::Publisher,
+    frame: &SceneFrame,
+    sent: &FrameHeader,
+) -> anyhow::Result<()> {
+    loan_scene(publisher, frame)?.resend(sent)?;
+    Ok(())
 }
 
 /// `n` scene frames of expert-driven worlds, in memory and in the bus layout (what
@@ -220,21 +255,69 @@ impl Totals {
     }
 }
 
-/// Collects one plan per world answering `seqs`; holds (and says so) while any is missing.
+/// How perception waits for plans.
+#[derive(Debug, Clone, Copy)]
+struct PlanWait {
+    /// Say so (warn) after this long without a plan, and again every such period.
+    warn_after: Duration,
+    /// Re-send a world's scene after this long without its plan (`None`: never).
+    resend_after: Option<Duration>,
+    /// Fail after this long without a plan (`None`: hold forever).
+    give_up_after: Option<Duration>,
+}
+
+/// Counters of the plan side, logged when perception stops.
+#[derive(Debug, Default, Clone, Copy)]
+struct PlanCounts {
+    /// Scenes sent again because their plan was late.
+    resends: u64,
+    /// Further plans for a scene already answered (the answers to its copies).
+    duplicate_plans: u64,
+    /// Plans for a scene no longer awaited (an earlier step's copies, another perception's).
+    stale_plans: u64,
+}
+
+/// One world's scene waiting for its plan.
+#[derive(Debug, Clone, Copy)]
+struct InFlight {
+    sent: FrameHeader,
+    first_sent: Instant,
+    last_sent: Instant,
+    resends: u32,
+}
+
+/// Collects one plan per world answering the scenes in `in_flight`; while any is missing it
+/// re-sends that world's scene every `resend_after`, says so every `warn_after`, and fails
+/// after `give_up_after`. Returns `None` on a termination request.
 fn await_plans(
     bus: &Bus,
     sub: &mut diver_bus::Subscriber,
-    seqs: &[u64],
+    scene_pub: &mut diver_bus::Publisher,
+    frames: &[SceneFrame],
+    in_flight: &mut [InFlight],
     horizon: usize,
-    timeout: Duration,
+    (wait, counts): (PlanWait, &mut PlanCounts),
 ) -> anyhow::Result<Option<Vec<Option<Vec<P2>>>>> {
-    let mut plans: Vec<Option<Vec<P2>>> = vec![None; seqs.len()];
-    let mut waited = Instant::now();
+    let mut plans: Vec<Option<Vec<P2>>> = vec![None; in_flight.len()];
+    let mut warned = Instant::now();
     while plans.iter().any(Option::is_none) {
         if bus.should_stop() {
             return Ok(None);
         }
-        let received = match sub.recv_timeout(Duration::from_millis(100)) {
+        // Asleep until a plan comes or the next resend is due.
+        let now = Instant::now();
+        let next_resend = wait.resend_after.and_then(|r| {
+            in_flight
+                .iter()
+                .zip(&plans)
+                .filter(|(_, p)| p.is_none())
+                .map(|(f, _)| (f.last_sent + r).saturating_duration_since(now))
+                .min()
+        });
+        let nap = next_resend
+            .unwrap_or(Duration::from_millis(100))
+            .clamp(Duration::from_millis(5), Duration::from_millis(100));
+        let received = match sub.recv_timeout(nap) {
             Ok(f) => f,
             // SIGINT/SIGTERM while holding for a plan: a clean stop, not an error.
             Err(diver_bus::BusError::TerminationRequested) => return Ok(None),
@@ -244,46 +327,90 @@ fn await_plans(
             }
             Err(e) => return Err(e.into()),
         };
-        let Some(frame) = received else {
-            if waited.elapsed() >= timeout {
-                let missing: Vec<usize> = plans
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, p)| p.is_none())
-                    .map(|(i, _)| i)
-                    .collect();
-                tracing::warn!(
-                    ?missing,
-                    timeout_ms = timeout.as_millis() as u64,
-                    "no plan within the timeout: holding the worlds (no fallback)"
+        if let Some(frame) = received {
+            let h = frame.header();
+            let w = h.frame_id as usize;
+            let awaited = in_flight.get(w).is_some_and(|f| f.sent.sequence == h.reply_to);
+            if !awaited {
+                counts.stale_plans += 1;
+                tracing::debug!(
+                    world = w,
+                    reply_to = h.reply_to,
+                    "ignoring a plan for a scene no longer awaited"
                 );
-                waited = Instant::now();
+                continue;
+            }
+            if plans[w].is_some() {
+                counts.duplicate_plans += 1;
+                tracing::debug!(world = w, reply_to = h.reply_to, "ignoring a duplicate plan");
+                continue;
+            }
+            let traj = frame.f32("trajectory")?;
+            if traj.shape() != [horizon, 2] {
+                bail!(
+                    "plan for world {w} has trajectory shape {:?}, expected [{horizon}, 2]",
+                    traj.shape()
+                );
+            }
+            plans[w] = Some(
+                traj.data
+                    .chunks_exact(2)
+                    .map(|c| P2::new(f64::from(c[0]), f64::from(c[1])))
+                    .collect(),
+            );
+            if in_flight[w].resends > 0 {
+                tracing::info!(
+                    world = w,
+                    scene = h.reply_to,
+                    resends = in_flight[w].resends,
+                    waited_ms = in_flight[w].first_sent.elapsed().as_millis() as u64,
+                    "plan arrived after re-sending the scene"
+                );
             }
             continue;
-        };
-        let h = frame.header();
-        let w = h.frame_id as usize;
-        if w >= seqs.len() || h.reply_to != seqs[w] {
-            tracing::debug!(
-                world = w,
-                reply_to = h.reply_to,
-                "ignoring a plan for another scene"
-            );
-            continue;
         }
-        let traj = frame.f32("trajectory")?;
-        if traj.shape() != [horizon, 2] {
-            bail!(
-                "plan for world {w} has trajectory shape {:?}, expected [{horizon}, 2]",
-                traj.shape()
-            );
+        let now = Instant::now();
+        let missing: Vec<usize> = (0..plans.len()).filter(|&w| plans[w].is_none()).collect();
+        for &w in &missing {
+            let f = &mut in_flight[w];
+            if let Some(limit) = wait.give_up_after
+                && now.duration_since(f.first_sent) >= limit
+            {
+                bail!(
+                    "no plan for world {w} (scene {}) within {:.0} s, after {} resends: is a \
+                     planner running on this bus?",
+                    f.sent.sequence,
+                    limit.as_secs_f64(),
+                    f.resends
+                );
+            }
+            if let Some(r) = wait.resend_after
+                && now.duration_since(f.last_sent) >= r
+            {
+                resend_scene(scene_pub, &frames[w], &f.sent)?;
+                f.last_sent = Instant::now();
+                f.resends += 1;
+                counts.resends += 1;
+                if f.resends == 1 {
+                    tracing::info!(
+                        world = w,
+                        scene = f.sent.sequence,
+                        timeout_ms = r.as_millis() as u64,
+                        "re-sent the scene: no plan within the resend timeout"
+                    );
+                }
+            }
         }
-        plans[w] = Some(
-            traj.data
-                .chunks_exact(2)
-                .map(|c| P2::new(f64::from(c[0]), f64::from(c[1])))
-                .collect(),
-        );
+        if warned.elapsed() >= wait.warn_after {
+            let resends: Vec<u32> = missing.iter().map(|&w| in_flight[w].resends).collect();
+            tracing::warn!(
+                ?missing,
+                ?resends,
+                timeout_ms = wait.warn_after.as_millis() as u64,
+                "no plan within the timeout: holding the worlds and re-sending their scenes"
+            );
+            warned = Instant::now();
+        }
     }
     Ok(Some(plans))
 }
@@ -312,13 +439,28 @@ pub fn run(args: PerceptionArgs) -> anyhow::Result<()> {
     let mut frames_sent = 0u64;
     let mut totals = Totals::default();
     let mut rendered: std::collections::HashSet<u64> = std::collections::HashSet::new();
-    let timeout = Duration::from_millis(args.plan_timeout_ms);
+    let wait = PlanWait {
+        warn_after: Duration::from_millis(args.plan_timeout_ms.max(1)),
+        resend_after: (args.resend_timeout_ms > 0)
+            .then(|| Duration::from_millis(args.resend_timeout_ms)),
+        give_up_after: Duration::try_from_secs_f64(args.plan_give_up_s)
+            .ok()
+            .filter(|d| !d.is_zero()),
+    };
+    let mut counts = PlanCounts::default();
     'run: loop {
         let step_start = Instant::now();
         let frames = src.frames();
-        let mut seqs = Vec::with_capacity(n);
+        let mut in_flight = Vec::with_capacity(n);
         for f in &frames {
-            seqs.push(publish_scene(&mut scene_pub, f)?);
+            let sent = publish_scene(&mut scene_pub, f)?;
+            let now = Instant::now();
+            in_flight.push(InFlight {
+                sent,
+                first_sent: now,
+                last_sent: now,
+                resends: 0,
+            });
         }
         frames_sent += frames.len() as u64;
         if let Some(dir) = &args.render_dir {
@@ -330,7 +472,15 @@ pub fn run(args: PerceptionArgs) -> anyhow::Result<()> {
             }
         }
         let plans = match plan_sub.as_mut() {
-            Some(sub) => match await_plans(&bus, sub, &seqs, src.cfg.world.horizon, timeout)? {
+            Some(sub) => match await_plans(
+                &bus,
+                sub,
+                &mut scene_pub,
+                &frames,
+                &mut in_flight,
+                src.cfg.world.horizon,
+                (wait, &mut counts),
+            )? {
                 Some(p) => p,
                 None => break 'run,
             },
@@ -370,6 +520,9 @@ pub fn run(args: PerceptionArgs) -> anyhow::Result<()> {
         episodes = totals.episodes,
         success_rate = totals.successes as f64 / totals.episodes.max(1) as f64,
         mean_driving_score = totals.score / totals.episodes.max(1) as f64,
+        resends = counts.resends,
+        duplicate_plans = counts.duplicate_plans,
+        stale_plans = counts.stale_plans,
         "perception stopped"
     );
     Ok(())

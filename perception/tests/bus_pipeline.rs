@@ -17,6 +17,9 @@ fn args(driver: Driver, max_frames: u64) -> PerceptionArgs {
         scenario: "car_following,recorded".into(),
         seed: 3,
         plan_timeout_ms: 5000,
+        // This test answers every scene once; re-sending is tested in `resend.rs`.
+        resend_timeout_ms: 0,
+        plan_give_up_s: 0.0,
         max_frames: Some(max_frames),
         max_episodes: None,
         duration: Some(120.0),

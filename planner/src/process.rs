@@ -1,6 +1,13 @@
 //! The `diver planner` process: blocks on `scene` frames, plans each, publishes the `plan`
 //! frame; between frames, drains the `weights` topic and swaps valid, newer weights in.
+//!
+//! Perception re-sends a scene whose plan is late (same sequence and wall time). The last
+//! answer per world is kept, so a copy of the scene it answered is answered again with the
+//! same plan at once (counted as a duplicate) instead of being planned a second time. On
+//! start the `weights` topic's history (1) hands a (re)started planner the learner's newest
+//! version before its first scene.
 
+use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -109,6 +116,37 @@ pub fn handle_weights(planner: &mut Planner, frame: &Frame) -> SwapOutcome {
     }
 }
 
+/// How long a starting planner waits for the learner's newest weights when a learner is up.
+const INITIAL_WEIGHTS_WAIT: Duration = Duration::from_secs(1);
+
+/// When a learner publishes weights, waits (up to [`INITIAL_WEIGHTS_WAIT`]) for the newest
+/// version from the topic's history and applies it before the first scene: a restarted
+/// planner must not answer scenes with its start checkpoint while the learner is far ahead.
+fn initial_weights(
+    planner: &mut Planner,
+    weights: &mut diver_bus::Subscriber,
+) -> anyhow::Result<()> {
+    if weights.publishers() == 0 {
+        return Ok(());
+    }
+    match weights.recv_timeout(INITIAL_WEIGHTS_WAIT) {
+        Ok(Some(frame)) => {
+            if let SwapOutcome::Applied(v) = handle_weights(planner, &frame) {
+                info!("started with the learner's newest weights v{v}");
+            }
+        }
+        Ok(None) => info!(
+            "no weights from the learner within {:?}; starting with {:?}",
+            INITIAL_WEIGHTS_WAIT,
+            planner.origin()
+        ),
+        Err(BusError::TerminationRequested) => {}
+        Err(e) if e.is_frame_error() => warn!("bad weights frame: {e}"),
+        Err(e) => return Err(e).context("receive weights"),
+    }
+    Ok(())
+}
+
 /// The planner loop until SIGINT/SIGTERM (or `max_frames` plans, if set).
 pub fn serve(bus: &Bus, planner: &mut Planner, max_frames: Option<u64>) -> anyhow::Result<u64> {
     let mut scenes = bus.subscriber(&topics::SCENE).context("subscribe scene")?;
@@ -129,8 +167,12 @@ pub fn serve(bus: &Bus, planner: &mut Planner, max_frames: Option<u64>) -> anyho
         },
         planner.origin()
     );
+    initial_weights(planner, &mut weights)?;
     let mut planned = 0u64;
     let mut total = Duration::ZERO;
+    // The last answer per world, by the (sequence, wall time) of the scene it answered.
+    let mut answered: HashMap<u64, ((u64, i64), PlanOutput)> = HashMap::new();
+    let mut duplicates = 0u64;
     while !bus.should_stop() && max_frames.is_none_or(|n| planned < n) {
         // weights swap strictly between frames
         loop {
@@ -161,6 +203,19 @@ pub fn serve(bus: &Bus, planner: &mut Planner, max_frames: Option<u64>) -> anyho
         };
         let started = Instant::now();
         let header = *frame.header();
+        let key = (header.sequence, header.wall_time_ns);
+        if let Some((k, plan)) = answered.get(&header.frame_id)
+            && *k == key
+        {
+            drop(frame);
+            publish_plan(&mut plans, plan, &header).context("publish plan")?;
+            duplicates += 1;
+            debug!(
+                "scene {} world {} again (a re-sent copy): answered with the same plan",
+                header.sequence, header.frame_id
+            );
+            continue;
+        }
         let inputs = match scene_inputs_from_frame(&frame.view()) {
             Ok(s) => s,
             Err(e) => {
@@ -191,9 +246,11 @@ pub fn serve(bus: &Bus, planner: &mut Planner, max_frames: Option<u64>) -> anyho
             plan.n_modes(),
             started.elapsed().as_secs_f64() * 1e3
         );
+        answered.insert(header.frame_id, (key, plan));
     }
     info!(
-        "planner stopping after {planned} plans (mean {:.2} ms), weights v{}",
+        "planner stopping after {planned} plans (mean {:.2} ms) and {duplicates} duplicate \
+         scenes answered again, weights v{}",
         total.as_secs_f64() * 1e3 / planned.max(1) as f64,
         planner.weights_version()
     );

@@ -2,8 +2,10 @@
 //! weights version and RNG position, so that a resumed run continues bit-identically.
 //!
 //! Layout: `<dir>/step-<8 digits>/{weights,reference,optimizer}.safetensors + state.json`, and
-//! `<dir>/latest` naming the newest. A checkpoint is written to a temporary folder and renamed,
-//! so a crash never leaves a half-written one behind `latest`.
+//! `<dir>/latest` naming the newest. A checkpoint is written to a temporary folder, synced and
+//! renamed, so a crash never leaves a half-written one behind `latest`; `state.json` records the
+//! length and CRC-32 of each tensor file, so a file damaged later (disk, copy) is detected on load
+//! and [`load_newest`] falls back to the previous checkpoint instead of resuming from garbage.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -52,6 +54,14 @@ impl RngState {
     }
 }
 
+/// Length and CRC-32 of one file of a checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq)]
+pub struct FileDigest {
+    pub name: String,
+    pub bytes: u64,
+    pub crc32: u32,
+}
+
 /// Everything in `state.json`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct CheckpointMeta {
@@ -60,7 +70,18 @@ pub struct CheckpointMeta {
     pub rng: RngState,
     /// The model configuration the weights belong to (free-form JSON).
     pub model_config: serde_json::Value,
+    /// Digests of the tensor files (absent in checkpoints written before they were recorded,
+    /// which are then only checked by parsing).
+    #[serde(default)]
+    pub files: Vec<FileDigest>,
 }
+
+/// The three tensor files of a checkpoint.
+const TENSOR_FILES: [&str; 3] = [
+    "weights.safetensors",
+    "reference.safetensors",
+    "optimizer.safetensors",
+];
 
 /// A checkpoint read back from disk.
 #[derive(Debug)]
@@ -87,6 +108,28 @@ pub fn var_tensors(varmap: &VarMap) -> Result<HashMap<String, Tensor>> {
         .collect())
 }
 
+/// Writes `bytes` to `path` and flushes them to the disk, so that the rename that publishes
+/// the checkpoint never points at data still only in the page cache.
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write;
+    let mut f = std::fs::File::create(path).map_err(io(path))?;
+    f.write_all(bytes).map_err(io(path))?;
+    f.sync_all().map_err(io(path))
+}
+
+/// fsync of a directory (makes a rename inside it durable); best effort where unsupported.
+fn sync_dir(dir: &Path) {
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+}
+
+fn serialize(tensors: HashMap<String, Tensor>) -> Result<Vec<u8>> {
+    let mut sorted: Vec<(String, Tensor)> = tensors.into_iter().collect();
+    sorted.sort_by(|a, b| a.0.cmp(&b.0));
+    safetensors::serialize(sorted, None).map_err(|e| Error::Checkpoint(e.to_string()))
+}
+
 /// Writes a checkpoint under `dir` and points `dir/latest` at it; returns its folder.
 pub fn save(
     dir: &Path,
@@ -103,23 +146,34 @@ pub fn save(
         std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
     }
     std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
-    candle_core::safetensors::save(&var_tensors(weights)?, tmp.join("weights.safetensors"))?;
-    candle_core::safetensors::save(&var_tensors(reference)?, tmp.join("reference.safetensors"))?;
-    candle_core::safetensors::save(
-        &optimizer.state_tensors(),
-        tmp.join("optimizer.safetensors"),
-    )?;
-    let json = serde_json::to_vec_pretty(meta).map_err(|e| Error::Checkpoint(e.to_string()))?;
-    let state = tmp.join("state.json");
-    std::fs::write(&state, json).map_err(io(&state))?;
+    let contents = [
+        var_tensors(weights)?,
+        var_tensors(reference)?,
+        optimizer.state_tensors(),
+    ];
+    let mut meta = meta.clone();
+    meta.files.clear();
+    for (file, tensors) in TENSOR_FILES.iter().zip(contents) {
+        let bytes = serialize(tensors)?;
+        write_synced(&tmp.join(file), &bytes)?;
+        meta.files.push(FileDigest {
+            name: (*file).to_string(),
+            bytes: bytes.len() as u64,
+            crc32: crc32fast::hash(&bytes),
+        });
+    }
+    let json = serde_json::to_vec_pretty(&meta).map_err(|e| Error::Checkpoint(e.to_string()))?;
+    write_synced(&tmp.join("state.json"), &json)?;
+    sync_dir(&tmp);
     if out.exists() {
         std::fs::remove_dir_all(&out).map_err(io(&out))?;
     }
     std::fs::rename(&tmp, &out).map_err(io(&out))?;
     let latest = dir.join("latest");
     let latest_tmp = dir.join(".latest.tmp");
-    std::fs::write(&latest_tmp, &name).map_err(io(&latest_tmp))?;
+    write_synced(&latest_tmp, name.as_bytes())?;
     std::fs::rename(&latest_tmp, &latest).map_err(io(&latest))?;
+    sync_dir(dir);
     Ok(out)
 }
 
@@ -168,23 +222,99 @@ pub fn resolve(path: &Path) -> Result<PathBuf> {
     }
 }
 
-/// Reads the checkpoint at (or latest under) `path`.
+/// Reads the checkpoint at (or latest under) `path`, checking each file against the digest
+/// `state.json` recorded for it.
 pub fn load(path: &Path) -> Result<Checkpoint> {
     let dir = resolve(path)?;
-    let read = |f: &str| -> Result<HashMap<String, Tensor>> {
-        Ok(candle_core::safetensors::load(dir.join(f), &Device::Cpu)?)
-    };
     let state = dir.join("state.json");
     let bytes = std::fs::read(&state).map_err(io(&state))?;
     let meta: CheckpointMeta = serde_json::from_slice(&bytes)
         .map_err(|e| Error::Checkpoint(format!("{}: {e}", state.display())))?;
+    let read = |f: &str| -> Result<HashMap<String, Tensor>> {
+        let path = dir.join(f);
+        let bytes = std::fs::read(&path).map_err(io(&path))?;
+        if let Some(d) = meta.files.iter().find(|d| d.name == f) {
+            let crc = crc32fast::hash(&bytes);
+            if d.bytes != bytes.len() as u64 || d.crc32 != crc {
+                return Err(Error::Checkpoint(format!(
+                    "{}: {} bytes with CRC-32 {crc:08x}, state.json recorded {} bytes with {:08x}",
+                    path.display(),
+                    bytes.len(),
+                    d.bytes,
+                    d.crc32
+                )));
+            }
+        }
+        candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+            .map_err(|e| Error::Checkpoint(format!("{}: {e}", path.display())))
+    };
     Ok(Checkpoint {
-        weights: read("weights.safetensors")?,
-        reference: read("reference.safetensors")?,
-        optimizer: read("optimizer.safetensors")?,
+        weights: read(TENSOR_FILES[0])?,
+        reference: read(TENSOR_FILES[1])?,
+        optimizer: read(TENSOR_FILES[2])?,
         meta,
         path: dir,
     })
+}
+
+/// Whether `dir` (a checkpoints folder) holds any checkpoint: a `step-*` folder or `latest`.
+pub fn has_checkpoints(dir: &Path) -> bool {
+    dir.join("latest").is_file() || !candidates(dir).is_empty()
+}
+
+/// The checkpoints under `dir`, newest first: the one `latest` names, then every other
+/// `step-*` folder by step, highest first. Temporary folders of an unfinished save are ignored.
+pub fn candidates(dir: &Path) -> Vec<PathBuf> {
+    let latest = std::fs::read_to_string(dir.join("latest")).unwrap_or_default();
+    let latest = latest.trim();
+    let mut steps: Vec<(u64, PathBuf)> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let name = e.file_name().into_string().ok()?;
+            let step = name.strip_prefix("step-")?.parse::<u64>().ok()?;
+            (name != latest && e.path().is_dir()).then(|| (step, e.path()))
+        })
+        .collect();
+    steps.sort_by(|a, b| b.0.cmp(&a.0));
+    let mut out = Vec::with_capacity(steps.len() + 1);
+    if !latest.is_empty() && dir.join(latest).is_dir() {
+        out.push(dir.join(latest));
+    }
+    out.extend(steps.into_iter().map(|(_, p)| p));
+    out
+}
+
+/// Tries `accept(load(c))` for each checkpoint under `dir`, newest first, until one succeeds;
+/// each one that cannot be read (or that `accept` refuses, e.g. another model's shapes) is
+/// skipped with a warning naming it. Returns the accepted value, its folder and the skipped
+/// folders; an error listing every failure when none is usable.
+pub fn load_newest<T>(
+    dir: &Path,
+    mut accept: impl FnMut(Checkpoint) -> Result<T>,
+) -> Result<(T, PathBuf, Vec<PathBuf>)> {
+    let mut skipped = Vec::new();
+    let mut reasons = Vec::new();
+    for c in candidates(dir) {
+        match load(&c).and_then(&mut accept) {
+            Ok(v) => return Ok((v, c, skipped)),
+            Err(e) => {
+                tracing::warn!(checkpoint = %c.display(), error = %e, "skipping unreadable checkpoint");
+                reasons.push(format!("{}: {e}", c.display()));
+                skipped.push(c);
+            }
+        }
+    }
+    Err(Error::Checkpoint(if reasons.is_empty() {
+        format!("no checkpoint in {}", dir.display())
+    } else {
+        format!(
+            "no readable checkpoint in {} ({})",
+            dir.display(),
+            reasons.join("; ")
+        )
+    }))
 }
 
 /// Sets every variable of `varmap` from `tensors` (same names and shapes required).

@@ -73,6 +73,39 @@ impl Curves {
             .ok_or_else(|| Error::Shape(format!("no curve column {name}")))
     }
 
+    /// The rows of a CSV written by [`Curves::write_csv`] with the same columns whose `key`
+    /// column is at most `max_key` (a resumed learner keeps the curve up to its checkpoint's
+    /// step). A missing file, another header or an unparsable row gives no rows: the curves of
+    /// a run are a convenience, never a reason not to train.
+    pub fn resume_csv(columns: &[&str], path: &Path, key: &str, max_key: f64) -> Self {
+        let mut out = Self::new(columns);
+        let Ok(text) = std::fs::read_to_string(path) else {
+            return out;
+        };
+        let mut lines = text.lines();
+        if lines.next() != Some(columns.join(",").as_str()) {
+            return out;
+        }
+        let Ok(ki) = out.column(key) else {
+            return out;
+        };
+        for line in lines {
+            let row: Option<Vec<f64>> = line.split(',').map(|v| v.parse().ok()).collect();
+            match row {
+                Some(r) if r.len() == columns.len() && r[ki] <= max_key => out.rows.push(r),
+                Some(_) => {}
+                None => return Self::new(columns),
+            }
+        }
+        out
+    }
+
+    /// The last value of column `name`, if any row has one.
+    pub fn last(&self, name: &str) -> Option<f64> {
+        let i = self.column(name).ok()?;
+        self.rows.last().map(|r| r[i])
+    }
+
     /// Writes all rows as CSV with a header line.
     pub fn write_csv(&self, path: &Path) -> Result<()> {
         let mut f = std::io::BufWriter::new(std::fs::File::create(path).map_err(io(path))?);

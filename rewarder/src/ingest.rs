@@ -5,7 +5,14 @@
 //! [`Experience`] in a bounded FIFO. When the learner falls behind the FIFO drops its oldest
 //! rollouts and counts them as skipped: the receive side never waits for training, so the
 //! lossless topics never push back on perception or the planner.
+//!
+//! Perception re-sends a scene whose plan is late (the same frame: same sequence and wall
+//! time), and the planner answers every copy, so scenes and plans can arrive twice. A scene is
+//! identified by (world, sequence, wall time) — the wall time tells a restarted perception's
+//! sequence 0 from the old one's — and the pairs already made are remembered (bounded), so a
+//! copy is counted as a duplicate and never trained on twice.
 
+use std::collections::HashSet;
 use std::collections::{BTreeMap, VecDeque};
 
 use diver_bus::OwnedFrame;
@@ -27,6 +34,21 @@ pub struct IngestStats {
     pub skipped: u64,
     /// Rollouts handed to the learner.
     pub accepted: u64,
+    /// Re-sent copies of a scene already waiting or already paired (ignored).
+    pub duplicate_scenes: u64,
+    /// Further plans for a scene already paired (ignored: no rollout is trained on twice).
+    pub duplicate_plans: u64,
+}
+
+/// How many paired scenes are remembered to recognise their copies.
+const REMEMBERED_PAIRS: usize = 1024;
+
+/// A scene's identity: (world, sequence, wall time).
+type SceneKey = (u64, u64, i64);
+
+fn scene_key(f: &OwnedFrame) -> SceneKey {
+    let h = f.header();
+    (h.frame_id, h.sequence, h.wall_time_ns)
 }
 
 /// Scene cache + rollout FIFO.
@@ -38,6 +60,11 @@ pub struct Ingest {
     buffer: VecDeque<Experience>,
     capacity: usize,
     dt: f32,
+    /// Scenes already paired, oldest first, and the same as sets (by full key, and by the
+    /// (world, sequence) a plan names).
+    paired: VecDeque<SceneKey>,
+    paired_keys: HashSet<SceneKey>,
+    paired_replies: HashSet<(u64, u64)>,
     pub stats: IngestStats,
 }
 
@@ -50,6 +77,9 @@ impl Ingest {
             buffer: VecDeque::with_capacity(capacity),
             capacity: capacity.max(1),
             dt,
+            paired: VecDeque::new(),
+            paired_keys: HashSet::new(),
+            paired_replies: HashSet::new(),
             stats: IngestStats::default(),
         }
     }
@@ -62,7 +92,16 @@ impl Ingest {
             tracing::warn!(error = %e, "rejected scene frame");
             return;
         }
-        let key = (frame.header().frame_id, frame.header().sequence);
+        let full = scene_key(&frame);
+        let key = (full.0, full.1);
+        let waiting_copy = self
+            .pending
+            .get(&key)
+            .is_some_and(|f| f.header().wall_time_ns == full.2);
+        if waiting_copy || self.paired_keys.contains(&full) {
+            self.stats.duplicate_scenes += 1;
+            return;
+        }
         self.pending.insert(key, frame);
         while self.pending.len() > self.max_pending {
             // Evict the oldest scene (smallest sequence).
@@ -83,6 +122,13 @@ impl Ingest {
         self.stats.plans += 1;
         let key = (plan.header().frame_id, plan.header().reply_to);
         let Some(scene) = self.pending.remove(&key) else {
+            if self.paired_replies.contains(&key) {
+                self.stats.duplicate_plans += 1;
+                return Err(RolloutError::Duplicate {
+                    reply_to: key.1,
+                    frame: key.0,
+                });
+            }
             self.stats.unpaired += 1;
             return Err(RolloutError::Unpaired {
                 reply_to: key.1,
@@ -91,6 +137,7 @@ impl Ingest {
                 scene_frame: key.0,
             });
         };
+        self.remember_pair(scene_key(&scene));
         let exp = Rollout::new(scene, plan).and_then(|r| Experience::from_rollout(&r, self.dt));
         let exp = match exp {
             Ok(e) => e,
@@ -108,6 +155,22 @@ impl Ingest {
         self.buffer
             .back_mut()
             .ok_or_else(|| RolloutError::Inconsistent("empty buffer".into()))
+    }
+
+    /// Remembers a paired scene (the oldest memory goes when full).
+    fn remember_pair(&mut self, key: SceneKey) {
+        self.paired.push_back(key);
+        self.paired_keys.insert(key);
+        self.paired_replies.insert((key.0, key.1));
+        while self.paired.len() > REMEMBERED_PAIRS {
+            if let Some(old) = self.paired.pop_front() {
+                self.paired_keys.remove(&old);
+                // A newer scene may share (world, sequence) (a restarted perception).
+                if !self.paired.iter().any(|k| (k.0, k.1) == (old.0, old.1)) {
+                    self.paired_replies.remove(&(old.0, old.1));
+                }
+            }
+        }
     }
 
     /// Counts a frame the transport refused before it reached us.

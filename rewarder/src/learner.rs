@@ -248,21 +248,51 @@ impl Learner {
         checkpoint::apply(&self.ref_varmap, &current)
     }
 
-    /// Restores weights, π_ref, optimiser, step, version and RNG from a checkpoint.
+    /// Restores weights, π_ref, optimiser, step, version and RNG from a checkpoint: `path` is
+    /// one checkpoint folder (read strictly), or a checkpoints folder, whose newest readable
+    /// checkpoint is used (see [`Learner::resume_newest`]).
     pub fn resume(
         model_cfg: PadgConfig,
         anchors: Anchors,
         cfg: LearnerConfig,
         path: &Path,
     ) -> Result<Self> {
-        let ck = checkpoint::load(path)?;
+        if path.join("state.json").is_file() {
+            let ck = checkpoint::load(path)?;
+            return Self::from_checkpoint(model_cfg, anchors, cfg, ck);
+        }
+        Ok(Self::resume_newest(model_cfg, anchors, cfg, path)?.0)
+    }
+
+    /// Resumes from the newest checkpoint under `dir` that can be read and fits this model;
+    /// damaged ones are skipped (with a warning naming each) for the one before. Returns the
+    /// learner and the folder it resumed from.
+    pub fn resume_newest(
+        model_cfg: PadgConfig,
+        anchors: Anchors,
+        cfg: LearnerConfig,
+        dir: &Path,
+    ) -> Result<(Self, PathBuf)> {
+        let (l, path, _skipped) = checkpoint::load_newest(dir, |ck| {
+            Self::from_checkpoint(model_cfg.clone(), anchors.clone(), cfg.clone(), ck)
+        })?;
+        Ok((l, path))
+    }
+
+    /// A learner in the state a checkpoint holds.
+    pub fn from_checkpoint(
+        model_cfg: PadgConfig,
+        anchors: Anchors,
+        cfg: LearnerConfig,
+        ck: checkpoint::Checkpoint,
+    ) -> Result<Self> {
         let mut l = Self::new(model_cfg, anchors, cfg, 0)?;
         checkpoint::apply(&l.varmap, &ck.weights)?;
         checkpoint::apply(&l.ref_varmap, &ck.reference)?;
         l.opt.load_state(&ck.optimizer, ck.meta.step)?;
         l.rng = ck.meta.rng.restore()?;
         l.weights_version = ck.meta.weights_version;
-        tracing::info!(path = %ck.path.display(), step = ck.meta.step, "resumed learner");
+        tracing::info!(path = %ck.path.display(), step = ck.meta.step, version = ck.meta.weights_version, "resumed learner");
         Ok(l)
     }
 
@@ -273,6 +303,7 @@ impl Learner {
             weights_version: self.weights_version,
             rng: RngState::capture(&self.rng),
             model_config: serde_json::json!({ "padg": self.model_cfg, "learner": self.cfg }),
+            files: Vec::new(),
         };
         checkpoint::save(dir, &self.varmap, &self.ref_varmap, &self.opt, &meta)
     }
@@ -296,6 +327,13 @@ impl Learner {
 
     pub fn weights_version(&self) -> u64 {
         self.weights_version
+    }
+
+    /// Makes the next version published greater than `published`: versions published after the
+    /// last checkpoint (and lost with a crash) are never reused, so a running planner, which
+    /// only accepts newer versions, takes the resumed learner's weights.
+    pub fn continue_versions_after(&mut self, published: u64) {
+        self.weights_version = self.weights_version.max(published);
     }
 
     /// Marks the current weights as a new version (when they are published).

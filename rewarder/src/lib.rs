@@ -18,6 +18,7 @@ pub mod learner;
 pub mod matching;
 pub mod optim;
 pub mod process;
+pub mod published;
 pub mod rewards;
 pub mod rollout;
 pub mod scene;

@@ -5,7 +5,13 @@
 //! queues it in a bounded FIFO ([`Ingest`]); when the learner is behind, the oldest rollouts are
 //! dropped and counted, so the lossless topics never push back on inference. The main thread
 //! trains on batches from the FIFO, publishes `metrics` after every update and `weights` every
-//! `--publish-every` updates, and checkpoints to the session directory.
+//! `--publish-every` updates, and checkpoints to the session directory (every
+//! `--checkpoint-every` updates and every `--checkpoint-every-s` seconds).
+//!
+//! A restarted learner resumes by default from the newest readable checkpoint of its session
+//! (weights, π_ref, AdamW, step, RNG) and publishes at once a version above every one published
+//! before the crash ([`crate::published`]), so the running planner takes it; `--fresh` starts
+//! over from the initial weights at version 1.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -16,9 +22,11 @@ use anyhow::Context;
 use diver_bus::{Bus, BusError, OwnedFrame, Publisher, TensorSpec, TensorsMut, topics};
 use serde::Serialize;
 
+use crate::checkpoint;
 use crate::curves::Curves;
 use crate::ingest::{Ingest, IngestStats};
 use crate::learner::{Learner, UpdateReport};
+use crate::published::PublishedVersion;
 use crate::rewards::{self, REWARD_COLUMNS, RewardConfig};
 use crate::setup::ModelArgs;
 
@@ -28,9 +36,14 @@ pub struct RewarderArgs {
     /// Session directory: checkpoints, metrics CSV and PNG curves go under `<dir>/learner`.
     #[arg(long, default_value = "sessions/latest")]
     pub session_dir: PathBuf,
-    /// Resume from a checkpoint folder (or a folder whose `latest` names one).
-    #[arg(long, alias = "checkpoint")]
+    /// Resume from this checkpoint folder (or the newest readable one in a checkpoints
+    /// folder). Default: the newest readable checkpoint of the session, if it has any.
+    #[arg(long, alias = "checkpoint", conflicts_with = "fresh")]
     pub resume: Option<PathBuf>,
+    /// Start from the initial weights at step 0, version 1, even when the session holds
+    /// checkpoints (they are moved aside to `learner/checkpoints-replaced-<unix time>`).
+    #[arg(long)]
+    pub fresh: bool,
     #[command(flatten)]
     pub model: ModelArgs,
     /// Rollouts per GRPO update.
@@ -42,6 +55,10 @@ pub struct RewarderArgs {
     /// Write a checkpoint (and the curves) every N updates.
     #[arg(long, default_value_t = 50)]
     pub checkpoint_every: u64,
+    /// Also write one when this many seconds passed since the last (and an update was made
+    /// since), so a crash loses at most this much training; 0 = by update count only.
+    #[arg(long, default_value_t = 30.0)]
+    pub checkpoint_every_s: f64,
     /// Checkpoints kept in the session (the newest N and `latest`); 0 keeps all.
     #[arg(long, default_value_t = 5)]
     pub keep_checkpoints: usize,
@@ -93,27 +110,77 @@ const CURVE_COLUMNS: [&str; 17] = [
     "updates_per_s",
 ];
 
-pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
-    let setup = args.model.load()?;
-    let mut learner = match &args.resume {
-        Some(p) => Learner::resume(
+/// The learner a run starts with: resumed (explicitly, or from the session's own checkpoints)
+/// or fresh.
+fn start_learner(
+    args: &RewarderArgs,
+    setup: &crate::setup::Setup,
+    out_dir: &Path,
+) -> anyhow::Result<Learner> {
+    let ck_dir = out_dir.join("checkpoints");
+    let published = PublishedVersion::in_dir(out_dir);
+    let resume_from = |dir: &Path| {
+        Learner::resume(
             setup.padg.clone(),
             setup.anchors.clone(),
             setup.learner.clone(),
-            p,
-        )?,
-        None => {
-            if setup.init_weights.is_none() {
-                tracing::warn!(
-                    "no --init-weights: GRPO starts from the seeded random initialisation, whose \
-                     modes are noise; start from imitation (e.g. models/padg-il.safetensors)"
-                );
-            }
-            setup.new_learner()?
-        }
+            dir,
+        )
     };
+    let mut learner = if let Some(p) = &args.resume {
+        // A missing path is a missing input (exit 66: the launcher does not retry it).
+        std::fs::metadata(p).with_context(|| format!("--resume {}", p.display()))?;
+        resume_from(p).with_context(|| format!("resuming from {}", p.display()))?
+    } else if !args.fresh && checkpoint::has_checkpoints(&ck_dir) {
+        resume_from(&ck_dir).with_context(|| {
+            format!(
+                "the session's checkpoints in {} cannot be resumed; pass --fresh to start over",
+                ck_dir.display()
+            )
+        })?
+    } else {
+        if args.fresh && ck_dir.exists() {
+            let secs = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs())
+                .unwrap_or(0);
+            let aside = out_dir.join(format!("checkpoints-replaced-{secs}"));
+            std::fs::rename(&ck_dir, &aside)
+                .with_context(|| format!("moving {} aside", ck_dir.display()))?;
+            tracing::warn!(
+                moved_to = %aside.display(),
+                "--fresh: starting over at version 1; the session's checkpoints were moved aside \
+                 (a planner still running with a newer version will refuse these weights)"
+            );
+        }
+        if args.fresh {
+            published.clear()?;
+        }
+        if setup.init_weights.is_none() {
+            tracing::warn!(
+                "no --init-weights: GRPO starts from the seeded random initialisation, whose \
+                 modes are noise; start from imitation (e.g. models/padg-il.safetensors)"
+            );
+        }
+        setup.new_learner()?
+    };
+    if let Some(v) = published.read().filter(|v| *v > learner.weights_version()) {
+        tracing::info!(
+            checkpoint_version = learner.weights_version(),
+            published = v,
+            "versions continue above the last one published before the restart"
+        );
+        learner.continue_versions_after(v);
+    }
+    Ok(learner)
+}
+
+pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
+    let setup = args.model.load()?;
     let out_dir = args.session_dir.join("learner");
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    let mut learner = start_learner(&args, &setup, &out_dir)?;
+    let published = PublishedVersion::in_dir(&out_dir);
 
     let bus = Bus::new("rewarder")?;
     let mut weights_pub = bus.publisher(&topics::WEIGHTS)?;
@@ -149,7 +216,7 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
     // A fresh version at start: the planner only accepts versions above its live one, and this
     // aligns its weights with the learner's π_θ before the first rollout.
     learner.bump_weights_version();
-    publish_weights(&mut weights_pub, &learner)?;
+    publish_weights(&mut weights_pub, &learner, &published)?;
     bus.ready()?;
     tracing::info!(
         step = learner.step(),
@@ -157,18 +224,31 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
         "rewarder ready"
     );
 
-    let mut curves = Curves::new(&CURVE_COLUMNS);
+    // A resumed run continues the session's curves from its checkpoint's step.
+    let mut curves = Curves::resume_csv(
+        &CURVE_COLUMNS,
+        &out_dir.join("metrics.csv"),
+        "step",
+        learner.step() as f64,
+    );
+    let time_offset = curves.last("time_s").unwrap_or(0.0);
     let started = Instant::now();
     let mut window: std::collections::VecDeque<(Instant, usize)> =
         std::collections::VecDeque::new();
     let mut failed = 0u64;
     let mut updates_here = 0u64;
+    let mut last_checkpoint = Instant::now();
     let result = loop {
         if bus.should_stop() || shared.stop.load(Ordering::SeqCst) {
             break Ok(());
         }
         if args.max_updates.is_some_and(|m| updates_here >= m) {
             break Ok(());
+        }
+        // A planner that (re)started since the last publish gets the newest weights now, from
+        // the topic's history, not only at the next publish (which waits for rollouts).
+        if let Err(e) = weights_pub.update_connections() {
+            tracing::debug!(error = %e, "weights: updating connections failed");
         }
         let (batch, ingest_stats) = {
             let guard = shared
@@ -203,7 +283,7 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
         let (ups, sps) = rates(&window);
         if learner.step().is_multiple_of(args.publish_every.max(1)) {
             learner.bump_weights_version();
-            publish_weights(&mut weights_pub, &learner)?;
+            publish_weights(&mut weights_pub, &learner, &published)?;
         }
         let metrics = Metrics {
             update: report,
@@ -222,7 +302,7 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
         let r = &report.rewards;
         curves.push(&[
             report.step as f64,
-            started.elapsed().as_secs_f64(),
+            time_offset + started.elapsed().as_secs_f64(),
             learner.weights_version() as f64,
             f64::from(report.loss_total),
             f64::from(report.loss_match),
@@ -239,8 +319,11 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
             report.div.at_3s,
             ups,
         ])?;
-        if learner.step().is_multiple_of(args.checkpoint_every.max(1)) {
-            checkpoint(&learner, &curves, &out_dir, args.keep_checkpoints)?;
+        let by_time = args.checkpoint_every_s > 0.0
+            && last_checkpoint.elapsed().as_secs_f64() >= args.checkpoint_every_s;
+        if learner.step().is_multiple_of(args.checkpoint_every.max(1)) || by_time {
+            write_checkpoint(&learner, &curves, &out_dir, args.keep_checkpoints)?;
+            last_checkpoint = Instant::now();
         }
         tracing::info!(
             step = report.step,
@@ -256,7 +339,7 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
     let rx_result = rx
         .join()
         .map_err(|_| anyhow::anyhow!("receive thread panicked"))?;
-    checkpoint(&learner, &curves, &out_dir, args.keep_checkpoints)?;
+    write_checkpoint(&learner, &curves, &out_dir, args.keep_checkpoints)?;
     if let Ok(ingest) = shared.ingest.lock() {
         tracing::info!(stats = ?ingest.stats, "rewarder stopped");
     }
@@ -276,7 +359,7 @@ fn rates(window: &std::collections::VecDeque<(Instant, usize)>) -> (f64, f64) {
 }
 
 /// Checkpoint + metrics CSV + PNG curves.
-fn checkpoint(
+fn write_checkpoint(
     learner: &Learner,
     curves: &Curves,
     out_dir: &Path,
@@ -315,8 +398,15 @@ fn checkpoint(
     Ok(())
 }
 
-fn publish_weights(publisher: &mut Publisher, learner: &Learner) -> anyhow::Result<()> {
+/// Publishes the learner's weights under its current version, recorded first (see
+/// [`crate::published`]).
+fn publish_weights(
+    publisher: &mut Publisher,
+    learner: &Learner,
+    published: &PublishedVersion,
+) -> anyhow::Result<()> {
     let bytes = learner.weights_safetensors()?;
+    published.record(learner.weights_version())?;
     let mut loan = publisher.loan(&[TensorSpec::u8("safetensors", &[bytes.len()])])?;
     loan.header_mut().weights_version = learner.weights_version();
     loan.u8_mut("safetensors")?.copy_from_slice(&bytes);

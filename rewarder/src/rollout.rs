@@ -24,6 +24,10 @@ pub enum RolloutError {
     },
     #[error("inconsistent rollout: {0}")]
     Inconsistent(String),
+    /// A second plan for a scene already trained on (perception re-sent the scene and the
+    /// planner answered it again): ignored so that no rollout is trained on twice.
+    #[error("duplicate plan for scene {reply_to} of world {frame}: already paired")]
+    Duplicate { reply_to: u64, frame: u64 },
 }
 
 type Result<T> = std::result::Result<T, RolloutError>;

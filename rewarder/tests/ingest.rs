@@ -85,3 +85,43 @@ fn nan_frames_are_rejected_and_ingest_continues() {
     let report = l.grpo_update(&batch).unwrap();
     assert!(report.loss_total.is_finite());
 }
+
+/// Perception re-sends a scene whose plan is late and the planner answers every copy: each
+/// rollout is still trained on once, and the copies are counted.
+#[test]
+fn resent_scenes_and_their_plans_are_trained_on_once() {
+    let mut l = common::learner(6);
+    let scenes = common::scenes(2, 60);
+    let rollouts = l.sample_rollouts(&scenes, 1).unwrap();
+    let mut ingest = Ingest::new(8, 8, 0.5);
+    let scene = |i: usize, seq: u64, wall: i64| {
+        let mut f = scene_frame(&scenes[i].0, 6, seq, 0).unwrap();
+        f.header_mut().wall_time_ns = wall;
+        f
+    };
+    // The scene, a copy before the plan, the plan, a copy after, and the copies' plans.
+    ingest.push_scene(scene(0, 7, 1000));
+    ingest.push_scene(scene(0, 7, 1000));
+    ingest
+        .push_plan(plan_for(&rollouts[0], 0, 7, 0, false))
+        .unwrap();
+    ingest.push_scene(scene(0, 7, 1000));
+    for plan_seq in 1..3 {
+        let e = ingest
+            .push_plan(plan_for(&rollouts[0], plan_seq, 7, 0, false))
+            .err()
+            .expect("a second plan for a paired scene");
+        assert!(e.to_string().contains("duplicate"), "{e}");
+    }
+    assert_eq!(ingest.len(), 1);
+    assert_eq!(ingest.stats.duplicate_scenes, 2);
+    assert_eq!(ingest.stats.duplicate_plans, 2);
+    assert_eq!(ingest.stats.unpaired, 0);
+    // A restarted perception reuses sequence 7 with another wall time: a new scene.
+    ingest.push_scene(scene(1, 7, 2000));
+    ingest
+        .push_plan(plan_for(&rollouts[1], 3, 7, 0, false))
+        .unwrap();
+    assert_eq!(ingest.len(), 2);
+    assert_eq!(ingest.stats.accepted, 2);
+}

@@ -238,23 +238,54 @@ impl NodeConfig {
 }
 
 fn line_col(text: &str, offset: usize) -> (usize, usize) {
-    let offset = offset.min(text.len());
+    let mut offset = offset.min(text.len());
+    // A span inside a multi-byte character (never expected) must not panic the slicing.
+    while !text.is_char_boundary(offset) {
+        offset -= 1;
+    }
     let before = &text[..offset];
     let line = before.matches('\n').count() + 1;
     let col = before.rfind('\n').map(|i| offset - i).unwrap_or(offset + 1);
     (line, col)
 }
 
-/// Parses "30s", "2m", "1h30m", "500ms" or plain seconds ("45", "2.5").
+/// The longest time any launch setting may name (~31 years): every time the launcher derives
+/// from one (`Instant::now() + d`, a doubled restart delay) stays representable, so no value
+/// in a launch file can make it panic later.
+pub const MAX_SECONDS: f64 = 1e9;
+/// The longest restart delay in ms (one day).
+pub const MAX_DELAY_MS: u64 = 86_400_000;
+
+/// Parses "30s", "2m", "1h30m", "500ms" or plain seconds ("45", "2.5"), at most
+/// [`MAX_SECONDS`].
 pub fn parse_duration(s: &str) -> Result<std::time::Duration, String> {
     let s = s.trim();
-    if let Ok(secs) = s.parse::<f64>() {
-        if secs.is_finite() && secs >= 0.0 {
-            return Ok(std::time::Duration::from_secs_f64(secs));
+    let d = if let Ok(secs) = s.parse::<f64>() {
+        if !(secs.is_finite() && secs >= 0.0) {
+            return Err(format!("bad duration '{s}'"));
         }
-        return Err(format!("bad duration '{s}'"));
+        std::time::Duration::try_from_secs_f64(secs.min(MAX_SECONDS * 2.0))
+            .map_err(|e| format!("bad duration '{s}': {e}"))?
+    } else {
+        humantime::parse_duration(s).map_err(|e| format!("bad duration '{s}': {e}"))?
+    };
+    if d.as_secs_f64() > MAX_SECONDS {
+        return Err(format!(
+            "duration '{s}' is longer than the {MAX_SECONDS:e} s the launcher can wait"
+        ));
     }
-    humantime::parse_duration(s).map_err(|e| format!("bad duration '{s}': {e}"))
+    Ok(d)
+}
+
+/// A seconds setting: finite, ≥ 0, at most [`MAX_SECONDS`].
+fn check_seconds(node: &str, key: &str, v: f64) -> Result<(), String> {
+    if v.is_finite() && (0.0..=MAX_SECONDS).contains(&v) {
+        Ok(())
+    } else {
+        Err(format!(
+            "node '{node}': {key} must be between 0 and {MAX_SECONDS:e} s, got {v}"
+        ))
+    }
 }
 
 impl LaunchFile {
@@ -306,11 +337,24 @@ impl LaunchFile {
                     format!("node '{}' has an empty cmd", n.name.get_ref()),
                 ));
             }
-            if !(n.stop_timeout_s.is_finite() && n.stop_timeout_s >= 0.0) {
-                return Err(err_at(
-                    n.name.span().start,
-                    format!("node '{}': stop_timeout_s must be >= 0", n.name.get_ref()),
-                ));
+            let name = n.name.get_ref();
+            for (key, v) in [
+                ("stop_timeout_s", n.stop_timeout_s),
+                ("restart_window_s", n.restart_window_s),
+                ("ready_timeout_s", n.ready_timeout_s),
+            ] {
+                check_seconds(name, key, v).map_err(|m| err_at(n.name.span().start, m))?;
+            }
+            for (key, v) in [
+                ("restart_delay_ms", n.restart_delay_ms),
+                ("restart_delay_max_ms", n.restart_delay_max_ms),
+            ] {
+                if v > MAX_DELAY_MS {
+                    return Err(err_at(
+                        n.name.span().start,
+                        format!("node '{name}': {key} must be at most {MAX_DELAY_MS} ms, got {v}"),
+                    ));
+                }
             }
         }
         for n in &raw.node {
@@ -334,6 +378,19 @@ impl LaunchFile {
             }
         }
         for t in &raw.bridge.topics {
+            // 0 = unlimited; else the period 1/max_hz must be a time the bridge can wait.
+            if !(t.max_hz == 0.0 || (t.max_hz.is_finite() && t.max_hz >= 1.0 / MAX_SECONDS)) {
+                return Err(err_at(
+                    t.name.span().start,
+                    format!(
+                        "bridge: topic '{}': max_hz must be 0 (unlimited) or between {:e} and a \
+                         finite rate, got {}",
+                        t.name.get_ref(),
+                        1.0 / MAX_SECONDS,
+                        t.max_hz
+                    ),
+                ));
+            }
             if diver_bus::topics::by_name(t.name.get_ref()).is_err() {
                 return Err(err_at(
                     t.name.span().start,

@@ -1,6 +1,8 @@
 //! `diver launch FILE`: validate a launch file and supervise its nodes.
 
 pub mod config;
+#[cfg(test)]
+mod config_fuzz;
 pub mod supervisor;
 
 use std::path::PathBuf;
