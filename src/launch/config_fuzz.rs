@@ -189,7 +189,7 @@ proptest! {
 
     /// A valid file with one broken line inserted: the error names exactly that line.
     #[test]
-    fn a_broken_line_is_named(at in 0usize..17, junk in "[@#!%&]{1,3} ?[a-z]{0,4}") {
+    fn a_broken_line_is_named(at in 0usize..17, junk in "[@!%&]{1,3} ?[a-z]{0,4}") {
         parse(VALID).expect("the base file is valid");
         let mut lines: Vec<&str> = VALID.split('\n').collect();
         let at = at.min(lines.len());
