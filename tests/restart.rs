@@ -82,7 +82,10 @@ fn wait_line(
             return from + i;
         }
         if Instant::now() > end {
-            panic!("no {what} within {timeout:?}; saw:\n{}", run.seen.join("\n"));
+            panic!(
+                "no {what} within {timeout:?}; saw:\n{}",
+                run.seen.join("\n")
+            );
         }
         std::thread::sleep(Duration::from_millis(10));
     }
@@ -94,10 +97,7 @@ fn is_plan(l: &str) -> bool {
 }
 
 fn pid_of(run: &mut Running, node: &str, generation: u64) -> i32 {
-    let line = run.wait_for(
-        &format!("node={node} pid="),
-        Duration::from_secs(60),
-    );
+    let line = run.wait_for(&format!("node={node} pid="), Duration::from_secs(60));
     if generation == 1 {
         return pid_in(&line);
     }
@@ -113,9 +113,9 @@ fn a_killed_learner_resumes_and_its_versions_are_accepted() {
     let scratch = tmpdir("learner_kill");
     let mut run = pipeline("learner_kill", scratch.path());
     let pid = pid_of(&mut run, "rewarder", 1);
-    // Train until a checkpoint past step 0 is on disk.
+    // Train until a few checkpoints are on disk.
     wait_line(&mut run, 0, Duration::from_secs(60), "checkpoint", |l| {
-        l.contains("[rewarder]") && l.contains("checkpoint path=") && !l.contains("step-00000000")
+        l.contains("[rewarder]") && l.contains("checkpoint path=") && l.contains("step-00000006")
     });
     run.drain();
     let published = |lines: &[String]| -> Vec<u64> {
@@ -128,17 +128,28 @@ fn a_killed_learner_resumes_and_its_versions_are_accepted() {
     let before_kill = run.seen.len();
     kill(pid, 9);
     let killed = Instant::now();
-    let last_before = published(&run.seen).into_iter().max().expect("weights published");
+    let last_before = published(&run.seen)
+        .into_iter()
+        .max()
+        .expect("weights published");
     let _ = pid_of(&mut run, "rewarder", 2);
     let restarted = Instant::now();
-    let resumed = wait_line(&mut run, before_kill, Duration::from_secs(30), "resume", |l| {
-        l.contains("[rewarder]") && l.contains("resumed learner")
-    });
+    let resumed = wait_line(
+        &mut run,
+        before_kill,
+        Duration::from_secs(30),
+        "resume",
+        |l| l.contains("[rewarder]") && l.contains("resumed learner"),
+    );
     let step = field(&run.seen[resumed], "step").unwrap();
     assert!(step >= 2, "resumed at step {step}: {}", run.seen[resumed]);
-    let first = wait_line(&mut run, resumed, Duration::from_secs(30), "new weights", |l| {
-        l.contains("[rewarder]") && l.contains("published weights")
-    });
+    let first = wait_line(
+        &mut run,
+        resumed,
+        Duration::from_secs(30),
+        "new weights",
+        |l| l.contains("[rewarder]") && l.contains("published weights"),
+    );
     let first_after = field(&run.seen[first], "version").unwrap();
     eprintln!(
         "MEASURED learner: kill -> first new weights {:.2} s, restart -> first new weights {:.2} s \
@@ -151,17 +162,30 @@ fn a_killed_learner_resumes_and_its_versions_are_accepted() {
         "first version after the restart v{first_after} <= v{last_before} before it"
     );
     // The running planner applies it and never refuses a version.
-    wait_line(&mut run, before_kill, Duration::from_secs(30), "weights applied", |l| {
-        l.contains("[planner]")
-            && l.contains(&format!("weights v{first_after} applied"))
-    });
+    wait_line(
+        &mut run,
+        before_kill,
+        Duration::from_secs(30),
+        "weights applied",
+        |l| l.contains("[planner]") && l.contains(&format!("weights v{first_after} applied")),
+    );
     // And the resumed learner keeps training past where it resumed.
-    wait_line(&mut run, first, Duration::from_secs(60), "a later update", |l| {
-        l.contains("[rewarder]") && l.contains(" update ") && field(l, "step").is_some_and(|s| s > step)
-    });
+    wait_line(
+        &mut run,
+        first,
+        Duration::from_secs(60),
+        "a later update",
+        |l| {
+            l.contains("[rewarder]")
+                && l.contains(" update ")
+                && field(l, "step").is_some_and(|s| s > step)
+        },
+    );
     assert_eq!(run.count("is not newer"), 0, "{}", run.seen.join("\n"));
     kill(run.child.id() as i32, 2);
-    let status = run.wait_exit(Duration::from_secs(30)).expect("launch did not stop");
+    let status = run
+        .wait_exit(Duration::from_secs(30))
+        .expect("launch did not stop");
     assert!(status.success(), "{}", run.seen.join("\n"));
 
     // The session's newest checkpoint damaged: the next start resumes from the one before.
@@ -191,7 +215,13 @@ fn a_killed_learner_resumes_and_its_versions_are_accepted() {
 fn rewarder_once(test: &str, session: &std::path::Path, extra: &[&str]) -> String {
     let out = diver(test)
         .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .args(["rewarder", "--max-updates", "0", "--init-weights", "models/padg-il.safetensors"])
+        .args([
+            "rewarder",
+            "--max-updates",
+            "0",
+            "--init-weights",
+            "models/padg-il.safetensors",
+        ])
         .arg("--session-dir")
         .arg(session)
         .args(extra)
@@ -238,14 +268,21 @@ fn the_learner_resumes_by_default_and_fresh_starts_over() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{err}");
-    assert!(err.contains("step-00000000") && err.contains("--fresh"), "{err}");
+    assert!(
+        err.contains("step-00000000") && err.contains("--fresh"),
+        "{err}"
+    );
 
     let fresh = rewarder_once("learner_cli", &session, &["--fresh"]);
     assert_eq!(versions(&fresh), [1], "{fresh}");
     let aside = std::fs::read_dir(session.join("learner"))
         .unwrap()
         .filter_map(|e| e.ok())
-        .any(|e| e.file_name().to_string_lossy().starts_with("checkpoints-replaced-"));
+        .any(|e| {
+            e.file_name()
+                .to_string_lossy()
+                .starts_with("checkpoints-replaced-")
+        });
     assert!(aside, "the old checkpoints were not kept aside");
 }
 
@@ -257,9 +294,13 @@ fn a_killed_planner_is_answering_again_within_two_seconds() {
     let pid = pid_of(&mut run, "planner", 1);
     // Plans flowing, and the learner's weights reached the planner.
     wait_line(&mut run, 0, Duration::from_secs(60), "plans", is_plan);
-    wait_line(&mut run, 0, Duration::from_secs(60), "applied weights", |l| {
-        l.contains("[planner]") && l.contains(" applied (")
-    });
+    wait_line(
+        &mut run,
+        0,
+        Duration::from_secs(60),
+        "weights v3 applied",
+        |l| l.contains("[planner]") && l.contains("weights v3 applied"),
+    );
     run.drain();
     let before_kill = run.seen.len();
     kill(pid, 9);
@@ -268,28 +309,76 @@ fn a_killed_planner_is_answering_again_within_two_seconds() {
         let i = run.seen.len() - 1;
         (i, Instant::now())
     };
-    let first = wait_line(&mut run, restart.0, Duration::from_secs(10), "a plan after the restart", is_plan);
+    let first = wait_line(
+        &mut run,
+        restart.0,
+        Duration::from_secs(10),
+        "a plan after the restart",
+        is_plan,
+    );
     let took = restart.1.elapsed();
     // The last version the learner published before the restart (or later) is live in the
     // new planner from the start.
-    let started_with = run.seen[before_kill..first]
-        .iter()
-        .any(|l| l.contains("[planner]") && l.contains("started with the learner's newest weights"));
+    let applied = |lines: &[String]| -> Vec<u64> {
+        lines
+            .iter()
+            .filter(|l| l.contains("[planner]") && l.contains(" applied ("))
+            .filter_map(|l| {
+                l.split("weights v")
+                    .nth(1)?
+                    .split_whitespace()
+                    .next()?
+                    .parse()
+                    .ok()
+            })
+            .collect()
+    };
+    let live_before = applied(&run.seen[..before_kill])
+        .into_iter()
+        .max()
+        .unwrap_or(0);
+    let started_with = run.seen[before_kill..first].iter().any(|l| {
+        l.contains("[planner]")
+            && l.split("started with the learner's newest weights v")
+                .nth(1)
+                .and_then(|v| v.trim().parse::<u64>().ok())
+                .is_some_and(|v| v >= live_before)
+    });
     // Ten plans after the restart: the worlds run again.
     let mut after = first;
     for _ in 0..10 {
-        after = wait_line(&mut run, after + 1, Duration::from_secs(10), "plans after the restart", is_plan);
+        after = wait_line(
+            &mut run,
+            after + 1,
+            Duration::from_secs(10),
+            "plans after the restart",
+            is_plan,
+        );
     }
     eprintln!(
         "MEASURED planner: restart -> first plan {:.2} s",
         took.as_secs_f64()
     );
-    assert!(took < Duration::from_secs(2), "first plan {took:?} after the restart");
-    assert!(started_with, "the restarted planner did not start with the learner's weights:\n{}", run.seen[before_kill..].join("\n"));
-    assert!(run.count("re-sent the scene") >= 1, "{}", run.seen.join("\n"));
+    assert!(
+        took < Duration::from_secs(2),
+        "first plan {took:?} after the restart"
+    );
+    assert!(
+        started_with,
+        "the restarted planner did not start with the learner's weights (v{live_before} or \
+         newer):\n{}",
+        run.seen[before_kill..].join("\n")
+    );
+    assert!(
+        run.count("re-sent the scene") >= 1,
+        "{}",
+        run.seen.join("\n")
+    );
     assert_eq!(run.count("is not newer"), 0, "{}", run.seen.join("\n"));
     kill(run.child.id() as i32, 2);
-    let status = run.wait_exit(Duration::from_secs(30)).expect("launch did not stop");
+    let status = run
+        .wait_exit(Duration::from_secs(30))
+        .expect("launch did not stop");
     assert!(status.success(), "{}", run.seen.join("\n"));
 }
 
@@ -307,16 +396,45 @@ fn a_stopped_planner_resumes_the_pipeline_on_sigcont() {
     let stopped_at = run.seen.len();
     kill(pid, 18); // SIGCONT
     let cont = Instant::now();
-    let mut after = wait_line(&mut run, stopped_at, Duration::from_secs(10), "plans after SIGCONT", is_plan);
+    let mut after = wait_line(
+        &mut run,
+        stopped_at,
+        Duration::from_secs(10),
+        "plans after SIGCONT",
+        is_plan,
+    );
     let took = cont.elapsed();
     for _ in 0..10 {
-        after = wait_line(&mut run, after + 1, Duration::from_secs(10), "plans after SIGCONT", is_plan);
+        after = wait_line(
+            &mut run,
+            after + 1,
+            Duration::from_secs(10),
+            "plans after SIGCONT",
+            is_plan,
+        );
     }
-    eprintln!("MEASURED planner: SIGCONT -> first plan {:.2} s", took.as_secs_f64());
-    assert!(took < Duration::from_secs(2), "first plan {took:?} after SIGCONT");
-    assert!(run.count("re-sent the scene") >= 1, "{}", run.seen.join("\n"));
-    assert_eq!(run.count("generation=2"), 0, "a node was restarted: {}", run.seen.join("\n"));
+    eprintln!(
+        "MEASURED planner: SIGCONT -> first plan {:.2} s",
+        took.as_secs_f64()
+    );
+    assert!(
+        took < Duration::from_secs(2),
+        "first plan {took:?} after SIGCONT"
+    );
+    assert!(
+        run.count("re-sent the scene") >= 1,
+        "{}",
+        run.seen.join("\n")
+    );
+    assert_eq!(
+        run.count("generation=2"),
+        0,
+        "a node was restarted: {}",
+        run.seen.join("\n")
+    );
     kill(run.child.id() as i32, 2);
-    let status = run.wait_exit(Duration::from_secs(30)).expect("launch did not stop");
+    let status = run
+        .wait_exit(Duration::from_secs(30))
+        .expect("launch did not stop");
     assert!(status.success(), "{}", run.seen.join("\n"));
 }

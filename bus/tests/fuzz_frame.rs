@@ -46,29 +46,32 @@ fn check(header: &FrameHeader, payload: &[u8]) {
 }
 
 fn dtype() -> impl Strategy<Value = DType> {
-    prop::sample::select(vec![DType::F32, DType::F64, DType::I32, DType::I64, DType::U8])
+    prop::sample::select(vec![
+        DType::F32,
+        DType::F64,
+        DType::I32,
+        DType::I64,
+        DType::U8,
+    ])
 }
 
 /// A valid frame: 0–6 tensors of random dtype and shape, random payload bytes.
 fn valid_frame() -> impl Strategy<Value = OwnedFrame> {
-    prop::collection::vec(
-        (dtype(), prop::collection::vec(0usize..5, 0..=4)),
-        0..6,
-    )
-    .prop_flat_map(|tensors| {
-        let specs: Vec<TensorSpec> = tensors
-            .iter()
-            .enumerate()
-            .map(|(i, (d, shape))| TensorSpec::new(&format!("t{i}"), *d, shape))
-            .collect();
-        let layout = FrameLayout::new(&specs).expect("valid specs");
-        let len = layout.payload_len();
-        (Just(layout), prop::collection::vec(any::<u8>(), len..=len))
-    })
-    .prop_map(|(layout, bytes)| {
-        let f = OwnedFrame::with_layout(&layout);
-        OwnedFrame::from_parts(*f.header(), &bytes)
-    })
+    prop::collection::vec((dtype(), prop::collection::vec(0usize..5, 0..=4)), 0..6)
+        .prop_flat_map(|tensors| {
+            let specs: Vec<TensorSpec> = tensors
+                .iter()
+                .enumerate()
+                .map(|(i, (d, shape))| TensorSpec::new(&format!("t{i}"), *d, shape))
+                .collect();
+            let layout = FrameLayout::new(&specs).expect("valid specs");
+            let len = layout.payload_len();
+            (Just(layout), prop::collection::vec(any::<u8>(), len..=len))
+        })
+        .prop_map(|(layout, bytes)| {
+            let f = OwnedFrame::with_layout(&layout);
+            OwnedFrame::from_parts(*f.header(), &bytes)
+        })
 }
 
 proptest! {
@@ -144,10 +147,14 @@ fn a_nan_is_a_frame_error_with_its_index() {
     let layout = FrameLayout::new(&[TensorSpec::f32("x", &[3])]).unwrap();
     let mut f = OwnedFrame::with_layout(&layout);
     use diver_bus::TensorsMut;
-    f.f32_mut("x").unwrap().copy_from_slice(&[0.0, f32::NAN, 1.0]);
+    f.f32_mut("x")
+        .unwrap()
+        .copy_from_slice(&[0.0, f32::NAN, 1.0]);
     assert!(validate(f.header(), f.payload(), false).is_ok());
     match validate(f.header(), f.payload(), true) {
-        Err(BusError::NonFinite { tensor, index }) => assert_eq!((tensor.as_str(), index), ("x", 1)),
+        Err(BusError::NonFinite { tensor, index }) => {
+            assert_eq!((tensor.as_str(), index), ("x", 1))
+        }
         other => panic!("{other:?}"),
     }
 }

@@ -373,13 +373,7 @@ fn a_killed_subscriber_does_not_hold_a_lossless_publisher() {
     // Never reads: its buffer (2) is full after two frames.
     let mut peer = Peer::spawn(
         "deadsub",
-        &[
-            "sub",
-            "--topic",
-            "test_lossless",
-            "--delay-ms",
-            "60000",
-        ],
+        &["sub", "--topic", "test_lossless", "--delay-ms", "60000"],
     );
     peer.wait_ready();
     let send = |p: &mut diver_bus::Publisher, i: i32| {
@@ -405,7 +399,10 @@ fn a_killed_subscriber_does_not_hold_a_lossless_publisher() {
     assert_eq!(s.dropped.load(std::sync::atomic::Ordering::Relaxed), 0);
     assert!(s.dead_removed.load(std::sync::atomic::Ordering::Relaxed) >= 1);
     // A live subscriber that joins afterwards gets every later frame.
-    let mut peer = Peer::spawn("deadsub", &["sub", "--topic", "test_lossless", "--count", "1"]);
+    let mut peer = Peer::spawn(
+        "deadsub",
+        &["sub", "--topic", "test_lossless", "--count", "1"],
+    );
     peer.wait_ready();
     std::thread::sleep(Duration::from_millis(50));
     send(&mut p, 7);
@@ -425,7 +422,15 @@ fn a_new_subscriber_gets_history_without_a_new_send() {
     loan.send().unwrap();
     let mut peer = Peer::spawn(
         "history",
-        &["sub", "--topic", "test_latest", "--count", "1", "--timeout-ms", "3000"],
+        &[
+            "sub",
+            "--topic",
+            "test_latest",
+            "--count",
+            "1",
+            "--timeout-ms",
+            "3000",
+        ],
     );
     peer.wait_ready();
     for _ in 0..10 {
@@ -461,7 +466,12 @@ fn a_resend_repeats_sequence_and_wall_time_without_a_gap() {
             .unwrap()
             .expect("frame");
         let h = *f.header();
-        got.push((h.sequence, h.wall_time_ns, h.frame_id, f.i32("i").unwrap().data[0]));
+        got.push((
+            h.sequence,
+            h.wall_time_ns,
+            h.frame_id,
+            f.i32("i").unwrap().data[0],
+        ));
     };
     let sent = loan(&mut p, 5).send_header().unwrap();
     take(&mut sub);

@@ -330,7 +330,9 @@ fn await_plans(
         if let Some(frame) = received {
             let h = frame.header();
             let w = h.frame_id as usize;
-            let awaited = in_flight.get(w).is_some_and(|f| f.sent.sequence == h.reply_to);
+            let awaited = in_flight
+                .get(w)
+                .is_some_and(|f| f.sent.sequence == h.reply_to);
             if !awaited {
                 counts.stale_plans += 1;
                 tracing::debug!(
@@ -342,7 +344,11 @@ fn await_plans(
             }
             if plans[w].is_some() {
                 counts.duplicate_plans += 1;
-                tracing::debug!(world = w, reply_to = h.reply_to, "ignoring a duplicate plan");
+                tracing::debug!(
+                    world = w,
+                    reply_to = h.reply_to,
+                    "ignoring a duplicate plan"
+                );
                 continue;
             }
             let traj = frame.f32("trajectory")?;

@@ -37,7 +37,11 @@ fn next_scene(scenes: &mut diver_bus::Subscriber, what: &str) -> (FrameHeader, V
         .recv_timeout(Duration::from_secs(60))
         .unwrap_or_else(|e| panic!("{e}"))
         .unwrap_or_else(|| panic!("no {what} within 60 s"));
-    let gt = frame.f32("gt").unwrap_or_else(|e| panic!("{e}")).data.to_vec();
+    let gt = frame
+        .f32("gt")
+        .unwrap_or_else(|e| panic!("{e}"))
+        .data
+        .to_vec();
     (*frame.header(), gt)
 }
 
@@ -82,7 +86,10 @@ fn an_unanswered_scene_is_resent_and_a_world_without_plans_fails() {
         "a resend is the same frame"
     );
     assert_eq!(copy_gt, gt);
-    assert!(waited >= Duration::from_millis(150), "re-sent after {waited:?}");
+    assert!(
+        waited >= Duration::from_millis(150),
+        "re-sent after {waited:?}"
+    );
     // Answered twice: the second plan is a harmless duplicate.
     answer(&mut plans, &copy, &copy_gt);
     answer(&mut plans, &copy, &copy_gt);
@@ -102,7 +109,11 @@ fn an_unanswered_scene_is_resent_and_a_world_without_plans_fails() {
         .join()
         .unwrap_or_else(|_| Err("perception thread panicked".into()));
     assert!(res.is_ok(), "{res:?}");
-    assert_eq!(scenes.stats().gaps, 0, "a resend consumed a sequence number");
+    assert_eq!(
+        scenes.stats().gaps,
+        0,
+        "a resend consumed a sequence number"
+    );
 
     // Nobody answers at all: a clear error after the give-up time, never a silent hold.
     let t0 = Instant::now();
@@ -110,5 +121,9 @@ fn an_unanswered_scene_is_resent_and_a_world_without_plans_fails() {
     let msg = format!("{err:#}");
     assert!(msg.contains("no plan for world 0"), "{msg}");
     assert!(msg.contains("resends"), "{msg}");
-    assert!(t0.elapsed() < Duration::from_secs(30), "gave up after {:?}", t0.elapsed());
+    assert!(
+        t0.elapsed() < Duration::from_secs(30),
+        "gave up after {:?}",
+        t0.elapsed()
+    );
 }

@@ -62,7 +62,10 @@ fn check(bytes: &[u8]) -> Result<(), String> {
                 assert_eq!(Some(&t.dims().to_vec()), want.get(k), "{k}");
                 assert_eq!(t.dtype(), DType::F32, "{k}");
                 let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-                assert!(v.iter().all(|x| x.is_finite()), "{k} accepted with a non-finite value");
+                assert!(
+                    v.iter().all(|x| x.is_finite()),
+                    "{k} accepted with a non-finite value"
+                );
             }
             Ok(())
         }
@@ -83,8 +86,14 @@ enum Spoil {
 fn spoil() -> impl Strategy<Value = Spoil> {
     prop_oneof![
         Just(Spoil::Shape),
-        prop::sample::select(vec![DType::F64, DType::F16, DType::BF16, DType::I64, DType::U8])
-            .prop_map(Spoil::DType),
+        prop::sample::select(vec![
+            DType::F64,
+            DType::F16,
+            DType::BF16,
+            DType::I64,
+            DType::U8
+        ])
+        .prop_map(Spoil::DType),
         (
             prop::sample::select(vec![f32::NAN, f32::INFINITY, f32::NEG_INFINITY]),
             any::<usize>()

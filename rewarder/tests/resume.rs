@@ -61,10 +61,15 @@ fn a_damaged_newest_checkpoint_falls_back_to_the_previous_one() {
     let older = dir.join("step-00000002/optimizer.safetensors");
     let bytes = std::fs::read(&older).unwrap();
     std::fs::write(&older, &bytes[..bytes.len() / 2]).unwrap();
-    let err = resume_newest(dir).err().expect("nothing readable must fail");
+    let err = resume_newest(dir)
+        .err()
+        .expect("nothing readable must fail");
     let msg = err.to_string();
     assert!(msg.contains("no readable checkpoint"), "{msg}");
-    assert!(msg.contains("step-00000004") && msg.contains("step-00000002"), "{msg}");
+    assert!(
+        msg.contains("step-00000004") && msg.contains("step-00000002"),
+        "{msg}"
+    );
     assert!(msg.contains("CRC-32"), "{msg}");
 }
 

@@ -222,7 +222,9 @@ fn found_inputs() {
         "[bridge]\ntopics = [{ name = \"scene\", max_hz = 1e-300 }]\n",
         "[bridge]\ntopics = [{ name = \"scene\", max_hz = nan }]\n",
     ] {
-        let e = parse(text).err().unwrap_or_else(|| panic!("accepted {text}"));
+        let e = parse(text)
+            .err()
+            .unwrap_or_else(|| panic!("accepted {text}"));
         check_error(text, &e);
     }
     assert!(parse_duration("1e300").is_err());
