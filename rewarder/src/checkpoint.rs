@@ -277,7 +277,7 @@ pub fn candidates(dir: &Path) -> Vec<PathBuf> {
             (name != latest && e.path().is_dir()).then(|| (step, e.path()))
         })
         .collect();
-    steps.sort_by(|a, b| b.0.cmp(&a.0));
+    steps.sort_by_key(|s| std::cmp::Reverse(s.0));
     let mut out = Vec::with_capacity(steps.len() + 1);
     if !latest.is_empty() && dir.join(latest).is_dir() {
         out.push(dir.join(latest));

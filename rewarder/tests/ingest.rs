@@ -109,8 +109,7 @@ fn resent_scenes_and_their_plans_are_trained_on_once() {
     for plan_seq in 1..3 {
         let e = ingest
             .push_plan(plan_for(&rollouts[0], plan_seq, 7, 0, false))
-            .err()
-            .expect("a second plan for a paired scene");
+            .expect_err("a second plan for a paired scene");
         assert!(e.to_string().contains("duplicate"), "{e}");
     }
     assert_eq!(ingest.len(), 1);

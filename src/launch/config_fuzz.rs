@@ -195,7 +195,7 @@ proptest! {
         let at = at.min(lines.len());
         lines.insert(at, &junk);
         let text = lines.join("\n");
-        let e = parse(&text).err().expect("a broken line must be refused");
+        let e = parse(&text).expect_err("a broken line must be refused");
         check_error(&text, &e);
         prop_assert_eq!(e.line, at + 1, "{}", e);
     }
