@@ -1,5 +1,6 @@
 //! `diver bench ...`: benchmarks that print human tables or one JSON object.
 
+pub mod faults;
 pub mod ipc;
 pub mod nodes;
 
@@ -22,6 +23,9 @@ enum Bench {
     Source(nodes::SourceArgs),
     /// Subscribe to a topic and log its rate.
     Sink(nodes::SinkArgs),
+    /// A real pipeline under fault injection (kill -9 of each node, SIGSTOP/SIGCONT): what the
+    /// session kept, whether the learner resumed, how soon plans flowed again, RSS per node.
+    Faults(faults::FaultsArgs),
 }
 
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
@@ -34,6 +38,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         }
         Bench::Source(a) => nodes::source(a),
         Bench::Sink(a) => nodes::sink(a),
+        Bench::Faults(a) => faults::run(a),
     }
 }
 
