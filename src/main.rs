@@ -9,6 +9,7 @@ mod bridge;
 mod exit_code;
 mod launch;
 mod monitor;
+mod scaleout;
 mod topics_cmd;
 mod verify;
 mod wire;
@@ -56,6 +57,13 @@ enum Command {
     Bridge(bridge::BridgeArgs),
     /// Watch a running pipeline over zenoh.
     Monitor(monitor::MonitorArgs),
+    /// Actor host: local scene/plan frames to the learner over zenoh, its weights onto the bus.
+    Actor(scaleout::actor::ActorArgs),
+    /// Learner host: validated remote rollouts onto the local bus; local weights out to zenoh.
+    Ingress(scaleout::ingress::IngressArgs),
+    /// (internal) a foreign zenoh peer for the scale-out security tests.
+    #[command(hide = true)]
+    ScaleProbe(scaleout::probe::ProbeArgs),
     /// (internal) the subscriber side of `diver bench ipc`.
     #[command(hide = true)]
     BenchIpcPeer(bench::ipc::PeerArgs),
@@ -176,6 +184,9 @@ fn main() -> std::process::ExitCode {
             Train::Grpo(a) => diver_rewarder::train_grpo(&a).map(|s| println!("{s:?}")),
         },
         Command::Monitor(a) => monitor::run(a),
+        Command::Actor(a) => scaleout::actor::run(a),
+        Command::Ingress(a) => scaleout::ingress::run(a),
+        Command::ScaleProbe(a) => scaleout::probe::run(a),
         Command::BenchIpcPeer(a) => bench::ipc::run_peer(a),
     };
     match result {
