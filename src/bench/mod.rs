@@ -2,6 +2,7 @@
 
 pub mod ipc;
 pub mod nodes;
+pub mod scale_out;
 
 #[derive(clap::Args)]
 pub struct BenchArgs {
@@ -22,6 +23,9 @@ enum Bench {
     Source(nodes::SourceArgs),
     /// Subscribe to a topic and log its rate.
     Sink(nodes::SinkArgs),
+    /// Rollouts/s a learner ingests over zenoh vs iceoryx2, wire bytes, ingress CPU, weights
+    /// fan-out latency to N actors, and how many actors one learner keeps up with.
+    ScaleOut(scale_out::ScaleOutArgs),
 }
 
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
@@ -34,6 +38,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         }
         Bench::Source(a) => nodes::source(a),
         Bench::Sink(a) => nodes::sink(a),
+        Bench::ScaleOut(a) => scale_out::run(a),
     }
 }
 
