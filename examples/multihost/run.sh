@@ -67,11 +67,14 @@ sleep "$run_for"
 echo
 echo "== learner: ingress (per actor: rollouts republished, staleness in versions) =="
 grep "ingress stats" "$work/ingress.log" | tail -1 | sed 's/.*stats=//' | python3 -c '
-import json,sys
-s=json.load(sys.stdin)
-print(f"rollouts {s[\"rollouts\"]}  rejected {s[\"rejected\"]}  stale dropped {s[\"stale_dropped\"]}  latest weights v{s[\"latest_weights\"]}")
-for a,v in s["actors"].items():
-    print(f"  actor {a}: {v[\"rollouts\"]} rollouts, {v[\"bytes\"]/max(1,v[\"rollouts\"]):.0f} B/rollout, staleness last {v[\"staleness_last\"]} max {v[\"staleness_max\"]} mean {v[\"staleness_mean\"]:.2f}")'
+import json, sys
+s = json.load(sys.stdin)
+print("rollouts %d  rejected %d  stale dropped %d  latest weights v%d"
+      % (s["rollouts"], s["rejected"], s["stale_dropped"], s["latest_weights"]))
+for a, v in s["actors"].items():
+    print("  actor %s: %d rollouts, %.0f B/rollout, staleness last %d max %d mean %.2f"
+          % (a, v["rollouts"], v["bytes"] / max(1, v["rollouts"]), v["staleness_last"],
+             v["staleness_max"], v["staleness_mean"]))'
 echo "== learner: GRPO updates on them: $(grep -c 'diver_rewarder::process: update ' "$work/rewarder.log")"
 for k in 1 2; do
   echo "== actor $k: weights applied: $(grep -o 'weights v[0-9]* applied' "$work/planner$k.log" | tail -1) ($(grep -c ' applied' "$work/planner$k.log") swaps)"
