@@ -92,6 +92,10 @@ fn foreign_peers_are_refused_and_the_actor_checks_weights() {
     let scratch = tmpdir("mh_sec");
     let dir = scratch.path();
     credentials(dir);
+    // A user the learner authenticates but its ACL does not name: it must get nothing either.
+    let mut dict = std::fs::read_to_string(dir.join("credentials.txt")).unwrap();
+    dict.push_str("guest:guest-password\n");
+    std::fs::write(dir.join("credentials.txt"), dict).unwrap();
     // Learner side: the ingress behind user/password authentication + ACL; the test publishes
     // one weights frame on the learner's bus and watches its scene topic.
     let test = "mh_sec";
@@ -178,6 +182,25 @@ fn foreign_peers_are_refused_and_the_actor_checks_weights() {
     std::fs::write(&wrong, text.replace(pw, "not-the-password")).unwrap();
     let bad_pw = probe(Some("wrong.json5"), "10");
     assert_eq!(bad_pw["weights_received"], 0);
+    // Authenticated as `guest`, not an actor in the ACL: default deny, nothing either way.
+    std::fs::write(
+        dir.join("guest.json5"),
+        text.replace("user: \"actor\"", "user: \"guest\"")
+            .replace(pw, "guest-password"),
+    )
+    .unwrap();
+    let guest = probe(Some("guest.json5"), "11");
+    assert_eq!(
+        guest["weights_received"], 0,
+        "the ACL let a non-actor user subscribe to weights"
+    );
+    std::thread::sleep(Duration::from_millis(800));
+    let stats = ingress_stats(&mut ingress).expect("no ingress stats");
+    assert_eq!(
+        stats["rejected"], 0,
+        "a non-actor user's junk reached the ingress: {stats}"
+    );
+    assert!(stats["actors"].get("11").is_none(), "{stats}");
     // Authenticated: it gets the newest weights (re-sent when it is first heard from), and its
     // junk is validated, counted and dropped; the ingress stays up and publishes nothing.
     let auth = probe(Some("actor.json5"), "8");
@@ -573,6 +596,16 @@ fn actors_on_other_hosts_feed_one_learner_over_zenoh() {
     let s = stats_of(&mut ingress);
     assert!(s["actors"].get("77").is_none(), "{s}");
     eprintln!("final ingress: {s}");
+    // Off-policy honesty: the ingress knows the learner's version and reports staleness per actor.
+    assert!(s["latest_weights"].as_u64() > Some(1), "{s}");
+    for k in ["1", "2", "3"] {
+        let a = &s["actors"][k];
+        assert!(
+            a["staleness_max"].as_u64() <= Some(6) && a["staleness_mean"].is_f64(),
+            "{s}"
+        );
+        assert_eq!(a["rejected"], 0, "{s}");
+    }
     kill_actor(&mut a2);
     kill_actor(&mut a3);
     drop((recorder, rewarder, ingress));
