@@ -495,6 +495,7 @@ fn actors_on_other_hosts_feed_one_learner_over_zenoh() {
     ));
     rewarder.wait_for("rewarder ready", Duration::from_secs(60));
     let lcfg = creds.join("learner.json5");
+    // A fixed port is fine here: the learner's network namespace is private to this test.
     let mut ingress = Running::spawn(in_ns(
         &learner_ns,
         &lp,
