@@ -609,6 +609,28 @@ fn actors_on_other_hosts_feed_one_learner_over_zenoh() {
     }
     kill_actor(&mut a2);
     kill_actor(&mut a3);
+    // The recorder recorded the remote rollouts like local ones.
+    kill(recorder.child.id() as i32, 2);
+    assert!(
+        recorder
+            .wait_exit(Duration::from_secs(30))
+            .is_some_and(|s| s.success()),
+        "{}",
+        recorder.seen.join("\n")
+    );
+    let out = stdout_of_success(
+        diver("mh_net")
+            .arg("info")
+            .arg(session.join("session.mcap"))
+            .arg("--json"),
+    );
+    let info: serde_json::Value = serde_json::from_str(&out).unwrap();
+    for topic in ["\"scene\"", "\"plan\"", "\"weights\"", "\"rewards\""] {
+        assert!(
+            info.to_string().contains(topic),
+            "{topic} not recorded: {info}"
+        );
+    }
     drop((recorder, rewarder, ingress));
     drop(hosts);
 }
