@@ -3,6 +3,7 @@
 pub mod faults;
 pub mod ipc;
 pub mod nodes;
+pub mod scale_out;
 
 #[derive(clap::Args)]
 pub struct BenchArgs {
@@ -26,6 +27,9 @@ enum Bench {
     /// A real pipeline under fault injection (kill -9 of each node, SIGSTOP/SIGCONT): what the
     /// session kept, whether the learner resumed, how soon plans flowed again, RSS per node.
     Faults(faults::FaultsArgs),
+    /// Rollouts/s a learner ingests over zenoh vs iceoryx2, wire bytes, ingress CPU, weights
+    /// fan-out latency to N actors, and how many actors one learner keeps up with.
+    ScaleOut(scale_out::ScaleOutArgs),
 }
 
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
@@ -39,6 +43,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         Bench::Source(a) => nodes::source(a),
         Bench::Sink(a) => nodes::sink(a),
         Bench::Faults(a) => faults::run(a),
+        Bench::ScaleOut(a) => scale_out::run(a),
     }
 }
 

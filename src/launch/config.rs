@@ -210,6 +210,9 @@ pub const DIVER_NODES: &[(&str, &[&str], &[&str])] = &[
     ("record", &[], &["*"]),
     ("replay", &["*"], &[]),
     ("bridge", &[], &["*"]),
+    // Scale-out (examples/multihost): an actor host's zenoh side, and the learner host's.
+    ("actor", &["weights"], &["scene", "plan"]),
+    ("ingress", &["scene", "plan"], &["weights"]),
     ("bench", &["(per args)"], &["(per args)"]),
 ];
 
