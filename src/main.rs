@@ -10,6 +10,7 @@ mod eval;
 mod exit_code;
 mod launch;
 mod monitor;
+mod provenance;
 mod scaleout;
 mod topics_cmd;
 mod verify;
@@ -100,15 +101,27 @@ fn train_il_on_expert(
         args: diver_perception::PerceptionArgs,
     }
     let seed = args.model.seed.to_string();
-    let cli = <Cli as clap::Parser>::try_parse_from([
-        "perception",
+    let mut argv: Vec<String> = [
         "--worlds",
         "2",
         "--scenario",
         "all",
         "--seed",
         seed.as_str(),
-    ])?;
+    ]
+    .map(String::from)
+    .to_vec();
+    if let Some(split) = &args.split {
+        argv.extend(["--split".to_string(), split.clone()]);
+    }
+    if let Some(file) = &args.splits {
+        argv.extend(["--splits".to_string(), file.display().to_string()]);
+    }
+    let cli = <Cli as clap::Parser>::try_parse_from(
+        std::iter::once("perception".to_string()).chain(argv.iter().cloned()),
+    )?;
+    let mut args = args.clone();
+    args.provenance = Some(provenance::for_perception_argv(&argv)?);
     let pb = indicatif::ProgressBar::new(n);
     if let Ok(style) = indicatif::ProgressStyle::with_template(
         "{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len}",
@@ -123,7 +136,7 @@ fn train_il_on_expert(
         .map(|f| ("scene".to_string(), f))
         .collect();
     let (scenes, rejected) = diver_rewarder::session::imitation_scenes(&frames);
-    let mut summary = diver_rewarder::train_il_on(args, scenes)?;
+    let mut summary = diver_rewarder::train_il_on(&args, scenes)?;
     summary.rejected_frames += rejected;
     Ok(summary)
 }
@@ -168,6 +181,7 @@ fn main() -> std::process::ExitCode {
         Command::Replay(a) => diver_recorder::run_replay(a),
         Command::Planner(a) => diver_planner::run(a),
         Command::Rewarder(mut a) => {
+            a.provenance = Some(provenance::for_rewarder());
             // Under the launcher the learner writes into the session directory.
             if a.session_dir == std::path::Path::new("sessions/latest")
                 && let Some(dir) = std::env::var_os("DIVER_SESSION_DIR")
@@ -177,14 +191,20 @@ fn main() -> std::process::ExitCode {
             diver_rewarder::run(a)
         }
         Command::Train(t) => match t.what {
-            Train::Il(a) => match a.expert_frames {
+            Train::Il(mut a) => match a.expert_frames {
                 Some(n) => train_il_on_expert(&a, n),
-                None => diver_rewarder::train_il(&a),
+                None => provenance::for_sessions(&a.session).and_then(|p| {
+                    a.provenance = Some(p);
+                    diver_rewarder::train_il(&a)
+                }),
             }
             .map(|s| println!("{s:?}")),
             Train::Anchors(a) => diver_rewarder::train_anchors(&a)
                 .map(|p| println!("anchors written to {}", p.display())),
-            Train::Grpo(a) => diver_rewarder::train_grpo(&a).map(|s| println!("{s:?}")),
+            Train::Grpo(mut a) => provenance::for_sessions(&a.session).and_then(|p| {
+                a.provenance = Some(p);
+                diver_rewarder::train_grpo(&a).map(|s| println!("{s:?}"))
+            }),
         },
         Command::Monitor(a) => monitor::run(a),
         Command::Eval(a) => eval::run(a),

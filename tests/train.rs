@@ -50,3 +50,98 @@ fn imitation_from_in_process_expert_worlds_writes_loadable_weights() {
         String::from_utf8_lossy(&none.stderr)
     );
 }
+
+/// `train il --split train`: the weights record their split, split file, data hash and command,
+/// and `diver eval` refuses them on `train` but evaluates them on `test`.
+#[test]
+fn weights_trained_on_a_split_record_it_and_eval_refuses_that_split() {
+    let data = common::data_dir();
+    let scratch = common::tmpdir("train_split");
+    let dir = scratch.path();
+    common::stdout_of_success(
+        common::diver("train_split")
+            .env("DIVER_DATA", &data)
+            .args([
+                "train",
+                "il",
+                "--expert-frames",
+                "24",
+                "--split",
+                "train",
+                "--steps",
+                "2",
+                "--batch",
+                "4",
+            ])
+            .arg("--out")
+            .arg(dir.join("il")),
+    );
+    let weights = dir.join("il/weights.safetensors");
+    let bytes = std::fs::read(&weights).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let meta = meta.metadata().clone().unwrap_or_default();
+    assert_eq!(meta.get("diver.split").map(String::as_str), Some("train"));
+    assert_eq!(
+        meta.get("diver.split_file").map(String::as_str),
+        Some("splits/v1.toml")
+    );
+    let sha = meta.get("diver.data_sha256").cloned().unwrap_or_default();
+    assert_eq!(sha.len(), 64, "{meta:?}");
+    assert!(sha.bytes().all(|b| b.is_ascii_hexdigit()), "{sha}");
+    let cmd = meta.get("diver.command").cloned().unwrap_or_default();
+    assert!(
+        cmd.contains("train il --expert-frames 24 --split train"),
+        "{cmd}"
+    );
+    // The learner's checkpoint carries the same provenance.
+    let ck_dir = std::fs::read_dir(dir.join("il/checkpoints"))
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .find(|p| p.is_dir() && !p.to_string_lossy().contains(".tmp"))
+        .unwrap();
+    let ck = std::fs::read(ck_dir.join("weights.safetensors")).unwrap();
+    let (_, ck_meta) = safetensors::SafeTensors::read_metadata(&ck).unwrap();
+    assert_eq!(
+        ck_meta
+            .metadata()
+            .clone()
+            .unwrap_or_default()
+            .get("diver.data_sha256"),
+        Some(&sha)
+    );
+
+    let eval = |split: &str| {
+        common::diver("train_split")
+            .env("DIVER_DATA", &data)
+            .args(["eval", "--split", split, "--scenario", "car_following"])
+            .args([
+                "--episodes",
+                "1",
+                "--open-loop",
+                "0",
+                "--episode-timeout",
+                "2",
+            ])
+            .arg("--checkpoint")
+            .arg(&weights)
+            .output()
+            .unwrap()
+    };
+    let refused = eval("train");
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success(), "{err}");
+    assert!(
+        err.contains("trained on split \"train\"") && err.contains("refusing"),
+        "{err}"
+    );
+    let ok = eval("test");
+    let out = String::from_utf8_lossy(&ok.stdout);
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    // The report header names the checkpoint's split and the command that made it.
+    assert!(out.contains("split train of splits/v1.toml"), "{out}");
+    assert!(out.contains("--split train"), "{out}");
+}

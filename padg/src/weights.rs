@@ -71,11 +71,20 @@ impl Padg {
 
 /// All variables as safetensors bytes (the `weights` payload and the checkpoint format).
 pub fn weights_to_safetensors(varmap: &VarMap) -> Result<Vec<u8>> {
+    weights_to_safetensors_with(varmap, None)
+}
+
+/// As [`weights_to_safetensors`], with `__metadata__` entries (a file's provenance; readers
+/// that only load tensors ignore them).
+pub fn weights_to_safetensors_with(
+    varmap: &VarMap,
+    metadata: Option<HashMap<String, String>>,
+) -> Result<Vec<u8>> {
     let tensors: Vec<(String, Tensor)> = sorted_vars(varmap)
         .into_iter()
         .map(|(k, v)| (k, v.as_tensor().clone()))
         .collect();
-    safetensors::serialize(tensors, None).map_err(|e| PadgError::Weights(e.to_string()))
+    safetensors::serialize(tensors, metadata).map_err(|e| PadgError::Weights(e.to_string()))
 }
 
 /// Parses safetensors bytes and checks them against the live variables: exactly the same names,

@@ -36,8 +36,18 @@ pub struct PerceptionArgs {
     /// Scenario family, or `all` to cycle through every family.
     #[arg(long, default_value = "all")]
     pub scenario: String,
+    /// Base seed. With `--split`, episode `e` (counted over all worlds) uses the split's seed
+    /// `start + (seed + e) mod len`, so worlds never draw a seed of another split.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Restrict the worlds to one split of the split file: only its CommonRoad files, only its
+    /// seed range (online RL and imitation data take `train`, so `diver eval` can hold out the
+    /// rest). Without it every file under `commonroad/` and any seed is used.
+    #[arg(long)]
+    pub split: Option<String>,
+    /// Split file for `--split` (default: the built-in splits/v1.toml).
+    #[arg(long, requires = "split")]
+    pub splits: Option<PathBuf>,
     /// How long to wait for a plan before saying so (the worlds keep holding, re-sending).
     #[arg(long, default_value_t = 2000)]
     pub plan_timeout_ms: u64,
@@ -96,8 +106,21 @@ pub fn families(arg: &str) -> anyhow::Result<Vec<Family>> {
 /// Builds the scene source an `PerceptionArgs` describes.
 pub fn source(args: &PerceptionArgs) -> anyhow::Result<SceneSource> {
     let data = crate::data_root(args.data.as_deref());
-    let catalog =
-        Arc::new(Catalog::open(&data).with_context(|| format!("data root {}", data.display()))?);
+    let (catalog, seed_range) = match &args.split {
+        Some(name) => {
+            let splits = crate::splits::SplitSet::load(args.splits.as_deref())?;
+            let split = splits.get(name)?;
+            let catalog = split
+                .catalog(&data)
+                .with_context(|| format!("split {name} under data root {}", data.display()))?;
+            (catalog, Some(split.seeds))
+        }
+        None => (
+            Catalog::open(&data).with_context(|| format!("data root {}", data.display()))?,
+            None,
+        ),
+    };
+    let catalog = Arc::new(catalog);
     let world = WorldConfig {
         plan_dt: args.plan_dt,
         horizon: args.horizon,
@@ -108,6 +131,7 @@ pub fn source(args: &PerceptionArgs) -> anyhow::Result<SceneSource> {
         worlds: args.worlds.max(1),
         families: families(&args.scenario)?,
         seed: args.seed,
+        seed_range,
         driver: args.driver,
         threads: args.threads.max(1),
         world,
@@ -434,7 +458,7 @@ pub fn run(args: PerceptionArgs) -> anyhow::Result<()> {
         Driver::Expert => None,
     };
     bus.ready()?;
-    tracing::info!(worlds = n, driver = args.driver.name(), scenario = %args.scenario, seed = args.seed, "perception running");
+    tracing::info!(worlds = n, driver = args.driver.name(), scenario = %args.scenario, seed = args.seed, split = args.split.as_deref().unwrap_or("none"), "perception running");
     for w in 0..n {
         publish_map(&mut map_pub, &src, w)?;
     }

@@ -124,19 +124,25 @@ fn sync_dir(dir: &Path) {
     }
 }
 
-fn serialize(tensors: HashMap<String, Tensor>) -> Result<Vec<u8>> {
+fn serialize(
+    tensors: HashMap<String, Tensor>,
+    metadata: Option<&HashMap<String, String>>,
+) -> Result<Vec<u8>> {
     let mut sorted: Vec<(String, Tensor)> = tensors.into_iter().collect();
     sorted.sort_by(|a, b| a.0.cmp(&b.0));
-    safetensors::serialize(sorted, None).map_err(|e| Error::Checkpoint(e.to_string()))
+    safetensors::serialize(sorted, metadata.cloned()).map_err(|e| Error::Checkpoint(e.to_string()))
 }
 
 /// Writes a checkpoint under `dir` and points `dir/latest` at it; returns its folder.
+/// `metadata` (the provenance) goes into each of its safetensors files, so the checkpoint's
+/// `weights.safetensors` can be handed to `diver eval` as it is.
 pub fn save(
     dir: &Path,
     weights: &VarMap,
     reference: &VarMap,
     optimizer: &AdamW,
     meta: &CheckpointMeta,
+    metadata: Option<&HashMap<String, String>>,
 ) -> Result<PathBuf> {
     std::fs::create_dir_all(dir).map_err(io(dir))?;
     let name = format!("step-{:08}", meta.step);
@@ -154,7 +160,7 @@ pub fn save(
     let mut meta = meta.clone();
     meta.files.clear();
     for (file, tensors) in TENSOR_FILES.iter().zip(contents) {
-        let bytes = serialize(tensors)?;
+        let bytes = serialize(tensors, metadata)?;
         write_synced(&tmp.join(file), &bytes)?;
         meta.files.push(FileDigest {
             name: (*file).to_string(),

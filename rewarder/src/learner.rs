@@ -185,6 +185,8 @@ pub struct Learner {
     opt: AdamW,
     rng: ChaCha8Rng,
     weights_version: u64,
+    /// Written into every weights file this learner saves (not into the bus payload).
+    provenance: Option<crate::Provenance>,
 }
 
 /// A scene and its valid-reference count, the unit of imitation training.
@@ -226,6 +228,7 @@ impl Learner {
             opt,
             rng,
             weights_version: 0,
+            provenance: None,
         })
     }
 
@@ -305,7 +308,29 @@ impl Learner {
             model_config: serde_json::json!({ "padg": self.model_cfg, "learner": self.cfg }),
             files: Vec::new(),
         };
-        checkpoint::save(dir, &self.varmap, &self.ref_varmap, &self.opt, &meta)
+        let metadata = self.provenance.as_ref().map(crate::Provenance::metadata);
+        checkpoint::save(
+            dir,
+            &self.varmap,
+            &self.ref_varmap,
+            &self.opt,
+            &meta,
+            metadata.as_ref(),
+        )
+    }
+
+    /// Names where the training data came from; every weights file saved from now on says so.
+    pub fn set_provenance(&mut self, provenance: crate::Provenance) {
+        self.provenance = Some(provenance);
+    }
+
+    /// The policy weights as a safetensors file for a user: [`Self::weights_safetensors`] with
+    /// the provenance metadata.
+    pub fn weights_file(&self) -> Result<Vec<u8>> {
+        Ok(diver_padg::weights_to_safetensors_with(
+            &self.varmap,
+            self.provenance.as_ref().map(crate::Provenance::metadata),
+        )?)
     }
 
     pub fn config(&self) -> &LearnerConfig {

@@ -18,6 +18,7 @@ pub mod learner;
 pub mod matching;
 pub mod optim;
 pub mod process;
+pub mod provenance;
 pub mod published;
 pub mod rewards;
 pub mod rollout;
@@ -30,6 +31,7 @@ pub mod train;
 pub use bench::{BenchArgs, BenchReport, bench};
 pub use error::{Error, Result};
 pub use process::{RewarderArgs, run};
+pub use provenance::Provenance;
 pub use train::{
     TrainAnchorsArgs, TrainGrpoArgs, TrainIlArgs, TrainSummary, train_anchors, train_grpo,
     train_il, train_il_on,

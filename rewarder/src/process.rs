@@ -46,6 +46,10 @@ pub struct RewarderArgs {
     pub fresh: bool,
     #[command(flatten)]
     pub model: ModelArgs,
+    /// Set by the binary (from the perception node of the launch file it runs under): written
+    /// into the checkpoints' weights metadata.
+    #[arg(skip)]
+    pub provenance: Option<crate::Provenance>,
     /// Rollouts per GRPO update.
     #[arg(long, default_value_t = 4)]
     pub batch: usize,
@@ -180,6 +184,9 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
     let out_dir = args.session_dir.join("learner");
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     let mut learner = start_learner(&args, &setup, &out_dir)?;
+    if let Some(p) = &args.provenance {
+        learner.set_provenance(p.clone());
+    }
     let published = PublishedVersion::in_dir(&out_dir);
 
     let bus = Bus::new("rewarder")?;

@@ -46,10 +46,20 @@ pub struct TrainIlArgs {
     /// Evaluate the validation loss every N steps.
     #[arg(long, default_value_t = 50)]
     pub eval_every: u64,
+    /// With `--expert-frames`: the split whose CommonRoad files and seed range the expert
+    /// worlds use (recorded in the weights' metadata, so `diver eval` can refuse it).
+    #[arg(long, requires = "expert_frames")]
+    pub split: Option<String>,
+    /// Split file for `--split` (default: the built-in splits/v1.toml).
+    #[arg(long, requires = "split")]
+    pub splits: Option<PathBuf>,
     #[arg(long, default_value = "sessions/train-il")]
     pub out: PathBuf,
     #[command(flatten)]
     pub model: ModelArgs,
+    /// Set by the binary: written into the weights files' metadata.
+    #[arg(skip)]
+    pub provenance: Option<crate::Provenance>,
 }
 
 /// `diver train anchors`.
@@ -89,6 +99,9 @@ pub struct TrainGrpoArgs {
     pub out: PathBuf,
     #[command(flatten)]
     pub model: ModelArgs,
+    /// Set by the binary: written into the weights files' metadata.
+    #[arg(skip)]
+    pub provenance: Option<crate::Provenance>,
 }
 
 /// What an offline run ended with.
@@ -164,7 +177,7 @@ fn uniform_scenes(scenes: Vec<ImitationScene>) -> Vec<ImitationScene> {
 
 fn write_weights(learner: &Learner, out: &Path) -> anyhow::Result<PathBuf> {
     let path = out.join("weights.safetensors");
-    std::fs::write(&path, learner.weights_safetensors()?)
+    std::fs::write(&path, learner.weights_file()?)
         .with_context(|| format!("writing {}", path.display()))?;
     learner.save_checkpoint(&out.join("checkpoints"))?;
     Ok(path)
@@ -208,6 +221,9 @@ pub fn train_il_on(
     let n_val = ((scenes.len() as f64 * args.val_fraction).round() as usize).min(scenes.len() - 1);
     let val: Vec<ImitationScene> = scenes.drain(..n_val).collect();
     let mut learner = setup.new_learner()?;
+    if let Some(p) = &args.provenance {
+        learner.set_provenance(p.clone());
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let mut curves = Curves::new(&[
@@ -316,6 +332,9 @@ pub fn train_grpo(args: &TrainGrpoArgs) -> anyhow::Result<TrainSummary> {
         args.samplings.max(1)
     };
     let mut learner = setup.new_learner()?;
+    if let Some(p) = &args.provenance {
+        learner.set_provenance(p.clone());
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     anyhow::ensure!(

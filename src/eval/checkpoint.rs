@@ -8,10 +8,9 @@ use anyhow::{Context, bail};
 use diver_perception::splits::SplitSet;
 use sha2::{Digest, Sha256};
 
-/// Metadata key naming the split a checkpoint was trained on (`train`, …).
-pub const SPLIT_KEY: &str = "diver.split";
-/// Metadata key naming the split file that split came from (default: the built-in one).
-pub const SPLIT_FILE_KEY: &str = "diver.split_file";
+/// Metadata keys naming the split a checkpoint was trained on (`train`, …) and the split file
+/// it came from (default: the built-in one); written by `diver train` and the learner.
+pub use diver_rewarder::provenance::{SPLIT_FILE_KEY, SPLIT_KEY};
 
 #[derive(Debug, Clone)]
 pub struct Checkpoint {
@@ -43,9 +42,26 @@ impl Checkpoint {
         })
     }
 
-    /// The training split named in the metadata, if any.
+    /// The training split named in the metadata, if any (`unknown` counts as none).
     pub fn training_split(&self) -> Option<&str> {
-        self.metadata.get(SPLIT_KEY).map(String::as_str)
+        self.metadata
+            .get(SPLIT_KEY)
+            .map(String::as_str)
+            .filter(|s| *s != diver_rewarder::provenance::UNKNOWN)
+    }
+
+    /// One line for the report header: what the metadata says about how it was made.
+    pub fn provenance_line(&self) -> String {
+        let get = |k: &str| self.metadata.get(k).map_or("-", String::as_str);
+        format!(
+            "checkpoint {} (sha256 {}): split {} of {}, data sha256 {}, made by `{}`",
+            self.path.display(),
+            &self.sha256[..12.min(self.sha256.len())],
+            get(SPLIT_KEY),
+            get(SPLIT_FILE_KEY),
+            get(diver_rewarder::provenance::DATA_SHA256_KEY),
+            get(diver_rewarder::provenance::COMMAND_KEY),
+        )
     }
 
     /// Refuses evaluation on a split that shares files or seeds with the checkpoint's training
@@ -59,6 +75,13 @@ impl Checkpoint {
             );
             return Ok(());
         };
+        if trained == crate::provenance::ALL {
+            bail!(
+                "checkpoint {} was trained on every CommonRoad file and seed (made without \
+                 --split): it overlaps the {eval} split, refusing",
+                self.path.display()
+            );
+        }
         let file = self
             .metadata
             .get(SPLIT_FILE_KEY)

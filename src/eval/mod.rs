@@ -199,6 +199,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             DriverArg::Planner => {
                 for path in &args.checkpoint {
                     let ck = Checkpoint::open(path)?;
+                    println!("{}", ck.provenance_line());
                     ck.check_split(&splits, &args.split)?;
                     let planner = planner_for(path)?;
                     rows_to_run.push(RowDriver::Planner(Box::new(planner), ck));

@@ -38,6 +38,9 @@ pub struct SourceConfig {
     /// Families cycled through by episode.
     pub families: Vec<Family>,
     pub seed: u64,
+    /// A split's seed range `[start, end)`: episode seeds are drawn from it (see
+    /// [`episode_seed`]) instead of mixed from `seed` over all of u64.
+    pub seed_range: Option<(u64, u64)>,
     pub driver: Driver,
     pub threads: usize,
     pub world: WorldConfig,
@@ -53,6 +56,7 @@ impl Default for SourceConfig {
             worlds: 1,
             families: Family::ALL.to_vec(),
             seed: 0,
+            seed_range: None,
             driver: Driver::Expert,
             threads: 2,
             world: WorldConfig::default(),
@@ -99,6 +103,19 @@ fn mix(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// The seed of episode `k` of world `world_idx`: inside a split's seed range, the
+/// `(seed + episode_id)`-th seed of it (wrapping), which is how `diver eval` numbers its seeds
+/// too; otherwise mixed from the base seed (the behaviour before splits, kept bit for bit).
+fn episode_seed(cfg: &SourceConfig, world_idx: usize, k: u64, episode_id: u64) -> u64 {
+    match cfg.seed_range {
+        Some((start, end)) => {
+            let len = end.saturating_sub(start).max(1);
+            start + cfg.seed.wrapping_add(episode_id) % len
+        }
+        None => mix(cfg.seed ^ mix(world_idx as u64) ^ mix(k.wrapping_add(1) << 20)),
+    }
+}
+
 fn episode(
     catalog: &Catalog,
     cfg: &SourceConfig,
@@ -108,9 +125,10 @@ fn episode(
     let n = cfg.worlds.max(1) as u64;
     let fam =
         cfg.families[((world_idx as u64 + k * n) % cfg.families.len().max(1) as u64) as usize];
-    let seed = mix(cfg.seed ^ mix(world_idx as u64) ^ mix(k.wrapping_add(1) << 20));
+    let episode_id = world_idx as u64 + k * n;
+    let seed = episode_seed(cfg, world_idx, k, episode_id);
     let mut world = build(catalog, fam, seed, &cfg.world)?;
-    world.episode_id = world_idx as u64 + k * n;
+    world.episode_id = episode_id;
     Ok(Slot {
         world,
         ground: GroundCache::default(),

@@ -1,0 +1,44 @@
+//! Where a weights file came from, written into its safetensors metadata so that `diver eval`
+//! can refuse a checkpoint on data it trained on and a reader can tell how it was made. The
+//! binary fills it in (it alone knows the splits and the data); this crate only carries it to
+//! every weights file it writes.
+
+use std::collections::HashMap;
+
+/// Metadata key: the split the training data came from (`train`, …, or `unknown`).
+pub const SPLIT_KEY: &str = "diver.split";
+/// Metadata key: the split file that split is defined in (`splits/v1.toml` when built in).
+pub const SPLIT_FILE_KEY: &str = "diver.split_file";
+/// Metadata key: sha256 of the training data's identity (what exactly is hashed is said by
+/// whoever builds the [`Provenance`]: a split's files and seeds, or the session files).
+pub const DATA_SHA256_KEY: &str = "diver.data_sha256";
+/// Metadata key: the command line that made the file.
+pub const COMMAND_KEY: &str = "diver.command";
+
+/// The split name written when the training data's split cannot be known.
+pub const UNKNOWN: &str = "unknown";
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Provenance {
+    pub split: String,
+    pub split_file: String,
+    pub data_sha256: String,
+    pub command: String,
+}
+
+impl Provenance {
+    /// The safetensors metadata (`__metadata__`) entries.
+    pub fn metadata(&self) -> HashMap<String, String> {
+        HashMap::from([
+            (SPLIT_KEY.to_string(), self.split.clone()),
+            (SPLIT_FILE_KEY.to_string(), self.split_file.clone()),
+            (DATA_SHA256_KEY.to_string(), self.data_sha256.clone()),
+            (COMMAND_KEY.to_string(), self.command.clone()),
+        ])
+    }
+}
+
+/// This process's command line (`std::env::args` joined by spaces).
+pub fn command_line() -> String {
+    std::env::args().collect::<Vec<_>>().join(" ")
+}
