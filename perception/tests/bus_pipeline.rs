@@ -16,6 +16,8 @@ fn args(driver: Driver, max_frames: u64) -> PerceptionArgs {
         driver,
         scenario: "car_following,recorded".into(),
         seed: 3,
+        split: None,
+        splits: None,
         plan_timeout_ms: 5000,
         // This test answers every scene once; re-sending is tested in `resend.rs`.
         resend_timeout_ms: 0,

@@ -17,6 +17,8 @@ fn args(max_frames: u64, give_up_s: f64) -> PerceptionArgs {
         driver: Driver::Planner,
         scenario: "car_following".into(),
         seed: 5,
+        split: None,
+        splits: None,
         plan_timeout_ms: 1000,
         resend_timeout_ms: 200,
         plan_give_up_s: give_up_s,

@@ -214,20 +214,21 @@ fn watch(stream: impl std::io::Read, seen: Arc<Mutex<Observed>>, log: Arc<Mutex<
         }
         let Ok(mut o) = seen.lock() else { return };
         // The launcher's own lines; a node's output comes prefixed with `[name]`.
-        if !line.starts_with('[') && line.contains(" started") {
-            if let (Some(node), Some(pid), Some(generation)) = (
+        if !line.starts_with('[')
+            && line.contains(" started")
+            && let (Some(node), Some(pid), Some(generation)) = (
                 field(&line, "node="),
                 field(&line, "pid=").and_then(|p| p.parse().ok()),
                 field(&line, "generation=").and_then(|g| g.parse().ok()),
-            ) {
-                o.generations.push(Generation {
-                    node: node.to_string(),
-                    pid,
-                    generation,
-                    started: Instant::now(),
-                    started_unix_ns: unix_ns(),
-                });
-            }
+            )
+        {
+            o.generations.push(Generation {
+                node: node.to_string(),
+                pid,
+                generation,
+                started: Instant::now(),
+                started_unix_ns: unix_ns(),
+            });
         }
         // The recorder logs "recording path=…" once it is subscribed (after any recovery).
         if line.starts_with("[recorder]") && line.contains(" recording path=") {
