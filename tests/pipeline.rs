@@ -73,4 +73,37 @@ fn default_launch_trains_online_records_and_replays_bit_identically() {
         .unwrap();
     assert!(compared >= 50, "only {compared} frames compared");
     assert!(session.join("learner/metrics.csv").is_file());
+
+    // The online learner's checkpoint records the perception node's split (launch.toml runs
+    // `--split train`), and imitation on the recorded session reads it from the recording.
+    let ck_dir = session.join("learner/checkpoints");
+    let latest = std::fs::read_to_string(ck_dir.join("latest")).unwrap();
+    let meta = |p: &std::path::Path| {
+        let bytes = std::fs::read(p).unwrap();
+        let (_, m) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+        m.metadata().clone().unwrap_or_default()
+    };
+    let online = meta(&ck_dir.join(latest.trim()).join("weights.safetensors"));
+    assert_eq!(online.get("diver.split").map(String::as_str), Some("train"));
+    assert_eq!(online.get("diver.data_sha256").map(String::len), Some(64));
+    assert!(
+        online
+            .get("diver.command")
+            .is_some_and(|c| c.contains("rewarder")),
+        "{online:?}"
+    );
+    stdout_of_success(
+        diver("pipeline")
+            .args(["train", "il", "--steps", "1", "--batch", "2", "--session"])
+            .arg(&mcap)
+            .arg("--out")
+            .arg(dir.join("il")),
+    );
+    let il = meta(&dir.join("il/weights.safetensors"));
+    assert_eq!(
+        il.get("diver.split").map(String::as_str),
+        Some("train"),
+        "{il:?}"
+    );
+    assert_ne!(il.get("diver.data_sha256"), online.get("diver.data_sha256"));
 }
