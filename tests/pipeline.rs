@@ -106,4 +106,28 @@ fn default_launch_trains_online_records_and_replays_bit_identically() {
         "{il:?}"
     );
     assert_ne!(il.get("diver.data_sha256"), online.get("diver.data_sha256"));
+    // Offline GRPO on the session: same split, same (session) data hash as imitation on it.
+    stdout_of_success(
+        diver("pipeline")
+            .args([
+                "train",
+                "grpo",
+                "--steps",
+                "1",
+                "--samplings",
+                "2",
+                "--session",
+            ])
+            .arg(&mcap)
+            .arg("--out")
+            .arg(dir.join("grpo")),
+    );
+    let grpo = meta(&dir.join("grpo/weights.safetensors"));
+    assert_eq!(grpo.get("diver.split").map(String::as_str), Some("train"));
+    assert_eq!(grpo.get("diver.data_sha256"), il.get("diver.data_sha256"));
+    assert!(
+        grpo.get("diver.command")
+            .is_some_and(|c| c.contains("train grpo")),
+        "{grpo:?}"
+    );
 }
