@@ -32,6 +32,9 @@ pub enum CommonRoadError {
     },
 }
 
+/// The largest time step accepted (10⁹ steps of 0.1 s are three years).
+const MAX_TIME_STEP: f64 = 1e9;
+
 /// Reads one scenario file.
 pub fn read_scenario(path: &Path) -> Result<Scenario, CommonRoadError> {
     let text = std::fs::read_to_string(path).map_err(|source| CommonRoadError::Io {
@@ -248,7 +251,16 @@ impl<'a, 'i> Cx<'a, 'i> {
             Some(p) => self.point(p)?,
             None => return Err(self.err(pos, "state position must be a <point>")),
         };
-        let time = self.interval(self.req(n, "time")?)?;
+        let time_node = self.req(n, "time")?;
+        let time = self.interval(time_node)?;
+        // Time steps are non-negative integers; a huge one (1e308) would saturate the cast and
+        // overflow the consecutiveness check below.
+        if !(0.0..=MAX_TIME_STEP).contains(&time.lo) {
+            return Err(self.err(
+                time_node,
+                format!("time step {} is outside 0..={MAX_TIME_STEP}", time.lo),
+            ));
+        }
         let opt = |name: &str| {
             child(n, name)
                 .map(|c| self.interval(c).map(|i| i.mid()))
@@ -333,7 +345,7 @@ impl<'a, 'i> Cx<'a, 'i> {
         };
         if let Some(w) = trajectory
             .windows(2)
-            .find(|w| w[1].time_step != w[0].time_step + 1)
+            .find(|w| w[0].time_step.checked_add(1) != Some(w[1].time_step))
         {
             return Err(self.err(
                 n,

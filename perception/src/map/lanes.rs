@@ -23,8 +23,12 @@ pub struct Lane {
     pub right_marking: Option<String>,
 }
 
+/// The largest extent, per axis, of a lanelet's bounding box that is taken as a lane (real
+/// lanelets are at most a few kilometres long).
+pub const MAX_LANE_EXTENT_M: f64 = 20_000.0;
+
 impl Lane {
-    /// Derives a lane; `None` if a bound degenerates to a point.
+    /// Derives a lane; `None` if a bound degenerates to a point or spans an implausible extent.
     pub fn from_lanelet(l: &Lanelet) -> Option<Lane> {
         let left = Polyline::new(l.left.points.iter().copied())?;
         let right = Polyline::new(l.right.points.iter().copied())?;
@@ -41,6 +45,21 @@ impl Lane {
         let mut ring: Vec<P2> = left.points().to_vec();
         ring.extend(right.points().iter().rev());
         let bbox = polygon::bounds(&ring)?;
+        let extent = bbox.1 - bbox.0;
+        if !(extent.x.is_finite() && extent.y.is_finite())
+            || extent.x > MAX_LANE_EXTENT_M
+            || extent.y > MAX_LANE_EXTENT_M
+        {
+            // A coordinate typo (1e20 m, inf) would make the drivable-area grid allocate
+            // gigabytes; no real lanelet spans this far.
+            tracing::warn!(
+                lanelet = l.id,
+                "lanelet spans {:.3e} × {:.3e} m (more than {MAX_LANE_EXTENT_M} m): not used",
+                extent.x,
+                extent.y
+            );
+            return None;
+        }
         Some(Lane {
             id: l.id,
             centerline,
