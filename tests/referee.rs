@@ -7,7 +7,7 @@ mod common;
 
 #[test]
 fn commonroad_drivability_checker_agrees_with_diver_on_exported_episodes() {
-    if !common::require_python(&["commonroad", "commonroad_dc", "shapely", "numpy"]) {
+    if !common::require_python(&["commonroad", "commonroad_dc", "numpy"]) {
         return;
     }
     let scratch = common::tmpdir("referee");

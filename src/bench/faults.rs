@@ -9,7 +9,8 @@
 //! - the learner resumes: the weights versions recorded after its restart are greater than all
 //!   before it, and no node logs a refused (older) weights version;
 //! - after a planner or perception restart (and after a SIGCONT) plans flow again, and how soon;
-//! - RSS per node generation stays flat.
+//! - RSS per node generation stays flat: the peak of the second half of its life is within
+//!   ±10 % of the first half's (after a warm-up).
 //!
 //! `tests/faults.rs` runs this at CI size and asserts on its JSON; the note quotes a 10-minute run.
 
@@ -124,8 +125,15 @@ pub struct RssReport {
     pub after_warmup_mib: f64,
     pub last_mib: f64,
     pub max_mib: f64,
-    /// last / after-warm-up − 1.
+    /// last / after-warm-up − 1 (two point samples: moves with the scene in memory).
     pub change: f64,
+    /// Peak RSS (MiB) in the first and the second half of the life after warm-up, and
+    /// second / first − 1: a leak raises the later peak, a scene-dependent working set does not.
+    pub first_half_peak_mib: f64,
+    pub second_half_peak_mib: f64,
+    pub peak_growth: f64,
+    /// (seconds since the generation started, MiB), one sample per 10 s.
+    pub series_mib: Vec<(f64, f64)>,
 }
 
 /// Messages of one topic across the session's files.
@@ -447,14 +455,17 @@ fn print_table(r: &FaultsReport) {
     );
     for m in &r.rss {
         println!(
-            "  rss {:<10} gen {} lived {:>5.0} s: {:>7.1} → {:>7.1} MiB (max {:.1}, {:+.1} %)",
+            "  rss {:<10} gen {} lived {:>5.0} s: {:>7.1} → {:>7.1} MiB (max {:.1}, {:+.1} %); peaks {:.1} / {:.1} MiB ({:+.1} %)",
             m.node,
             m.generation,
             m.lived_s,
             m.after_warmup_mib,
             m.last_mib,
             m.max_mib,
-            m.change * 100.0
+            m.change * 100.0,
+            m.first_half_peak_mib,
+            m.second_half_peak_mib,
+            m.peak_growth * 100.0
         );
     }
 }
@@ -660,9 +671,28 @@ pub fn faults(args: &FaultsArgs) -> Result<FaultsReport> {
             .max()
             .unwrap_or(last);
         let change = last as f64 / first.max(1) as f64 - 1.0;
+        let mid = warmup + (lived - warmup) / 2.0;
+        let peak = |keep: &dyn Fn(f64) -> bool| {
+            samples
+                .iter()
+                .filter(|(t, _)| *t >= warmup && keep(*t))
+                .map(|&(_, k)| k)
+                .max()
+                .unwrap_or(0)
+        };
+        let (p1, p2) = (peak(&|t| t < mid), peak(&|t| t >= mid));
+        let peak_growth = p2 as f64 / p1.max(1) as f64 - 1.0;
         // Judge only generations that lived well past their warm-up.
-        if lived >= 2.0 * warmup && change.abs() > 0.10 {
+        if lived >= 2.0 * warmup && peak_growth.abs() > 0.10 {
             report.rss_flat = false;
+        }
+        let mut series_mib = Vec::new();
+        let mut next = 0.0;
+        for &(t, k) in &samples {
+            if t >= next {
+                series_mib.push(((t * 10.0).round() / 10.0, k as f64 / 1024.0));
+                next = t + 10.0;
+            }
         }
         report.rss.push(RssReport {
             node,
@@ -672,6 +702,10 @@ pub fn faults(args: &FaultsArgs) -> Result<FaultsReport> {
             last_mib: last as f64 / 1024.0,
             max_mib: max as f64 / 1024.0,
             change,
+            first_half_peak_mib: p1 as f64 / 1024.0,
+            second_half_peak_mib: p2 as f64 / 1024.0,
+            peak_growth,
+            series_mib,
         });
     }
     Ok(report)

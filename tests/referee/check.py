@@ -5,8 +5,10 @@ commonroad-io and re-checks diver's verdicts with commonroad-drivability-checker
 - collision: the checker's verdict (ego's driven trajectory vs. all other obstacles, per time
   step) must agree with diver's on every episode, at the same first time step;
 - road compliance: diver calls a state off-road when the ego box's centre, or two or more of its
-  corners, lie farther than 0.15 m from every lanelet. That verdict, recomputed from commonroad-io's lanelet polygons
-  with shapely, must agree with diver's on at least 95 % of the episodes (within one time step);
+  corners, lie farther than 0.15 m from every lanelet. The drivability checker decides that
+  convention itself — its lanelet road polygons (`create_road_polygons(method=
+  "lanelet_polygons")`) against a pycrcc circle of radius 0.15 m at the centre and each corner —
+  and must agree with diver's on at least 95 % of the episodes (within one time step);
   the drivability checker's strict verdict (any overlap of the ego box with the OBB road
   boundary of `create_road_boundary_obstacle`) is printed with its agreement rate: it also flags
   boxes that only graze the edge, and episodes diver calls off-road that it does not flag are
@@ -21,7 +23,6 @@ import sys
 import warnings
 
 import numpy as np
-import shapely
 from pathlib import Path
 
 
@@ -60,7 +61,7 @@ def main():
     out_json = sys.argv[sys.argv.index("--json") + 1] if "--json" in sys.argv else None
     from commonroad.common.file_reader import CommonRoadFileReader
     import commonroad_dc.pycrcc as pycrcc
-    from commonroad_dc.boundary.boundary import create_road_boundary_obstacle
+    from commonroad_dc.boundary.boundary import create_road_boundary_obstacle, create_road_polygons
     from commonroad_dc.collision.collision_detection.pycrcc_collision_dispatch import (
         create_collision_checker, create_collision_object)
 
@@ -102,14 +103,13 @@ def main():
                 first_off = st.time_step
                 break
         # diver's off-road convention (centre, or two or more corners, farther than 0.15 m from
-        # every lanelet) with commonroad-io's lanelet polygons and shapely distances.
+        # every lanelet), decided by the drivability checker itself: its lanelet road polygons
+        # (`create_road_polygons`) against a circle of radius 0.15 m at each point.
         first_off_conv = None
-        polygons = [la.polygon.shapely_object for la in scenario.lanelet_network.lanelets]
-        tree = shapely.STRtree(polygons)
+        road = create_road_polygons(scenario, method="lanelet_polygons")
         for st in states:
             pts = [np.array(st.position)] + corners(ego, st)
-            on = [len(tree.query(shapely.Point(p), predicate="dwithin", distance=EDGE_TOLERANCE)) > 0
-                  for p in pts]
+            on = [road.collide(pycrcc.Circle(EDGE_TOLERANCE, float(p[0]), float(p[1]))) for p in pts]
             if not on[0] or sum(not c for c in on[1:]) >= 2:
                 first_off_conv = st.time_step
                 break
