@@ -284,6 +284,25 @@ fn try_build(
     ))
 }
 
+/// A recorded track taken over as the ego at step `t0`: its state there, and its logged future
+/// as the route (`None` if the track has a gap at `t0` or does not move afterwards).
+pub(crate) fn ego_on_track(
+    track: &crate::commonroad::DynamicObstacle,
+    t0: i64,
+) -> Option<(VehicleState, Polyline)> {
+    let st = track.state_at(t0)?;
+    let ego = VehicleState {
+        pose: Se2::new(st.position.x, st.position.y, st.orientation),
+        speed: st.velocity,
+        ..Default::default()
+    };
+    let future: Vec<P2> = (t0..=track.last_step())
+        .filter_map(|k| track.state_at(k))
+        .map(|s| s.position)
+        .collect();
+    Some((ego, Polyline::new(future)?))
+}
+
 fn ego_at(path: &Polyline, s: f64, speed: f64) -> VehicleState {
     let p = path.point_at(s);
     VehicleState {
@@ -542,17 +561,7 @@ fn recorded(
     let track = Arc::new(sc.dynamic_obstacles[ei].clone());
     let t0 =
         rng.random_range(track.initial.time_step + need_hist..=track.last_step() - need_future);
-    let st = track.state_at(t0)?;
-    let ego = VehicleState {
-        pose: Se2::new(st.position.x, st.position.y, st.orientation),
-        speed: st.velocity,
-        ..Default::default()
-    };
-    let future: Vec<P2> = (t0..=track.last_step())
-        .filter_map(|k| track.state_at(k))
-        .map(|s| s.position)
-        .collect();
-    let path = Polyline::new(future)?;
+    let (ego, path) = ego_on_track(&track, t0)?;
     let mean_speed = (path.length() / ((track.last_step() - t0) as f64 * sc.dt)).max(1.0);
     cfg.timeout_s = cfg.timeout_s.min((track.last_step() - t0) as f64 * sc.dt);
     let agents: Vec<Agent> = sc

@@ -6,12 +6,10 @@
 
 use std::sync::Arc;
 
-use diver_geom::{P2, Polyline, Se2};
-
 use super::catalog::Loaded;
 use super::family::Family;
 use crate::commonroad::{DynamicObstacle, State};
-use crate::world::{Agent, Route, VehicleState, World, WorldConfig};
+use crate::world::{Agent, Route, World, WorldConfig};
 
 /// Obstacle types that can stand in for the ego.
 const EGO_KINDS: [&str; 4] = ["car", "taxi", "priorityVehicle", "truck"];
@@ -69,17 +67,9 @@ pub fn pseudo_ego_world(
     ));
     let track = Arc::new(ego.clone());
     let t0 = ego.initial.time_step + need_hist;
-    let st = track.state_at(t0).ok_or("pseudo-ego track has a gap")?;
-    let ego_state = VehicleState {
-        pose: Se2::new(st.position.x, st.position.y, st.orientation),
-        speed: st.velocity,
-        ..Default::default()
-    };
-    let future: Vec<P2> = (t0..=track.last_step())
-        .filter_map(|k| track.state_at(k))
-        .map(|s| s.position)
-        .collect();
-    let path = Polyline::new(future).ok_or("pseudo-ego does not move")?;
+    track.state_at(t0).ok_or("pseudo-ego track has a gap")?;
+    let (ego_state, path) =
+        super::build::ego_on_track(&track, t0).ok_or("pseudo-ego does not move")?;
     let span = (track.last_step() - t0) as f64 * sc.dt;
     cfg.timeout_s = cfg.timeout_s.min(span);
     let mut agents: Vec<Agent> = sc
