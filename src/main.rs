@@ -14,6 +14,7 @@ mod provenance;
 mod scaleout;
 mod topics_cmd;
 mod verify;
+mod weights_cmd;
 mod wire;
 
 #[global_allocator]
@@ -57,6 +58,8 @@ enum Command {
     Recover(diver_recorder::RecoverArgs),
     /// Republish a recorded session onto the bus (or verify the planner against it).
     Replay(diver_recorder::ReplayArgs),
+    /// List the weights versions of a session, or extract one (`-o FILE.safetensors`).
+    Weights(weights_cmd::WeightsArgs),
     /// Mirror bus topics to zenoh (read-only) with liveliness per live node.
     Bridge(bridge::BridgeArgs),
     /// Watch a running pipeline over zenoh.
@@ -179,6 +182,7 @@ fn main() -> std::process::ExitCode {
         Command::Recover(a) => diver_recorder::run_recover(a),
         Command::Replay(a) if a.verify.is_some() => verify::run(&a),
         Command::Replay(a) => diver_recorder::run_replay(a),
+        Command::Weights(a) => weights_cmd::run(a),
         Command::Planner(a) => diver_planner::run(a),
         Command::Rewarder(mut a) => {
             a.provenance = Some(provenance::for_rewarder());

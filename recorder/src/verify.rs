@@ -59,17 +59,30 @@ pub struct VerifyReport {
 /// Mismatch descriptions kept in the report.
 const MAX_DETAILS: usize = 10;
 
-/// The weights attachments of a session by version.
+/// The weights of a session (file or folder) by version: the frames of its exact `weights`
+/// channel, and the attachments older sessions and split continuations carry.
 pub fn weights_by_version(path: &Path) -> Result<BTreeMap<u64, Vec<u8>>> {
     let mut out = BTreeMap::new();
     for r in Frames::open(path)? {
-        if let Recorded::Attachment { name, data, .. } = r?
-            && let Some(v) = parse_weights_name(&name)
-        {
-            out.insert(v, data);
+        if let Some((v, data)) = weights_of(r?) {
+            out.entry(v).or_insert(data);
         }
     }
     Ok(out)
+}
+
+/// Version and safetensors bytes when `record` holds a weights version (a `weights` frame or a
+/// `weights/v<N>.safetensors` attachment).
+pub fn weights_of(record: Recorded) -> Option<(u64, Vec<u8>)> {
+    match record {
+        Recorded::Frame(f) if f.spec.name == topics::WEIGHTS.name => {
+            let version = f.frame.header().weights_version;
+            let view = f.frame.view(false).ok()?;
+            Some((version, view.u8("safetensors").ok()?.data.to_vec()))
+        }
+        Recorded::Attachment { name, data, .. } => Some((parse_weights_name(&name)?, data)),
+        _ => None,
+    }
 }
 
 /// `weights/v<N>.safetensors` → N.
@@ -92,15 +105,14 @@ pub fn verify(path: &Path, oracle: &mut impl PlanOracle) -> Result<VerifyReport>
                 let h = f.frame.header();
                 plans.insert((h.frame_id, h.reply_to), f.frame);
             }
-            Recorded::Attachment { name, data, .. } => {
-                if let Some(v) = parse_weights_name(&name) {
-                    weights.insert(v, data);
-                }
-            }
             Recorded::Metadata { name, fields } => {
                 metadata.entry(name).or_default().extend(fields);
             }
-            Recorded::Frame(_) => {}
+            other => {
+                if let Some((v, data)) = weights_of(other) {
+                    weights.entry(v).or_insert(data);
+                }
+            }
         }
     }
     // Pass 2: each scene in file order through the oracle.

@@ -1,9 +1,10 @@
 //! The session writer: one MCAP file with an exact channel per bus topic (header + payload as
-//! received), the Foxglove channels derived from them, metadata records, and one attachment
-//! per weights version. Chunks are closed at least every `flush_interval`, so a `kill -9`
-//! loses at most that much.
+//! received), the Foxglove channels derived from them and metadata records. Weights are stored
+//! once, on the exact `weights` channel (replay needs them there); only the first file of a
+//! split's continuation repeats the newest version, as an attachment, so that file opens alone.
+//! Chunks are closed at least every `flush_interval`, so a `kill -9` loses at most that much.
 
-use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::collections::{BTreeMap, HashMap};
 use std::fs::{File, OpenOptions};
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
@@ -90,8 +91,7 @@ pub struct SessionWriter {
     last_log_time: u64,
     lanes_written: HashMap<u64, u64>,
     map: Option<(OwnedFrame, u64)>,
-    weights_attached: BTreeSet<u64>,
-    /// The newest weights attached (version, safetensors): a split's next file starts with them.
+    /// The newest weights seen (version, safetensors): a split's next file starts with them.
     last_weights: Option<(u64, Vec<u8>)>,
     /// The newest `config` metadata: a split's next file starts with it.
     last_config: Option<BTreeMap<String, String>>,
@@ -154,7 +154,6 @@ impl SessionWriter {
             last_log_time: 0,
             lanes_written: HashMap::new(),
             map: None,
-            weights_attached: BTreeSet::new(),
             last_weights: None,
             last_config: None,
             flushed: Flushed {
@@ -286,16 +285,16 @@ impl SessionWriter {
     fn derive(&mut self, spec: &TopicSpec, view: &FrameView<'_>, log_time: u64) -> Result<()> {
         match spec.name {
             n if n == topics::WEIGHTS.name => {
+                // The exact channel already holds the bytes; an attachment would store every
+                // version twice (510 of 529 MB of a 3-minute session). Keep the newest only in
+                // memory, for the next file of a split.
                 let version = view.header().weights_version;
-                if self.weights_attached.insert(version)
+                if self
+                    .last_weights
+                    .as_ref()
+                    .is_none_or(|(v, _)| *v != version)
                     && let Ok(bytes) = view.u8("safetensors")
                 {
-                    self.attach(
-                        &weights_attachment_name(version),
-                        SAFETENSORS_MEDIA_TYPE,
-                        bytes.data,
-                        log_time,
-                    )?;
                     self.last_weights = Some((version, bytes.data.to_vec()));
                 }
             }
@@ -450,7 +449,8 @@ impl SessionWriter {
     pub fn resume(&mut self, carry: Carry, now_ns: u64) -> Result<()> {
         let now = now_ns.max(self.last_log_time);
         if let Some((version, bytes)) = carry.weights {
-            self.weights_attached.insert(version);
+            // An attachment, not a second exact message: replaying the folder must publish each
+            // version once, while `--verify` of this file alone still finds its weights.
             self.attach(
                 &weights_attachment_name(version),
                 SAFETENSORS_MEDIA_TYPE,

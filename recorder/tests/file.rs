@@ -49,7 +49,7 @@ fn exact_channels_return_the_bytes_as_recorded() {
 }
 
 #[test]
-fn info_lists_channels_metadata_and_weights_attachments() {
+fn info_lists_channels_metadata_and_weights_once() {
     let (_scratch, path, scenes) = session("info");
     let info = diver_recorder::info(&path).unwrap();
     assert!(info.complete && info.warning.is_none());
@@ -62,8 +62,12 @@ fn info_lists_channels_metadata_and_weights_attachments() {
         "map is re-published"
     );
     assert!(info.channel("/plot/rewards").is_some() && info.channel("/plot/metrics").is_some());
-    let names: Vec<&str> = info.attachments.iter().map(|a| a.name.as_str()).collect();
-    assert_eq!(names, ["weights/v1.safetensors", "weights/v2.safetensors"]);
+    // Weights are stored once: on the exact channel, not again as attachments.
+    assert!(info.attachments.is_empty(), "{:?}", info.attachments);
+    assert_eq!(info.channel("weights").unwrap().messages, 2);
+    let weights = diver_recorder::verify::weights_by_version(&path).unwrap();
+    assert_eq!(weights.keys().copied().collect::<Vec<_>>(), [1, 2]);
+    assert_eq!(weights[&2], weights_bytes(2));
     let config = info
         .metadata
         .iter()
@@ -76,7 +80,7 @@ fn info_lists_channels_metadata_and_weights_attachments() {
         info.duration_s()
     );
     let text = diver_recorder::info::render(&info);
-    assert!(text.contains("weights/v2.safetensors") && text.contains("foxglove.SceneUpdate"));
+    assert!(text.contains("weights") && text.contains("foxglove.SceneUpdate"));
     println!("{text}");
 }
 
@@ -226,7 +230,9 @@ fn corrupt_bytes_are_skipped_and_the_damage_names_the_offset() {
     let (_scratch, path, _) = session("corrupt");
     let good = std::fs::read(&path).unwrap();
     let whole = diver_recorder::info(&path).unwrap();
-    let mid = good.len() / 2;
+    // The middle of the largest chunk: a flip in the message indexes after it would be ignored
+    // by a streaming reader (and rightly so), so aim where the messages are.
+    let mid = largest_chunk_middle(&good);
     let mut bad = good.clone();
     for b in &mut bad[mid..mid + 64] {
         *b ^= 0x5a;
@@ -292,4 +298,23 @@ fn verify_reproduces_recorded_plans_and_catches_a_different_planner() {
     let report = diver_recorder::verify(&path, &mut other).unwrap();
     assert_eq!(report.mismatches, scenes);
     assert!(report.details[0].contains("modes"), "{:?}", report.details);
+}
+
+/// Byte offset of the middle of the file's largest chunk record (MCAP op 0x06), walking the
+/// records from the magic.
+fn largest_chunk_middle(file: &[u8]) -> usize {
+    let (mut at, mut best) = (8usize, (0u64, 0usize));
+    while at + 9 <= file.len() {
+        let op = file[at];
+        let len = u64::from_le_bytes(file[at + 1..at + 9].try_into().unwrap());
+        if op == 0x06 && len > best.0 {
+            best = (len, at + 9 + len as usize / 2);
+        }
+        if op == 0x0f {
+            break;
+        }
+        at += 9 + len as usize;
+    }
+    assert!(best.0 > 128, "no chunk in the file");
+    best.1
 }

@@ -123,10 +123,11 @@ fn sigint_finishes_the_file_with_every_frame_and_no_drops() {
     let info = diver_recorder::info(&out).unwrap();
     assert!(info.complete, "{:?}", info.warning);
     assert_eq!(info.channel("scene").unwrap().messages, scenes);
+    assert!(info.attachments.is_empty(), "weights are stored once");
     assert!(
-        info.attachments
-            .iter()
-            .any(|a| a.name == "weights/v1.safetensors")
+        diver_recorder::verify::weights_by_version(&out)
+            .unwrap()
+            .contains_key(&1)
     );
     assert!(
         info.metadata

@@ -271,9 +271,9 @@ fn max_file_size_splits_into_files_that_each_stand_alone() {
         // Each file carries the map view and the newest weights, so it opens alone.
         assert!(i.channel("/viz/map").is_some(), "{}: no map", f.display());
         assert!(
-            i.attachments
-                .iter()
-                .any(|a| a.name == "weights/v1.safetensors"),
+            diver_recorder::verify::weights_by_version(f)
+                .unwrap()
+                .contains_key(&1),
             "{}: no weights",
             f.display()
         );
