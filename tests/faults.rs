@@ -2,7 +2,8 @@
 //! faults` runs `launch.toml` and SIGKILLs planner, rewarder, perception and recorder in turn
 //! (the launcher restarts each), then SIGSTOPs the planner for longer than the plan timeout;
 //! this test asserts on its JSON and opens every session file with the Python `mcap` reader.
-//! The 10-minute version (RSS flatness) is `diver bench faults` with its defaults.
+//! The 10-minute version (RSS flatness) is `diver bench faults` with its defaults. The IPC
+//! bench lives here too: one more root test binary would link candle and zenoh once more.
 
 mod common;
 
@@ -120,4 +121,28 @@ fn kill_each_node_in_turn_loses_nothing_recorded_and_never_stalls() {
             assert_eq!(n, f["messages"].as_u64().unwrap(), "{path}");
         }
     }
+}
+
+/// `diver bench ipc` measures diver's bus and, in the same run, the bare iceoryx2 floor, and
+/// reports the two ratios the performance issue sets targets on.
+#[test]
+fn bench_ipc_reports_the_floor_of_the_same_run() {
+    let out = stdout_of_success(diver("bench_ipc").args([
+        "bench",
+        "ipc",
+        "--json",
+        "--samples",
+        "20",
+        "--idle-secs",
+        "0.2",
+    ]));
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    for transport in ["iceoryx2", "floor", "zenoh"] {
+        for size in ["1024", "16777216"] {
+            let p50 = v[transport][size]["p50_us"].as_f64().unwrap_or(f64::NAN);
+            assert!(p50 > 0.0 && p50 < 1e6, "{transport} {size}: {v}");
+        }
+    }
+    let r = v["ratio_1k_over_floor"].as_f64().unwrap_or(f64::NAN);
+    assert!(r > 0.0 && r.is_finite(), "{v}");
 }

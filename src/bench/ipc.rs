@@ -18,11 +18,11 @@ use anyhow::{Context, Result, anyhow, bail};
 use diver_bus::{Bus, BusOptions, PREFIX_ENV, TensorSpec, TensorsMut, topics};
 use zenoh::Wait;
 
-const SIZES: [usize; 4] = [1024, 64 * 1024, 1 << 20, 16 << 20];
+pub(super) const SIZES: [usize; 4] = [1024, 64 * 1024, 1 << 20, 16 << 20];
 /// Marks the start of the idle window (frame_id / size field).
 const IDLE_MARK: u64 = u64::MAX - 1;
 /// Ends the run.
-const END_MARK: u64 = u64::MAX;
+pub(super) const END_MARK: u64 = u64::MAX;
 
 #[derive(clap::Args)]
 pub struct IpcArgs {
@@ -39,15 +39,18 @@ pub struct IpcArgs {
 
 #[derive(clap::Args)]
 pub struct PeerArgs {
-    /// iceoryx2 or zenoh.
+    /// iceoryx2, iceoryx2-floor or zenoh.
     #[arg(long)]
     transport: String,
+    /// Base service name of the iceoryx2-floor run.
+    #[arg(long, default_value = "")]
+    service: String,
     /// zenoh endpoint to listen on.
     #[arg(long, default_value = "tcp/127.0.0.1:7447")]
     endpoint: String,
 }
 
-fn mono_ns() -> u64 {
+pub(super) fn mono_ns() -> u64 {
     let mut ts = libc::timespec {
         tv_sec: 0,
         tv_nsec: 0,
@@ -65,7 +68,7 @@ fn cpu_seconds() -> f64 {
     tv(ru.ru_utime) + tv(ru.ru_stime)
 }
 
-fn count_for(size: usize, samples: usize) -> usize {
+pub(super) fn count_for(size: usize, samples: usize) -> usize {
     if size >= 16 << 20 {
         (samples / 4).max(10)
     } else {
@@ -74,13 +77,13 @@ fn count_for(size: usize, samples: usize) -> usize {
 }
 
 /// The subscriber process, its stdout read line by line on a thread.
-struct PeerProc {
+pub(super) struct PeerProc {
     child: Child,
     lines: mpsc::Receiver<String>,
 }
 
 impl PeerProc {
-    fn spawn(args: &[&str], prefix: &str) -> Result<PeerProc> {
+    pub(super) fn spawn(args: &[&str], prefix: &str) -> Result<PeerProc> {
         let exe = std::env::current_exe().context("locating the diver binary")?;
         let mut child = Command::new(exe)
             .arg("bench-ipc-peer")
@@ -103,7 +106,7 @@ impl PeerProc {
         Ok(PeerProc { child, lines: rx })
     }
 
-    fn expect(&self, want: &str, timeout: Duration) -> Result<String> {
+    pub(super) fn expect(&self, want: &str, timeout: Duration) -> Result<String> {
         let deadline = Instant::now() + timeout;
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
@@ -125,7 +128,7 @@ impl Drop for PeerProc {
     }
 }
 
-type Latencies = BTreeMap<usize, Vec<f64>>;
+pub(super) type Latencies = BTreeMap<usize, Vec<f64>>;
 
 fn bench_iceoryx2(args: &IpcArgs, prefix: &str) -> Result<(Latencies, f64)> {
     let bus = Bus::with_options(
@@ -220,7 +223,7 @@ fn bench_zenoh(args: &IpcArgs, prefix: &str) -> Result<Latencies> {
     Ok(parse_result(&line)?.0)
 }
 
-fn parse_result(line: &str) -> Result<(Latencies, f64)> {
+pub(super) fn parse_result(line: &str) -> Result<(Latencies, f64)> {
     let v: serde_json::Value = serde_json::from_str(line).context("subscriber result")?;
     let mut out = Latencies::new();
     if let Some(m) = v["latencies_us"].as_object() {
@@ -243,6 +246,10 @@ pub fn run(args: IpcArgs) -> Result<()> {
     }
     let (iox, idle) = bench_iceoryx2(&args, &prefix)?;
     if !args.json {
+        eprintln!("floor: bare iceoryx2 (no diver contract), same ping...");
+    }
+    let floor = super::ipc_floor::bench(args.samples, &prefix)?;
+    if !args.json {
         eprintln!("zenoh: two processes, peer over loopback TCP...");
     }
     let zen = bench_zenoh(&args, &prefix)?;
@@ -258,32 +265,55 @@ pub fn run(args: IpcArgs) -> Result<()> {
         }
         serde_json::Value::Object(m)
     };
+    let p50 = |lat: &Latencies, size: usize| {
+        let mut v = lat.get(&size).cloned().unwrap_or_default();
+        super::percentiles(&mut v).0
+    };
+    let round = |x: f64| (x * 1000.0).round() / 1000.0;
     let out = serde_json::json!({
         "iceoryx2": table(&iox),
+        "floor": table(&floor),
         "zenoh": table(&zen),
         "idle_cpu_pct": (idle * 1000.0).round() / 1000.0,
+        // Targets of the performance issue: ≤ 1.5 each.
+        "ratio_1k_over_floor": round(p50(&iox, 1024) / p50(&floor, 1024)),
+        "ratio_16m_over_1k": round(p50(&iox, 16 << 20) / p50(&iox, 1024)),
     });
     if args.json {
         println!("{out}");
         return Ok(());
     }
     println!(
-        "{:>10}  {:>12} {:>12}  {:>12} {:>12}  {:>8}",
-        "payload", "iox p50 µs", "iox p99 µs", "zenoh p50", "zenoh p99", "ratio"
+        "{:>10}  {:>12} {:>12}  {:>12} {:>12}  {:>12} {:>12}  {:>8}",
+        "payload",
+        "iox p50 µs",
+        "iox p99 µs",
+        "floor p50",
+        "floor p99",
+        "zenoh p50",
+        "zenoh p99",
+        "zen/iox"
     );
     for size in SIZES {
         let k = size.to_string();
         let g = |t: &str, q: &str| out[t][&k][q].as_f64().unwrap_or(f64::NAN);
         println!(
-            "{:>10}  {:>12.2} {:>12.2}  {:>12.2} {:>12.2}  {:>8.1}",
+            "{:>10}  {:>12.2} {:>12.2}  {:>12.2} {:>12.2}  {:>12.2} {:>12.2}  {:>8.1}",
             size,
             g("iceoryx2", "p50_us"),
             g("iceoryx2", "p99_us"),
+            g("floor", "p50_us"),
+            g("floor", "p99_us"),
             g("zenoh", "p50_us"),
             g("zenoh", "p99_us"),
             g("zenoh", "p50_us") / g("iceoryx2", "p50_us"),
         );
     }
+    println!(
+        "diver 1 KiB p50 / floor: {:.2} (target ≤ 1.5); diver 16 MiB / 1 KiB p50: {:.2} (target ≤ 1.5)",
+        out["ratio_1k_over_floor"].as_f64().unwrap_or(f64::NAN),
+        out["ratio_16m_over_1k"].as_f64().unwrap_or(f64::NAN)
+    );
     println!(
         "idle subscriber CPU: {:.3} %",
         out["idle_cpu_pct"].as_f64().unwrap_or(f64::NAN)
@@ -292,7 +322,7 @@ pub fn run(args: IpcArgs) -> Result<()> {
 }
 
 /// Records one latency sample; returns true at the end marker.
-fn record(lat: &mut Latencies, size: u64, sent_ns: u64, now_ns: u64) {
+pub(super) fn record(lat: &mut Latencies, size: u64, sent_ns: u64, now_ns: u64) {
     if size != 0 && size < IDLE_MARK {
         lat.entry(size as usize)
             .or_default()
@@ -300,7 +330,7 @@ fn record(lat: &mut Latencies, size: u64, sent_ns: u64, now_ns: u64) {
     }
 }
 
-fn print_result(lat: &Latencies, idle_cpu_pct: f64) {
+pub(super) fn print_result(lat: &Latencies, idle_cpu_pct: f64) {
     let m: serde_json::Map<String, serde_json::Value> = lat
         .iter()
         .map(|(k, v)| (k.to_string(), serde_json::json!(v)))
@@ -314,7 +344,7 @@ fn print_result(lat: &Latencies, idle_cpu_pct: f64) {
     let _ = out.flush();
 }
 
-fn ack() {
+pub(super) fn ack() {
     let mut out = std::io::stdout();
     let _ = writeln!(out, "a");
     let _ = out.flush();
@@ -323,6 +353,7 @@ fn ack() {
 pub fn run_peer(args: PeerArgs) -> Result<()> {
     match args.transport.as_str() {
         "iceoryx2" => peer_iceoryx2(),
+        "iceoryx2-floor" => super::ipc_floor::peer(&args.service),
         "zenoh" => peer_zenoh(&args.endpoint),
         other => bail!("unknown transport '{other}'"),
     }

@@ -2,6 +2,7 @@
 
 pub mod faults;
 pub mod ipc;
+mod ipc_floor;
 pub mod nodes;
 pub mod scale_out;
 
