@@ -13,6 +13,7 @@
 //!   `diver replay` and `diver replay --verify planner` commands.
 
 pub mod damage;
+pub mod derive;
 pub mod error;
 pub mod files;
 pub mod filter;

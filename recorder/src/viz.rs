@@ -29,6 +29,34 @@ pub struct VizMessage {
     pub data: Vec<u8>,
 }
 
+/// The schema of a visualisation kind: the foxglove crate's FileDescriptorSet for protobuf
+/// kinds, a permissive JSON schema for plot channels.
+pub fn schema(kind: VizKind) -> foxglove::Schema {
+    use foxglove::Encode;
+    use foxglove::messages::{FrameTransform, RawImage, SceneUpdate};
+    let schema = match kind {
+        VizKind::SceneUpdate => SceneUpdate::get_schema(),
+        VizKind::FrameTransform => FrameTransform::get_schema(),
+        VizKind::RawImage => RawImage::get_schema(),
+        VizKind::Json => None,
+    };
+    schema.unwrap_or_else(|| {
+        foxglove::Schema::new(
+            "diver.PlotJson",
+            "jsonschema",
+            br#"{"type":"object","additionalProperties":true}"#.to_vec(),
+        )
+    })
+}
+
+/// The message encoding of a visualisation kind's channel.
+pub fn encoding(kind: VizKind) -> &'static str {
+    match kind {
+        VizKind::Json => "json",
+        _ => "protobuf",
+    }
+}
+
 /// Height of the boxes drawn for ego and agents (the bus carries 2-D boxes).
 const BOX_HEIGHT: f64 = 1.5;
 /// The frame every world-frame entity (map, transforms' parent) lives in.

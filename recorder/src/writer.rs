@@ -14,6 +14,7 @@ use diver_bus::{FrameView, OwnedFrame, TopicSpec, topics};
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{Attachment, WriteOptions};
 
+use crate::derive::VizDeriver;
 use crate::error::{RecorderError, Result};
 use crate::layout;
 use crate::viz::{self, VizKind, VizMessage};
@@ -89,8 +90,10 @@ pub struct SessionWriter {
     buf: Vec<u8>,
     last_flush: Instant,
     last_log_time: u64,
-    lanes_written: HashMap<u64, u64>,
-    map: Option<(OwnedFrame, u64)>,
+    /// When the Foxglove view's periodic messages (lanes, map) are due.
+    viz: VizDeriver,
+    /// The newest map frame, for the next file of a split (also without the Foxglove view).
+    map: Option<OwnedFrame>,
     /// The newest weights seen (version, safetensors): a split's next file starts with them.
     last_weights: Option<(u64, Vec<u8>)>,
     /// The newest `config` metadata: a split's next file starts with it.
@@ -141,6 +144,7 @@ impl SessionWriter {
             .compression_threads(1)
             .create(BufWriter::with_capacity(1 << 20, file))
             .map_err(RecorderError::write("header"))?;
+        let lanes_period = opts.lanes_period;
         Ok(SessionWriter {
             path: path.to_path_buf(),
             mcap,
@@ -152,7 +156,7 @@ impl SessionWriter {
             buf: Vec::new(),
             last_flush: Instant::now(),
             last_log_time: 0,
-            lanes_written: HashMap::new(),
+            viz: VizDeriver::new(lanes_period),
             map: None,
             last_weights: None,
             last_config: None,
@@ -206,7 +210,7 @@ impl SessionWriter {
         let schema = match self.viz_schemas.get(&kind) {
             Some(id) => *id,
             None => {
-                let s = viz_schema(kind);
+                let s = viz::schema(kind);
                 let id = self
                     .mcap
                     .add_schema(&s.name, &s.encoding, &s.data)
@@ -215,11 +219,7 @@ impl SessionWriter {
                 id
             }
         };
-        let encoding = if kind == VizKind::Json {
-            "json"
-        } else {
-            "protobuf"
-        };
+        let encoding = viz::encoding(kind);
         let id = self
             .mcap
             .add_channel(schema, topic, encoding, &BTreeMap::new())
@@ -307,52 +307,14 @@ impl SessionWriter {
             }
             _ => {}
         }
+        if spec.name == topics::MAP.name {
+            self.map = Some(view.to_owned());
+        }
         if !self.opts.foxglove {
             return Ok(());
         }
-        let period = self.opts.lanes_period.as_nanos() as u64;
-        match spec.name {
-            n if n == topics::SCENE.name => {
-                for msg in viz::scene(view, log_time) {
-                    self.put_viz(msg, log_time)?;
-                }
-                let world = view.header().frame_id;
-                let due = self
-                    .lanes_written
-                    .get(&world)
-                    .is_none_or(|t| log_time >= t + period);
-                if due {
-                    self.lanes_written.insert(world, log_time);
-                    for msg in viz::camera_transforms(view, log_time)
-                        .into_iter()
-                        .chain(viz::scene_lanes(view, log_time))
-                    {
-                        self.put_viz(msg, log_time)?;
-                    }
-                }
-            }
-            n if n == topics::PLAN.name => {
-                if let Some(msg) = viz::plan(view, log_time) {
-                    self.put_viz(msg, log_time)?;
-                }
-            }
-            n if n == topics::MAP.name => {
-                self.map = Some((view.to_owned(), log_time));
-                if let Some(msg) = viz::map(view, log_time) {
-                    self.put_viz(msg, log_time)?;
-                }
-            }
-            n if n == topics::REWARDS.name => {
-                if let Some(msg) = viz::rewards(view) {
-                    self.put_viz(msg, log_time)?;
-                }
-            }
-            n if n == topics::METRICS.name || n == topics::EPISODE.name => {
-                if let Some(msg) = viz::json_frame(view, n) {
-                    self.put_viz(msg, log_time)?;
-                }
-            }
-            _ => {}
+        for msg in self.viz.frame(spec, view, log_time) {
+            self.put_viz(msg, log_time)?;
         }
         Ok(())
     }
@@ -360,21 +322,15 @@ impl SessionWriter {
     /// Periodic work at log time `now_ns`: re-publish the map for Foxglove's seek, and close
     /// the chunk when the flush interval has passed. Call it also when no frame arrives.
     pub fn tick(&mut self, now_ns: u64) -> Result<()> {
-        let period = self.opts.lanes_period.as_nanos() as u64;
         let now = now_ns.max(self.last_log_time);
-        if self.opts.foxglove
-            && let Some((frame, at)) = self.map.take()
-        {
-            let mut at = at;
-            if now >= at + period
-                && let Ok(view) = frame.view(false)
-                && let Some(msg) = viz::map(&view, now)
-            {
+        if self.opts.foxglove {
+            let due = self.viz.tick(now);
+            if !due.is_empty() {
                 self.last_log_time = now;
-                self.put_viz(msg, now)?;
-                at = now;
             }
-            self.map = Some((frame, at));
+            for msg in due {
+                self.put_viz(msg, now)?;
+            }
         }
         if self.last_flush.elapsed() >= self.opts.flush_interval {
             self.flush()?;
@@ -438,7 +394,7 @@ impl SessionWriter {
     /// What the next file of a split session needs to stand alone.
     pub fn carry(&self) -> Carry {
         Carry {
-            map: self.map.as_ref().map(|(f, _)| f.clone()),
+            map: self.map.clone(),
             weights: self.last_weights.clone(),
             config: self.last_config.clone(),
         }
@@ -464,14 +420,14 @@ impl SessionWriter {
             self.last_config = Some(fields);
         }
         if let Some(map) = carry.map {
-            if self.opts.foxglove
-                && let Ok(view) = map.view(false)
-                && let Some(msg) = viz::map(&view, now)
-            {
-                self.last_log_time = now;
-                self.put_viz(msg, now)?;
+            let due = self.viz.resume_map(map.clone(), now);
+            if self.opts.foxglove {
+                for msg in due {
+                    self.last_log_time = now;
+                    self.put_viz(msg, now)?;
+                }
             }
-            self.map = Some((map, now));
+            self.map = Some(map);
         }
         Ok(())
     }
@@ -542,26 +498,6 @@ fn os_error(e: &(dyn std::error::Error + 'static)) -> Option<i32> {
         cur = err.source();
     }
     None
-}
-
-/// The schema of a visualisation kind: the foxglove crate's FileDescriptorSet for protobuf
-/// kinds, a permissive JSON schema for plot channels.
-fn viz_schema(kind: VizKind) -> foxglove::Schema {
-    use foxglove::Encode;
-    use foxglove::messages::{FrameTransform, RawImage, SceneUpdate};
-    let schema = match kind {
-        VizKind::SceneUpdate => SceneUpdate::get_schema(),
-        VizKind::FrameTransform => FrameTransform::get_schema(),
-        VizKind::RawImage => RawImage::get_schema(),
-        VizKind::Json => None,
-    };
-    schema.unwrap_or_else(|| {
-        foxglove::Schema::new(
-            "diver.PlotJson",
-            "jsonschema",
-            br#"{"type":"object","additionalProperties":true}"#.to_vec(),
-        )
-    })
 }
 
 /// Flattens the `config` topic's JSON object into metadata fields: strings as they are, other
