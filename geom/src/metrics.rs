@@ -1,4 +1,4 @@
-//! Evaluation metrics (DESIGN §5): Div^(t), L2 and the ego-box collision rate, all on ego-frame
+//! Evaluation metrics (docs/ARCHITECTURE.md §5): Div^(t), L2 and the ego-box collision rate, all on ego-frame
 //! trajectories of T waypoints.
 
 use crate::{OrientedBox, P2, Se2};

@@ -1,4 +1,4 @@
-//! Trajectory anchors of truncated diffusion (DiffusionDrive, DESIGN §5): k-means centres of
+//! Trajectory anchors of truncated diffusion (DiffusionDrive, docs/ARCHITECTURE.md §5): k-means centres of
 //! expert trajectories, one set per driving command or one global set. Denoising starts from the
 //! anchors noised to `trunc_step`, and each mode attends to its own anchor.
 

@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Affine map from ego-frame metres to the diffusion space `[-1, 1]` (DESIGN §5):
+/// Affine map from ego-frame metres to the diffusion space `[-1, 1]` (docs/ARCHITECTURE.md §5):
 /// `x_n = (x - x_center) / x_scale`, `y_n = (y - y_center) / y_scale`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]

@@ -16,7 +16,7 @@
 //!   finiteness), [`apply_weights`], [`save_checkpoint`], [`load_checkpoint`].
 //! - [`train_anchors`] k-means anchors (`diver train anchors`), [`Anchors::default_fan`].
 //!
-//! Training code must avoid candle's fused softmax / layer-norm (no backward, DESIGN §4): this
+//! Training code must avoid candle's fused softmax / layer-norm (no backward, docs/ARCHITECTURE.md §4): this
 //! crate uses `candle_nn::ops::softmax` and its own [`nn::LayerNorm`] throughout.
 
 pub mod anchors;

@@ -1,6 +1,6 @@
 //! Small building blocks shared by the PADG blocks.
 //!
-//! candle's fused `ops::layer_norm` and `softmax_last_dim` have no backward pass (DESIGN §4), so
+//! candle's fused `ops::layer_norm` and `softmax_last_dim` have no backward pass (docs/ARCHITECTURE.md §4), so
 //! everything here is written with plain differentiable tensor ops: our own [`LayerNorm`] and
 //! `candle_nn::ops::softmax(x, D::Minus1)` inside [`MultiHeadAttention`].
 
@@ -38,7 +38,7 @@ impl Module for LayerNorm {
     }
 }
 
-/// Two-layer perceptron `fc2(silu(fc1(x)))` (SiLU: tanh-GELU is slow on this CPU, DESIGN §4).
+/// Two-layer perceptron `fc2(silu(fc1(x)))` (SiLU: tanh-GELU is slow on this CPU, docs/ARCHITECTURE.md §4).
 #[derive(Debug, Clone)]
 pub struct Mlp {
     fc1: Linear,
@@ -73,7 +73,7 @@ pub struct ProjectedMemory {
 }
 
 /// Multi-head cross-attention `softmax(Q Kᵀ/√d + bias) V` followed by an output projection.
-/// candle-nn has no MHA module, so it is built from matmuls (DESIGN §4).
+/// candle-nn has no MHA module, so it is built from matmuls (docs/ARCHITECTURE.md §4).
 #[derive(Debug, Clone)]
 pub struct MultiHeadAttention {
     q: Linear,

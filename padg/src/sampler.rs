@@ -1,5 +1,5 @@
 //! Truncated DDIM sampling from anchors (DiffusionDrive) and the per-step policy density of the
-//! stochastic sampler used for RL (DDPO / DiffusionDriveV2 style, DESIGN §5).
+//! stochastic sampler used for RL (DDPO / DiffusionDriveV2 style, docs/ARCHITECTURE.md §5).
 //!
 //! Step i maps `x_{τ_i}` to `x_{τ_{i+1}} = μθ(x_{τ_i}) + σ_i·ξ` with `μθ` the DDIM mean of the
 //! clipped x0-prediction and `σ_i = max(η·σ_DDIM, std_floor)`; η = 0 takes the mean. The

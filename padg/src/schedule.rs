@@ -1,4 +1,4 @@
-//! Truncated DDIM schedule (DiffusionDrive, DESIGN §5): 1000 training steps with scaled-linear
+//! Truncated DDIM schedule (DiffusionDrive, docs/ARCHITECTURE.md §5): 1000 training steps with scaled-linear
 //! betas, x0-prediction, inference from anchors noised to `trunc_step`.
 
 use crate::config::{DiffusionConfig, SamplerConfig};

@@ -1,7 +1,7 @@
 //! Weights: seeded initialisation, safetensors bytes for the `weights` topic and checkpoints,
 //! and validation of incoming weights before they replace the live ones.
 //!
-//! candle's default initialisers draw from an unseedable RNG (DESIGN §4), so [`Padg::init_seeded`]
+//! candle's default initialisers draw from an unseedable RNG (docs/ARCHITECTURE.md §4), so [`Padg::init_seeded`]
 //! overwrites every variable, in sorted name order, from a ChaCha8Rng.
 
 use std::collections::HashMap;

@@ -1,5 +1,5 @@
 //! Every parameter must receive a non-zero gradient from the training losses (guards against
-//! candle's fused ops that silently drop gradients, DESIGN §4).
+//! candle's fused ops that silently drop gradients, docs/ARCHITECTURE.md §4).
 
 mod common;
 
