@@ -14,6 +14,7 @@ mod provenance;
 mod scaleout;
 mod topics_cmd;
 mod verify;
+mod viz_live;
 mod weights_cmd;
 mod wire;
 
@@ -60,6 +61,8 @@ enum Command {
     Replay(diver_recorder::ReplayArgs),
     /// List the weights versions of a session, or extract one (`-o FILE.safetensors`).
     Weights(weights_cmd::WeightsArgs),
+    /// Serve the running pipeline to Foxglove over WebSocket (ws://127.0.0.1:8765).
+    Viz(viz_live::VizArgs),
     /// Mirror bus topics to zenoh (read-only) with liveliness per live node.
     Bridge(bridge::BridgeArgs),
     /// Watch a running pipeline over zenoh.
@@ -175,6 +178,7 @@ fn main() -> std::process::ExitCode {
         Command::Bench(a) => bench::run(a),
         Command::Topics(a) => topics_cmd::run(a),
         Command::Bridge(a) => bridge::run(a),
+        Command::Viz(a) => viz_live::run(a),
         Command::Perception(a) => diver_perception::run(a),
         Command::Scenarios(a) => diver_perception::scenarios_cli::run(a),
         Command::Recorder(a) | Command::Record(a) => diver_recorder::run(a),

@@ -127,3 +127,133 @@ fn diver_zenoh_config(endpoint: &str) -> zenoh::Config {
         .unwrap();
     c
 }
+
+/// The live Foxglove view: a real pipeline (perception → planner, and `diver viz`) watched by
+/// an independent Python client speaking the Foxglove WebSocket protocol, which subscribes and
+/// decodes a SceneUpdate of the world and one of its modes, and a camera image; every `/viz`
+/// channel the shipped layout shows is advertised.
+#[test]
+fn foxglove_client_decodes_a_live_scene_update() {
+    if !require_python(&["websockets", "foxglove_schemas_protobuf"]) {
+        return;
+    }
+    let port = free_port();
+    let scratch = tmpdir("foxglove");
+    let launch = scratch.path().join("launch.toml");
+    let root = env!("CARGO_MANIFEST_DIR");
+    std::fs::write(
+        &launch,
+        format!(
+            r#"
+[session]
+dir = "{dir}/s"
+seed = 0
+
+[[node]]
+name = "planner"
+cmd = "planner"
+args = ["--seed", "0", "--checkpoint", "{root}/models/padg-il.safetensors"]
+restart = "on-failure"
+
+[[node]]
+name = "viz"
+cmd = "viz"
+args = ["--port", "{port}", "--max-hz", "5"]
+restart = "on-failure"
+
+[[node]]
+name = "perception"
+cmd = "perception"
+args = ["--worlds", "1", "--scenario", "all", "--seed", "3", "--rate", "5"]
+restart = "on-failure"
+depends_on = ["planner", "viz"]
+"#,
+            dir = scratch.path().display()
+        ),
+    )
+    .unwrap();
+    let mut run = Running::spawn({
+        let mut c = diver("foxglove");
+        c.arg("launch").arg(&launch).env("DIVER_DATA", data_dir());
+        c
+    });
+    run.wait_for("foxglove server listening", Duration::from_secs(60));
+    let out = std::process::Command::new("python3")
+        .arg(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/foxglove/live_client.py"
+        ))
+        .arg(format!("ws://127.0.0.1:{port}"))
+        .args([
+            "/viz/w0/scene",
+            "/viz/w0/plan",
+            "/viz/w0/cam0",
+            "--timeout",
+            "90",
+        ])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    kill(run.child.id() as i32, 2);
+    let status = run.wait_exit(Duration::from_secs(20));
+    assert!(
+        out.status.success(),
+        "{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_str(text.trim()).unwrap();
+    assert_eq!(v["subprotocol"], "foxglove.sdk.v1", "{v}");
+    let scene = &v["decoded"]["/viz/w0/scene"];
+    assert_eq!(scene["schema"], "foxglove.SceneUpdate", "{v}");
+    assert!(
+        scene["entities"].as_u64().unwrap() >= 2,
+        "ego and agents: {v}"
+    );
+    assert!(scene["cubes"].as_u64().unwrap() >= 1, "{v}");
+    let plan = &v["decoded"]["/viz/w0/plan"];
+    assert!(plan["lines"].as_u64().unwrap() >= 2, "the M modes: {v}");
+    let cam = &v["decoded"]["/viz/w0/cam0"];
+    assert!(
+        cam["width"].as_u64().unwrap() > 0 && cam["bytes"].as_u64().unwrap() > 0,
+        "{v}"
+    );
+    // The shipped layout only names channels the server serves.
+    let layout = std::fs::read_to_string(format!("{root}/docs/foxglove-layout.json")).unwrap();
+    let advertised: Vec<&str> = v["advertised"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|t| t.as_str())
+        .collect();
+    let layout: serde_json::Value = serde_json::from_str(&layout).unwrap();
+    let mut named = Vec::new();
+    collect_viz_topics(&layout, &mut named);
+    assert!(named.len() >= 5, "{named:?}");
+    for t in &named {
+        assert!(
+            advertised.contains(&t.as_str()),
+            "layout names {t}, not served: {advertised:?}"
+        );
+    }
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "launch did not stop cleanly"
+    );
+}
+
+/// Every `/viz/...` topic a layout's panels name (map, lanes, scene, plan, cameras).
+fn collect_viz_topics(v: &serde_json::Value, out: &mut Vec<String>) {
+    match v {
+        serde_json::Value::String(s) if s.starts_with("/viz/") => out.push(s.clone()),
+        serde_json::Value::Object(m) => {
+            for (k, x) in m {
+                if k.starts_with("/viz/") {
+                    out.push(k.clone());
+                }
+                collect_viz_topics(x, out);
+            }
+        }
+        serde_json::Value::Array(a) => a.iter().for_each(|x| collect_viz_topics(x, out)),
+        _ => {}
+    }
+}

@@ -210,6 +210,12 @@ pub const DIVER_NODES: &[(&str, &[&str], &[&str])] = &[
     ("record", &[], &["*"]),
     ("replay", &["*"], &[]),
     ("bridge", &[], &["*"]),
+    // The live Foxglove view (off unless a launch file starts it).
+    (
+        "viz",
+        &[],
+        &["scene", "plan", "map", "rewards", "metrics", "episode"],
+    ),
     // Scale-out (examples/multihost): an actor host's zenoh side, and the learner host's.
     ("actor", &["weights"], &["scene", "plan"]),
     ("ingress", &["scene", "plan"], &["weights"]),
