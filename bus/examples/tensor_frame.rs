@@ -3,6 +3,7 @@
 
 use std::time::Duration;
 
+use diver_bus::schema::scene::{COMMAND, GT};
 use diver_bus::{Bus, TensorSpec, TensorsMut, topics};
 
 fn main() -> diver_bus::Result<()> {
@@ -10,20 +11,20 @@ fn main() -> diver_bus::Result<()> {
     if std::env::args().nth(1).as_deref() == Some("pub") {
         let mut publisher = bus.publisher(&topics::TEST_LATEST)?;
         let mut loan = publisher.loan(&[
-            TensorSpec::f32("gt", &[6, 2]),
-            TensorSpec::i32("command", &[1]),
+            TensorSpec::f32(GT.name, &[6, 2]),
+            TensorSpec::i32(COMMAND.name, &[1]),
         ])?;
         loan.header_mut().sim_time_ns = 500_000_000;
-        for (i, v) in loan.f32_mut("gt")?.iter_mut().enumerate() {
+        for (i, v) in loan.f32_mut(GT.name)?.iter_mut().enumerate() {
             *v = i as f32 * 0.5; // written in place, in shared memory
         }
-        loan.i32_mut("command")?[0] = 1;
+        loan.i32_mut(COMMAND.name)?[0] = 1;
         println!("sent sequence {}", loan.send()?);
     } else {
         let mut subscriber = bus.subscriber(&topics::TEST_LATEST)?;
         println!("waiting (asleep in a WaitSet)...");
         while let Some(frame) = subscriber.recv_timeout(Duration::from_secs(30))? {
-            let gt = frame.f32("gt")?; // a borrowed view into the sample, no copy
+            let gt = frame.f32(GT.name)?; // a borrowed view into the sample, no copy
             println!(
                 "seq {} gt {:?} = {:?}",
                 frame.header().sequence,

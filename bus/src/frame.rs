@@ -486,13 +486,13 @@ mod tests {
 
     fn sample() -> OwnedFrame {
         let layout = FrameLayout::new(&[
-            TensorSpec::f32("gt", &[6, 2]),
+            TensorSpec::f32("pts", &[6, 2]),
             TensorSpec::u8("img", &[2, 3]),
             TensorSpec::i64("seed", &[1]),
         ])
         .unwrap();
         let mut f = OwnedFrame::with_layout(&layout);
-        f.f32_mut("gt").unwrap().copy_from_slice(&[1.5; 12]);
+        f.f32_mut("pts").unwrap().copy_from_slice(&[1.5; 12]);
         f.u8_mut("img")
             .unwrap()
             .copy_from_slice(&[1, 2, 3, 4, 5, 6]);
@@ -507,10 +507,10 @@ mod tests {
             assert_eq!(e.offset % TENSOR_ALIGN as u64, 0);
         }
         let v = f.view(true).unwrap();
-        assert_eq!(v.f32("gt").unwrap().shape(), &[6, 2]);
+        assert_eq!(v.f32("pts").unwrap().shape(), &[6, 2]);
         assert_eq!(v.u8("img").unwrap().data, &[1, 2, 3, 4, 5, 6]);
         assert_eq!(v.i64("seed").unwrap().data, &[-42]);
-        assert!(matches!(v.f64("gt"), Err(BusError::WrongDType { .. })));
+        assert!(matches!(v.f64("pts"), Err(BusError::WrongDType { .. })));
         assert!(matches!(v.f32("nope"), Err(BusError::MissingTensor(_))));
     }
 
@@ -536,11 +536,11 @@ mod tests {
     #[test]
     fn nan_is_rejected_only_when_checking() {
         let mut f = sample();
-        f.f32_mut("gt").unwrap()[5] = f32::NAN;
+        f.f32_mut("pts").unwrap()[5] = f32::NAN;
         assert!(f.view(false).is_ok());
         match f.view(true) {
             Err(BusError::NonFinite { tensor, index }) => {
-                assert_eq!(tensor, "gt");
+                assert_eq!(tensor, "pts");
                 assert_eq!(index, 5);
             }
             other => panic!("expected NonFinite, got {other:?}"),
@@ -564,6 +564,6 @@ mod tests {
         let g = OwnedFrame::from_bytes(f.header().as_bytes(), f.payload()).unwrap();
         assert_eq!(g.header(), f.header());
         assert_eq!(g.payload(), f.payload());
-        assert_eq!(g.view(true).unwrap().f32("gt").unwrap().data, &[1.5; 12]);
+        assert_eq!(g.view(true).unwrap().f32("pts").unwrap().data, &[1.5; 12]);
     }
 }

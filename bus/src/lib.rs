@@ -8,17 +8,18 @@
 //!
 //! ```no_run
 //! use std::time::Duration;
-//! use diver_bus::{Bus, TensorSpec, TensorsMut, topics};
+//! use diver_bus::{Bus, TensorsMut, schema::scene, topics};
 //! # fn main() -> diver_bus::Result<()> {
 //! let bus = Bus::new("example")?;
 //! let mut publisher = bus.publisher(&topics::SCENE)?;
 //! let mut subscriber = bus.subscriber(&topics::SCENE)?;
-//! let mut loan = publisher.loan(&[TensorSpec::f32("gt", &[6, 2])])?;
+//! let sizes = scene::SceneSizes { waypoints: 6, ..Default::default() };
+//! let mut loan = publisher.loan(&[scene::GT.spec(&sizes)?])?;
 //! loan.header_mut().frame_id = 0;
-//! loan.f32_mut("gt")?.fill(1.0);
+//! loan.f32_mut(scene::GT.name)?.fill(1.0);
 //! loan.send()?;
 //! if let Some(frame) = subscriber.recv_timeout(Duration::from_millis(100))? {
-//!     let gt = frame.f32("gt")?;
+//!     let gt = frame.f32(scene::GT.name)?;
 //!     assert_eq!(gt.shape(), &[6, 2]);
 //! }
 //! # Ok(()) }
@@ -27,6 +28,7 @@
 pub mod contract;
 pub mod error;
 pub mod frame;
+pub mod schema;
 pub mod topics;
 pub mod transport;
 

@@ -195,11 +195,6 @@ pub fn by_name(name: &str) -> crate::Result<&'static TopicSpec> {
         .ok_or_else(|| crate::BusError::UnknownTopic(name.to_string()))
 }
 
-/// Looks a topic up by schema id.
-pub fn by_schema(id: u32) -> Option<&'static TopicSpec> {
-    ALL.iter().find(|t| t.schema_id == id)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
