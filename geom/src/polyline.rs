@@ -81,13 +81,6 @@ impl Polyline {
         V2::new(-h.sin(), h.cos())
     }
 
-    /// Curvature estimate at `s` from the heading change over ±`ds`.
-    pub fn curvature_at(&self, s: f64, ds: f64) -> f64 {
-        let h0 = self.heading_at(s - ds);
-        let h1 = self.heading_at(s + ds);
-        crate::wrap_angle(h1 - h0) / (2.0 * ds)
-    }
-
     /// Nearest point on the polyline (segments clamped to the ends).
     pub fn project(&self, p: P2) -> Projection {
         let mut best = Projection {
@@ -129,14 +122,6 @@ impl Polyline {
         let l = self.length();
         (0..n)
             .map(|k| self.point_at(l * k as f64 / (n - 1) as f64))
-            .collect()
-    }
-
-    /// Points every `step` metres over [s0, s1] (both ends included).
-    pub fn sample_between(&self, s0: f64, s1: f64, n: usize) -> Vec<P2> {
-        let n = n.max(2);
-        (0..n)
-            .map(|k| self.point_at(s0 + (s1 - s0) * k as f64 / (n - 1) as f64))
             .collect()
     }
 

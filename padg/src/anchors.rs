@@ -111,14 +111,14 @@ impl Anchors {
     pub fn save(&self, path: &Path) -> Result<()> {
         let json = serde_json::to_vec_pretty(self)?;
         std::fs::write(path, json).map_err(|source| PadgError::Io {
-            path: crate::weights::describe_path("writing anchors", path),
+            path: crate::error::describe_path("writing anchors", path),
             source,
         })
     }
 
     pub fn load(path: &Path) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|source| PadgError::Io {
-            path: crate::weights::describe_path("reading anchors", path),
+            path: crate::error::describe_path("reading anchors", path),
             source,
         })?;
         let a: Self = serde_json::from_slice(&bytes)?;

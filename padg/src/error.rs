@@ -26,3 +26,15 @@ pub enum PadgError {
 }
 
 pub type Result<T> = std::result::Result<T, PadgError>;
+
+/// "`what` PATH", with the directory a relative path was resolved against (launch files name
+/// paths relative to where the launcher runs): the `path` of a [`PadgError::Io`]. Lives here,
+/// next to the error it describes, so that anchors and weights do not import each other.
+pub(crate) fn describe_path(what: &str, path: &std::path::Path) -> String {
+    match std::env::current_dir() {
+        Ok(cwd) if path.is_relative() => {
+            format!("{what} {} (relative to {})", path.display(), cwd.display())
+        }
+        _ => format!("{what} {}", path.display()),
+    }
+}

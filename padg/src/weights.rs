@@ -140,26 +140,15 @@ pub fn apply_weights(varmap: &VarMap, weights: &HashMap<String, Tensor>) -> Resu
 pub fn save_checkpoint(varmap: &VarMap, path: &Path) -> Result<()> {
     let bytes = weights_to_safetensors(varmap)?;
     std::fs::write(path, bytes).map_err(|source| PadgError::Io {
-        path: describe_path("writing", path),
+        path: crate::error::describe_path("writing", path),
         source,
     })
 }
 
 /// Validates and applies a checkpoint file.
-/// "`what` PATH", with the directory a relative path was resolved against (launch files name
-/// paths relative to where the launcher runs).
-pub(crate) fn describe_path(what: &str, path: &Path) -> String {
-    match std::env::current_dir() {
-        Ok(cwd) if path.is_relative() => {
-            format!("{what} {} (relative to {})", path.display(), cwd.display())
-        }
-        _ => format!("{what} {}", path.display()),
-    }
-}
-
 pub fn load_checkpoint(varmap: &VarMap, path: &Path) -> Result<()> {
     let bytes = std::fs::read(path).map_err(|source| PadgError::Io {
-        path: describe_path("reading checkpoint", path),
+        path: crate::error::describe_path("reading checkpoint", path),
         source,
     })?;
     let weights = load_weights_from_safetensors(&bytes, varmap)?;

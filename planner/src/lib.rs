@@ -1,16 +1,15 @@
 //! Planner process: runs PADG on scene frames, selects a mode, hot-swaps weights.
 //!
 //! Entry points for the `diver` CLI: [`PlannerArgs`] + [`run`] (`diver planner`),
-//! [`bench::BenchArgs`] + [`bench::bench`] (`diver bench planner [--json]`),
-//! [`train_anchors_to_file`] (`diver train anchors`), and [`Planner::plan`] for
-//! `diver replay --verify planner`.
+//! [`bench::BenchArgs`] + [`bench::bench`] (`diver bench planner [--json]`), and
+//! [`Planner::plan`] for `diver replay --verify planner`.
 
 pub mod bench;
 pub mod planner;
 pub mod process;
 pub mod selection;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::Context;
 use diver_padg::{Anchors, PadgConfig, SamplerConfig};
@@ -113,26 +112,4 @@ pub fn run(args: PlannerArgs) -> anyhow::Result<()> {
     let bus = diver_bus::Bus::new("planner").context("open the bus")?;
     process::serve(&bus, &mut planner, args.max_frames)?;
     Ok(())
-}
-
-/// `diver train anchors`: k-means anchors over expert trajectories (each `T·2` metres), per
-/// command when `commands` is given, written as JSON for `--anchors`.
-pub fn train_anchors_to_file(
-    trajectories: &[Vec<f32>],
-    commands: Option<&[i32]>,
-    modes: usize,
-    horizon: usize,
-    seed: u64,
-    out: &Path,
-) -> anyhow::Result<Anchors> {
-    let anchors = diver_padg::train_anchors(trajectories, commands, modes, horizon, seed)?;
-    anchors.save(out)?;
-    info!(
-        "wrote {} anchors × {} sets from {} trajectories to {}",
-        modes,
-        if anchors.per_command() { 3 } else { 1 },
-        trajectories.len(),
-        out.display()
-    );
-    Ok(anchors)
 }

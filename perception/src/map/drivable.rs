@@ -3,7 +3,7 @@
 
 use std::collections::HashMap;
 
-use diver_geom::{P2, Polyline, point_in_polygon};
+use diver_geom::{P2, point_in_polygon};
 
 use super::lanes::Lane;
 
@@ -72,14 +72,5 @@ impl DrivableArea {
             .iter()
             .copied()
             .filter(move |&i| point_in_polygon(p, &lanes[i].polygon))
-    }
-
-    /// Distance from `p` to the nearest painted lane bound among the candidate lanes.
-    pub fn marking_distance(&self, lanes: &[Lane], p: P2) -> f64 {
-        let d = |pl: &Polyline| pl.distance_to(p);
-        self.candidates(p)
-            .iter()
-            .map(|&i| d(&lanes[i].left).min(d(&lanes[i].right)))
-            .fold(f64::MAX, f64::min)
     }
 }

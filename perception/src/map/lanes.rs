@@ -73,13 +73,6 @@ impl Lane {
         })
     }
 
-    /// Width at arc length `s` of the centerline (nearest sample).
-    pub fn width_at(&self, s: f64) -> f64 {
-        let f = (s / self.centerline.length()).clamp(0.0, 1.0);
-        let i = (f * (self.widths.len() - 1) as f64).round() as usize;
-        self.widths[i.min(self.widths.len() - 1)]
-    }
-
     pub fn mean_width(&self) -> f64 {
         self.widths.iter().sum::<f64>() / self.widths.len() as f64
     }

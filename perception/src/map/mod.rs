@@ -6,7 +6,7 @@ pub mod graph;
 pub mod lanes;
 pub mod synthetic;
 
-use diver_geom::{OrientedBox, P2, Polyline, wrap_angle};
+use diver_geom::{P2, Polyline, wrap_angle};
 
 pub use drivable::DrivableArea;
 pub use graph::{Edge, LaneGraph};
@@ -84,11 +84,6 @@ impl RoadMap {
 
     pub fn is_drivable(&self, p: P2) -> bool {
         self.drivable.contains(&self.lanes, p)
-    }
-
-    /// A box is on the road when its corners and centre are.
-    pub fn box_on_road(&self, b: &OrientedBox) -> bool {
-        self.is_drivable(b.center) && b.corners().iter().all(|c| self.is_drivable(*c))
     }
 
     /// The lane that best explains a pose: holds the point, heading aligned within 90°,

@@ -185,10 +185,6 @@ impl SceneSource {
         self.slots.iter().map(|s| &s.world)
     }
 
-    pub fn expert_output(&self, i: usize) -> Option<&ExpertOutput> {
-        self.slots.get(i).and_then(|s| s.expert.as_ref())
-    }
-
     /// One frame per world for the current state (expert, sensors, tensors).
     pub fn frames(&mut self) -> Vec<SceneFrame> {
         let (scene, expert_cfg, detector) =
