@@ -12,6 +12,7 @@ mod launch;
 mod monitor;
 mod provenance;
 mod scaleout;
+mod sessions;
 mod topics_cmd;
 mod verify;
 mod wire;
@@ -195,15 +196,16 @@ fn main() -> std::process::ExitCode {
                 Some(n) => train_il_on_expert(&a, n),
                 None => provenance::for_sessions(&a.session).and_then(|p| {
                     a.provenance = Some(p);
-                    diver_rewarder::train_il(&a)
+                    diver_rewarder::train_il(&a, &sessions::RecordedSessions)
                 }),
             }
             .map(|s| println!("{s:?}")),
-            Train::Anchors(a) => diver_rewarder::train_anchors(&a)
+            Train::Anchors(a) => diver_rewarder::train_anchors(&a, &sessions::RecordedSessions)
                 .map(|p| println!("anchors written to {}", p.display())),
             Train::Grpo(mut a) => provenance::for_sessions(&a.session).and_then(|p| {
                 a.provenance = Some(p);
-                diver_rewarder::train_grpo(&a).map(|s| println!("{s:?}"))
+                diver_rewarder::train_grpo(&a, &sessions::RecordedSessions)
+                    .map(|s| println!("{s:?}"))
             }),
         },
         Command::Monitor(a) => monitor::run(a),

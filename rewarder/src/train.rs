@@ -15,7 +15,7 @@ use serde::Serialize;
 
 use crate::curves::Curves;
 use crate::learner::{ImitationKind, ImitationScene, Learner};
-use crate::session::{self, FrameSource, McapSession};
+use crate::session::{self, SessionReader};
 use crate::setup::ModelArgs;
 
 /// Imitation learns from scratch at a rate ten times the online GRPO default (5e-5); this is
@@ -126,17 +126,15 @@ fn bar(steps: u64, what: &str) -> ProgressBar {
 }
 
 fn session_frames(
+    reader: &dyn SessionReader,
     paths: &[PathBuf],
     topics: &[&str],
 ) -> anyhow::Result<Vec<(String, diver_bus::OwnedFrame)>> {
     let mut all = Vec::new();
     for p in paths {
-        let mut src = McapSession {
-            path: p.clone(),
-            topics: topics.iter().map(|t| t.to_string()).collect(),
-        };
         all.extend(
-            src.frames()
+            reader
+                .frames(p, topics)
                 .with_context(|| format!("reading {}", p.display()))?,
         );
     }
@@ -183,13 +181,13 @@ fn write_weights(learner: &Learner, out: &Path) -> anyhow::Result<PathBuf> {
     Ok(path)
 }
 
-/// `diver train il` on recorded sessions.
-pub fn train_il(args: &TrainIlArgs) -> anyhow::Result<TrainSummary> {
+/// `diver train il` on recorded sessions, read by `reader`.
+pub fn train_il(args: &TrainIlArgs, reader: &dyn SessionReader) -> anyhow::Result<TrainSummary> {
     anyhow::ensure!(
         !args.session.is_empty(),
         "train il needs --session FILE (or --expert-frames N from the diver binary)"
     );
-    let frames = session_frames(&args.session, &["scene"])?;
+    let frames = session_frames(reader, &args.session, &[diver_bus::topics::SCENE.name])?;
     let (scenes, rejected) = session::imitation_scenes(&frames);
     let mut s = train_il_on(args, scenes)?;
     s.rejected_frames += rejected;
@@ -293,9 +291,12 @@ pub fn train_il_on(
 }
 
 /// `diver train anchors`: k-means over the GTs of recorded scenes.
-pub fn train_anchors(args: &TrainAnchorsArgs) -> anyhow::Result<PathBuf> {
+pub fn train_anchors(
+    args: &TrainAnchorsArgs,
+    reader: &dyn SessionReader,
+) -> anyhow::Result<PathBuf> {
     let setup = args.model.load()?;
-    let frames = session_frames(&args.session, &["scene"])?;
+    let frames = session_frames(reader, &args.session, &[diver_bus::topics::SCENE.name])?;
     let (scenes, _) = session::imitation_scenes(&frames);
     let trajectories: Vec<Vec<f32>> = scenes.iter().map(|(s, _)| s.gt.data.clone()).collect();
     let commands: Vec<i32> = scenes.iter().map(|(s, _)| s.command).collect();
@@ -316,9 +317,13 @@ pub fn train_anchors(args: &TrainAnchorsArgs) -> anyhow::Result<PathBuf> {
 }
 
 /// `diver train grpo` on recorded sessions.
-pub fn train_grpo(args: &TrainGrpoArgs) -> anyhow::Result<TrainSummary> {
+pub fn train_grpo(
+    args: &TrainGrpoArgs,
+    reader: &dyn SessionReader,
+) -> anyhow::Result<TrainSummary> {
     let mut setup = args.model.load()?;
-    let frames = session_frames(&args.session, &["scene", "plan"])?;
+    let topics = [diver_bus::topics::SCENE.name, diver_bus::topics::PLAN.name];
+    let frames = session_frames(reader, &args.session, &topics)?;
     let (scenes, rejected_scenes) = session::imitation_scenes(&frames);
     let scenes = uniform_scenes(scenes);
     let recorded = if args.recorded_plans {
