@@ -108,6 +108,15 @@ impl PadgConfig {
     /// Strides of the image features sampled by the TrajPooler, coarse last.
     pub const FEATURE_STRIDES: [usize; 2] = [4, 8];
 
+    /// Input normalisers of the scene encoders (constants of the trained weights, so not part
+    /// of the serialised config): speeds (ego speed, agent velocities) are divided by
+    /// `SPEED_SCALE` m/s, the ego acceleration by `ACCEL_SCALE` m/s², vehicle lengths and widths by
+    /// `SIZE_SCALE` m and the agent class id by `CLASS_SCALE`. Positions use `norm.x_scale`.
+    pub const SPEED_SCALE: f32 = 10.0;
+    pub const ACCEL_SCALE: f32 = 5.0;
+    pub const SIZE_SCALE: f32 = 5.0;
+    pub const CLASS_SCALE: f32 = 10.0;
+
     /// Per-agent input width: x, y, cos yaw, sin yaw, vx, vy, length, width, class + history.
     pub fn agent_input_dim(&self) -> usize {
         9 + self.agent_hist * 4

@@ -2,6 +2,7 @@
 //! out like the `scene` topic) and its batched tensor form ([`SceneBatch`]).
 
 use candle_core::{Device, Tensor};
+use diver_bus::schema;
 
 use crate::anchors::Anchors;
 use crate::config::PadgConfig;
@@ -85,15 +86,20 @@ impl SceneInputs {
     /// Validates every shape against the config (T, H, P fixed; counts free).
     pub fn validate(&self, cfg: &PadgConfig) -> Result<()> {
         let t = Some(cfg.horizon);
-        self.agents.check("agents", &[None, Some(10)])?;
+        self.agents
+            .check(schema::scene::AGENTS.name, &[None, Some(10)])?;
         let na = Some(self.agents.shape[0]);
-        self.agent_hist
-            .check("agent_hist", &[na, Some(cfg.agent_hist), Some(3)])?;
+        self.agent_hist.check(
+            schema::scene::AGENT_HIST.name,
+            &[na, Some(cfg.agent_hist), Some(3)],
+        )?;
         let p = Some(cfg.map_points);
-        self.map_lanes.check("map_lanes", &[None, p, Some(3)])?;
-        self.map_edges.check("map_edges", &[None, p, Some(3)])?;
+        self.map_lanes
+            .check(schema::scene::MAP_LANES.name, &[None, p, Some(3)])?;
+        self.map_edges
+            .check(schema::scene::MAP_EDGES.name, &[None, p, Some(3)])?;
         self.cameras
-            .check("cameras", &[None, None, None, Some(3)])?;
+            .check(schema::scene::CAMERAS.name, &[None, None, None, Some(3)])?;
         let nc = Some(self.cameras.shape[0]);
         if self.cameras.shape[0] == 0 {
             return Err(PadgError::Input {
@@ -101,11 +107,15 @@ impl SceneInputs {
                 reason: "no camera".into(),
             });
         }
-        self.cam_k.check("cam_k", &[nc, Some(3), Some(3)])?;
-        self.cam_t.check("cam_t", &[nc, Some(4), Some(4)])?;
-        self.gt.check("gt", &[t, Some(2)])?;
-        self.ref_gts.check("ref_gts", &[None, t, Some(2)])?;
-        self.prev_plan.check("prev_plan", &[t, Some(2)])?;
+        self.cam_k
+            .check(schema::scene::CAM_K.name, &[nc, Some(3), Some(3)])?;
+        self.cam_t
+            .check(schema::scene::CAM_T.name, &[nc, Some(4), Some(4)])?;
+        self.gt.check(schema::scene::GT.name, &[t, Some(2)])?;
+        self.ref_gts
+            .check(schema::scene::REF_GTS.name, &[None, t, Some(2)])?;
+        self.prev_plan
+            .check(schema::scene::PREV_PLAN.name, &[t, Some(2)])?;
         Ok(())
     }
 
@@ -153,147 +163,27 @@ impl SceneBatch {
         anchors: &Anchors,
         device: &Device,
     ) -> Result<Self> {
-        let first = scenes.first().ok_or_else(|| PadgError::Input {
-            name: "scenes".into(),
-            reason: "empty batch".into(),
-        })?;
-        for s in scenes {
-            s.validate(cfg)?;
-            for (name, a, b) in [
-                ("agents", &s.agents.shape, &first.agents.shape),
-                ("map_lanes", &s.map_lanes.shape, &first.map_lanes.shape),
-                ("map_edges", &s.map_edges.shape, &first.map_edges.shape),
-                ("cameras", &s.cameras.shape, &first.cameras.shape),
-            ] {
-                if a != b {
-                    return Err(PadgError::Input {
-                        name: name.into(),
-                        reason: format!("shape {a:?} differs from {b:?} within the batch"),
-                    });
-                }
-            }
-        }
+        let first = check_batch(cfg, scenes)?;
         let b = scenes.len();
-        let pos = 1.0 / cfg.norm.x_scale;
-        let h = cfg.agent_hist;
-
-        let mut ego = Vec::with_capacity(b * 10);
-        for s in scenes {
-            let cmd = s.command.clamp(0, 2) as usize;
-            let mut onehot = [0.0; 3];
-            onehot[cmd] = 1.0;
-            ego.extend_from_slice(&[
-                s.ego[3] / 10.0,
-                s.ego[4] / 5.0,
-                s.ego[5],
-                s.ego[6] / 5.0,
-                s.ego[7] / 5.0,
-            ]);
-            ego.extend_from_slice(&onehot);
-            ego.extend_from_slice(&[s.target[0] * pos, s.target[1] * pos]);
-        }
-
         let na = first.agents.shape[0];
         let ad = cfg.agent_input_dim();
-        let mut agents = vec![0.0f32; b * na * ad];
-        let mut agent_valid = vec![0.0f32; b * na];
-        for (si, s) in scenes.iter().enumerate() {
-            for a in 0..na {
-                let row = &s.agents.data[a * 10..(a + 1) * 10];
-                if row[8] < 0.5 || row.iter().any(|v| !v.is_finite()) {
-                    continue;
-                }
-                agent_valid[si * na + a] = 1.0;
-                let out = &mut agents[(si * na + a) * ad..(si * na + a + 1) * ad];
-                out[..9].copy_from_slice(&[
-                    row[0] * pos,
-                    row[1] * pos,
-                    row[2].cos(),
-                    row[2].sin(),
-                    row[3] / 10.0,
-                    row[4] / 10.0,
-                    row[5] / 5.0,
-                    row[6] / 5.0,
-                    row[7] / 10.0,
-                ]);
-                for k in 0..h {
-                    let p = &s.agent_hist.data[(a * h + k) * 3..(a * h + k + 1) * 3];
-                    out[9 + k * 4..9 + (k + 1) * 4].copy_from_slice(&[
-                        p[0] * pos,
-                        p[1] * pos,
-                        p[2].cos(),
-                        p[2].sin(),
-                    ]);
-                }
-            }
-        }
-
-        let (nl, ne) = (first.map_lanes.shape[0], first.map_edges.shape[0]);
-        let np = nl + ne;
+        let np = first.map_lanes.shape[0] + first.map_edges.shape[0];
         let md = cfg.map_input_dim();
-        let pts = cfg.map_points;
-        let mut map = vec![0.0f32; b * np * md];
-        let mut map_valid = vec![0.0f32; b * np];
-        for (si, s) in scenes.iter().enumerate() {
-            for (kind, src, count) in [(0, &s.map_lanes, nl), (1, &s.map_edges, ne)] {
-                for l in 0..count {
-                    let idx = si * np + kind * nl + l;
-                    let out = &mut map[idx * md..(idx + 1) * md];
-                    let mut any = false;
-                    for p in 0..pts {
-                        let q = &src.data[(l * pts + p) * 3..(l * pts + p + 1) * 3];
-                        if q[2] > 0.5 && q[0].is_finite() && q[1].is_finite() {
-                            out[p * 3..p * 3 + 3].copy_from_slice(&[q[0] * pos, q[1] * pos, 1.0]);
-                            any = true;
-                        }
-                    }
-                    if any {
-                        out[pts * 3 + kind] = 1.0;
-                        map_valid[idx] = 1.0;
-                    }
-                }
-            }
-        }
-
         let (nc, ih, iw) = (
             first.cameras.shape[0],
             first.cameras.shape[1],
             first.cameras.shape[2],
         );
-        // NHWC u8 → NCHW f32 in [0, 1]
-        let mut images = vec![0.0f32; b * nc * 3 * ih * iw];
-        let plane = ih * iw;
-        for (si, s) in scenes.iter().enumerate() {
-            for c in 0..nc {
-                let src = &s.cameras.data[c * plane * 3..(c + 1) * plane * 3];
-                let dst = &mut images[(si * nc + c) * 3 * plane..(si * nc + c + 1) * 3 * plane];
-                for (px, rgb) in src.chunks_exact(3).enumerate() {
-                    for ch in 0..3 {
-                        dst[ch * plane + px] = f32::from(rgb[ch]) / 255.0;
-                    }
-                }
-            }
-        }
+        let ego = ego_features(cfg, scenes);
+        let (agents, agent_valid) = agent_features(cfg, scenes, na);
+        let (map, map_valid) = map_features(cfg, scenes, first);
+        let images = image_features(scenes, nc, ih * iw);
         let cameras = scenes
             .iter()
             .flat_map(|s| (0..nc).map(move |c| s.camera(c)))
             .collect();
-
-        let m = anchors.modes();
-        let t = anchors.horizon();
-        if t != cfg.horizon {
-            return Err(PadgError::Anchors(format!(
-                "anchors have {t} waypoints, model plans {}",
-                cfg.horizon
-            )));
-        }
-        let mut anchor_data = Vec::with_capacity(b * m * t * 2);
-        for s in scenes {
-            anchor_data.extend(crate::anchors::normalise(
-                anchors.for_command(s.command),
-                &cfg.norm,
-            ));
-        }
+        let anchor_data = anchor_features(cfg, scenes, anchors)?;
+        let (m, t) = (anchors.modes(), anchors.horizon());
 
         Ok(Self {
             batch: b,
@@ -313,4 +203,187 @@ impl SceneBatch {
     pub fn modes(&self) -> Result<usize> {
         Ok(self.anchors.dim(1)?)
     }
+}
+
+/// Validates every scene and that the batch agrees on the counts (NA, NL, NE, cameras); the
+/// first scene.
+fn check_batch<'a>(cfg: &PadgConfig, scenes: &'a [SceneInputs]) -> Result<&'a SceneInputs> {
+    let first = scenes.first().ok_or_else(|| PadgError::Input {
+        name: "scenes".into(),
+        reason: "empty batch".into(),
+    })?;
+    for s in scenes {
+        s.validate(cfg)?;
+        for (name, a, b) in [
+            (
+                schema::scene::AGENTS.name,
+                &s.agents.shape,
+                &first.agents.shape,
+            ),
+            (
+                schema::scene::MAP_LANES.name,
+                &s.map_lanes.shape,
+                &first.map_lanes.shape,
+            ),
+            (
+                schema::scene::MAP_EDGES.name,
+                &s.map_edges.shape,
+                &first.map_edges.shape,
+            ),
+            (
+                schema::scene::CAMERAS.name,
+                &s.cameras.shape,
+                &first.cameras.shape,
+            ),
+        ] {
+            if a != b {
+                return Err(PadgError::Input {
+                    name: name.into(),
+                    reason: format!("shape {a:?} differs from {b:?} within the batch"),
+                });
+            }
+        }
+    }
+    Ok(first)
+}
+
+/// `[B, 10]`: speed, accel, steer, length, width, the command one-hot, the target.
+fn ego_features(cfg: &PadgConfig, scenes: &[SceneInputs]) -> Vec<f32> {
+    use schema::scene::ego;
+    let pos = 1.0 / cfg.norm.x_scale;
+    let mut out = Vec::with_capacity(scenes.len() * 10);
+    for s in scenes {
+        let cmd = s.command.clamp(0, 2) as usize;
+        let mut onehot = [0.0; 3];
+        onehot[cmd] = 1.0;
+        out.extend_from_slice(&[
+            s.ego[ego::SPEED] / PadgConfig::SPEED_SCALE,
+            s.ego[ego::ACCEL] / PadgConfig::ACCEL_SCALE,
+            s.ego[ego::STEER],
+            s.ego[ego::LENGTH] / PadgConfig::SIZE_SCALE,
+            s.ego[ego::WIDTH] / PadgConfig::SIZE_SCALE,
+        ]);
+        out.extend_from_slice(&onehot);
+        out.extend_from_slice(&[s.target[0] * pos, s.target[1] * pos]);
+    }
+    out
+}
+
+/// `[B, NA, agent_input_dim]` features of the valid, finite agents (with their history) and
+/// `[B, NA]` validity.
+fn agent_features(cfg: &PadgConfig, scenes: &[SceneInputs], na: usize) -> (Vec<f32>, Vec<f32>) {
+    use schema::scene::agent;
+    let pos = 1.0 / cfg.norm.x_scale;
+    let h = cfg.agent_hist;
+    let ad = cfg.agent_input_dim();
+    let mut agents = vec![0.0f32; scenes.len() * na * ad];
+    let mut agent_valid = vec![0.0f32; scenes.len() * na];
+    for (si, s) in scenes.iter().enumerate() {
+        for a in 0..na {
+            let row = &s.agents.data[a * agent::LEN..(a + 1) * agent::LEN];
+            if row[agent::VALID] < 0.5 || row.iter().any(|v| !v.is_finite()) {
+                continue;
+            }
+            agent_valid[si * na + a] = 1.0;
+            let out = &mut agents[(si * na + a) * ad..(si * na + a + 1) * ad];
+            out[..9].copy_from_slice(&[
+                row[agent::X] * pos,
+                row[agent::Y] * pos,
+                row[agent::YAW].cos(),
+                row[agent::YAW].sin(),
+                row[agent::VX] / PadgConfig::SPEED_SCALE,
+                row[agent::VY] / PadgConfig::SPEED_SCALE,
+                row[agent::LENGTH] / PadgConfig::SIZE_SCALE,
+                row[agent::WIDTH] / PadgConfig::SIZE_SCALE,
+                row[agent::CLASS] / PadgConfig::CLASS_SCALE,
+            ]);
+            for k in 0..h {
+                let p = &s.agent_hist.data[(a * h + k) * 3..(a * h + k + 1) * 3];
+                out[9 + k * 4..9 + (k + 1) * 4].copy_from_slice(&[
+                    p[0] * pos,
+                    p[1] * pos,
+                    p[2].cos(),
+                    p[2].sin(),
+                ]);
+            }
+        }
+    }
+    (agents, agent_valid)
+}
+
+/// `[B, NL + NE, map_input_dim]` polyline features (valid points, then a lane/edge one-hot)
+/// and `[B, NL + NE]` validity.
+fn map_features(
+    cfg: &PadgConfig,
+    scenes: &[SceneInputs],
+    first: &SceneInputs,
+) -> (Vec<f32>, Vec<f32>) {
+    let pos = 1.0 / cfg.norm.x_scale;
+    let (nl, ne) = (first.map_lanes.shape[0], first.map_edges.shape[0]);
+    let np = nl + ne;
+    let md = cfg.map_input_dim();
+    let pts = cfg.map_points;
+    let mut map = vec![0.0f32; scenes.len() * np * md];
+    let mut map_valid = vec![0.0f32; scenes.len() * np];
+    for (si, s) in scenes.iter().enumerate() {
+        for (kind, src, count) in [(0, &s.map_lanes, nl), (1, &s.map_edges, ne)] {
+            for l in 0..count {
+                let idx = si * np + kind * nl + l;
+                let out = &mut map[idx * md..(idx + 1) * md];
+                let mut any = false;
+                for p in 0..pts {
+                    let q = &src.data[(l * pts + p) * 3..(l * pts + p + 1) * 3];
+                    if q[2] > 0.5 && q[0].is_finite() && q[1].is_finite() {
+                        out[p * 3..p * 3 + 3].copy_from_slice(&[q[0] * pos, q[1] * pos, 1.0]);
+                        any = true;
+                    }
+                }
+                if any {
+                    out[pts * 3 + kind] = 1.0;
+                    map_valid[idx] = 1.0;
+                }
+            }
+        }
+    }
+    (map, map_valid)
+}
+
+/// The cameras, NHWC u8 → NCHW f32 in [0, 1], `[B · NC, 3, H, W]` flattened.
+fn image_features(scenes: &[SceneInputs], nc: usize, plane: usize) -> Vec<f32> {
+    let mut images = vec![0.0f32; scenes.len() * nc * 3 * plane];
+    for (si, s) in scenes.iter().enumerate() {
+        for c in 0..nc {
+            let src = &s.cameras.data[c * plane * 3..(c + 1) * plane * 3];
+            let dst = &mut images[(si * nc + c) * 3 * plane..(si * nc + c + 1) * 3 * plane];
+            for (px, rgb) in src.chunks_exact(3).enumerate() {
+                for ch in 0..3 {
+                    dst[ch * plane + px] = f32::from(rgb[ch]) / 255.0;
+                }
+            }
+        }
+    }
+    images
+}
+
+/// `[B, M, T, 2]` normalised anchors of each scene's command.
+fn anchor_features(
+    cfg: &PadgConfig,
+    scenes: &[SceneInputs],
+    anchors: &Anchors,
+) -> Result<Vec<f32>> {
+    let (m, t) = (anchors.modes(), anchors.horizon());
+    if t != cfg.horizon {
+        return Err(PadgError::Anchors(format!(
+            "anchors have {t} waypoints, model plans {}",
+            cfg.horizon
+        )));
+    }
+    let mut out = Vec::with_capacity(scenes.len() * m * t * 2);
+    for s in scenes {
+        out.extend(crate::anchors::normalise(
+            anchors.for_command(s.command),
+            &cfg.norm,
+        ));
+    }
+    Ok(out)
 }

@@ -19,7 +19,7 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use diver_bus::{Bus, BusError, OwnedFrame, Publisher, TensorSpec, TensorsMut, topics};
+use diver_bus::{Bus, BusError, OwnedFrame, Publisher, TensorSpec, TensorsMut, schema, topics};
 use serde::Serialize;
 
 use crate::checkpoint;
@@ -28,6 +28,9 @@ use crate::ingest::{Ingest, IngestStats};
 use crate::learner::{Learner, UpdateReport};
 use crate::published::PublishedVersion;
 use crate::rewards::{self, REWARD_COLUMNS, RewardConfig};
+
+// The rewards topic schema documents the columns the reward terms fill.
+const _: () = assert!(REWARD_COLUMNS == schema::rewards::COLUMNS);
 use crate::setup::ModelArgs;
 
 /// Options of the learner process.
@@ -187,20 +190,91 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
     if let Some(p) = &args.provenance {
         learner.set_provenance(p.clone());
     }
-    let published = PublishedVersion::in_dir(&out_dir);
-
     let bus = Bus::new("rewarder")?;
-    let mut weights_pub = bus.publisher(&topics::WEIGHTS)?;
-    let mut metrics_pub = bus.publisher(&topics::METRICS)?;
+    let mut out = Outputs {
+        weights: bus.publisher(&topics::WEIGHTS)?,
+        metrics: bus.publisher(&topics::METRICS)?,
+        published: PublishedVersion::in_dir(&out_dir),
+        dir: out_dir,
+    };
     let shared = Arc::new(Shared {
         ingest: Mutex::new(Ingest::new(args.buffer, 64, setup.padg.dt)),
         arrived: Condvar::new(),
         stop: AtomicBool::new(false),
     });
+    let rx = spawn_receiver(&shared, learner.config().rewards.clone())?;
+    // A fresh version at start: the planner only accepts versions above its live one, and this
+    // aligns its weights with the learner's π_θ before the first rollout.
+    learner.bump_weights_version();
+    publish_weights(&mut out.weights, &learner, &out.published)?;
+    bus.ready()?;
+    tracing::info!(
+        step = learner.step(),
+        version = learner.weights_version(),
+        "rewarder ready"
+    );
+
+    let mut state = UpdateLoop::new(&learner, &out.dir);
+    let result = loop {
+        if bus.should_stop() || shared.stop.load(Ordering::SeqCst) {
+            break Ok(());
+        }
+        if args.max_updates.is_some_and(|m| state.updates_here >= m) {
+            break Ok(());
+        }
+        // A planner that (re)started since the last publish gets the newest weights now, from
+        // the topic's history, not only at the next publish (which waits for rollouts).
+        if let Err(e) = out.weights.update_connections() {
+            tracing::debug!(error = %e, "weights: updating connections failed");
+        }
+        let Some((batch, ingest_stats)) = take_batch(&shared, args.batch)? else {
+            continue;
+        };
+        let report = match learner.grpo_update(&batch) {
+            Ok(r) => r,
+            Err(e) => {
+                state.failed += 1;
+                tracing::warn!(error = %e, "GRPO update failed; batch dropped");
+                continue;
+            }
+        };
+        state.after_update(
+            &args,
+            &mut learner,
+            &mut out,
+            &report,
+            batch.len(),
+            ingest_stats,
+        )?;
+    };
+    shared.stop.store(true, Ordering::SeqCst);
+    let rx_result = rx
+        .join()
+        .map_err(|_| anyhow::anyhow!("receive thread panicked"))?;
+    write_checkpoint(&learner, &state.curves, &out.dir, args.keep_checkpoints)?;
+    if let Ok(ingest) = shared.ingest.lock() {
+        tracing::info!(stats = ?ingest.stats, "rewarder stopped");
+    }
+    result.and(rx_result)
+}
+
+/// Where the learner's results go: the `weights` and `metrics` topics and its directory.
+struct Outputs {
+    weights: Publisher,
+    metrics: Publisher,
+    published: PublishedVersion,
+    dir: PathBuf,
+}
+
+/// Starts the receive thread and waits until it is subscribed: the receive side must be
+/// subscribed before the rewarder announces readiness.
+fn spawn_receiver(
+    shared: &Arc<Shared>,
+    cfg: RewardConfig,
+) -> anyhow::Result<std::thread::JoinHandle<anyhow::Result<()>>> {
     let (ready_tx, ready_rx) = std::sync::mpsc::channel();
     let rx = {
-        let shared = Arc::clone(&shared);
-        let cfg = learner.config().rewards.clone();
+        let shared = Arc::clone(shared);
         std::thread::Builder::new()
             .name("rewarder-rx".into())
             .spawn(move || {
@@ -211,105 +285,111 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
             })
             .context("spawning the receive thread")?
     };
-    // The receive side must be subscribed before we announce readiness.
-    let rx_ready = ready_rx.recv_timeout(Duration::from_secs(30)).is_ok();
-    if !rx_ready {
+    if ready_rx.recv_timeout(Duration::from_secs(30)).is_err() {
         shared.stop.store(true, Ordering::SeqCst);
         return match rx.join() {
             Ok(Err(e)) => Err(e.context("receive thread failed to start")),
             _ => Err(anyhow::anyhow!("receive thread failed to start")),
         };
     }
-    // A fresh version at start: the planner only accepts versions above its live one, and this
-    // aligns its weights with the learner's π_θ before the first rollout.
-    learner.bump_weights_version();
-    publish_weights(&mut weights_pub, &learner, &published)?;
-    bus.ready()?;
-    tracing::info!(
-        step = learner.step(),
-        version = learner.weights_version(),
-        "rewarder ready"
-    );
+    Ok(rx)
+}
 
-    // A resumed run continues the session's curves from its checkpoint's step.
-    let mut curves = Curves::resume_csv(
-        &CURVE_COLUMNS,
-        &out_dir.join("metrics.csv"),
-        "step",
-        learner.step() as f64,
-    );
-    let time_offset = curves.last("time_s").unwrap_or(0.0);
-    let started = Instant::now();
-    let mut window: std::collections::VecDeque<(Instant, usize)> =
-        std::collections::VecDeque::new();
-    let mut failed = 0u64;
-    let mut updates_here = 0u64;
-    let mut last_checkpoint = Instant::now();
-    let result = loop {
-        if bus.should_stop() || shared.stop.load(Ordering::SeqCst) {
-            break Ok(());
+/// A batch of `n` rollouts (and the ingest counters at that moment), waiting up to 200 ms for
+/// the receive thread to queue them; `None` when there are not enough yet.
+fn take_batch(
+    shared: &Shared,
+    n: usize,
+) -> anyhow::Result<Option<(Vec<crate::experience::Experience>, IngestStats)>> {
+    let guard = shared
+        .ingest
+        .lock()
+        .map_err(|_| anyhow::anyhow!("ingest lock poisoned"))?;
+    let (mut guard, _) = shared
+        .arrived
+        .wait_timeout_while(guard, Duration::from_millis(200), |i| {
+            i.len() < n && !shared.stop.load(Ordering::SeqCst)
+        })
+        .map_err(|_| anyhow::anyhow!("ingest lock poisoned"))?;
+    if guard.len() < n {
+        return Ok(None);
+    }
+    Ok(Some((guard.take(n), guard.stats)))
+}
+
+/// What the update loop keeps between updates: rates, counters, the curves.
+struct UpdateLoop {
+    curves: Curves,
+    /// Time of a resumed run's last curve row: its curves go on from there.
+    time_offset: f64,
+    started: Instant,
+    window: std::collections::VecDeque<(Instant, usize)>,
+    failed: u64,
+    updates_here: u64,
+    last_checkpoint: Instant,
+}
+
+impl UpdateLoop {
+    fn new(learner: &Learner, out_dir: &Path) -> Self {
+        // A resumed run continues the session's curves from its checkpoint's step.
+        let curves = Curves::resume_csv(
+            &CURVE_COLUMNS,
+            &out_dir.join("metrics.csv"),
+            "step",
+            learner.step() as f64,
+        );
+        let time_offset = curves.last("time_s").unwrap_or(0.0);
+        UpdateLoop {
+            curves,
+            time_offset,
+            started: Instant::now(),
+            window: std::collections::VecDeque::new(),
+            failed: 0,
+            updates_here: 0,
+            last_checkpoint: Instant::now(),
         }
-        if args.max_updates.is_some_and(|m| updates_here >= m) {
-            break Ok(());
-        }
-        // A planner that (re)started since the last publish gets the newest weights now, from
-        // the topic's history, not only at the next publish (which waits for rollouts).
-        if let Err(e) = weights_pub.update_connections() {
-            tracing::debug!(error = %e, "weights: updating connections failed");
-        }
-        let (batch, ingest_stats) = {
-            let guard = shared
-                .ingest
-                .lock()
-                .map_err(|_| anyhow::anyhow!("ingest lock poisoned"))?;
-            let (mut guard, _) = shared
-                .arrived
-                .wait_timeout_while(guard, Duration::from_millis(200), |i| {
-                    i.len() < args.batch && !shared.stop.load(Ordering::SeqCst)
-                })
-                .map_err(|_| anyhow::anyhow!("ingest lock poisoned"))?;
-            if guard.len() < args.batch {
-                continue;
-            }
-            (guard.take(args.batch), guard.stats)
-        };
-        let report = match learner.grpo_update(&batch) {
-            Ok(r) => r,
-            Err(e) => {
-                failed += 1;
-                tracing::warn!(error = %e, "GRPO update failed; batch dropped");
-                continue;
-            }
-        };
-        updates_here += 1;
+    }
+
+    /// After one update of `batch` rollouts: weights (every `--publish-every`), metrics, a
+    /// curve row, and a checkpoint when one is due.
+    fn after_update(
+        &mut self,
+        args: &RewarderArgs,
+        learner: &mut Learner,
+        out: &mut Outputs,
+        report: &UpdateReport,
+        batch: usize,
+        ingest: IngestStats,
+    ) -> anyhow::Result<()> {
+        self.updates_here += 1;
         let now = Instant::now();
-        window.push_back((now, batch.len()));
-        while window.len() > 20 {
-            window.pop_front();
+        self.window.push_back((now, batch));
+        while self.window.len() > 20 {
+            self.window.pop_front();
         }
-        let (ups, sps) = rates(&window);
+        let (ups, sps) = rates(&self.window);
         if learner.step().is_multiple_of(args.publish_every.max(1)) {
             learner.bump_weights_version();
-            publish_weights(&mut weights_pub, &learner, &published)?;
+            publish_weights(&mut out.weights, learner, &out.published)?;
         }
         let metrics = Metrics {
-            update: report,
+            update: *report,
             weights_version: learner.weights_version(),
             updates_per_s: ups,
             scenes_per_s: sps,
-            failed_updates: failed,
-            ingest: ingest_stats,
+            failed_updates: self.failed,
+            ingest,
         };
         publish_json(
-            &mut metrics_pub,
+            &mut out.metrics,
             &metrics,
             learner.step(),
             learner.weights_version(),
         )?;
         let r = &report.rewards;
-        curves.push(&[
+        self.curves.push(&[
             report.step as f64,
-            time_offset + started.elapsed().as_secs_f64(),
+            self.time_offset + self.started.elapsed().as_secs_f64(),
             learner.weights_version() as f64,
             f64::from(report.loss_total),
             f64::from(report.loss_match),
@@ -327,10 +407,10 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
             ups,
         ])?;
         let by_time = args.checkpoint_every_s > 0.0
-            && last_checkpoint.elapsed().as_secs_f64() >= args.checkpoint_every_s;
+            && self.last_checkpoint.elapsed().as_secs_f64() >= args.checkpoint_every_s;
         if learner.step().is_multiple_of(args.checkpoint_every.max(1)) || by_time {
-            write_checkpoint(&learner, &curves, &out_dir, args.keep_checkpoints)?;
-            last_checkpoint = Instant::now();
+            write_checkpoint(learner, &self.curves, &out.dir, args.keep_checkpoints)?;
+            self.last_checkpoint = Instant::now();
         }
         tracing::info!(
             step = report.step,
@@ -338,22 +418,13 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
             reward = r.total,
             div = report.div.mean,
             kl = report.grpo.kl,
-            skipped = ingest_stats.skipped,
+            skipped = ingest.skipped,
             "update"
         );
-    };
-    shared.stop.store(true, Ordering::SeqCst);
-    let rx_result = rx
-        .join()
-        .map_err(|_| anyhow::anyhow!("receive thread panicked"))?;
-    write_checkpoint(&learner, &curves, &out_dir, args.keep_checkpoints)?;
-    if let Ok(ingest) = shared.ingest.lock() {
-        tracing::info!(stats = ?ingest.stats, "rewarder stopped");
+        Ok(())
     }
-    result.and(rx_result)
 }
 
-/// Updates/s and scenes/s over the recent window.
 fn rates(window: &std::collections::VecDeque<(Instant, usize)>) -> (f64, f64) {
     match (window.front(), window.back()) {
         (Some(a), Some(b)) if window.len() > 1 => {
@@ -414,9 +485,13 @@ fn publish_weights(
 ) -> anyhow::Result<()> {
     let bytes = learner.weights_safetensors()?;
     published.record(learner.weights_version())?;
-    let mut loan = publisher.loan(&[TensorSpec::u8("safetensors", &[bytes.len()])])?;
+    let mut loan = publisher.loan(&[TensorSpec::u8(
+        schema::weights::SAFETENSORS.name,
+        &[bytes.len()],
+    )])?;
     loan.header_mut().weights_version = learner.weights_version();
-    loan.u8_mut("safetensors")?.copy_from_slice(&bytes);
+    loan.u8_mut(schema::weights::SAFETENSORS.name)?
+        .copy_from_slice(&bytes);
     loan.send()?;
     tracing::info!(
         version = learner.weights_version(),
@@ -433,10 +508,10 @@ fn publish_json<T: Serialize>(
     version: u64,
 ) -> anyhow::Result<()> {
     let json = serde_json::to_vec(value)?;
-    let mut loan = publisher.loan(&[TensorSpec::u8("json", &[json.len()])])?;
+    let mut loan = publisher.loan(&[TensorSpec::u8(schema::json::JSON.name, &[json.len()])])?;
     loan.header_mut().weights_version = version;
     loan.header_mut().frame_id = step;
-    loan.u8_mut("json")?.copy_from_slice(&json);
+    loan.u8_mut(schema::json::JSON.name)?.copy_from_slice(&json);
     loan.send()?;
     Ok(())
 }
@@ -519,8 +594,8 @@ fn publish_rewards(
 ) -> anyhow::Result<()> {
     let json = serde_json::to_vec(&serde_json::json!({ "modes": rows }))?;
     let mut loan = publisher.loan(&[
-        TensorSpec::f32("rewards", &[rows.len(), REWARD_COLUMNS]),
-        TensorSpec::u8("json", &[json.len()]),
+        TensorSpec::f32(schema::rewards::REWARDS.name, &[rows.len(), REWARD_COLUMNS]),
+        TensorSpec::u8(schema::json::JSON.name, &[json.len()]),
     ])?;
     let h = loan.header_mut();
     h.frame_id = plan.frame_id;
@@ -528,8 +603,9 @@ fn publish_rewards(
     h.weights_version = plan.weights_version;
     h.sim_time_ns = plan.sim_time_ns;
     let flat: Vec<f32> = rows.iter().flat_map(|r| r.row()).collect();
-    loan.f32_mut("rewards")?.copy_from_slice(&flat);
-    loan.u8_mut("json")?.copy_from_slice(&json);
+    loan.f32_mut(schema::rewards::REWARDS.name)?
+        .copy_from_slice(&flat);
+    loan.u8_mut(schema::json::JSON.name)?.copy_from_slice(&json);
     loan.send()?;
     Ok(())
 }

@@ -111,177 +111,215 @@ fn try_build(
     let mut ids = 1000..;
     let mut next_id = move || ids.next().unwrap_or(0);
     let v = cruise_speed(&map);
-    let (ego, agents, route, start_step, recorded) = match family {
+    let placed = match family {
         Family::Recorded => return recorded(loaded, rng, &mut cfg, idx, seed),
         Family::CarFollowing | Family::EmergencyBrake => {
-            let lanes = random_chain(&map, rng, 160.0)?;
-            let path = map.path_centerline(&lanes)?;
-            let s0 = rng.random_range(3.0..10.0);
-            let ego = ego_at(&path, s0, rng.random_range(0.6..0.8) * v);
-            let lead_s = s0 + rng.random_range(18.0..30.0);
-            let mut lead = Agent::reactive(
-                next_id(),
-                &map,
-                lanes.clone(),
-                lead_s,
-                0.6 * v,
-                Idm {
-                    v0: rng.random_range(0.45..0.7) * v,
-                    ..Idm::default()
-                },
-                None,
-            )?;
-            if family == Family::EmergencyBrake {
-                if rng.random_bool(0.5) {
-                    set_brake(
-                        &mut lead,
-                        BrakeEvent {
-                            at: rng.random_range(1.0..3.0),
-                            decel: rng.random_range(5.0..7.5),
-                            to_speed: 0.0,
-                        },
-                    );
-                    lead.speed = 0.8 * v;
-                } else {
-                    lead = cut_in(
-                        &map,
-                        &lanes,
-                        &path,
-                        s0 + rng.random_range(8.0..14.0),
-                        0.7 * v,
-                        rng,
-                        next_id(),
-                    )?;
-                }
-            }
-            let mut agents = vec![lead];
-            background(&map, rng, &mut agents, &ego, 5, v, &mut next_id);
-            (
-                ego,
-                agents,
-                Route {
-                    lanes,
-                    path,
-                    speed: v,
-                },
-                0,
-                None,
-            )
+            car_following(&map, rng, v, &mut next_id, family == Family::EmergencyBrake)?
         }
-        Family::Overtaking => {
-            let lanes = random_chain(&map, rng, 180.0)?;
-            let first = lanes[0];
-            let has_free_neighbour = [map.graph.left[first], map.graph.right[first]]
-                .iter()
-                .flatten()
-                .any(|&n| chain_len(&map, &map.graph.follow(n, 120.0, |_| 0)) >= 100.0);
-            if !has_free_neighbour {
-                return None;
-            }
-            let path = map.path_centerline(&lanes)?;
-            let s0 = rng.random_range(3.0..8.0);
-            let ego = ego_at(&path, s0, 0.6 * v);
-            let slow = Agent::reactive(
-                next_id(),
-                &map,
-                lanes.clone(),
-                s0 + rng.random_range(22.0..32.0),
-                2.5,
-                Idm {
-                    v0: rng.random_range(2.0..3.5),
-                    ..Idm::default()
-                },
-                None,
-            )?;
-            let mut agents = vec![slow];
-            background(&map, rng, &mut agents, &ego, 3, v, &mut next_id);
-            (
-                ego,
-                agents,
-                Route {
-                    lanes,
-                    path,
-                    speed: v,
-                },
-                0,
-                None,
-            )
-        }
-        Family::LaneChange => {
-            let start = rng.random_range(0..map.lanes.len());
-            let neighbour = match (
-                map.graph.left[start],
-                map.graph.right[start],
-                rng.random_bool(0.5),
-            ) {
-                (Some(l), _, true) | (Some(l), None, false) => l,
-                (_, Some(r), _) => r,
-                _ => return None,
-            };
-            let tail = map.graph.follow(neighbour, 140.0, |s| s.len() / 2);
-            if map.lanes[start].length() < 40.0 || chain_len(&map, &tail) < 120.0 {
-                return None;
-            }
-            let a = &map.lanes[start].centerline;
-            let b = map.path_centerline(&tail)?;
-            let s_change = 0.35 * a.length();
-            let s_b = b.project(a.point_at(s_change)).s + 25.0;
-            let head = a.slice(0.0, s_change)?;
-            let rest = b.slice(s_b, b.length())?;
-            let path = head.concat(&rest);
-            let ego = ego_at(&path, rng.random_range(2.0..5.0), 0.7 * v);
-            let mut lanes = vec![start];
-            lanes.extend(tail);
-            let mut agents = Vec::new();
-            background(&map, rng, &mut agents, &ego, 5, v, &mut next_id);
-            (
-                ego,
-                agents,
-                Route {
-                    lanes,
-                    path,
-                    speed: v,
-                },
-                0,
-                None,
-            )
-        }
+        Family::Overtaking => overtaking(&map, rng, v, &mut next_id)?,
+        Family::LaneChange => lane_change(&map, rng, v, &mut next_id)?,
         Family::Merging | Family::GiveWay => {
-            let (ego_lanes, ego_s, other_lanes, other_s) =
-                conflict(&map, rng, family == Family::GiveWay)?;
-            let path = map.path_centerline(&ego_lanes)?;
-            let speed = 0.7 * v;
-            let ego = ego_at(&path, ego_s, speed);
-            let other = Agent::reactive(
-                next_id(),
-                &map,
-                other_lanes,
-                other_s,
-                speed,
-                Idm {
-                    v0: speed,
-                    ..Idm::default()
-                },
-                None,
-            )?;
-            let mut agents = vec![other];
-            background(&map, rng, &mut agents, &ego, 3, v, &mut next_id);
-            (
-                ego,
-                agents,
-                Route {
-                    lanes: ego_lanes,
-                    path,
-                    speed: v,
-                },
-                0,
-                None,
-            )
+            merging(&map, rng, v, &mut next_id, family == Family::GiveWay)?
         }
     };
+    let Placement { ego, agents, route } = placed;
     Some(World::new(
-        cfg, map, family, idx, seed, ego, agents, route, start_step, recorded,
+        cfg, map, family, idx, seed, ego, agents, route, 0, None,
     ))
+}
+
+/// What a synthetic family places on the map: the ego, the other vehicles and the ego's
+/// route (synthetic episodes start at step 0 without a recorded ego).
+struct Placement {
+    ego: VehicleState,
+    agents: Vec<Agent>,
+    route: Route,
+}
+
+/// Car following behind a slower lead; with `emergency`, the lead brakes hard or cuts in.
+fn car_following(
+    map: &RoadMap,
+    rng: &mut ChaCha8Rng,
+    v: f64,
+    next_id: &mut impl FnMut() -> i64,
+    emergency: bool,
+) -> Option<Placement> {
+    let lanes = random_chain(map, rng, 160.0)?;
+    let path = map.path_centerline(&lanes)?;
+    let s0 = rng.random_range(3.0..10.0);
+    let ego = ego_at(&path, s0, rng.random_range(0.6..0.8) * v);
+    let lead_s = s0 + rng.random_range(18.0..30.0);
+    let mut lead = Agent::reactive(
+        next_id(),
+        map,
+        lanes.clone(),
+        lead_s,
+        0.6 * v,
+        Idm {
+            v0: rng.random_range(0.45..0.7) * v,
+            ..Idm::default()
+        },
+        None,
+    )?;
+    if emergency {
+        if rng.random_bool(0.5) {
+            set_brake(
+                &mut lead,
+                BrakeEvent {
+                    at: rng.random_range(1.0..3.0),
+                    decel: rng.random_range(5.0..7.5),
+                    to_speed: 0.0,
+                },
+            );
+            lead.speed = 0.8 * v;
+        } else {
+            lead = cut_in(
+                map,
+                &lanes,
+                &path,
+                s0 + rng.random_range(8.0..14.0),
+                0.7 * v,
+                rng,
+                next_id(),
+            )?;
+        }
+    }
+    let mut agents = vec![lead];
+    background(map, rng, &mut agents, &ego, 5, v, next_id);
+    Some(Placement {
+        ego,
+        agents,
+        route: Route {
+            lanes,
+            path,
+            speed: v,
+        },
+    })
+}
+
+/// A slow vehicle ahead with a free neighbouring lane to pass it on.
+fn overtaking(
+    map: &RoadMap,
+    rng: &mut ChaCha8Rng,
+    v: f64,
+    next_id: &mut impl FnMut() -> i64,
+) -> Option<Placement> {
+    let lanes = random_chain(map, rng, 180.0)?;
+    let first = lanes[0];
+    let has_free_neighbour = [map.graph.left[first], map.graph.right[first]]
+        .iter()
+        .flatten()
+        .any(|&n| chain_len(map, &map.graph.follow(n, 120.0, |_| 0)) >= 100.0);
+    if !has_free_neighbour {
+        return None;
+    }
+    let path = map.path_centerline(&lanes)?;
+    let s0 = rng.random_range(3.0..8.0);
+    let ego = ego_at(&path, s0, 0.6 * v);
+    let slow = Agent::reactive(
+        next_id(),
+        map,
+        lanes.clone(),
+        s0 + rng.random_range(22.0..32.0),
+        2.5,
+        Idm {
+            v0: rng.random_range(2.0..3.5),
+            ..Idm::default()
+        },
+        None,
+    )?;
+    let mut agents = vec![slow];
+    background(map, rng, &mut agents, &ego, 3, v, next_id);
+    Some(Placement {
+        ego,
+        agents,
+        route: Route {
+            lanes,
+            path,
+            speed: v,
+        },
+    })
+}
+
+/// A route that changes into the neighbouring lane a third of the way along.
+fn lane_change(
+    map: &RoadMap,
+    rng: &mut ChaCha8Rng,
+    v: f64,
+    next_id: &mut impl FnMut() -> i64,
+) -> Option<Placement> {
+    let start = rng.random_range(0..map.lanes.len());
+    let neighbour = match (
+        map.graph.left[start],
+        map.graph.right[start],
+        rng.random_bool(0.5),
+    ) {
+        (Some(l), _, true) | (Some(l), None, false) => l,
+        (_, Some(r), _) => r,
+        _ => return None,
+    };
+    let tail = map.graph.follow(neighbour, 140.0, |s| s.len() / 2);
+    if map.lanes[start].length() < 40.0 || chain_len(map, &tail) < 120.0 {
+        return None;
+    }
+    let a = &map.lanes[start].centerline;
+    let b = map.path_centerline(&tail)?;
+    let s_change = 0.35 * a.length();
+    let s_b = b.project(a.point_at(s_change)).s + 25.0;
+    let head = a.slice(0.0, s_change)?;
+    let rest = b.slice(s_b, b.length())?;
+    let path = head.concat(&rest);
+    let ego = ego_at(&path, rng.random_range(2.0..5.0), 0.7 * v);
+    let mut lanes = vec![start];
+    lanes.extend(tail);
+    let mut agents = Vec::new();
+    background(map, rng, &mut agents, &ego, 5, v, next_id);
+    Some(Placement {
+        ego,
+        agents,
+        route: Route {
+            lanes,
+            path,
+            speed: v,
+        },
+    })
+}
+
+/// Another vehicle reaching a merge (or, with `crossing`, a crossing) at the ego's time.
+fn merging(
+    map: &RoadMap,
+    rng: &mut ChaCha8Rng,
+    v: f64,
+    next_id: &mut impl FnMut() -> i64,
+    crossing: bool,
+) -> Option<Placement> {
+    let (ego_lanes, ego_s, other_lanes, other_s) = conflict(map, rng, crossing)?;
+    let path = map.path_centerline(&ego_lanes)?;
+    let speed = 0.7 * v;
+    let ego = ego_at(&path, ego_s, speed);
+    let other = Agent::reactive(
+        next_id(),
+        map,
+        other_lanes,
+        other_s,
+        speed,
+        Idm {
+            v0: speed,
+            ..Idm::default()
+        },
+        None,
+    )?;
+    let mut agents = vec![other];
+    background(map, rng, &mut agents, &ego, 3, v, next_id);
+    Some(Placement {
+        ego,
+        agents,
+        route: Route {
+            lanes: ego_lanes,
+            path,
+            speed: v,
+        },
+    })
 }
 
 /// A recorded track taken over as the ego at step `t0`: its state there, and its logged future
