@@ -48,7 +48,7 @@ fn plan_frame(
     plan: &diver_planner::PlanOutput,
     scene: &diver_bus::FrameHeader,
 ) -> Result<OwnedFrame> {
-    let layout = FrameLayout::new(&plan_layout(plan.n_modes(), plan.horizon(), plan.steps()))?;
+    let layout = FrameLayout::new(&plan_layout(plan.n_modes(), plan.horizon(), plan.steps())?)?;
     let mut f = OwnedFrame::with_layout(&layout);
     f.header_mut().schema_id = diver_bus::topics::PLAN.schema_id;
     stamp_plan_header(f.header_mut(), plan, scene);
@@ -69,7 +69,7 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
             .is_some_and(|(_, p)| scene.weights_version < p.weights_version());
         if planner.is_none() || stale {
             let mut pa = recorded_planner_args(scene)?;
-            pa.stochastic = scene.plan_info[1] != 0;
+            pa.stochastic = scene.plan_info[diver_bus::schema::plan::info::STOCHASTIC] != 0;
             // A relative --checkpoint was relative to the launch's working directory; when it
             // is not here, the recorded weights version replaces it anyway.
             if let Some(ck) = pa.checkpoint.as_ref()
@@ -102,7 +102,10 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
         }
         let view = scene.scene.view(false)?;
         let inputs = diver_padg::scene_inputs_from_frame(&view)?;
-        let plan = p.plan(&inputs, scene.plan_info[0] as u64)?;
+        let plan = p.plan(
+            &inputs,
+            scene.plan_info[diver_bus::schema::plan::info::SEED] as u64,
+        )?;
         plan_frame(&plan, view.header())
     };
     let report = diver_recorder::verify(&args.file, &mut oracle)?;

@@ -7,7 +7,7 @@
 use std::collections::HashMap;
 
 use anyhow::{Result, anyhow};
-use diver_bus::{DType, FrameView};
+use diver_bus::{DType, FrameView, schema};
 use safetensors::tensor::{Dtype, TensorView};
 
 /// Header fields mirrored to zenoh.
@@ -44,14 +44,13 @@ fn st_dtype(d: DType) -> Dtype {
 
 /// Whether a frame is a JSON record (a single `json` u8 tensor).
 pub fn is_json(view: &FrameView<'_>) -> bool {
-    let mut it = view.tensors();
-    matches!((it.next(), it.next()), (Some(t), None) if t.name == "json" && t.dtype == DType::U8)
+    schema::json::is_json_frame(view)
 }
 
 /// Encodes a frame: (payload bytes, is_json).
 pub fn encode(view: &FrameView<'_>, meta: &WireMeta) -> Result<(Vec<u8>, bool)> {
     if is_json(view) {
-        let bytes = view.u8("json")?.data.to_vec();
+        let bytes = view.u8(schema::json::JSON.name)?.data.to_vec();
         return Ok((bytes, true));
     }
     let mut tensors = Vec::new();
@@ -146,13 +145,15 @@ mod tests {
     #[test]
     fn safetensors_round_trip() {
         let layout = FrameLayout::new(&[
-            TensorSpec::f32("gt", &[6, 2]),
-            TensorSpec::i32("command", &[1]),
+            TensorSpec::f32(schema::scene::GT.name, &[6, 2]),
+            TensorSpec::i32(schema::scene::COMMAND.name, &[1]),
         ])
         .unwrap();
         let mut f = OwnedFrame::with_layout(&layout);
-        f.f32_mut("gt").unwrap().copy_from_slice(&[2.5; 12]);
-        f.i32_mut("command").unwrap()[0] = 2;
+        f.f32_mut(schema::scene::GT.name)
+            .unwrap()
+            .copy_from_slice(&[2.5; 12]);
+        f.i32_mut(schema::scene::COMMAND.name).unwrap()[0] = 2;
         let view = f.view(true).unwrap();
         let (bytes, json) = encode(&view, &WireMeta::default()).unwrap();
         assert!(!json);

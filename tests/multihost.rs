@@ -8,7 +8,7 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use common::*;
-use diver_bus::{Bus, BusOptions, FrameLayout, OwnedFrame, TensorSpec, TensorsMut, topics};
+use diver_bus::{Bus, BusOptions, FrameLayout, OwnedFrame, TensorSpec, TensorsMut, schema, topics};
 use zenoh::Wait;
 
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
@@ -25,9 +25,13 @@ fn credentials(dir: &std::path::Path) {
 
 /// A `weights` frame in the scale-out wire form (header bytes, then payload).
 fn weights_wire(version: u64, safetensors: &[u8]) -> Vec<u8> {
-    let layout = FrameLayout::new(&[TensorSpec::u8("safetensors", &[safetensors.len()])]).unwrap();
+    let layout = FrameLayout::new(&[TensorSpec::u8(
+        schema::weights::SAFETENSORS.name,
+        &[safetensors.len()],
+    )])
+    .unwrap();
     let mut f = OwnedFrame::with_layout(&layout);
-    f.u8_mut("safetensors")
+    f.u8_mut(schema::weights::SAFETENSORS.name)
         .unwrap()
         .copy_from_slice(safetensors);
     f.header_mut().schema_id = topics::WEIGHTS.schema_id;
@@ -108,7 +112,8 @@ fn foreign_peers_are_refused_and_the_actor_checks_weights() {
     )
     .unwrap();
     let mut wpub = bus.publisher(&topics::WEIGHTS).unwrap();
-    let layout = FrameLayout::new(&[TensorSpec::u8("safetensors", &[16])]).unwrap();
+    let layout =
+        FrameLayout::new(&[TensorSpec::u8(schema::weights::SAFETENSORS.name, &[16])]).unwrap();
     let mut w = OwnedFrame::with_layout(&layout);
     w.header_mut().weights_version = 7;
     let mut scenes = bus.subscriber(&topics::SCENE).unwrap();

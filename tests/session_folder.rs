@@ -7,12 +7,12 @@ mod common;
 use std::path::Path;
 
 use common::*;
-use diver_bus::{FrameLayout, OwnedFrame, TensorSpec, TensorsMut, topics};
+use diver_bus::{FrameLayout, OwnedFrame, TensorSpec, TensorsMut, schema, topics};
 use diver_recorder::{SessionWriter, WriterOptions};
 
 /// A finished file of scene frames with sequences `seqs`, one chunk per frame.
 fn write_file(path: &Path, seqs: std::ops::Range<u64>) {
-    let layout = FrameLayout::new(&[TensorSpec::f32("ego", &[8])]).unwrap();
+    let layout = FrameLayout::new(&[TensorSpec::f32(schema::scene::EGO.name, &[8])]).unwrap();
     let opts = WriterOptions {
         foxglove: false,
         ..WriterOptions::default()
@@ -22,7 +22,7 @@ fn write_file(path: &Path, seqs: std::ops::Range<u64>) {
         let mut f = OwnedFrame::with_layout(&layout);
         f.header_mut().schema_id = topics::SCENE.schema_id;
         f.header_mut().sequence = s;
-        f.f32_mut("ego").unwrap()[0] = s as f32;
+        f.f32_mut(schema::scene::EGO.name).unwrap()[0] = s as f32;
         let t = 1_700_000_000_000_000_000 + s * 100_000_000;
         w.write_frame(&topics::SCENE, &f.view(false).unwrap(), t)
             .unwrap();

@@ -38,7 +38,7 @@ pub mod traj_pooler;
 pub mod weights;
 
 pub use anchors::{Anchors, kmeans, train_anchors};
-pub use bus_frames::scene_inputs_from_frame;
+pub use bus_frames::{scene_frame, scene_inputs_from_frame};
 pub use config::{DiffusionConfig, PadgConfig, SamplerConfig, TrajNorm};
 pub use error::{PadgError, Result};
 pub use model::{Padg, SceneContext};

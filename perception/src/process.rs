@@ -14,7 +14,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use diver_bus::{Bus, FrameHeader, FrameLayout, OwnedFrame, TensorSpec, TensorsMut, topics};
+use diver_bus::{
+    Bus, FrameHeader, FrameLayout, OwnedFrame, TensorSpec, TensorsMut, schema, topics,
+};
 use diver_geom::P2;
 
 use crate::scenarios::{Catalog, Family};
@@ -234,9 +236,9 @@ fn publish_json(
     world: usize,
     json: &[u8],
 ) -> anyhow::Result<()> {
-    let mut loan = publisher.loan(&[TensorSpec::u8("json", &[json.len()])])?;
+    let mut loan = publisher.loan(&[TensorSpec::u8(schema::json::JSON.name, &[json.len()])])?;
     loan.header_mut().frame_id = world as u64;
-    loan.u8_mut("json")?.copy_from_slice(json);
+    loan.u8_mut(schema::json::JSON.name)?.copy_from_slice(json);
     loan.send()?;
     Ok(())
 }
@@ -252,12 +254,14 @@ fn publish_map(
     let p = src.cfg.scene.p;
     let (lanes, nl, edges, ne) = world_map(&w.map, p);
     let mut loan = publisher.loan(&[
-        TensorSpec::f32("lanes", &[nl, p, 3]),
-        TensorSpec::f32("edges", &[ne, p, 3]),
+        TensorSpec::f32(schema::map::LANES.name, &[nl, p, 3]),
+        TensorSpec::f32(schema::map::EDGES.name, &[ne, p, 3]),
     ])?;
     loan.header_mut().frame_id = world as u64;
-    loan.f32_mut("lanes")?.copy_from_slice(&lanes);
-    loan.f32_mut("edges")?.copy_from_slice(&edges);
+    loan.f32_mut(schema::map::LANES.name)?
+        .copy_from_slice(&lanes);
+    loan.f32_mut(schema::map::EDGES.name)?
+        .copy_from_slice(&edges);
     loan.send()?;
     tracing::info!(world, map = %w.scene_name, lanes = nl, edges = ne, "map published");
     Ok(())
@@ -375,7 +379,7 @@ fn await_plans(
                 );
                 continue;
             }
-            let traj = frame.f32("trajectory")?;
+            let traj = frame.f32(schema::plan::TRAJECTORY.name)?;
             if traj.shape() != [horizon, 2] {
                 bail!(
                     "plan for world {w} has trajectory shape {:?}, expected [{horizon}, 2]",

@@ -3,6 +3,8 @@
 
 use std::path::Path;
 
+use diver_bus::schema;
+
 use anyhow::Context;
 use plotters::prelude::*;
 
@@ -18,9 +20,14 @@ fn get<'a>(f: &'a SceneFrame, name: &str) -> anyhow::Result<&'a [f32]> {
 
 /// Cameras side by side (top) and depth (bottom, near = bright).
 pub fn cameras_png(frame: &SceneFrame, path: &Path) -> anyhow::Result<()> {
-    let cams = frame.u8("cameras").context("frame has no cameras")?;
-    let depth = get(frame, "depth")?;
-    let shape = &frame.tensor("cameras").context("no cameras")?.shape;
+    let cams = frame
+        .u8(schema::scene::CAMERAS.name)
+        .context("frame has no cameras")?;
+    let depth = get(frame, schema::scene::DEPTH.name)?;
+    let shape = &frame
+        .tensor(schema::scene::CAMERAS.name)
+        .context("no cameras")?
+        .shape;
     let (nc, h, w) = (shape[0], shape[1], shape[2]);
     let (wp, hp) = ((w * nc) as u32 * SCALE, (2 * h) as u32 * SCALE);
     let root = BitMapBackend::new(path, (wp + (nc as u32 - 1) * 4, hp + 4)).into_drawing_area();
@@ -86,13 +93,13 @@ pub fn bev_png(frame: &SceneFrame, path: &Path) -> anyhow::Result<()> {
             .filter(|v| v.len() > 1)
             .collect())
     };
-    for l in polylines("map_lanes")? {
+    for l in polylines(schema::scene::MAP_LANES.name)? {
         chart.draw_series(std::iter::once(PathElement::new(
             l,
             RGBColor(180, 180, 180).stroke_width(1),
         )))?;
     }
-    for e in polylines("map_edges")? {
+    for e in polylines(schema::scene::MAP_EDGES.name)? {
         chart.draw_series(std::iter::once(PathElement::new(e, BLACK.stroke_width(2))))?;
     }
     let boxes = |x: f32, y: f32, yaw: f32, l: f32, w: f32| -> Vec<(f32, f32)> {
@@ -108,14 +115,14 @@ pub fn bev_png(frame: &SceneFrame, path: &Path) -> anyhow::Result<()> {
         .map(|(a, b)| pt(x + c * a * l - s * b * w, y + s * a * l + c * b * w))
         .collect()
     };
-    let agents = get(frame, "agents")?;
+    let agents = get(frame, schema::scene::AGENTS.name)?;
     for a in agents.chunks_exact(10).filter(|a| a[8] > 0.5) {
         chart.draw_series(std::iter::once(Polygon::new(
             boxes(a[0], a[1], a[2], a[5], a[6]),
             BLUE.mix(0.5).filled(),
         )))?;
     }
-    let ego = get(frame, "ego")?;
+    let ego = get(frame, schema::scene::EGO.name)?;
     chart.draw_series(std::iter::once(Polygon::new(
         boxes(0.0, 0.0, 0.0, ego[6], ego[7]),
         RED.mix(0.7).filled(),
@@ -125,9 +132,9 @@ pub fn bev_png(frame: &SceneFrame, path: &Path) -> anyhow::Result<()> {
             .chain(d.chunks_exact(2).map(|c| pt(c[0], c[1])))
             .collect()
     };
-    let refs = get(frame, "ref_gts")?;
-    let info = frame.i32("info").context("no info")?;
-    let t = frame.tensor("gt").context("no gt")?.shape[0];
+    let refs = get(frame, schema::scene::REF_GTS.name)?;
+    let info = frame.i32(schema::scene::INFO.name).context("no info")?;
+    let t = frame.tensor(schema::scene::GT.name).context("no gt")?.shape[0];
     let n_valid = info[crate::scene::frame::info::N_REF_VALID].max(0) as usize;
     for (k, r) in refs.chunks_exact(t * 2).take(n_valid).enumerate() {
         let colour = Palette99::pick(k).to_rgba();
@@ -137,9 +144,9 @@ pub fn bev_png(frame: &SceneFrame, path: &Path) -> anyhow::Result<()> {
                 .map(|c| Circle::new(pt(c[0], c[1]), 3, colour.filled())),
         )?;
     }
-    let gt = get(frame, "gt")?;
+    let gt = get(frame, schema::scene::GT.name)?;
     chart.draw_series(LineSeries::new(traj(gt), BLACK.stroke_width(3)))?;
-    let tgt = get(frame, "target")?;
+    let tgt = get(frame, schema::scene::TARGET.name)?;
     chart.draw_series(std::iter::once(Cross::new(
         pt(tgt[0], tgt[1]),
         6,

@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use diver_bus::{Bus, TensorSpec, TensorsMut, topics};
+use diver_bus::{Bus, TensorSpec, TensorsMut, schema, topics};
 use diver_perception::scene::Driver;
 use diver_perception::{PerceptionArgs, run};
 
@@ -60,22 +60,31 @@ fn frames_reach_a_reader_and_plans_drive_the_worlds() {
         else {
             panic!("no scene frame within 60 s (got {got})");
         };
-        let gt = frame.f32("gt").unwrap_or_else(|e| panic!("{e}"));
+        let gt = frame
+            .f32(schema::scene::GT.name)
+            .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(gt.shape(), &[6, 2]);
-        let cams = frame.u8("cameras").unwrap_or_else(|e| panic!("{e}"));
+        let cams = frame
+            .u8(schema::scene::CAMERAS.name)
+            .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(cams.shape()[0], 3);
         assert_eq!(
             frame
-                .f32("ref_gts")
+                .f32(schema::scene::REF_GTS.name)
                 .unwrap_or_else(|e| panic!("{e}"))
                 .shape(),
             &[6, 6, 2]
         );
         assert_eq!(
-            frame.f32("cam_t").unwrap_or_else(|e| panic!("{e}")).shape(),
+            frame
+                .f32(schema::scene::CAM_T.name)
+                .unwrap_or_else(|e| panic!("{e}"))
+                .shape(),
             &[3, 4, 4]
         );
-        let info = frame.i32("info").unwrap_or_else(|e| panic!("{e}"));
+        let info = frame
+            .i32(schema::scene::INFO.name)
+            .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(info.data[4] as u64, frame.header().frame_id);
         worlds.insert(frame.header().frame_id);
         // Answer with the GT as the chosen trajectory.
@@ -83,11 +92,11 @@ fn frames_reach_a_reader_and_plans_drive_the_worlds() {
         let (seq, world) = (frame.header().sequence, frame.header().frame_id);
         drop(frame);
         let mut loan = plans
-            .loan(&[TensorSpec::f32("trajectory", &[6, 2])])
+            .loan(&[TensorSpec::f32(schema::plan::TRAJECTORY.name, &[6, 2])])
             .unwrap_or_else(|e| panic!("{e}"));
         loan.header_mut().reply_to = seq;
         loan.header_mut().frame_id = world;
-        loan.f32_mut("trajectory")
+        loan.f32_mut(schema::plan::TRAJECTORY.name)
             .unwrap_or_else(|e| panic!("{e}"))
             .copy_from_slice(&traj);
         loan.send().unwrap_or_else(|e| panic!("{e}"));

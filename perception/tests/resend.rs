@@ -4,7 +4,7 @@
 
 use std::time::{Duration, Instant};
 
-use diver_bus::{Bus, FrameHeader, TensorSpec, TensorsMut, topics};
+use diver_bus::{Bus, FrameHeader, TensorSpec, TensorsMut, schema, topics};
 use diver_perception::scene::Driver;
 use diver_perception::{PerceptionArgs, run};
 
@@ -40,7 +40,7 @@ fn next_scene(scenes: &mut diver_bus::Subscriber, what: &str) -> (FrameHeader, V
         .unwrap_or_else(|e| panic!("{e}"))
         .unwrap_or_else(|| panic!("no {what} within 60 s"));
     let gt = frame
-        .f32("gt")
+        .f32(schema::scene::GT.name)
         .unwrap_or_else(|e| panic!("{e}"))
         .data
         .to_vec();
@@ -49,11 +49,11 @@ fn next_scene(scenes: &mut diver_bus::Subscriber, what: &str) -> (FrameHeader, V
 
 fn answer(plans: &mut diver_bus::Publisher, scene: &FrameHeader, traj: &[f32]) {
     let mut loan = plans
-        .loan(&[TensorSpec::f32("trajectory", &[6, 2])])
+        .loan(&[TensorSpec::f32(schema::plan::TRAJECTORY.name, &[6, 2])])
         .unwrap_or_else(|e| panic!("{e}"));
     loan.header_mut().reply_to = scene.sequence;
     loan.header_mut().frame_id = scene.frame_id;
-    loan.f32_mut("trajectory")
+    loan.f32_mut(schema::plan::TRAJECTORY.name)
         .unwrap_or_else(|e| panic!("{e}"))
         .copy_from_slice(traj);
     loan.send().unwrap_or_else(|e| panic!("{e}"));

@@ -159,7 +159,7 @@ impl Planner {
     }
 
     /// The seed of the frame with this scene sequence number: a pure function of the base seed
-    /// and the sequence, published in `plan_info[0]`.
+    /// and the sequence, published in `plan_info` (slot SEED).
     pub fn frame_seed(&self, scene_sequence: u64) -> u64 {
         splitmix64(self.cfg.seed ^ splitmix64(scene_sequence))
     }

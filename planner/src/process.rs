@@ -11,25 +11,20 @@ use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use diver_bus::schema::{plan, weights as weights_schema};
 use diver_bus::{Bus, BusError, Frame, Publisher, TensorSpec, TensorsMut, topics};
 use diver_padg::scene_inputs_from_frame;
 use tracing::{debug, info, warn};
 
 use crate::planner::{PlanOutput, Planner, PlannerError};
 
-/// The `plan` frame's tensor layout for M modes, T waypoints and S steps.
-pub fn plan_layout(m: usize, t: usize, s: usize) -> Vec<TensorSpec> {
-    vec![
-        TensorSpec::f32("modes", &[m, t, 2]),
-        TensorSpec::f32("scores", &[m]),
-        TensorSpec::i32("chosen", &[1]),
-        TensorSpec::f32("trajectory", &[t, 2]),
-        TensorSpec::f32("selection", &[m, 5]),
-        TensorSpec::f32("chain", &[s + 1, m, t, 2]),
-        TensorSpec::f32("log_probs", &[s, m]),
-        TensorSpec::i32("timesteps", &[s + 1]),
-        TensorSpec::i64("plan_info", &[4]),
-    ]
+/// The `plan` frame's tensor layout for M modes, T waypoints and S steps (the bus schema's).
+pub fn plan_layout(m: usize, t: usize, s: usize) -> Result<Vec<TensorSpec>, BusError> {
+    plan::layout(&plan::PlanSizes {
+        modes: m,
+        waypoints: t,
+        steps: s,
+    })
 }
 
 /// Fills the tensors of a `plan` frame (a loaned sample or an owned frame) laid out by
@@ -39,21 +34,25 @@ pub fn write_plan(
     plan: &PlanOutput,
     scene_sequence: u64,
 ) -> Result<(), diver_bus::BusError> {
-    t.f32_mut("modes")?.copy_from_slice(&plan.modes);
-    t.f32_mut("scores")?.copy_from_slice(&plan.scores);
-    t.i32_mut("chosen")?[0] = plan.chosen as i32;
-    t.f32_mut("trajectory")?.copy_from_slice(&plan.trajectory);
+    t.f32_mut(plan::MODES.name)?.copy_from_slice(&plan.modes);
+    t.f32_mut(plan::SCORES.name)?.copy_from_slice(&plan.scores);
+    t.i32_mut(plan::CHOSEN.name)?[0] = plan.chosen as i32;
+    t.f32_mut(plan::TRAJECTORY.name)?
+        .copy_from_slice(&plan.trajectory);
     let selection: Vec<f32> = plan.selection.iter().flat_map(|s| s.as_row()).collect();
-    t.f32_mut("selection")?.copy_from_slice(&selection);
-    t.f32_mut("chain")?.copy_from_slice(&plan.chain);
-    t.f32_mut("log_probs")?.copy_from_slice(&plan.log_probs);
-    t.i32_mut("timesteps")?.copy_from_slice(&plan.timesteps);
-    t.i64_mut("plan_info")?.copy_from_slice(&[
-        plan.seed as i64,
-        i64::from(plan.stochastic),
-        plan.weights_version as i64,
-        scene_sequence as i64,
-    ]);
+    t.f32_mut(plan::SELECTION.name)?.copy_from_slice(&selection);
+    t.f32_mut(plan::CHAIN.name)?.copy_from_slice(&plan.chain);
+    t.f32_mut(plan::LOG_PROBS.name)?
+        .copy_from_slice(&plan.log_probs);
+    t.i32_mut(plan::TIMESTEPS.name)?
+        .copy_from_slice(&plan.timesteps);
+    t.i64_mut(plan::PLAN_INFO.name)?
+        .copy_from_slice(&plan::plan_info(
+            plan.seed,
+            plan.stochastic,
+            plan.weights_version,
+            scene_sequence,
+        ));
     Ok(())
 }
 
@@ -75,7 +74,7 @@ pub fn publish_plan(
     plan: &PlanOutput,
     scene: &diver_bus::FrameHeader,
 ) -> Result<u64, diver_bus::BusError> {
-    let layout = plan_layout(plan.n_modes(), plan.horizon(), plan.steps());
+    let layout = plan_layout(plan.n_modes(), plan.horizon(), plan.steps())?;
     let mut loan = publisher.loan(&layout)?;
     stamp_plan_header(loan.header_mut(), plan, scene);
     write_plan(&mut loan, plan, scene.sequence)?;
@@ -92,7 +91,7 @@ pub enum SwapOutcome {
 /// Validates and applies one `weights` frame; a rejection is logged and leaves the live weights.
 pub fn handle_weights(planner: &mut Planner, frame: &Frame) -> SwapOutcome {
     let version = frame.header().weights_version;
-    let bytes = match frame.u8("safetensors") {
+    let bytes = match frame.u8(weights_schema::SAFETENSORS.name) {
         Ok(t) => t.data,
         Err(e) => {
             let reason = format!("weights v{version}: {e}");

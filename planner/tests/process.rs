@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use diver_bus::{Bus, BusOptions, Publisher, Subscriber, TensorSpec, TensorsMut, topics};
+use diver_bus::{Bus, BusOptions, Publisher, Subscriber, TensorSpec, TensorsMut, schema, topics};
 use diver_padg::synthetic::{SyntheticSizes, synthetic_scene};
 use diver_padg::{PadgConfig, SceneInputs, build_seeded, weights_to_safetensors};
 use diver_planner::{PlannerArgs, planner_from_args, process};
@@ -16,56 +16,26 @@ fn options(prefix: &str) -> BusOptions {
 }
 
 fn publish_scene(publisher: &mut Publisher, s: &SceneInputs, world: u64) {
-    let t = |name: &str, shape: &[usize]| TensorSpec::f32(name, shape);
-    let specs = [
-        t("ego", &[8]),
-        TensorSpec::i32("command", &[1]),
-        t("target", &[2]),
-        t("agents", &s.agents.shape),
-        t("agent_hist", &s.agent_hist.shape),
-        t("map_lanes", &s.map_lanes.shape),
-        t("map_edges", &s.map_edges.shape),
-        TensorSpec::u8("cameras", &s.cameras.shape),
-        t("cam_k", &s.cam_k.shape),
-        t("cam_t", &s.cam_t.shape),
-        t("gt", &s.gt.shape),
-        t("ref_gts", &s.ref_gts.shape),
-        t("prev_plan", &s.prev_plan.shape),
-        TensorSpec::i32("info", &[8]),
-    ];
-    let mut loan = publisher.loan(&specs).unwrap();
+    let sizes = diver_padg::bus_frames::scene_sizes(s);
+    let mut loan = publisher
+        .loan(&schema::scene::layout(&sizes).unwrap())
+        .unwrap();
     loan.header_mut().frame_id = world;
-    loan.f32_mut("ego").unwrap().copy_from_slice(&s.ego);
-    loan.i32_mut("command").unwrap()[0] = s.command;
-    loan.f32_mut("target").unwrap().copy_from_slice(&s.target);
-    for (name, data) in [
-        ("agents", &s.agents.data),
-        ("agent_hist", &s.agent_hist.data),
-        ("map_lanes", &s.map_lanes.data),
-        ("map_edges", &s.map_edges.data),
-        ("cam_k", &s.cam_k.data),
-        ("cam_t", &s.cam_t.data),
-        ("gt", &s.gt.data),
-        ("ref_gts", &s.ref_gts.data),
-        ("prev_plan", &s.prev_plan.data),
-    ] {
-        loan.f32_mut(name).unwrap().copy_from_slice(data);
-    }
-    loan.u8_mut("cameras")
-        .unwrap()
-        .copy_from_slice(&s.cameras.data);
-    loan.i32_mut("info")
-        .unwrap()
-        .copy_from_slice(&[0, 0, 0, 0, world as i32, 0, 0, 6]);
+    diver_padg::bus_frames::fill_scene(&mut loan, s, 6, world).unwrap();
     loan.send().unwrap();
 }
 
 fn publish_weights(publisher: &mut Publisher, bytes: &[u8], version: u64) {
     let mut loan = publisher
-        .loan(&[TensorSpec::u8("safetensors", &[bytes.len()])])
+        .loan(&[TensorSpec::u8(
+            schema::weights::SAFETENSORS.name,
+            &[bytes.len()],
+        )])
         .unwrap();
     loan.header_mut().weights_version = version;
-    loan.u8_mut("safetensors").unwrap().copy_from_slice(bytes);
+    loan.u8_mut(schema::weights::SAFETENSORS.name)
+        .unwrap()
+        .copy_from_slice(bytes);
     loan.send().unwrap();
 }
 
@@ -75,11 +45,28 @@ fn next_plan(sub: &mut Subscriber) -> (u64, Vec<i64>, Vec<f32>) {
         .recv_timeout(Duration::from_secs(20))
         .unwrap()
         .expect("a plan within 20 s");
-    let info = frame.i64("plan_info").unwrap().data.to_vec();
-    let traj = frame.f32("trajectory").unwrap().data.to_vec();
-    assert_eq!(frame.f32("modes").unwrap().shape(), &[6, 6, 2]);
-    assert_eq!(frame.f32("selection").unwrap().shape(), &[6, 5]);
-    assert_eq!(frame.f32("chain").unwrap().shape(), &[3, 6, 6, 2]);
+    let info = frame
+        .i64(schema::plan::PLAN_INFO.name)
+        .unwrap()
+        .data
+        .to_vec();
+    let traj = frame
+        .f32(schema::plan::TRAJECTORY.name)
+        .unwrap()
+        .data
+        .to_vec();
+    assert_eq!(
+        frame.f32(schema::plan::MODES.name).unwrap().shape(),
+        &[6, 6, 2]
+    );
+    assert_eq!(
+        frame.f32(schema::plan::SELECTION.name).unwrap().shape(),
+        &[6, 5]
+    );
+    assert_eq!(
+        frame.f32(schema::plan::CHAIN.name).unwrap().shape(),
+        &[3, 6, 6, 2]
+    );
     (frame.header().weights_version, info, traj)
 }
 

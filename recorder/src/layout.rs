@@ -1,7 +1,8 @@
 //! The exact channels: one MCAP channel per bus topic whose messages are the frame as received,
 //! `FrameHeader` bytes followed by the payload bytes, so replay is bit-exact and any reader can
 //! decode a frame with `struct` + numpy. The schema record carries this layout as JSON (also
-//! written out in recorder/README.md).
+//! written out in recorder/README.md), and the topic's tensors and slots as the bus schema
+//! describes them (`diver_bus::schema::describe`).
 
 use std::collections::BTreeMap;
 
@@ -77,6 +78,7 @@ pub fn layout_schema(topic: &TopicSpec) -> Vec<u8> {
             "static": topic.is_static,
             "description": topic.description,
         },
+        "tensors": diver_bus::schema::describe(topic),
     });
     // A json! value of strings and numbers always serialises.
     serde_json::to_vec_pretty(&doc).unwrap_or_default()
@@ -108,5 +110,9 @@ mod tests {
         assert_eq!(doc["topic"]["name"], "scene");
         assert_eq!(doc["header_bytes"], HEADER_BYTES);
         assert_eq!(doc["dtypes"]["4"], "|u1");
+        assert_eq!(
+            doc["tensors"]["tensors"][0]["name"],
+            diver_bus::schema::scene::EGO.name
+        );
     }
 }

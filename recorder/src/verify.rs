@@ -7,7 +7,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
-use diver_bus::{OwnedFrame, topics};
+use diver_bus::{OwnedFrame, schema, topics};
 
 use crate::error::{RecorderError, Result};
 use crate::session::{Frames, Recorded};
@@ -22,7 +22,7 @@ pub struct RecordedScene<'a> {
     /// That version's safetensors bytes (attachment `weights/v<N>.safetensors`), if recorded.
     pub weights: Option<&'a [u8]>,
     /// `plan_info` of the recorded plan: seed, stochastic (0/1), weights version, scene sequence.
-    pub plan_info: [i64; 4],
+    pub plan_info: [i64; schema::plan::info::LEN],
     /// Every metadata record of the session (launch file, seeds, model config, ...).
     pub metadata: &'a BTreeMap<String, BTreeMap<String, String>>,
 }
@@ -123,8 +123,8 @@ pub fn verify(path: &Path, oracle: &mut impl PlanOracle) -> Result<VerifyReport>
                 log_time: f.log_time,
                 source,
             })?;
-        let mut plan_info = [0i64; 4];
-        if let Ok(info) = rec_view.i64("plan_info") {
+        let mut plan_info = [0i64; schema::plan::info::LEN];
+        if let Ok(info) = rec_view.i64(schema::plan::PLAN_INFO.name) {
             for (d, s) in plan_info.iter_mut().zip(info.data) {
                 *d = *s;
             }

@@ -3,6 +3,7 @@
 //! (`ego<k>`), located by a `world → ego<k>` transform at the same timestamp; map lanes live in
 //! `world`. Everything is stamped with the message's log time, so Foxglove finds the transform.
 
+use diver_bus::schema;
 use foxglove::messages::{
     Color, CubePrimitive, FrameTransform, LinePrimitive, Point3, Pose, Quaternion, RawImage,
     SceneEntity, SceneUpdate, Timestamp, Vector3,
@@ -162,7 +163,7 @@ pub fn scene(view: &FrameView<'_>, log_time_ns: u64) -> Vec<VizMessage> {
     let world = view.header().frame_id;
     let frame = ego_frame(world);
     let mut out = Vec::new();
-    if let Ok(ego) = view.f32("ego")
+    if let Ok(ego) = view.f32(schema::scene::EGO.name)
         && ego.data.len() >= 8
     {
         let e = ego.data;
@@ -180,17 +181,17 @@ pub fn scene(view: &FrameView<'_>, log_time_ns: u64) -> Vec<VizMessage> {
         out.push(encode_proto("/tf".into(), VizKind::FrameTransform, &tf));
     }
     let mut update = SceneUpdate::default();
-    if let Ok(ego) = view.f32("ego")
+    if let Ok(ego) = view.f32(schema::scene::EGO.name)
         && ego.data.len() >= 8
     {
-        let mut ent = entity("ego", &frame, log_time_ns);
+        let mut ent = entity(schema::scene::EGO.name, &frame, log_time_ns);
         let (l, w) = (ego.data[6] as f64, ego.data[7] as f64);
         ent.cubes
             .push(cube(0.0, 0.0, 0.0, l, w, rgba(0.2, 0.5, 1.0, 0.9)));
         update.entities.push(ent);
     }
-    if let Ok(agents) = view.f32("agents") {
-        let mut ent = entity("agents", &frame, log_time_ns);
+    if let Ok(agents) = view.f32(schema::scene::AGENTS.name) {
+        let mut ent = entity(schema::scene::AGENTS.name, &frame, log_time_ns);
         for a in agents.data.chunks_exact(10).filter(|a| a[8] > 0.5) {
             let c = agent_color(a[7]);
             ent.cubes.push(cube(
@@ -204,8 +205,8 @@ pub fn scene(view: &FrameView<'_>, log_time_ns: u64) -> Vec<VizMessage> {
         }
         update.entities.push(ent);
     }
-    if let Ok(gt) = view.f32("gt") {
-        let mut ent = entity("gt", &frame, log_time_ns);
+    if let Ok(gt) = view.f32(schema::scene::GT.name) {
+        let mut ent = entity(schema::scene::GT.name, &frame, log_time_ns);
         ent.lines.push(trajectory_line(
             gt.data,
             0.05,
@@ -214,16 +215,16 @@ pub fn scene(view: &FrameView<'_>, log_time_ns: u64) -> Vec<VizMessage> {
         ));
         update.entities.push(ent);
     }
-    if let Ok(refs) = view.f32("ref_gts") {
+    if let Ok(refs) = view.f32(schema::scene::REF_GTS.name) {
         let per = refs.shape().get(1..).map(|s| s.iter().product::<usize>());
         let n_valid = view
-            .i32("info")
+            .i32(schema::scene::INFO.name)
             .ok()
             .and_then(|i| i.data.get(7).copied())
             .filter(|n| *n > 0)
             .map(|n| n as usize);
         if let Some(per) = per.filter(|p| *p > 0) {
-            let mut ent = entity("ref_gts", &frame, log_time_ns);
+            let mut ent = entity(schema::scene::REF_GTS.name, &frame, log_time_ns);
             for r in refs
                 .data
                 .chunks_exact(per)
@@ -240,7 +241,7 @@ pub fn scene(view: &FrameView<'_>, log_time_ns: u64) -> Vec<VizMessage> {
         VizKind::SceneUpdate,
         &update,
     ));
-    if let Ok(cams) = view.u8("cameras")
+    if let Ok(cams) = view.u8(schema::scene::CAMERAS.name)
         && let [nc, h, w, 3] = *cams.shape()
     {
         let bytes = h * w * 3;
@@ -318,7 +319,7 @@ fn matrix_quaternion(r: [[f64; 3]; 3]) -> Quaternion {
 /// the ego frame is the inverse: rotation Rᵀ, translation −Rᵀt.
 pub fn camera_transforms(view: &FrameView<'_>, log_time_ns: u64) -> Vec<VizMessage> {
     let world = view.header().frame_id;
-    let Ok(cam_t) = view.f32("cam_t") else {
+    let Ok(cam_t) = view.f32(schema::scene::CAM_T.name) else {
         return Vec::new();
     };
     cam_t
@@ -355,12 +356,12 @@ pub fn camera_transforms(view: &FrameView<'_>, log_time_ns: u64) -> Vec<VizMessa
 pub fn scene_lanes(view: &FrameView<'_>, log_time_ns: u64) -> Option<VizMessage> {
     let world = view.header().frame_id;
     let frame = ego_frame(world);
-    let mut ent = entity("lanes", &frame, log_time_ns);
-    if let Ok(l) = view.f32("map_lanes") {
+    let mut ent = entity(schema::map::LANES.name, &frame, log_time_ns);
+    if let Ok(l) = view.f32(schema::scene::MAP_LANES.name) {
         ent.lines
             .extend(polylines(l.data, l.shape(), 0.08, rgba(0.9, 0.9, 0.5, 0.6)));
     }
-    if let Ok(e) = view.f32("map_edges") {
+    if let Ok(e) = view.f32(schema::scene::MAP_EDGES.name) {
         ent.lines
             .extend(polylines(e.data, e.shape(), 0.12, rgba(1.0, 1.0, 1.0, 0.8)));
     }
@@ -386,14 +387,17 @@ fn score_color(t: f64) -> Color {
 /// A plan frame: the M modes as lines coloured by score, the chosen one thick and cyan.
 pub fn plan(view: &FrameView<'_>, log_time_ns: u64) -> Option<VizMessage> {
     let world = view.header().frame_id;
-    let modes = view.f32("modes").ok()?;
+    let modes = view.f32(schema::plan::MODES.name).ok()?;
     let per: usize = modes.shape().get(1..)?.iter().product();
     if per == 0 {
         return None;
     }
-    let scores = view.f32("scores").ok().map(|s| s.data.to_vec());
+    let scores = view
+        .f32(schema::plan::SCORES.name)
+        .ok()
+        .map(|s| s.data.to_vec());
     let chosen = view
-        .i32("chosen")
+        .i32(schema::plan::CHOSEN.name)
         .ok()
         .and_then(|c| c.data.first().copied())
         .and_then(|c| usize::try_from(c).ok());
@@ -407,7 +411,7 @@ pub fn plan(view: &FrameView<'_>, log_time_ns: u64) -> Option<VizMessage> {
                 })
         })
         .unwrap_or((0.0, 0.0));
-    let mut ent = entity("modes", &ego_frame(world), log_time_ns);
+    let mut ent = entity(schema::plan::MODES.name, &ego_frame(world), log_time_ns);
     for (m, xy) in modes.data.chunks_exact(per).enumerate() {
         let t = match scores.as_ref().and_then(|s| s.get(m)) {
             Some(v) if hi > lo => ((v - lo) / (hi - lo)) as f64,
@@ -437,11 +441,11 @@ pub fn plan(view: &FrameView<'_>, log_time_ns: u64) -> Option<VizMessage> {
 /// A map frame (world frame lanes and edges) as `/viz/map`.
 pub fn map(view: &FrameView<'_>, log_time_ns: u64) -> Option<VizMessage> {
     let mut ent = entity("map", WORLD_FRAME, log_time_ns);
-    if let Ok(l) = view.f32("lanes") {
+    if let Ok(l) = view.f32(schema::map::LANES.name) {
         ent.lines
             .extend(polylines(l.data, l.shape(), 0.1, rgba(0.9, 0.9, 0.5, 0.6)));
     }
-    if let Ok(e) = view.f32("edges") {
+    if let Ok(e) = view.f32(schema::map::EDGES.name) {
         ent.lines
             .extend(polylines(e.data, e.shape(), 0.15, rgba(1.0, 1.0, 1.0, 0.9)));
     }
@@ -477,7 +481,7 @@ pub const REWARD_TERMS: [&str; 6] = ["r_div", "r_safe", "r_tc", "r_lk", "r_pdms"
 /// A rewards frame as JSON for plotting: per-term means over modes, per-mode rows, summary.
 pub fn rewards(view: &FrameView<'_>) -> Option<VizMessage> {
     let mut doc = header_fields(view);
-    if let Ok(r) = view.f32("rewards") {
+    if let Ok(r) = view.f32(schema::rewards::REWARDS.name) {
         let rows: Vec<&[f32]> = r.data.chunks_exact(REWARD_TERMS.len()).collect();
         let n = rows.len().max(1) as f64;
         let mut mean = serde_json::Map::new();
@@ -488,7 +492,7 @@ pub fn rewards(view: &FrameView<'_>) -> Option<VizMessage> {
         doc["mean"] = Value::Object(mean);
         doc["modes"] = json!(rows);
     }
-    if let Some(s) = json_tensor(view, "json") {
+    if let Some(s) = json_tensor(view, schema::json::JSON.name) {
         doc["summary"] = s;
     }
     json_message("/plot/rewards", &doc)
@@ -497,7 +501,7 @@ pub fn rewards(view: &FrameView<'_>) -> Option<VizMessage> {
 /// A JSON-carrying frame (metrics, episode) as `/plot/<topic>`, with the header fields added.
 pub fn json_frame(view: &FrameView<'_>, topic: &str) -> Option<VizMessage> {
     let mut doc = header_fields(view);
-    match json_tensor(view, "json")? {
+    match json_tensor(view, schema::json::JSON.name)? {
         Value::Object(map) => {
             for (k, v) in map {
                 doc[k] = v;

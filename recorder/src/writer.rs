@@ -9,7 +9,7 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use diver_bus::{FrameView, OwnedFrame, TopicSpec, topics};
+use diver_bus::{FrameView, OwnedFrame, TopicSpec, schema, topics};
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{Attachment, WriteOptions};
 
@@ -288,7 +288,7 @@ impl SessionWriter {
             n if n == topics::WEIGHTS.name => {
                 let version = view.header().weights_version;
                 if self.weights_attached.insert(version)
-                    && let Ok(bytes) = view.u8("safetensors")
+                    && let Ok(bytes) = view.u8(schema::weights::SAFETENSORS.name)
                 {
                     self.attach(
                         &weights_attachment_name(version),
@@ -300,7 +300,7 @@ impl SessionWriter {
                 }
             }
             n if n == topics::CONFIG.name => {
-                if let Ok(json) = view.u8("json") {
+                if let Ok(json) = view.u8(schema::json::JSON.name) {
                     let fields = config_metadata(json.data);
                     self.write_metadata(META_CONFIG, fields.clone())?;
                     self.last_config = Some(fields);

@@ -6,6 +6,8 @@ mod common;
 use std::collections::BTreeMap;
 use std::path::Path;
 
+use diver_bus::schema;
+
 use common::*;
 use diver_bus::topics;
 use diver_recorder::reader::{Item, McapFileReader};
@@ -107,9 +109,17 @@ fn foxglove_channels_decode_with_prost() {
                     "foxglove.SceneUpdate" => {
                         let u = foxglove::messages::SceneUpdate::decode(data.as_slice()).unwrap();
                         if topic.ends_with("/scene") {
-                            let agents = u.entities.iter().find(|e| e.id == "agents").unwrap();
+                            let agents = u
+                                .entities
+                                .iter()
+                                .find(|e| e.id == schema::scene::AGENTS.name)
+                                .unwrap();
                             assert_eq!(agents.cubes.len(), 3, "only valid agents");
-                            let refs = u.entities.iter().find(|e| e.id == "ref_gts").unwrap();
+                            let refs = u
+                                .entities
+                                .iter()
+                                .find(|e| e.id == schema::scene::REF_GTS.name)
+                                .unwrap();
                             assert_eq!(refs.lines.len(), 6);
                         }
                         if topic.ends_with("/plan") {
@@ -279,7 +289,11 @@ fn verify_reproduces_recorded_plans_and_catches_a_different_planner() {
                 "weights"
             );
             anyhow::ensure!(s.metadata["diver.config"].contains_key("seeds"), "config");
-            Ok(plan_for(s.scene, s.weights_version, s.plan_info[0]))
+            Ok(plan_for(
+                s.scene,
+                s.weights_version,
+                s.plan_info[diver_bus::schema::plan::info::SEED],
+            ))
         };
     let report = diver_recorder::verify(&path, &mut same).unwrap();
     assert_eq!(report.frames_compared, scenes);
@@ -287,7 +301,11 @@ fn verify_reproduces_recorded_plans_and_catches_a_different_planner() {
     assert_eq!(report.weights_versions, [1, 2]);
     let mut other =
         |s: &diver_recorder::RecordedScene<'_>| -> anyhow::Result<diver_bus::OwnedFrame> {
-            Ok(plan_for(s.scene, s.weights_version, s.plan_info[0] + 1))
+            Ok(plan_for(
+                s.scene,
+                s.weights_version,
+                s.plan_info[diver_bus::schema::plan::info::SEED] + 1,
+            ))
         };
     let report = diver_recorder::verify(&path, &mut other).unwrap();
     assert_eq!(report.mismatches, scenes);

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use common::*;
 use diver_bus::{
-    Bus, BusOptions, FrameLayout, OwnedFrame, PREFIX_ENV, TensorSpec, TensorsMut, topics,
+    Bus, BusOptions, FrameLayout, OwnedFrame, PREFIX_ENV, TensorSpec, TensorsMut, schema, topics,
 };
 use diver_recorder::{SessionWriter, WriterOptions};
 
@@ -16,18 +16,18 @@ const FRAMES: u64 = 1500;
 
 fn big_scene(seq: u64) -> OwnedFrame {
     let layout = FrameLayout::new(&[
-        TensorSpec::f32("ego", &[8]),
-        TensorSpec::f32("agents", &[32, 10]),
-        TensorSpec::f32("agent_hist", &[32, 5, 3]),
-        TensorSpec::f32("map_lanes", &[16, 20, 3]),
-        TensorSpec::f32("map_edges", &[16, 20, 3]),
-        TensorSpec::u8("cameras", &[3, 48, 96, 3]),
-        TensorSpec::f32("depth", &[3, 48, 96]),
-        TensorSpec::f32("cam_k", &[3, 3, 3]),
-        TensorSpec::f32("cam_t", &[3, 4, 4]),
-        TensorSpec::f32("gt", &[6, 2]),
-        TensorSpec::f32("ref_gts", &[6, 6, 2]),
-        TensorSpec::i32("info", &[8]),
+        TensorSpec::f32(schema::scene::EGO.name, &[8]),
+        TensorSpec::f32(schema::scene::AGENTS.name, &[32, 10]),
+        TensorSpec::f32(schema::scene::AGENT_HIST.name, &[32, 5, 3]),
+        TensorSpec::f32(schema::scene::MAP_LANES.name, &[16, 20, 3]),
+        TensorSpec::f32(schema::scene::MAP_EDGES.name, &[16, 20, 3]),
+        TensorSpec::u8(schema::scene::CAMERAS.name, &[3, 48, 96, 3]),
+        TensorSpec::f32(schema::scene::DEPTH.name, &[3, 48, 96]),
+        TensorSpec::f32(schema::scene::CAM_K.name, &[3, 3, 3]),
+        TensorSpec::f32(schema::scene::CAM_T.name, &[3, 4, 4]),
+        TensorSpec::f32(schema::scene::GT.name, &[6, 2]),
+        TensorSpec::f32(schema::scene::REF_GTS.name, &[6, 6, 2]),
+        TensorSpec::i32(schema::scene::INFO.name, &[8]),
     ])
     .unwrap();
     let mut f = OwnedFrame::with_layout(&layout);
@@ -35,15 +35,25 @@ fn big_scene(seq: u64) -> OwnedFrame {
     f.header_mut().sequence = seq;
     f.header_mut().frame_id = seq % 4;
     // Semantic renders: flat colour regions (compress like the real ones), depth a ramp.
-    for (i, px) in f.u8_mut("cameras").unwrap().iter_mut().enumerate() {
+    for (i, px) in f
+        .u8_mut(schema::scene::CAMERAS.name)
+        .unwrap()
+        .iter_mut()
+        .enumerate()
+    {
         *px = [40u8, 200, 90, 128][((i / 3 / 96 + seq as usize) / 12) % 4];
     }
-    for (i, d) in f.f32_mut("depth").unwrap().iter_mut().enumerate() {
+    for (i, d) in f
+        .f32_mut(schema::scene::DEPTH.name)
+        .unwrap()
+        .iter_mut()
+        .enumerate()
+    {
         // Sensor-like noise in the low bits, different in every frame.
         let noise = ((i as u64 * 2_654_435_761 + seq * 97) % 1000) as f32 * 1e-3;
         *d = 2.0 + (i % 96) as f32 * 0.25 + noise;
     }
-    f.f32_mut("ego")
+    f.f32_mut(schema::scene::EGO.name)
         .unwrap()
         .copy_from_slice(&[seq as f32, 0.0, 0.0, 5.0, 0.0, 0.0, 4.5, 1.9]);
     f

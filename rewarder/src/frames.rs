@@ -1,61 +1,15 @@
 //! Writing scene and plan frames in the bus layout from host data: the inverse of
 //! [`crate::scene::scene_inputs`] and [`crate::experience::Experience::from_rollout`]. Used by
 //! tests, the benchmark's ingest path and offline tools that need frames without perception.
+//! Both layouts are the bus schema's (`diver_bus::schema`), the ones perception and the
+//! planner send.
 
-use diver_bus::{BusError, FrameLayout, OwnedFrame, TensorSpec, TensorsMut};
-use diver_padg::SceneInputs;
+use diver_bus::schema::plan;
+use diver_bus::{BusError, FrameLayout, OwnedFrame, TensorsMut};
 
-/// A `scene` frame with sequence `seq` for world `frame_id`.
-pub fn scene_frame(
-    s: &SceneInputs,
-    n_ref_valid: usize,
-    seq: u64,
-    frame_id: u64,
-) -> Result<OwnedFrame, BusError> {
-    let specs = [
-        TensorSpec::f32("ego", &[8]),
-        TensorSpec::i32("command", &[1]),
-        TensorSpec::f32("target", &[2]),
-        TensorSpec::f32("agents", &s.agents.shape),
-        TensorSpec::f32("agent_hist", &s.agent_hist.shape),
-        TensorSpec::f32("map_lanes", &s.map_lanes.shape),
-        TensorSpec::f32("map_edges", &s.map_edges.shape),
-        TensorSpec::u8("cameras", &s.cameras.shape),
-        TensorSpec::f32("cam_k", &s.cam_k.shape),
-        TensorSpec::f32("cam_t", &s.cam_t.shape),
-        TensorSpec::f32("gt", &s.gt.shape),
-        TensorSpec::f32("ref_gts", &s.ref_gts.shape),
-        TensorSpec::f32("prev_plan", &s.prev_plan.shape),
-        TensorSpec::i32("info", &[8]),
-    ];
-    let mut f = OwnedFrame::with_layout(&FrameLayout::new(&specs)?);
-    f.header_mut().schema_id = diver_bus::topics::SCENE.schema_id;
-    f.header_mut().sequence = seq;
-    f.header_mut().frame_id = frame_id;
-    f.header_mut().reply_to = u64::MAX;
-    f.f32_mut("ego")?.copy_from_slice(&s.ego);
-    f.i32_mut("command")?[0] = s.command;
-    f.f32_mut("target")?.copy_from_slice(&s.target);
-    for (name, t) in [
-        ("agents", &s.agents),
-        ("agent_hist", &s.agent_hist),
-        ("map_lanes", &s.map_lanes),
-        ("map_edges", &s.map_edges),
-        ("cam_k", &s.cam_k),
-        ("cam_t", &s.cam_t),
-        ("gt", &s.gt),
-        ("ref_gts", &s.ref_gts),
-        ("prev_plan", &s.prev_plan),
-    ] {
-        f.f32_mut(name)?.copy_from_slice(&t.data);
-    }
-    f.u8_mut("cameras")?.copy_from_slice(&s.cameras.data);
-    let info = f.i32_mut("info")?;
-    info[4] = frame_id as i32;
-    info[5] = i32::from(s.prev_plan_valid);
-    info[7] = n_ref_valid as i32;
-    Ok(f)
-}
+/// A `scene` frame with sequence `seq` for world `frame_id` (padg's writer, shared with the
+/// planner's tests).
+pub use diver_padg::scene_frame;
 
 /// The parts of a `plan` frame the learner reads.
 #[derive(Debug, Clone, Copy)]
@@ -71,40 +25,53 @@ pub struct PlanParts<'a> {
     pub weights_version: u64,
 }
 
-/// A `plan` frame answering scene `scene_seq` of world `frame_id`.
+/// A `plan` frame answering scene `scene_seq` of world `frame_id`: the executed mode is mode 0,
+/// scores and selection criteria are zero (the learner reads neither), sampled stochastically.
 pub fn plan_frame(
     p: &PlanParts<'_>,
     seq: u64,
     scene_seq: u64,
     frame_id: u64,
 ) -> Result<OwnedFrame, BusError> {
-    let s = p.timesteps.len().saturating_sub(1);
-    let specs = [
-        TensorSpec::f32("modes", &[p.m, p.t, 2]),
-        TensorSpec::f32("scores", &[p.m]),
-        TensorSpec::i32("chosen", &[1]),
-        TensorSpec::f32("trajectory", &[p.t, 2]),
-        TensorSpec::f32("chain", &[s + 1, p.m, p.t, 2]),
-        TensorSpec::f32("log_probs", &[s, p.m]),
-        TensorSpec::i32("timesteps", &[s + 1]),
-        TensorSpec::i64("plan_info", &[4]),
-    ];
-    let mut f = OwnedFrame::with_layout(&FrameLayout::new(&specs)?);
+    let sizes = plan::PlanSizes {
+        modes: p.m,
+        waypoints: p.t,
+        steps: p.timesteps.len().saturating_sub(1),
+    };
+    let mut f = OwnedFrame::with_layout(&FrameLayout::new(&plan::layout(&sizes)?)?);
     let h = f.header_mut();
     h.schema_id = diver_bus::topics::PLAN.schema_id;
     h.sequence = seq;
     h.frame_id = frame_id;
     h.reply_to = scene_seq;
     h.weights_version = p.weights_version;
-    f.f32_mut("modes")?.copy_from_slice(p.modes);
-    f.f32_mut("trajectory")?
-        .copy_from_slice(&p.modes[..p.t * 2]);
-    f.f32_mut("chain")?.copy_from_slice(p.chain);
-    f.f32_mut("log_probs")?.copy_from_slice(p.log_probs);
-    for (d, t) in f.i32_mut("timesteps")?.iter_mut().zip(p.timesteps) {
+    let copy = |dst: &mut [f32], src: &[f32], name: &str| {
+        if dst.len() != src.len() {
+            return Err(BusError::BadSpec {
+                name: name.to_string(),
+                why: format!("{} values for a tensor of {}", src.len(), dst.len()),
+            });
+        }
+        dst.copy_from_slice(src);
+        Ok(())
+    };
+    copy(f.f32_mut(plan::MODES.name)?, p.modes, plan::MODES.name)?;
+    let first = p.modes.get(..p.t * 2).unwrap_or(&[]);
+    copy(
+        f.f32_mut(plan::TRAJECTORY.name)?,
+        first,
+        plan::TRAJECTORY.name,
+    )?;
+    copy(f.f32_mut(plan::CHAIN.name)?, p.chain, plan::CHAIN.name)?;
+    copy(
+        f.f32_mut(plan::LOG_PROBS.name)?,
+        p.log_probs,
+        plan::LOG_PROBS.name,
+    )?;
+    for (d, t) in f.i32_mut(plan::TIMESTEPS.name)?.iter_mut().zip(p.timesteps) {
         *d = *t as i32;
     }
-    f.i64_mut("plan_info")?
-        .copy_from_slice(&[0, 1, p.weights_version as i64, scene_seq as i64]);
+    f.i64_mut(plan::PLAN_INFO.name)?
+        .copy_from_slice(&plan::plan_info(0, true, p.weights_version, scene_seq));
     Ok(f)
 }

@@ -1,7 +1,8 @@
 //! One rollout as the learner sees it: a scene frame and the plan frame that answers it, copied
-//! out of shared memory, validated (finite values, shapes, pairing) and read into plain vectors.
+//! out of shared memory, validated (finite values, pairing here; shapes by the bus schema's
+//! checks) and read into plain vectors.
 
-use diver_bus::{FrameView, OwnedFrame};
+use diver_bus::{FrameView, OwnedFrame, schema};
 
 use crate::geometry::Point;
 
@@ -61,7 +62,7 @@ fn shape_err(which: &'static str) -> impl FnOnce(diver_bus::BusError) -> Rollout
 
 impl Rollout {
     /// Checks pairing (plan.reply_to = scene sequence, same frame id), finiteness of every float
-    /// and the shapes the learner relies on.
+    /// and the shapes the learner relies on (`schema::plan::check`, `schema::scene::check`).
     pub fn new(scene: OwnedFrame, plan: OwnedFrame) -> Result<Self> {
         let (sh, ph) = (scene.header(), plan.header());
         if ph.reply_to != sh.sequence || ph.frame_id != sh.frame_id {
@@ -75,52 +76,18 @@ impl Rollout {
         let dims = {
             let s = view(&scene, "scene")?;
             let p = view(&plan, "plan")?;
-            let modes = p.f32("modes").map_err(shape_err("plan"))?;
-            modes
-                .expect_shape("modes", &[None, None, Some(2)])
-                .map_err(shape_err("plan"))?;
-            let (m, t) = (modes.shape()[0], modes.shape()[1]);
-            let chain = p.f32("chain").map_err(shape_err("plan"))?;
-            chain
-                .expect_shape("chain", &[None, Some(m), Some(t), Some(2)])
-                .map_err(shape_err("plan"))?;
-            let steps = chain.shape()[0]
-                .checked_sub(1)
-                .filter(|s| *s > 0)
-                .ok_or_else(|| RolloutError::Inconsistent("chain has no denoising step".into()))?;
-            p.f32("log_probs")
-                .and_then(|l| l.expect_shape("log_probs", &[Some(steps), Some(m)]))
-                .map_err(shape_err("plan"))?;
-            p.i32("timesteps")
-                .and_then(|l| l.expect_shape("timesteps", &[Some(steps + 1)]))
-                .map_err(shape_err("plan"))?;
-            let checks: [(&str, &[Option<usize>]); 8] = [
-                ("ego", &[Some(8)]),
-                ("target", &[Some(2)]),
-                ("agents", &[None, Some(10)]),
-                ("map_lanes", &[None, None, Some(3)]),
-                ("map_edges", &[None, None, Some(3)]),
-                ("gt", &[Some(t), Some(2)]),
-                ("ref_gts", &[None, Some(t), Some(2)]),
-                ("prev_plan", &[Some(t), Some(2)]),
-            ];
-            for (name, shape) in checks {
-                s.f32(name)
-                    .and_then(|v| v.expect_shape(name, shape))
-                    .map_err(shape_err("scene"))?;
-            }
-            s.i32("info")
-                .and_then(|v| v.expect_shape("info", &[Some(8)]))
-                .map_err(shape_err("scene"))?;
-            if m < 2 {
+            let sizes = schema::plan::check(&p).map_err(shape_err("plan"))?;
+            schema::scene::check(&s, sizes.waypoints).map_err(shape_err("scene"))?;
+            if sizes.modes < 2 {
                 return Err(RolloutError::Inconsistent(format!(
-                    "{m} modes: a group needs at least 2"
+                    "{} modes: a group needs at least 2",
+                    sizes.modes
                 )));
             }
             RolloutDims {
-                modes: m,
-                waypoints: t,
-                steps,
+                modes: sizes.modes,
+                waypoints: sizes.waypoints,
+                steps: sizes.steps,
             }
         };
         Ok(Self { scene, plan, dims })
@@ -147,7 +114,7 @@ impl Rollout {
 
     /// The M planned modes (metres, ego frame).
     pub fn modes(&self) -> Result<Vec<Vec<Point>>> {
-        let flat = self.plan_f32("modes")?;
+        let flat = self.plan_f32(schema::plan::MODES.name)?;
         Ok(flat
             .chunks_exact(2 * self.dims.waypoints)
             .map(|m| m.chunks_exact(2).map(|p| [p[0], p[1]]).collect())
@@ -156,19 +123,19 @@ impl Rollout {
 
     /// The denoising chain x_T … x_0, [S+1, M, T, 2] flattened (normalised units).
     pub fn chain(&self) -> Result<Vec<f32>> {
-        self.plan_f32("chain")
+        self.plan_f32(schema::plan::CHAIN.name)
     }
 
     /// Per-step log-probs under the planner's weights, [S, M] flattened.
     pub fn log_probs(&self) -> Result<Vec<f32>> {
-        self.plan_f32("log_probs")
+        self.plan_f32(schema::plan::LOG_PROBS.name)
     }
 
     /// Diffusion timesteps of the chain, [S+1].
     pub fn timesteps(&self) -> Result<Vec<i32>> {
         Ok(self
             .plan_view()?
-            .i32("timesteps")
+            .i32(schema::plan::TIMESTEPS.name)
             .map_err(shape_err("plan"))?
             .data
             .to_vec())

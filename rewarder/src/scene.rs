@@ -1,7 +1,6 @@
 //! Scene frames → the model's bus-free inputs (`diver_padg::SceneInputs`) and the rewards' view
 //! of the scene ([`RewardScene`]).
 
-use diver_bus::{BusError, FrameView};
 use diver_padg::{HostTensor, SceneInputs};
 
 use crate::geometry::{Agent, OrientedBox, Point};
@@ -11,11 +10,9 @@ use crate::rewards::RewardScene;
 /// learner and planner read frames identically).
 pub use diver_padg::scene_inputs_from_frame as scene_inputs;
 
-/// Number of valid reference GTs of a scene frame (`info[7]`), bounded by the tensor.
-pub fn n_ref_valid(v: &FrameView<'_>) -> Result<usize, BusError> {
-    let k = v.f32("ref_gts")?.shape().first().copied().unwrap_or(0);
-    Ok(usize::try_from(v.i32("info")?.data[7]).unwrap_or(0).min(k))
-}
+/// Number of valid reference GTs of a scene frame (`info` slot N_REF_VALID), bounded by the
+/// tensor.
+pub use diver_bus::schema::scene::n_ref_valid;
 
 /// Valid points of each `[N, P, 3]` (x, y, valid) polyline; empty polylines dropped.
 fn polylines(t: &HostTensor<f32>) -> Vec<Vec<Point>> {

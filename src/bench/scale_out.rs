@@ -17,7 +17,9 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow};
-use diver_bus::{Bus, BusOptions, FrameHeader, FrameLayout, OwnedFrame, TensorsMut, topics};
+use diver_bus::{
+    Bus, BusOptions, FrameHeader, FrameLayout, OwnedFrame, TensorsMut, schema, topics,
+};
 use zenoh::Wait;
 
 use crate::scaleout::wire;
@@ -76,7 +78,7 @@ fn make_rollouts(n: usize) -> Result<Rollouts> {
     ])?;
     let scenes = diver_perception::process::expert_frames(&cli.args, 16, |_| {})
         .context("expert scene frames (is DIVER_DATA set?)")?;
-    let layout = FrameLayout::new(&diver_planner::process::plan_layout(20, 6, 2))?;
+    let layout = FrameLayout::new(&diver_planner::process::plan_layout(20, 6, 2)?)?;
     let mut rng = 0x2545_f491_4f6c_dd1du64;
     let mut pairs = Vec::with_capacity(n);
     for i in 0..n {
@@ -93,7 +95,7 @@ fn make_rollouts(n: usize) -> Result<Rollouts> {
             "trajectory",
             "selection",
             "chain",
-            "log_probs",
+            schema::plan::LOG_PROBS.name,
         ] {
             for v in plan.f32_mut(name)? {
                 rng ^= rng << 13;
@@ -102,7 +104,8 @@ fn make_rollouts(n: usize) -> Result<Rollouts> {
                 *v = (rng >> 40) as f32 / (1u64 << 24) as f32 * 10.0 - 5.0;
             }
         }
-        plan.i32_mut("timesteps")?.copy_from_slice(&[10, 5, 0]);
+        plan.i32_mut(schema::plan::TIMESTEPS.name)?
+            .copy_from_slice(&[10, 5, 0]);
         let ph = plan.header_mut();
         ph.schema_id = topics::PLAN.schema_id;
         ph.sequence = i as u64;
@@ -475,9 +478,14 @@ fn fanout(
     }
     let bus = bus_at(&lp, "bench-learner")?;
     let mut wp = bus.publisher(&topics::WEIGHTS)?;
-    let layout = FrameLayout::new(&[diver_bus::TensorSpec::u8("safetensors", &[weights.len()])])?;
+    let layout = FrameLayout::new(&[diver_bus::TensorSpec::u8(
+        schema::weights::SAFETENSORS.name,
+        &[weights.len()],
+    )])?;
     let mut frame = OwnedFrame::with_layout(&layout);
-    frame.u8_mut("safetensors")?.copy_from_slice(weights);
+    frame
+        .u8_mut(schema::weights::SAFETENSORS.name)?
+        .copy_from_slice(weights);
     let mut version = first_version;
     let mut send = |v: u64| -> Result<()> {
         let mut h = *frame.header();

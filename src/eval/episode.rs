@@ -5,6 +5,7 @@
 //! selection as the executed plan.
 
 use anyhow::Context;
+use diver_bus::schema;
 use diver_geom::metrics::{
     DivReport, collision_rate_at, collisions_per_step, div_report, ego_boxes, l2_at, step_at,
 };
@@ -159,7 +160,9 @@ fn host_f32(frame: &SceneFrame, name: &str) -> anyhow::Result<HostTensor<f32>> {
 
 /// The model inputs of a scene frame: the fields `scene_inputs_from_frame` reads off the bus.
 pub fn scene_inputs(frame: &SceneFrame) -> anyhow::Result<SceneInputs> {
-    let ego_v = frame.f32("ego").context("scene frame: ego")?;
+    let ego_v = frame
+        .f32(schema::scene::EGO.name)
+        .context("scene frame: ego")?;
     let mut ego = [0f32; 8];
     anyhow::ensure!(
         ego_v.len() == 8,
@@ -167,14 +170,20 @@ pub fn scene_inputs(frame: &SceneFrame) -> anyhow::Result<SceneInputs> {
         ego_v.len()
     );
     ego.copy_from_slice(ego_v);
-    let target = frame.f32("target").context("scene frame: target")?;
+    let target = frame
+        .f32(schema::scene::TARGET.name)
+        .context("scene frame: target")?;
     anyhow::ensure!(target.len() == 2, "scene frame: target");
     let command = frame
-        .i32("command")
+        .i32(schema::scene::COMMAND.name)
         .and_then(|c| c.first().copied())
         .context("scene frame: command")?;
-    let info = frame.i32("info").context("scene frame: info")?;
-    let cams = frame.tensor("cameras").context("scene frame: cameras")?;
+    let info = frame
+        .i32(schema::scene::INFO.name)
+        .context("scene frame: info")?;
+    let cams = frame
+        .tensor(schema::scene::CAMERAS.name)
+        .context("scene frame: cameras")?;
     let TensorData::U8(rgb) = &cams.data else {
         anyhow::bail!("scene tensor cameras is not u8");
     };
@@ -182,16 +191,16 @@ pub fn scene_inputs(frame: &SceneFrame) -> anyhow::Result<SceneInputs> {
         ego,
         command,
         target: [target[0], target[1]],
-        agents: host_f32(frame, "agents")?,
-        agent_hist: host_f32(frame, "agent_hist")?,
-        map_lanes: host_f32(frame, "map_lanes")?,
-        map_edges: host_f32(frame, "map_edges")?,
+        agents: host_f32(frame, schema::scene::AGENTS.name)?,
+        agent_hist: host_f32(frame, schema::scene::AGENT_HIST.name)?,
+        map_lanes: host_f32(frame, schema::scene::MAP_LANES.name)?,
+        map_edges: host_f32(frame, schema::scene::MAP_EDGES.name)?,
         cameras: HostTensor::new(rgb.clone(), &cams.shape),
-        cam_k: host_f32(frame, "cam_k")?,
-        cam_t: host_f32(frame, "cam_t")?,
-        gt: host_f32(frame, "gt")?,
-        ref_gts: host_f32(frame, "ref_gts")?,
-        prev_plan: host_f32(frame, "prev_plan")?,
+        cam_k: host_f32(frame, schema::scene::CAM_K.name)?,
+        cam_t: host_f32(frame, schema::scene::CAM_T.name)?,
+        gt: host_f32(frame, schema::scene::GT.name)?,
+        ref_gts: host_f32(frame, schema::scene::REF_GTS.name)?,
+        prev_plan: host_f32(frame, schema::scene::PREV_PLAN.name)?,
         prev_plan_valid: info.get(5).is_some_and(|v| *v != 0),
     })
 }

@@ -5,7 +5,7 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{Result, anyhow};
-use diver_bus::{FrameLayout, OwnedFrame, TensorSpec, TensorsMut, topics};
+use diver_bus::{FrameLayout, OwnedFrame, TensorSpec, TensorsMut, schema, topics};
 use zenoh::Wait;
 
 use super::wire;
@@ -37,12 +37,12 @@ struct Report {
 }
 
 fn junk(i: u64, actor: u32) -> Vec<u8> {
-    let layout = match FrameLayout::new(&[TensorSpec::f32("ego", &[8])]) {
+    let layout = match FrameLayout::new(&[TensorSpec::f32(schema::scene::EGO.name, &[8])]) {
         Ok(l) => l,
         Err(_) => return vec![0; 16],
     };
     let mut f = OwnedFrame::with_layout(&layout);
-    if let Ok(ego) = f.f32_mut("ego") {
+    if let Ok(ego) = f.f32_mut(schema::scene::EGO.name) {
         ego.fill(f32::NAN);
     }
     let h = f.header_mut();
@@ -68,7 +68,8 @@ fn junk(i: u64, actor: u32) -> Vec<u8> {
 }
 
 fn forged() -> Vec<u8> {
-    let mut f = match FrameLayout::new(&[TensorSpec::u8("safetensors", &[64])]) {
+    let mut f = match FrameLayout::new(&[TensorSpec::u8(schema::weights::SAFETENSORS.name, &[64])])
+    {
         Ok(l) => OwnedFrame::with_layout(&l),
         Err(_) => return Vec::new(),
     };

@@ -113,12 +113,14 @@ pub fn attachment(actor: u32, topic: &str) -> Result<Vec<u8>> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use diver_bus::{FrameLayout, TensorSpec, TensorsMut, topics};
+    use diver_bus::{FrameLayout, TensorSpec, TensorsMut, schema, topics};
 
     fn scene_like() -> OwnedFrame {
-        let layout = FrameLayout::new(&[TensorSpec::f32("ego", &[8])]).unwrap();
+        let layout = FrameLayout::new(&[TensorSpec::f32(schema::scene::EGO.name, &[8])]).unwrap();
         let mut f = OwnedFrame::with_layout(&layout);
-        f.f32_mut("ego").unwrap().copy_from_slice(&[1.0; 8]);
+        f.f32_mut(schema::scene::EGO.name)
+            .unwrap()
+            .copy_from_slice(&[1.0; 8]);
         f.header_mut().schema_id = topics::SCENE.schema_id;
         f.header_mut().frame_id = tag_frame_id(3, 7);
         f

@@ -4,12 +4,8 @@ use super::{Dim, Size, TensorDef, TopicSchema};
 use crate::contract::DType;
 use crate::topics;
 
-pub const DATA: TensorDef = TensorDef::new(
-    "data",
-    DType::U8,
-    &[Dim::Of(Size::Bytes)],
-    "payload bytes",
-);
+pub const DATA: TensorDef =
+    TensorDef::new("data", DType::U8, &[Dim::Of(Size::Bytes)], "payload bytes");
 pub const X: TensorDef = TensorDef::new(
     "x",
     DType::F32,

@@ -226,7 +226,9 @@ pub fn layout(sizes: &SceneSizes) -> Result<Vec<TensorSpec>> {
 /// Checks the tensors the learner relies on (shapes, trajectories of `t` waypoints).
 pub fn check(v: &FrameView<'_>, t: usize) -> Result<()> {
     let sizes = Waypoints(t);
-    for def in [EGO, TARGET, AGENTS, MAP_LANES, MAP_EDGES, GT, REF_GTS, PREV_PLAN] {
+    for def in [
+        EGO, TARGET, AGENTS, MAP_LANES, MAP_EDGES, GT, REF_GTS, PREV_PLAN,
+    ] {
         def.check::<f32>(v, &sizes)?;
     }
     INFO.check::<i32>(v, &sizes)?;

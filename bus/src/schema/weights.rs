@@ -21,5 +21,9 @@ pub const SCHEMA: TopicSchema = TopicSchema {
 
 /// The layout of a weights frame of `bytes` bytes.
 pub fn layout(bytes: usize) -> Vec<TensorSpec> {
-    vec![TensorSpec::new(SAFETENSORS.name, SAFETENSORS.dtype, &[bytes])]
+    vec![TensorSpec::new(
+        SAFETENSORS.name,
+        SAFETENSORS.dtype,
+        &[bytes],
+    )]
 }

@@ -44,7 +44,7 @@ impl Family {
         }
     }
 
-    /// Id carried in `info[0]`.
+    /// Id carried in the scene `info` slot FAMILY.
     pub fn id(self) -> i32 {
         Family::ALL.iter().position(|f| *f == self).unwrap_or(0) as i32
     }

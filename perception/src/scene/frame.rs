@@ -1,7 +1,7 @@
-//! The `scene` frame layout (the shared contract, see the brief): ego, command, target,
-//! agents, agent_hist, map_lanes, map_edges, cameras, depth, cam_k, cam_t, gt, ref_gts,
-//! prev_plan, info.
+//! Builds the `scene` frame of a world; its layout (tensor names, dtypes, shapes, `info` slots)
+//! is `diver_bus::schema::scene`.
 
+use diver_bus::schema::scene as schema;
 use diver_geom::P2;
 use rand_chacha::ChaCha8Rng;
 
@@ -60,17 +60,8 @@ pub struct SceneFrame {
     pub tensors: Vec<Tensor>,
 }
 
-/// `info` slots.
-pub mod info {
-    pub const FAMILY: usize = 0;
-    pub const SCENE: usize = 1;
-    pub const EPISODE: usize = 2;
-    pub const STEP: usize = 3;
-    pub const WORLD: usize = 4;
-    pub const PREV_PLAN_VALID: usize = 5;
-    pub const EPISODE_DONE: usize = 6;
-    pub const N_REF_VALID: usize = 7;
-}
+/// `info` slots (the bus schema's).
+pub use diver_bus::schema::scene::info;
 
 fn flat(ps: &[P2]) -> Vec<f32> {
     ps.iter().flat_map(|p| [p.x as f32, p.y as f32]).collect()
@@ -146,7 +137,7 @@ impl SceneFrame {
         let (prev, prev_valid) = prev_plan(world);
         let k = expert.refs.len();
         let refs: Vec<f32> = expert.refs.iter().flat_map(|r| flat(r)).collect();
-        let mut info = vec![0i32; 8];
+        let mut info = vec![0i32; info::LEN];
         info[info::FAMILY] = world.family.id();
         info[info::SCENE] = world.scene_index as i32;
         info[info::EPISODE] = world.episode_id as i32;
@@ -156,31 +147,39 @@ impl SceneFrame {
         info[info::EPISODE_DONE] = i32::from(done);
         info[info::N_REF_VALID] = expert.n_valid as i32;
         let tensors = vec![
-            f("ego", vec![8], ego),
+            f(schema::EGO.name, vec![schema::ego::LEN], ego),
             Tensor {
-                name: "command",
+                name: schema::COMMAND.name,
                 shape: vec![1],
                 data: TensorData::I32(vec![cmd as i32]),
             },
-            f("target", vec![2], vec![target.x as f32, target.y as f32]),
-            f("agents", vec![cfg.na, 10], det.agents),
-            f("agent_hist", vec![cfg.na, cfg.h, 3], det.hist),
-            f("map_lanes", vec![cfg.nl, cfg.p, 3], mt.lanes),
-            f("map_edges", vec![cfg.ne, cfg.p, 3], mt.edges),
+            f(
+                schema::TARGET.name,
+                vec![2],
+                vec![target.x as f32, target.y as f32],
+            ),
+            f(
+                schema::AGENTS.name,
+                vec![cfg.na, schema::agent::LEN],
+                det.agents,
+            ),
+            f(schema::AGENT_HIST.name, vec![cfg.na, cfg.h, 3], det.hist),
+            f(schema::MAP_LANES.name, vec![cfg.nl, cfg.p, 3], mt.lanes),
+            f(schema::MAP_EDGES.name, vec![cfg.ne, cfg.p, 3], mt.edges),
             Tensor {
-                name: "cameras",
+                name: schema::CAMERAS.name,
                 shape: vec![nc, hh, ww, 3],
                 data: TensorData::U8(rgb),
             },
-            f("depth", vec![nc, hh, ww], depth),
-            f("cam_k", vec![nc, 3, 3], cam_k),
-            f("cam_t", vec![nc, 4, 4], cam_t),
-            f("gt", vec![t, 2], flat(&expert.gt)),
-            f("ref_gts", vec![k, t, 2], refs),
-            f("prev_plan", vec![t, 2], flat(&prev)),
+            f(schema::DEPTH.name, vec![nc, hh, ww], depth),
+            f(schema::CAM_K.name, vec![nc, 3, 3], cam_k),
+            f(schema::CAM_T.name, vec![nc, 4, 4], cam_t),
+            f(schema::GT.name, vec![t, 2], flat(&expert.gt)),
+            f(schema::REF_GTS.name, vec![k, t, 2], refs),
+            f(schema::PREV_PLAN.name, vec![t, 2], flat(&prev)),
             Tensor {
-                name: "info",
-                shape: vec![8],
+                name: schema::INFO.name,
+                shape: vec![info::LEN],
                 data: TensorData::I32(info),
             },
         ];

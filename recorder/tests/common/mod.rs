@@ -4,7 +4,7 @@
 use std::path::Path;
 use std::process::Command;
 
-use diver_bus::{FrameLayout, OwnedFrame, TensorSpec, TensorsMut, TopicSpec, topics};
+use diver_bus::{FrameLayout, OwnedFrame, TensorSpec, TensorsMut, TopicSpec, schema, topics};
 use diver_recorder::{SessionWriter, WriterOptions};
 
 pub const T: usize = 6;
@@ -26,16 +26,16 @@ pub fn scene(world: u64, seq: u64, step: u64) -> OwnedFrame {
     let mut f = frame(
         &topics::SCENE,
         &[
-            TensorSpec::f32("ego", &[8]),
-            TensorSpec::i32("command", &[1]),
-            TensorSpec::f32("agents", &[NA, 10]),
-            TensorSpec::f32("map_lanes", &[3, 10, 3]),
-            TensorSpec::f32("map_edges", &[2, 10, 3]),
-            TensorSpec::u8("cameras", &[NC, H, W, 3]),
-            TensorSpec::f32("cam_t", &[NC, 4, 4]),
-            TensorSpec::f32("gt", &[T, 2]),
-            TensorSpec::f32("ref_gts", &[6, T, 2]),
-            TensorSpec::i32("info", &[8]),
+            TensorSpec::f32(schema::scene::EGO.name, &[8]),
+            TensorSpec::i32(schema::scene::COMMAND.name, &[1]),
+            TensorSpec::f32(schema::scene::AGENTS.name, &[NA, 10]),
+            TensorSpec::f32(schema::scene::MAP_LANES.name, &[3, 10, 3]),
+            TensorSpec::f32(schema::scene::MAP_EDGES.name, &[2, 10, 3]),
+            TensorSpec::u8(schema::scene::CAMERAS.name, &[NC, H, W, 3]),
+            TensorSpec::f32(schema::scene::CAM_T.name, &[NC, 4, 4]),
+            TensorSpec::f32(schema::scene::GT.name, &[T, 2]),
+            TensorSpec::f32(schema::scene::REF_GTS.name, &[6, T, 2]),
+            TensorSpec::i32(schema::scene::INFO.name, &[8]),
         ],
     );
     let s = step as f32;
@@ -44,19 +44,21 @@ pub fn scene(world: u64, seq: u64, step: u64) -> OwnedFrame {
     h.sequence = seq;
     h.sim_time_ns = (step * 500_000_000) as i64;
     h.wall_time_ns = 1_700_000_000_000_000_000 + h.sim_time_ns;
-    f.f32_mut("ego").unwrap().copy_from_slice(&[
-        s * 2.0,
-        world as f32 * 10.0,
-        0.1 * s,
-        4.0,
-        0.0,
-        0.0,
-        4.5,
-        1.9,
-    ]);
-    f.i32_mut("command").unwrap()[0] = 1;
+    f.f32_mut(schema::scene::EGO.name)
+        .unwrap()
+        .copy_from_slice(&[
+            s * 2.0,
+            world as f32 * 10.0,
+            0.1 * s,
+            4.0,
+            0.0,
+            0.0,
+            4.5,
+            1.9,
+        ]);
+    f.i32_mut(schema::scene::COMMAND.name).unwrap()[0] = 1;
     for (i, a) in f
-        .f32_mut("agents")
+        .f32_mut(schema::scene::AGENTS.name)
         .unwrap()
         .chunks_exact_mut(10)
         .enumerate()
@@ -75,7 +77,7 @@ pub fn scene(world: u64, seq: u64, step: u64) -> OwnedFrame {
         ]);
     }
     for (l, lane) in f
-        .f32_mut("map_lanes")
+        .f32_mut(schema::scene::MAP_LANES.name)
         .unwrap()
         .chunks_exact_mut(30)
         .enumerate()
@@ -89,7 +91,7 @@ pub fn scene(world: u64, seq: u64, step: u64) -> OwnedFrame {
         }
     }
     for (l, edge) in f
-        .f32_mut("map_edges")
+        .f32_mut(schema::scene::MAP_EDGES.name)
         .unwrap()
         .chunks_exact_mut(30)
         .enumerate()
@@ -98,11 +100,21 @@ pub fn scene(world: u64, seq: u64, step: u64) -> OwnedFrame {
             pt.copy_from_slice(&[-10.0 + 5.0 * p as f32, -5.25 + 10.5 * l as f32, 1.0]);
         }
     }
-    for (i, px) in f.u8_mut("cameras").unwrap().iter_mut().enumerate() {
+    for (i, px) in f
+        .u8_mut(schema::scene::CAMERAS.name)
+        .unwrap()
+        .iter_mut()
+        .enumerate()
+    {
         *px = ((i as u64 + step * 7) % 251) as u8;
     }
     // Cameras looking forward, left and right, 1.5 m up (camera-from-ego).
-    for (c, m) in f.f32_mut("cam_t").unwrap().chunks_exact_mut(16).enumerate() {
+    for (c, m) in f
+        .f32_mut(schema::scene::CAM_T.name)
+        .unwrap()
+        .chunks_exact_mut(16)
+        .enumerate()
+    {
         let yaw = [0.0f32, 1.2, -1.2][c % 3];
         let (sn, cs) = yaw.sin_cos();
         // rows: camera x (right), y (down), z (forward) in ego coordinates
@@ -114,11 +126,16 @@ pub fn scene(world: u64, seq: u64, step: u64) -> OwnedFrame {
         }
         m[15] = 1.0;
     }
-    for (t, p) in f.f32_mut("gt").unwrap().chunks_exact_mut(2).enumerate() {
+    for (t, p) in f
+        .f32_mut(schema::scene::GT.name)
+        .unwrap()
+        .chunks_exact_mut(2)
+        .enumerate()
+    {
         p.copy_from_slice(&[2.0 * (t + 1) as f32, 0.1 * s]);
     }
     for (k, p) in f
-        .f32_mut("ref_gts")
+        .f32_mut(schema::scene::REF_GTS.name)
         .unwrap()
         .chunks_exact_mut(2)
         .enumerate()
@@ -129,7 +146,7 @@ pub fn scene(world: u64, seq: u64, step: u64) -> OwnedFrame {
             (m as f32 - 2.5) * 0.3 * (t + 1) as f32,
         ]);
     }
-    f.i32_mut("info")
+    f.i32_mut(schema::scene::INFO.name)
         .unwrap()
         .copy_from_slice(&[0, 0, 0, step as i32, world as i32, 0, 0, 6]);
     f
@@ -138,15 +155,15 @@ pub fn scene(world: u64, seq: u64, step: u64) -> OwnedFrame {
 /// What a deterministic test planner answers to a scene: modes fanned around GT by the seed.
 pub fn plan_for(scene: &OwnedFrame, weights_version: u64, seed: i64) -> OwnedFrame {
     let v = scene.view(false).unwrap();
-    let gt = v.f32("gt").unwrap().data.to_vec();
+    let gt = v.f32(schema::scene::GT.name).unwrap().data.to_vec();
     let mut f = frame(
         &topics::PLAN,
         &[
-            TensorSpec::f32("modes", &[M, T, 2]),
-            TensorSpec::f32("scores", &[M]),
-            TensorSpec::i32("chosen", &[1]),
-            TensorSpec::f32("trajectory", &[T, 2]),
-            TensorSpec::i64("plan_info", &[4]),
+            TensorSpec::f32(schema::plan::MODES.name, &[M, T, 2]),
+            TensorSpec::f32(schema::plan::SCORES.name, &[M]),
+            TensorSpec::i32(schema::plan::CHOSEN.name, &[1]),
+            TensorSpec::f32(schema::plan::TRAJECTORY.name, &[T, 2]),
+            TensorSpec::i64(schema::plan::PLAN_INFO.name, &[4]),
         ],
     );
     let h = f.header_mut();
@@ -155,25 +172,34 @@ pub fn plan_for(scene: &OwnedFrame, weights_version: u64, seed: i64) -> OwnedFra
     h.weights_version = weights_version;
     h.sim_time_ns = scene.header().sim_time_ns;
     let spread = ((seed % 7) as f32 + 1.0) * 0.1 + weights_version as f32 * 0.01;
-    for (k, p) in f.f32_mut("modes").unwrap().chunks_exact_mut(2).enumerate() {
+    for (k, p) in f
+        .f32_mut(schema::plan::MODES.name)
+        .unwrap()
+        .chunks_exact_mut(2)
+        .enumerate()
+    {
         let (m, t) = (k / T, k % T);
         p.copy_from_slice(&[
             gt[2 * t],
             gt[2 * t + 1] + (m as f32 - 1.5) * spread * (t + 1) as f32,
         ]);
     }
-    f.f32_mut("scores")
+    f.f32_mut(schema::plan::SCORES.name)
         .unwrap()
         .copy_from_slice(&[0.1, 0.7, 0.4, 0.2]);
-    f.i32_mut("chosen").unwrap()[0] = 1;
-    let chosen: Vec<f32> = f.f32_mut("modes").unwrap()[T * 2..T * 4].to_vec();
-    f.f32_mut("trajectory").unwrap().copy_from_slice(&chosen);
-    f.i64_mut("plan_info").unwrap().copy_from_slice(&[
-        seed,
-        1,
-        weights_version as i64,
-        scene.header().sequence as i64,
-    ]);
+    f.i32_mut(schema::plan::CHOSEN.name).unwrap()[0] = 1;
+    let chosen: Vec<f32> = f.f32_mut(schema::plan::MODES.name).unwrap()[T * 2..T * 4].to_vec();
+    f.f32_mut(schema::plan::TRAJECTORY.name)
+        .unwrap()
+        .copy_from_slice(&chosen);
+    f.i64_mut(schema::plan::PLAN_INFO.name)
+        .unwrap()
+        .copy_from_slice(&[
+            seed,
+            1,
+            weights_version as i64,
+            scene.header().sequence as i64,
+        ]);
     f
 }
 
@@ -181,8 +207,8 @@ pub fn map() -> OwnedFrame {
     let mut f = frame(
         &topics::MAP,
         &[
-            TensorSpec::f32("lanes", &[2, 10, 3]),
-            TensorSpec::f32("edges", &[2, 10, 3]),
+            TensorSpec::f32(schema::map::LANES.name, &[2, 10, 3]),
+            TensorSpec::f32(schema::map::EDGES.name, &[2, 10, 3]),
         ],
     );
     for name in ["lanes", "edges"] {
@@ -196,18 +222,28 @@ pub fn map() -> OwnedFrame {
 }
 
 pub fn json_frame(spec: &TopicSpec, json: &str) -> OwnedFrame {
-    let mut f = frame(spec, &[TensorSpec::u8("json", &[json.len()])]);
-    f.u8_mut("json").unwrap().copy_from_slice(json.as_bytes());
+    let mut f = frame(
+        spec,
+        &[TensorSpec::u8(schema::json::JSON.name, &[json.len()])],
+    );
+    f.u8_mut(schema::json::JSON.name)
+        .unwrap()
+        .copy_from_slice(json.as_bytes());
     f
 }
 
 pub fn weights(version: u64, bytes: &[u8]) -> OwnedFrame {
     let mut f = frame(
         &topics::WEIGHTS,
-        &[TensorSpec::u8("safetensors", &[bytes.len()])],
+        &[TensorSpec::u8(
+            schema::weights::SAFETENSORS.name,
+            &[bytes.len()],
+        )],
     );
     f.header_mut().weights_version = version;
-    f.u8_mut("safetensors").unwrap().copy_from_slice(bytes);
+    f.u8_mut(schema::weights::SAFETENSORS.name)
+        .unwrap()
+        .copy_from_slice(bytes);
     f
 }
 
@@ -216,15 +252,22 @@ pub fn rewards(world: u64) -> OwnedFrame {
     let mut f = frame(
         &topics::REWARDS,
         &[
-            TensorSpec::f32("rewards", &[M, 6]),
-            TensorSpec::u8("json", &[json.len()]),
+            TensorSpec::f32(schema::rewards::REWARDS.name, &[M, 6]),
+            TensorSpec::u8(schema::json::JSON.name, &[json.len()]),
         ],
     );
     f.header_mut().frame_id = world;
-    for (i, r) in f.f32_mut("rewards").unwrap().iter_mut().enumerate() {
+    for (i, r) in f
+        .f32_mut(schema::rewards::REWARDS.name)
+        .unwrap()
+        .iter_mut()
+        .enumerate()
+    {
         *r = i as f32 * 0.1;
     }
-    f.u8_mut("json").unwrap().copy_from_slice(json.as_bytes());
+    f.u8_mut(schema::json::JSON.name)
+        .unwrap()
+        .copy_from_slice(json.as_bytes());
     f
 }
 
