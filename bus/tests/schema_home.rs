@@ -38,20 +38,24 @@ fn violations(text: &str, names: &[&str]) -> Vec<String> {
     let mut out = Vec::new();
     for (no, line) in text.lines().enumerate() {
         let at = |why: String| format!("{}: {why}: {}", no + 1, line.trim());
-        for pat in ["info[", "plan_info["] {
-            let mut from = 0;
-            while let Some(i) = line[from..].find(pat) {
-                let start = from + i;
-                let after = &line[start + pat.len()..];
-                let word_start = start == 0
-                    || !line[..start]
-                        .chars()
-                        .next_back()
-                        .is_some_and(|c| c.is_alphanumeric() || c == '_');
-                if word_start && after.starts_with(|c: char| c.is_ascii_digit()) {
-                    out.push(at(format!("raw slot index {pat}")));
-                }
-                from = start + pat.len();
+        let mut from = 0;
+        while let Some(i) = line[from..].find("info") {
+            let start = from + i;
+            from = start + 4;
+            // `info`, `plan_info`, `info0` … but not `ego_info` or `information`.
+            let before = &line[..start];
+            let word_start = before.ends_with("plan_")
+                || !before
+                    .chars()
+                    .next_back()
+                    .is_some_and(|c| c.is_alphanumeric() || c == '_');
+            let after = line[start + 4..].trim_start_matches(|c: char| c.is_ascii_digit());
+            let indexed = ["[", ".get(", ".data[", ".data.get("]
+                .iter()
+                .find_map(|p| after.strip_prefix(p))
+                .is_some_and(|rest| rest.starts_with(|c: char| c.is_ascii_digit()));
+            if word_start && indexed {
+                out.push(at("raw slot index".to_string()));
             }
         }
         for name in names {
@@ -137,6 +141,9 @@ fn scanner_flags_planted_literals_and_not_ordinary_words() {
     let bad = [
         "let x = info[7];",
         "p.plan_info[0] as u64",
+        "info.get(5).is_some()",
+        "assert_eq!(info2[1], 0);",
+        "info.data[7]",
         "v.i32(\"info\")?",
         "loan.f32_mut(\"ego\")?",
         "TensorSpec::f32(\"modes\", &[m, t, 2]),",
@@ -154,6 +161,7 @@ fn scanner_flags_planted_literals_and_not_ordinary_words() {
         "doc[\"modes\"] = json!(rows);",
         "info[info::N_REF_VALID]",
         "ego_info[3]",
+        "information[2]",
     ];
     for f in fine {
         assert!(violations(f, &names).is_empty(), "flagged: {f}");

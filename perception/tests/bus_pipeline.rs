@@ -85,7 +85,10 @@ fn frames_reach_a_reader_and_plans_drive_the_worlds() {
         let info = frame
             .i32(schema::scene::INFO.name)
             .unwrap_or_else(|e| panic!("{e}"));
-        assert_eq!(info.data[4] as u64, frame.header().frame_id);
+        assert_eq!(
+            info.data[schema::scene::info::WORLD] as u64,
+            frame.header().frame_id
+        );
         worlds.insert(frame.header().frame_id);
         // Answer with the GT as the chosen trajectory.
         let traj: Vec<f32> = gt.data.to_vec();

@@ -108,13 +108,17 @@ fn bad_weights_are_rejected_while_planning_continues() {
     publish_weights(&mut weights, b"definitely not safetensors", 5);
     publish_scene(&mut scenes, &scene, 0);
     let (v0, info0, traj0) = next_plan(&mut plans);
-    assert_eq!((v0, info0[2]), (0, 0), "bad weights must not be applied");
+    assert_eq!(
+        (v0, info0[schema::plan::info::WEIGHTS_VERSION]),
+        (0, 0),
+        "bad weights must not be applied"
+    );
 
     let (other, _) = build_seeded(&cfg, 77, &candle_core::Device::Cpu).unwrap();
     publish_weights(&mut weights, &weights_to_safetensors(&other).unwrap(), 1);
     publish_scene(&mut scenes, &scene, 0);
     let (v1, info1, traj1) = next_plan(&mut plans);
-    assert_eq!((v1, info1[2]), (1, 1));
+    assert_eq!((v1, info1[schema::plan::info::WEIGHTS_VERSION]), (1, 1));
     assert_ne!(traj1, traj0);
 
     // older than live: rejected, v1 keeps driving
@@ -122,7 +126,7 @@ fn bad_weights_are_rejected_while_planning_continues() {
     publish_weights(&mut weights, &weights_to_safetensors(&stale).unwrap(), 1);
     publish_scene(&mut scenes, &scene, 0);
     let (v2, info2, _) = next_plan(&mut plans);
-    assert_eq!((v2, info2[2]), (1, 1));
-    assert_eq!(info2[1], 0, "deterministic");
+    assert_eq!((v2, info2[schema::plan::info::WEIGHTS_VERSION]), (1, 1));
+    assert_eq!(info2[schema::plan::info::STOCHASTIC], 0, "deterministic");
     assert_eq!(planner.join().unwrap(), 3);
 }

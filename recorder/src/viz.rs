@@ -220,7 +220,7 @@ pub fn scene(view: &FrameView<'_>, log_time_ns: u64) -> Vec<VizMessage> {
         let n_valid = view
             .i32(schema::scene::INFO.name)
             .ok()
-            .and_then(|i| i.data.get(7).copied())
+            .and_then(|i| i.data.get(schema::scene::info::N_REF_VALID).copied())
             .filter(|n| *n > 0)
             .map(|n| n as usize);
         if let Some(per) = per.filter(|p| *p > 0) {

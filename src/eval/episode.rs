@@ -201,7 +201,9 @@ pub fn scene_inputs(frame: &SceneFrame) -> anyhow::Result<SceneInputs> {
         gt: host_f32(frame, schema::scene::GT.name)?,
         ref_gts: host_f32(frame, schema::scene::REF_GTS.name)?,
         prev_plan: host_f32(frame, schema::scene::PREV_PLAN.name)?,
-        prev_plan_valid: info.get(5).is_some_and(|v| *v != 0),
+        prev_plan_valid: info
+            .get(schema::scene::info::PREV_PLAN_VALID)
+            .is_some_and(|v| *v != 0),
     })
 }
 
