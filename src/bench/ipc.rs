@@ -15,6 +15,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
+use diver_bus::schema::bench::DATA;
 use diver_bus::{Bus, BusOptions, PREFIX_ENV, TensorSpec, TensorsMut, topics};
 use zenoh::Wait;
 
@@ -139,9 +140,9 @@ fn bench_iceoryx2(args: &IpcArgs, prefix: &str) -> Result<(Latencies, f64)> {
     let peer = PeerProc::spawn(&["--transport", "iceoryx2"], prefix)?;
     peer.expect("ready", Duration::from_secs(20))?;
     let mut send = |size: usize, mark: u64| -> Result<()> {
-        let mut loan = publisher.loan(&[TensorSpec::u8("data", &[size])])?;
+        let mut loan = publisher.loan(&[TensorSpec::u8(DATA.name, &[size])])?;
         loan.header_mut().frame_id = mark;
-        let data = loan.u8_mut("data")?;
+        let data = loan.u8_mut(DATA.name)?;
         data[16..].fill(0xA5); // the producer writes its payload in place
         data[..8].copy_from_slice(&(size as u64).to_le_bytes());
         data[8..16].copy_from_slice(&mono_ns().to_le_bytes());
@@ -340,7 +341,7 @@ fn peer_iceoryx2() -> Result<()> {
             bail!("no sample for 60 s");
         };
         let now = mono_ns();
-        let data = frame.u8("data")?.data;
+        let data = frame.u8(DATA.name)?.data;
         let size = u64::from_le_bytes(data[..8].try_into()?);
         let sent = u64::from_le_bytes(data[8..16].try_into()?);
         match frame.header().frame_id {

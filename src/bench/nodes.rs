@@ -4,6 +4,7 @@
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
+use diver_bus::schema::bench::{DATA, X};
 use diver_bus::{Bus, BusError, TensorSpec, TensorsMut, topics};
 
 #[derive(clap::Args)]
@@ -35,12 +36,12 @@ pub fn source(args: SourceArgs) -> Result<()> {
     let mut n = 0u64;
     while !bus.should_stop() {
         let mut loan = publisher.loan(&[
-            TensorSpec::u8("data", &[args.size]),
-            TensorSpec::f32("x", &[6, 2]),
+            TensorSpec::u8(DATA.name, &[args.size]),
+            TensorSpec::f32(X.name, &[6, 2]),
         ])?;
         loan.header_mut().sim_time_ns = (n as f64 * period.as_secs_f64() * 1e9) as i64;
-        loan.f32_mut("x")?.fill(n as f32);
-        loan.u8_mut("data")?.fill((n % 251) as u8);
+        loan.f32_mut(X.name)?.fill(n as f32);
+        loan.u8_mut(DATA.name)?.fill((n % 251) as u8);
         loan.send()?;
         n += 1;
         let next = start + period.mul_f64(n as f64);
