@@ -10,7 +10,7 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use diver_bus::{FrameView, OwnedFrame, TopicSpec, topics};
+use diver_bus::{FrameView, OwnedFrame, TopicSpec, schema, topics};
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{Attachment, WriteOptions};
 
@@ -293,13 +293,13 @@ impl SessionWriter {
                     .last_weights
                     .as_ref()
                     .is_none_or(|(v, _)| *v != version)
-                    && let Ok(bytes) = view.u8("safetensors")
+                    && let Ok(bytes) = view.u8(schema::weights::SAFETENSORS.name)
                 {
                     self.last_weights = Some((version, bytes.data.to_vec()));
                 }
             }
             n if n == topics::CONFIG.name => {
-                if let Ok(json) = view.u8("json") {
+                if let Ok(json) = view.u8(schema::json::JSON.name) {
                     let fields = config_metadata(json.data);
                     self.write_metadata(META_CONFIG, fields.clone())?;
                     self.last_config = Some(fields);
