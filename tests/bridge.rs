@@ -1,6 +1,8 @@
 //! The remote path: a real launch (synthetic source → bridge) watched over zenoh from Python
 //! and from `diver monitor`; the bridge is read-only.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use std::time::Duration;

@@ -3,6 +3,8 @@
 //! brings (pedestrians, bicycles, static obstacles, late and early obstacles, no planning
 //! problem, lanelets without adjacency).
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use std::collections::HashMap;

@@ -5,6 +5,8 @@
 //! The 10-minute version (RSS flatness) is `diver bench faults` with its defaults. The IPC
 //! bench lives here too: one more root test binary would link candle and zenoh once more.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use std::time::Duration;

@@ -1,6 +1,8 @@
 //! The launcher against real processes: config errors, restart policy, kill -9 of nodes and
 //! of the launcher, clean stops.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use std::time::Duration;

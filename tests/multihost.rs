@@ -2,6 +2,8 @@
 //! each host with its own iceoryx2 prefix, so nothing passes through shared memory) feed one
 //! learner; foreign peers are refused; an actor checks the weights it receives.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use std::process::Command;

@@ -2,6 +2,8 @@
 //! perception on the real data, bridge) for a short session; then the recording is described,
 //! and the planner is verified against it bit for bit.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use std::time::Duration;

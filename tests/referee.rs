@@ -3,6 +3,8 @@
 //! `commonroad-drivability-checker` (collision verdicts must agree on every episode, road
 //! compliance with diver's off-road verdict on ≥ 95 %, files load without warnings).
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 #[test]

@@ -6,6 +6,8 @@
 //! Each test runs its own launch under its own iceoryx2 prefix; they take turns (one pipeline
 //! at a time) so that the timings they assert hold on a 2-core machine.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use std::sync::Mutex;

@@ -2,6 +2,8 @@
 //! publishes the files' frames in order as one session, and `recover` keeps every intact chunk
 //! of a damaged file and says what it lost.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use std::path::Path;

@@ -1,6 +1,8 @@
 //! `diver topics --schema TOPIC` prints what `diver_bus::schema` defines (it is generated from
 //! it): every tensor with dtype and symbolic shape, and the integer slots.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use diver_bus::schema;

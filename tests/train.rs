@@ -1,6 +1,8 @@
 //! `diver train il` on expert-driven worlds run in the same process (no session file): the
 //! imitation path from real maps and traffic to a weights file the planner can load.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 #[test]

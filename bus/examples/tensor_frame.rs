@@ -1,6 +1,8 @@
 //! Publish and receive one tensor frame between two processes:
 //! `cargo run -p diver-bus --example tensor_frame -- sub` in one shell, then `-- pub` in another.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a short example: a failure panics with its cause
+
 use std::time::Duration;
 
 use diver_bus::schema::scene::{COMMAND, GT};

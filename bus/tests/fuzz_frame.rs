@@ -4,6 +4,8 @@
 //! lie inside its payload. Small case counts (CI runs them in seconds; `PROPTEST_CASES`
 //! raises them).
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use diver_bus::{
     BusError, CONTRACT_VERSION, DType, FrameHeader, FrameLayout, FrameView, HEADER_BYTES,
     OwnedFrame, TensorSpec, validate,

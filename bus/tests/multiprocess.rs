@@ -1,6 +1,8 @@
 //! The contract between real processes: every test runs a `bus-peer` child under its own
 //! iceoryx2 prefix, so tests run in parallel without seeing each other.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use std::io::{BufRead, BufReader};
 use std::process::{Child, ChildStdout, Command, Stdio};
 use std::time::{Duration, Instant};

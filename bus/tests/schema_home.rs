@@ -6,6 +6,8 @@
 //! or a JSON key "modes" is not a hit; names no other code uses (`ref_gts`, `plan_info`, …)
 //! are flagged anywhere.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use std::path::{Path, PathBuf};
 
 /// Files that deliberately build frames outside the schema (malformed or free-form frames on

@@ -1,5 +1,7 @@
 //! Anchors: k-means recovers separated clusters; files round-trip.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use diver_padg::{Anchors, train_anchors};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

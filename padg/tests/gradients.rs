@@ -1,6 +1,8 @@
 //! Every parameter must receive a non-zero gradient from the training losses (guards against
 //! candle's fused ops that silently drop gradients, docs/ARCHITECTURE.md §4).
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use candle_core::{D, Tensor};

@@ -1,6 +1,8 @@
 //! TrajPooler geometry: a known ego-frame point projects to the expected pixel and feature
 //! location, and bilinear sampling reads the feature there.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use candle_core::{Device, Tensor};
 use diver_padg::image_encoder::FeatureLevel;
 use diver_padg::synthetic::forward_camera;

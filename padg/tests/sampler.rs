@@ -2,6 +2,8 @@
 //! recomputation matches the rollout; deterministic sampling is bit-identical across runs and
 //! thread counts.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use candle_core::Tensor;

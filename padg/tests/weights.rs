@@ -1,5 +1,7 @@
 //! Weights: save → load gives identical plans; bad weights are rejected with a reason.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use candle_core::Tensor;

@@ -3,6 +3,8 @@
 //!
 //! `cargo run --release -p diver-perception --example perception_bench -- [FRAMES] [RENDER_DIR]`
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a short example: a failure panics with its cause
+
 use std::path::PathBuf;
 use std::sync::Arc;
 

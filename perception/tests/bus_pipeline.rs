@@ -1,6 +1,8 @@
 //! `diver perception` publishes scene frames another node reads, and in planner mode advances
 //! only on plans answering its frames (lockstep).
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use std::time::Duration;
 
 use diver_bus::{Bus, TensorSpec, TensorsMut, schema, topics};

@@ -1,5 +1,7 @@
 //! Every shared CommonRoad file parses and yields a usable road map.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use std::path::PathBuf;
 
 use diver_perception::commonroad::{read_scenario, scenario_files};

@@ -1,6 +1,8 @@
 //! Constructed cases on a synthetic straight 3-lane road: lane-graph routing, collision and
 //! off-road detection, the expert's references, and a camera render of a known vehicle.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use std::sync::Arc;
 
 use diver_geom::{P2, Se2, metrics};

@@ -1,5 +1,7 @@
 //! The same seed gives a bit-identical frame sequence, whatever the thread count.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use std::path::PathBuf;
 use std::sync::Arc;
 

@@ -1,6 +1,8 @@
 //! Every scenario family builds on the shared data and the expert drives it; the same seed
 //! gives the same episode.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use std::path::PathBuf;
 
 use diver_perception::expert::{ExpertConfig, plan};

@@ -4,6 +4,8 @@
 //! in the reader or in the road map built from what it accepted. An error is fine; a panic is a
 //! bug, and proptest keeps its input in `fuzz_commonroad.proptest-regressions` beside this file.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use std::path::{Path, PathBuf};
 
 use diver_perception::commonroad::parse_scenario;

@@ -2,6 +2,8 @@
 //! and the first plan answering it moves the world on; duplicate plans are ignored; a world
 //! that never gets a plan ends perception with an error instead of holding forever.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use std::time::{Duration, Instant};
 
 use diver_bus::{Bus, FrameHeader, TensorSpec, TensorsMut, schema, topics};

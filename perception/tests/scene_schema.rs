@@ -2,6 +2,8 @@
 //! `diver_bus::schema::scene` in its order, with its dtype and its shape for the configured
 //! sizes, so a reader checking against the schema accepts what the producer sends.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use std::path::PathBuf;
 use std::sync::Arc;
 

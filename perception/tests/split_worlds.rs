@@ -2,6 +2,8 @@
 //! their episode seeds from its seed range (so online RL and imitation data on `train` never
 //! touch a `test` scene or seed).
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use clap::Parser;
 use diver_perception::PerceptionArgs;
 use diver_perception::splits::SplitSet;

@@ -1,4 +1,6 @@
 //! `cargo run --release -p diver-planner --example bench [-- --json]`
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a short example: a failure panics with its cause
 use clap::Parser;
 
 #[derive(Parser)]

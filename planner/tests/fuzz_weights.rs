@@ -4,6 +4,8 @@
 //! tensor and the reason. Small case counts (CI runs them in seconds; `PROPTEST_CASES` raises
 //! them); a tiny model keeps each case cheap.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use std::collections::HashMap;
 use std::sync::OnceLock;
 

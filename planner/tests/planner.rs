@@ -1,5 +1,7 @@
 //! The planner: reproducible plans, checkpoint round trip, atomic weight swap with rejection.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use diver_padg::synthetic::{SyntheticSizes, synthetic_scene};
 use diver_padg::{Anchors, PadgConfig, SamplerConfig, save_checkpoint, weights_to_safetensors};
 use diver_planner::{

@@ -1,6 +1,8 @@
 //! The planner process over the bus: plans scene frames, rejects a bad weights message with the
 //! old weights still driving, then applies good newer weights.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use std::time::Duration;
 
 use diver_bus::{Bus, BusOptions, Publisher, Subscriber, TensorSpec, TensorsMut, schema, topics};

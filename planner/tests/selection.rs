@@ -1,5 +1,7 @@
 //! Selection never picks a colliding mode while a collision-free one exists.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use diver_padg::PadgConfig;
 use diver_padg::synthetic::{SyntheticSizes, synthetic_scene};
 use diver_planner::selection::{SelectionLimits, SelectionScene, SelectionWeights, select};

@@ -2,6 +2,8 @@
 //! whose length field is damaged. Recover (and info) keep every message of every intact chunk,
 //! report what was lost, and the recovered file opens in the Python `mcap` reader.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use std::path::Path;

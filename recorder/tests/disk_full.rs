@@ -3,6 +3,8 @@
 //! non-zero with an error naming the file and what was lost, and the file stays readable up
 //! to its last flush. No root needed: the limit is set in the child before it execs.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use std::os::unix::process::CommandExt;

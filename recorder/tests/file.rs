@@ -1,6 +1,8 @@
 //! The session file on its own: exact bytes, Foxglove channels, metadata and attachments,
 //! an independent Python reader, unfinished and corrupt files, recover, verify.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use std::collections::BTreeMap;

@@ -5,6 +5,8 @@
 //! proptest keeps failing inputs in `tests/fuzz_reader.proptest-regressions` (committed), and
 //! replays them first on every run.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use std::sync::OnceLock;

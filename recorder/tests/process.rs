@@ -2,6 +2,8 @@
 //! prefix: SIGINT finishes the file, `kill -9` loses only what was not flushed, replay keeps
 //! time (`--rate`) and re-sends static topics after `--start-offset`.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use std::path::{Path, PathBuf};

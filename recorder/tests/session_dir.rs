@@ -3,6 +3,8 @@
 //! stand alone, and `info`/`replay` read the folder's files in order as one session. Real
 //! recorder processes on a real bus, each test under its own iceoryx2 prefix.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use std::path::{Path, PathBuf};

@@ -1,6 +1,8 @@
 //! Recorder throughput on realistic scene frames (3 cameras 48×96 RGB + depth, ~100 KB):
 //! `cargo test -p diver-recorder --release --test throughput -- --ignored --nocapture`.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use std::process::{Command, Stdio};

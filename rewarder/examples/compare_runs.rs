@@ -6,6 +6,8 @@
 //!     reward_total docs/online_reward_vs_control.png grpo=sessions/a control=sessions/b
 //! ```
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a short example: a failure panics with its cause
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 

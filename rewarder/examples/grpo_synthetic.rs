@@ -2,6 +2,8 @@
 //! and reward / Div PNG curves into the given folder.
 //! `cargo run -p diver-rewarder --example grpo_synthetic -- OUT_DIR STEPS`
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a short example: a failure panics with its cause
+
 use diver_padg::synthetic::{SyntheticSizes, synthetic_scene};
 use diver_padg::{Anchors, PadgConfig};
 use diver_rewarder::curves::Curves;

@@ -1,6 +1,8 @@
 //! The ingest side of the learner process without shared memory: pairing, validation (a NaN
 //! frame is rejected and the next one still accepted) and the bounded FIFO.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use diver_rewarder::frames::{PlanParts, plan_frame, scene_frame};

@@ -1,6 +1,8 @@
 //! The learner on a tiny PADG: log-probs agree with the planner's sampler, KL starts at zero,
 //! updates move the weights, a checkpoint resumes bit-identically.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use diver_rewarder::checkpoint::var_tensors;

@@ -1,6 +1,8 @@
 //! Resuming the learner from a session's checkpoints: the newest readable one wins, a damaged
 //! one is skipped for the one before, and none readable is an error naming each.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 mod common;
 
 use diver_rewarder::checkpoint;

@@ -1,5 +1,6 @@
 //! Helpers for the multi-process tests: run `diver` under a per-test iceoryx2 prefix.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
 #![allow(dead_code)]
 
 use std::io::{BufRead, BufReader};

@@ -1,4 +1,6 @@
 //! Shared fixtures: a small PADG and seeded synthetic scenes.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
 #![allow(dead_code)]
 
 use candle_core::Device;

@@ -1,4 +1,6 @@
 //! Frames of the bus contract's shapes, a session written from them, and Python helpers.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
 #![allow(dead_code)]
 
 use std::path::Path;
