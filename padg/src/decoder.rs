@@ -29,6 +29,8 @@ pub struct DecoderInputs<'a> {
     pub traj: &'a [f32],
     pub modes: usize,
     pub levels: &'a [FeatureLevel],
+    /// The levels stacked per scene, `[B, rows, d]` ([`crate::traj_pooler::scene_features`])
+    pub features: &'a Tensor,
     pub cameras: &'a [Camera],
     pub n_cams: usize,
     pub memories: &'a LayerMemories,
@@ -94,9 +96,9 @@ impl DecoderLayer {
     /// `f`: trajectory tokens `[B·M, d]` → `[B·M, d]`.
     pub fn forward(&self, f: &Tensor, x: &DecoderInputs) -> Result<Tensor> {
         let (b, m, d) = x.query.dims3()?;
-        let f = self
-            .pooler
-            .forward(f, x.traj, x.modes, x.levels, x.cameras, x.n_cams)?;
+        let f = self.pooler.forward_stacked(
+            f, x.traj, x.modes, x.levels, x.features, x.cameras, x.n_cams,
+        )?;
         // agent- and map-level: the M modes of a scene query the scene's memory together
         let f = f.reshape((b, m, d))?;
         let q = self.norm_agent.forward(&(x.query + &f)?)?;

@@ -17,7 +17,7 @@ use crate::nn::ProjectedMemory;
 use crate::scene::SceneBatch;
 use crate::scene_encoders::{AgentEncoder, EgoEncoder, MapEncoder};
 use crate::traj_encoder::{ReferenceEncoder, TrajectoryEncoder};
-use crate::traj_pooler::Camera;
+use crate::traj_pooler::{Camera, scene_features};
 
 /// The per-frame conditions of the denoiser.
 #[derive(Debug, Clone)]
@@ -29,6 +29,8 @@ pub struct SceneContext {
     /// Per decoder layer
     pub memories: Vec<LayerMemories>,
     pub levels: Vec<FeatureLevel>,
+    /// The levels stacked per scene for the TrajPooler, `[B, rows, d]` (once per frame)
+    pub features: Tensor,
     pub cameras: Vec<Camera>,
     pub n_cams: usize,
     /// Normalised anchors of each scene's command `[B, M, T, 2]`
@@ -122,8 +124,10 @@ impl Padg {
             .iter()
             .map(|l| l.project_memories(&agents, &map))
             .collect::<Result<_>>()?;
+        let features = scene_features(&levels, scene.batch)?;
         Ok(SceneContext {
             batch: scene.batch,
+            features,
             modes: scene.anchors.dim(1)?,
             ego: self.ego_encoder.forward(&scene.ego)?,
             memories,
@@ -208,6 +212,7 @@ impl Padg {
                 traj: &host_traj,
                 modes: m,
                 levels: &ctx.levels,
+                features: &ctx.features,
                 cameras: &ctx.cameras,
                 n_cams: ctx.n_cams,
                 memories,

@@ -9,7 +9,7 @@
 //! SparseDrive / DiffusionDrive, which detach them); gradients reach the image features, α and
 //! the MLP. A point seen by several cameras averages their features; one seen by none adds zero.
 
-use candle_core::{D, Device, Module, Result, Tensor};
+use candle_core::{D, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
 
 use crate::config::PadgConfig;
@@ -102,75 +102,70 @@ impl TrajPooler {
         })
     }
 
-    /// Gathered bilinear taps `[B·M, levels·points·taps, d]` and their weights
-    /// `[B·M, levels·points, taps]` (0 for taps off the map or points no camera sees), both
-    /// level-major; `taps` = 4 corners × cameras, camera shares averaged.
-    fn sample_features(
+    /// The bilinear taps of every sample as rows of the scene's stacked feature map
+    /// ([`scene_features`]) and their weights, both `[B·M, points·levels·cams·4]` in the α
+    /// logits' order (point-major, then level, camera, corner). Taps off the map or of points
+    /// no camera sees weigh 0 (row 0); a point seen by several cameras averages them.
+    fn taps(
         &self,
         traj: &[f32],
         modes: usize,
         levels: &[FeatureLevel],
         cameras: &[Camera],
         n_cams: usize,
-        device: &Device,
-    ) -> Result<(Tensor, Tensor)> {
-        let points_per_mode = self.horizon * self.heights.len();
+    ) -> (Vec<u32>, Vec<f32>) {
         let n_modes = traj.len() / (self.horizon * 2);
-        let taps_per_point = n_cams * 4;
-        let per_level = points_per_mode * taps_per_point;
-        let mut gathered = Vec::with_capacity(levels.len());
-        let mut weight = vec![0.0f32; n_modes * levels.len() * per_level];
-        for (li, level) in levels.iter().enumerate() {
-            let mut index = vec![0u32; n_modes * per_level];
-            for bm in 0..n_modes {
-                let b = bm / modes;
-                for t in 0..self.horizon {
-                    let w = (bm * self.horizon + t) * 2;
-                    let (x, y) = (traj[w], traj[w + 1]);
-                    for (hi, &z) in self.heights.iter().enumerate() {
-                        let point = t * self.heights.len() + hi;
-                        let mut seen: Vec<(usize, [(u32, f32); 4])> = Vec::with_capacity(n_cams);
-                        for c in 0..n_cams {
-                            let image = b * n_cams + c;
-                            let Some([u, v]) = cameras[image].project([x, y, z]) else {
-                                continue;
-                            };
+        let slots_per_level = n_cams * 4;
+        let per_point = levels.len() * slots_per_level;
+        let per_mode = self.horizon * self.heights.len() * per_point;
+        // first row of each level's block in one scene's stacked features
+        let mut level_base = Vec::with_capacity(levels.len());
+        let mut base = 0usize;
+        for level in levels {
+            level_base.push(base);
+            base += n_cams * level.h * level.w;
+        }
+        let mut rows = vec![0u32; n_modes * per_mode];
+        let mut weights = vec![0.0f32; n_modes * per_mode];
+        let mut pixels: Vec<Option<[f32; 2]>> = vec![None; n_cams];
+        let mut seen: Vec<(usize, [(u32, f32); 4])> = Vec::with_capacity(n_cams);
+        for bm in 0..n_modes {
+            let b = bm / modes;
+            for t in 0..self.horizon {
+                let w = (bm * self.horizon + t) * 2;
+                let (x, y) = (traj[w], traj[w + 1]);
+                for (hi, &z) in self.heights.iter().enumerate() {
+                    let point = t * self.heights.len() + hi;
+                    for (c, px) in pixels.iter_mut().enumerate() {
+                        *px = cameras[b * n_cams + c].project([x, y, z]);
+                    }
+                    for (li, level) in levels.iter().enumerate() {
+                        seen.clear();
+                        for (c, px) in pixels.iter().enumerate() {
+                            let Some([u, v]) = *px else { continue };
                             let (fx, fy) = (
                                 feature_coord(u, level.stride),
                                 feature_coord(v, level.stride),
                             );
-                            if let Some(taps) = bilinear_taps(level, image, fx, fy) {
+                            // taps on image c of this scene (rows local to the scene)
+                            if let Some(taps) = bilinear_taps(level, c, fx, fy) {
                                 seen.push((c, taps));
                             }
                         }
                         let share = 1.0 / seen.len().max(1) as f32;
-                        for (c, taps) in seen {
+                        let first = bm * per_mode + point * per_point + li * slots_per_level;
+                        for &(c, taps) in &seen {
                             for (k, (row, wt)) in taps.into_iter().enumerate() {
-                                let slot = (point * n_cams + c) * 4 + k;
-                                index[bm * per_level + slot] = row;
-                                weight[(bm * levels.len() + li) * per_level + slot] = wt * share;
+                                let slot = first + c * 4 + k;
+                                rows[slot] = row + level_base[li] as u32;
+                                weights[slot] = wt * share;
                             }
                         }
                     }
                 }
             }
-            let n = index.len();
-            let index = Tensor::from_vec(index, n, device)?;
-            let d = level.flat.dim(1)?;
-            gathered.push(
-                level
-                    .flat
-                    .index_select(&index, 0)?
-                    .reshape((n_modes, per_level, d))?,
-            );
         }
-        let gathered = Tensor::cat(&gathered, 1)?;
-        let weight = Tensor::from_vec(
-            weight,
-            (n_modes, levels.len() * points_per_mode, taps_per_point),
-            device,
-        )?;
-        Ok((gathered, weight))
+        (rows, weights)
     }
 
     /// `f_traj`: `[B·M, d]`; `traj`: absolute ego-frame waypoints in metres `[B·M·T·2]` (host);
@@ -184,28 +179,58 @@ impl TrajPooler {
         cameras: &[Camera],
         n_cams: usize,
     ) -> Result<Tensor> {
-        let (gathered, taps) =
-            self.sample_features(traj, modes, levels, cameras, n_cams, f_traj.device())?;
-        let n = f_traj.dim(0)?;
-        // α over the samples, reordered level-major to match the taps
-        let alpha =
-            candle_nn::ops::softmax(&self.attn.forward(f_traj)?, D::Minus1)?.unsqueeze(1)?;
-        let alpha = self.reorder_level_major(&alpha, levels.len())?.squeeze(1)?;
-        // Σ_samples α · Σ_taps w · F: one coefficient per gathered row, then one matmul
-        let coef = taps
-            .broadcast_mul(&alpha.unsqueeze(2)?)?
-            .reshape((n, 1, ()))?;
-        let pooled = coef.matmul(&gathered)?.squeeze(1)?; // [B·M, d]
-        f_traj + self.mlp.forward(&pooled)?
+        let features = scene_features(levels, cameras.len() / n_cams.max(1))?;
+        self.forward_stacked(f_traj, traj, modes, levels, &features, cameras, n_cams)
     }
 
-    /// The α logits are laid out `[points, levels]`; the features `[levels, points]`.
-    fn reorder_level_major(&self, alpha: &Tensor, n_levels: usize) -> Result<Tensor> {
-        let (n, one, _) = alpha.dims3()?;
-        let points = self.horizon * self.heights.len();
-        alpha
-            .reshape((n, one, points, n_levels))?
-            .transpose(2, 3)?
-            .reshape((n, one, points * n_levels))
+    /// [`TrajPooler::forward`] with the frame's [`scene_features`] already stacked.
+    ///
+    /// Σ_samples α·Σ_taps w·F is one scatter-add of the α·w coefficients into a dense
+    /// `[B, M, rows]` matrix and one batched matmul with the scene's features: the features are
+    /// read once per scene instead of being gathered row by row for every tap of every mode
+    /// (which moved ~3 MB per layer and plan and made batching pay nothing). Gradients reach α
+    /// (through the scatter-add) and the features (through the matmul).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_stacked(
+        &self,
+        f_traj: &Tensor,
+        traj: &[f32],
+        modes: usize,
+        levels: &[FeatureLevel],
+        features: &Tensor,
+        cameras: &[Camera],
+        n_cams: usize,
+    ) -> Result<Tensor> {
+        let (n, d) = f_traj.dims2()?;
+        let (b, rows_per_scene, _) = features.dims3()?;
+        let (rows, weights) = self.taps(traj, modes, levels, cameras, n_cams);
+        let slots = rows.len() / n.max(1);
+        let device = f_traj.device();
+        let rows = Tensor::from_vec(rows, (n, slots), device)?;
+        let per_sample = slots / (self.horizon * self.heights.len() * levels.len());
+        let weights = Tensor::from_vec(weights, (n, slots / per_sample, per_sample), device)?;
+        // α over the samples, in the logits' (point, level) order, as the taps
+        let alpha = candle_nn::ops::softmax(&self.attn.forward(f_traj)?, D::Minus1)?;
+        let coef = weights
+            .broadcast_mul(&alpha.unsqueeze(2)?)?
+            .reshape((n, slots))?;
+        let dense = Tensor::zeros((n, rows_per_scene), coef.dtype(), device)?
+            .scatter_add(&rows, &coef, 1)?
+            .reshape((b, n / b, rows_per_scene))?;
+        let pooled = dense.matmul(features)?.reshape((n, d))?;
+        f_traj + self.mlp.forward(&pooled)?
     }
+}
+
+/// The frame's feature levels stacked per scene, `[B, rows, d]`: scene b's rows are level 0's
+/// `NC·h·w` cells (camera-major, as [`FeatureLevel::flat`]) followed by level 1's.
+pub fn scene_features(levels: &[FeatureLevel], batch: usize) -> Result<Tensor> {
+    let parts = levels
+        .iter()
+        .map(|l| {
+            let d = l.flat.dim(1)?;
+            l.flat.reshape((batch, (), d))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Tensor::cat(&parts, 1)?.contiguous()
 }

@@ -28,6 +28,9 @@ pub struct BenchArgs {
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Leave out the PyTorch peer (`planner/peer/padg_torch.py`, needs `pip install torch`).
+    #[arg(long)]
+    pub no_torch: bool,
 }
 
 impl Default for BenchArgs {
@@ -38,6 +41,7 @@ impl Default for BenchArgs {
             iters: 200,
             batch_iters: 20,
             json: false,
+            no_torch: false,
         }
     }
 }
@@ -55,6 +59,23 @@ pub struct BenchReport {
     pub modes: usize,
     pub steps: usize,
     pub threads: usize,
+    /// batch-8 plans/s over batch-1 plans/s (deterministic; issue 14 target ≥ 4)
+    pub batch8_speedup: f64,
+    /// achieved GFLOP/s at batch 8 (deterministic)
+    pub batch8_gflops: f64,
+    /// candle sgemm on the model's largest matmul at batch 8, same run
+    pub sgemm_gflops: f64,
+    /// `[m, k, n]` of that matmul (the im2col of image stage 2)
+    pub sgemm_shape: [usize; 3],
+    /// The PyTorch peer on the same scenes, weights and threads, same run (`None` with
+    /// `--no-torch`).
+    pub torch_plan_ms_p50: Option<f64>,
+    pub torch_batch8_plans_per_s: Option<f64>,
+    pub torch_version: Option<String>,
+    /// diver p50 / torch p50 at batch 1 (target ≤ 0.67)
+    pub plan_ms_ratio_to_torch: Option<f64>,
+    /// diver / torch batch-8 plans/s (target ≥ 1)
+    pub batch8_ratio_to_torch: Option<f64>,
 }
 
 /// Multiply-adds ×2 of one plan (encode + `steps` denoiser calls) for one scene.
@@ -160,6 +181,74 @@ fn measure(
     Ok((percentile(&ms, 0.5), percentile(&ms, 0.99), per_s))
 }
 
+/// The largest matmul of a batch-8 plan: image stage 2 as im2col,
+/// `[8·NC·h2·w2, 9·c1] × [9·c1, c2]`.
+fn largest_matmul(cfg: &PadgConfig, sizes: &SyntheticSizes) -> [usize; 3] {
+    let conv_out = |n: usize| (n - 1) / 2 + 1;
+    let (h2, w2) = (
+        conv_out(conv_out(sizes.height)),
+        conv_out(conv_out(sizes.width)),
+    );
+    let [c1, c2, _] = cfg.image_channels;
+    [8 * sizes.cameras * h2 * w2, 9 * c1, c2]
+}
+
+/// GFLOP/s of candle's CPU matmul on `[m, k] × [k, n]` (seeded operands, ≥ 0.3 s timed).
+fn sgemm_gflops([m, k, n]: [usize; 3]) -> anyhow::Result<f64> {
+    use candle_core::{Device, Tensor};
+    let a: Vec<f32> = (0..m * k)
+        .map(|i| ((i * 37 % 101) as f32) / 101.0)
+        .collect();
+    let b: Vec<f32> = (0..k * n).map(|i| ((i * 53 % 97) as f32) / 97.0).collect();
+    let a = Tensor::from_vec(a, (m, k), &Device::Cpu)?;
+    let b = Tensor::from_vec(b, (k, n), &Device::Cpu)?;
+    for _ in 0..5 {
+        std::hint::black_box(a.matmul(&b)?);
+    }
+    let start = Instant::now();
+    let mut calls = 0usize;
+    while start.elapsed().as_secs_f64() < 0.3 || calls < 10 {
+        std::hint::black_box(a.matmul(&b)?);
+        calls += 1;
+    }
+    let per_call = start.elapsed().as_secs_f64() / calls as f64;
+    Ok(2.0 * (m * k * n) as f64 / per_call / 1e9)
+}
+
+/// The PyTorch peer's figures on the bench's own scenes and weights, with diver's threads.
+fn torch_figures(
+    planner: &Planner,
+    sizes: &SyntheticSizes,
+    args: &BenchArgs,
+    threads: usize,
+) -> anyhow::Result<crate::torch_peer::TorchBench> {
+    use anyhow::Context;
+    let cfg = &planner.config().model;
+    let scenes: Vec<_> = (0..8)
+        .map(|i| synthetic_scene(cfg, sizes, 1000 + i))
+        .collect();
+    let seeds: Vec<u64> = (0..8).collect();
+    let dir = tempfile::TempDir::new().context("scratch folder for the torch peer")?;
+    let weights = dir.path().join("weights.safetensors");
+    let (case1, case8) = (
+        dir.path().join("case1.safetensors"),
+        dir.path().join("case8.safetensors"),
+    );
+    planner.write_weights(&weights)?;
+    planner
+        .peer_case(&scenes[..1], &seeds[..1])?
+        .write(&case1)?;
+    planner.peer_case(&scenes, &seeds)?.write(&case8)?;
+    Ok(crate::torch_peer::bench_torch(
+        &weights,
+        &case1,
+        &case8,
+        threads,
+        args.iters,
+        args.batch_iters,
+    )?)
+}
+
 /// Runs the benchmark and prints it (JSON with `--json`).
 pub fn bench(args: BenchArgs) -> anyhow::Result<BenchReport> {
     let sizes = SyntheticSizes::default();
@@ -168,6 +257,14 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<BenchReport> {
     let sto = planner_for(args.modes, args.steps, 1.0)?;
     let (sp50, sp99, sb8) = measure(&sto, &sizes, &args)?;
     let flops = plan_flops(&det.config().model, &sizes, args.modes, args.steps);
+    let threads = candle_core::utils::get_num_threads();
+    let shape = largest_matmul(&det.config().model, &sizes);
+    let sgemm = sgemm_gflops(shape)?;
+    let torch = if args.no_torch {
+        None
+    } else {
+        Some(torch_figures(&det, &sizes, &args, threads)?)
+    };
     let report = BenchReport {
         plan_ms_p50: p50,
         plan_ms_p99: p99,
@@ -179,7 +276,16 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<BenchReport> {
         mflop_per_plan: flops / 1e6,
         modes: args.modes,
         steps: args.steps,
-        threads: candle_core::utils::get_num_threads(),
+        threads,
+        batch8_speedup: b8 * p50 * 1e-3,
+        batch8_gflops: flops * b8 / 1e9,
+        sgemm_gflops: sgemm,
+        sgemm_shape: shape,
+        torch_plan_ms_p50: torch.as_ref().map(|t| t.torch_plan_ms_p50),
+        torch_batch8_plans_per_s: torch.as_ref().map(|t| t.torch_batch8_plans_per_s),
+        torch_version: torch.as_ref().map(|t| t.torch_version.clone()),
+        plan_ms_ratio_to_torch: torch.as_ref().map(|t| p50 / t.torch_plan_ms_p50),
+        batch8_ratio_to_torch: torch.as_ref().map(|t| b8 / t.torch_batch8_plans_per_s),
     };
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
@@ -198,6 +304,19 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<BenchReport> {
             report.stochastic_plan_ms_p99,
             report.stochastic_batch8_plans_per_s
         );
+        println!(
+            "batch 8 / batch 1: {:.2}x; batch 8 {:.2} GFLOP/s vs candle sgemm {:.1} GFLOP/s on {:?}",
+            report.batch8_speedup, report.batch8_gflops, report.sgemm_gflops, report.sgemm_shape
+        );
+        if let (Some(p), Some(b)) = (report.torch_plan_ms_p50, report.torch_batch8_plans_per_s) {
+            println!(
+                "torch {}: p50 {p:.2} ms, batch 8: {b:.1} plans/s (diver/torch: {:.2}x latency, \
+                 {:.2}x throughput)",
+                report.torch_version.as_deref().unwrap_or("?"),
+                report.plan_ms_p50 / p,
+                report.batch8_plans_per_s / b
+            );
+        }
     }
     Ok(report)
 }

@@ -9,6 +9,7 @@ pub mod bench;
 pub mod planner;
 pub mod process;
 pub mod selection;
+pub mod torch_peer;
 
 use std::path::{Path, PathBuf};
 

@@ -158,6 +158,14 @@ impl Planner {
         &self.varmap
     }
 
+    pub fn model(&self) -> &Padg {
+        &self.model
+    }
+
+    pub fn anchors(&self) -> &Anchors {
+        &self.anchors
+    }
+
     /// The seed of the frame with this scene sequence number: a pure function of the base seed
     /// and the sequence, published in `plan_info[0]`.
     pub fn frame_seed(&self, scene_sequence: u64) -> u64 {

@@ -1,0 +1,91 @@
+//! diver's PADG against its independent PyTorch peer (`planner/peer/padg_torch.py`): the same
+//! weights (the shipped IL checkpoint and a seeded init), the same scene tensors and noise must
+//! give the same modes, scores, chain and log-probs within 1e-4. Needs `pip install torch`; the
+//! test fails (never skips) without it.
+
+use std::path::Path;
+
+use diver_padg::synthetic::{SyntheticSizes, synthetic_scene};
+use diver_padg::{Anchors, PadgConfig, SamplerConfig, SceneInputs};
+use diver_planner::torch_peer::{PeerError, run_torch};
+use diver_planner::{Planner, PlannerConfig, SelectionLimits, SelectionWeights};
+
+const TOLERANCE: f32 = 1e-4;
+
+fn planner(checkpoint: Option<&Path>, modes: usize, eta: f64) -> Planner {
+    let model = PadgConfig {
+        modes,
+        ..PadgConfig::default()
+    };
+    let anchors = Anchors::default_fan(model.modes, model.horizon, model.dt);
+    let cfg = PlannerConfig {
+        model,
+        sampler: SamplerConfig {
+            eta,
+            ..SamplerConfig::default()
+        },
+        weights: SelectionWeights::default(),
+        limits: SelectionLimits::default(),
+        seed: 11,
+    };
+    Planner::new(cfg, anchors, checkpoint).unwrap()
+}
+
+/// Synthetic scenes, one with an agent placed where some waypoints leave every camera view.
+fn scenes(cfg: &PadgConfig, n: usize) -> Vec<SceneInputs> {
+    (0..n)
+        .map(|i| synthetic_scene(cfg, &SyntheticSizes::default(), 40 + i as u64))
+        .collect()
+}
+
+fn check(planner: &Planner, scenes: &[SceneInputs], label: &str) {
+    let dir = tempfile::TempDir::new().unwrap();
+    let (weights, case, out) = (
+        dir.path().join("weights.safetensors"),
+        dir.path().join("case.safetensors"),
+        dir.path().join("torch.safetensors"),
+    );
+    planner.write_weights(&weights).unwrap();
+    let seeds: Vec<u64> = (0..scenes.len() as u64).map(|i| 1000 + i).collect();
+    let peer_case = planner.peer_case(scenes, &seeds).unwrap();
+    peer_case.write(&case).unwrap();
+    let theirs = match run_torch(&weights, &case, &out, 1) {
+        Ok(t) => t,
+        Err(e @ PeerError::TorchMissing { .. }) => {
+            panic!("{e}\nthis test compares diver with PyTorch: run `pip install torch`")
+        }
+        Err(e) => panic!("{label}: {e}"),
+    };
+    let diffs = peer_case.max_abs_diff(&theirs).unwrap();
+    eprintln!("{label}: max |diver - torch| {diffs:?}");
+    assert_eq!(diffs.len(), 4);
+    for (name, d) in diffs {
+        assert!(
+            d <= TOLERANCE,
+            "{label}: `{name}` differs by {d} > {TOLERANCE}"
+        );
+    }
+}
+
+fn il_checkpoint() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/padg-il.safetensors")
+}
+
+#[test]
+fn il_checkpoint_matches_torch_deterministic_and_stochastic() {
+    let ckpt = il_checkpoint();
+    for eta in [0.0, 1.0] {
+        let p = planner(Some(&ckpt), PadgConfig::default().modes, eta);
+        let cfg = p.config().model.clone();
+        check(&p, &scenes(&cfg, 1), &format!("IL, batch 1, eta {eta}"));
+        check(&p, &scenes(&cfg, 3), &format!("IL, batch 3, eta {eta}"));
+    }
+}
+
+#[test]
+fn seeded_init_with_twenty_modes_matches_torch() {
+    // the bench's configuration: M = 20, seeded weights
+    let p = planner(None, 20, 0.0);
+    let cfg = p.config().model.clone();
+    check(&p, &scenes(&cfg, 2), "seeded, M = 20, batch 2");
+}
