@@ -185,11 +185,11 @@ impl TrajPooler {
 
     /// [`TrajPooler::forward`] with the frame's [`scene_features`] already stacked.
     ///
-    /// Σ_samples α·Σ_taps w·F is one scatter-add of the α·w coefficients into a dense
+    /// Σ_samples α·Σ_taps w·F is one index-add of the α·w coefficients into a dense
     /// `[B, M, rows]` matrix and one batched matmul with the scene's features: the features are
     /// read once per scene instead of being gathered row by row for every tap of every mode
     /// (which moved ~3 MB per layer and plan and made batching pay nothing). Gradients reach α
-    /// (through the scatter-add) and the features (through the matmul).
+    /// (through the index-add) and the features (through the matmul).
     #[allow(clippy::too_many_arguments)]
     pub fn forward_stacked(
         &self,
@@ -203,19 +203,25 @@ impl TrajPooler {
     ) -> Result<Tensor> {
         let (n, d) = f_traj.dims2()?;
         let (b, rows_per_scene, _) = features.dims3()?;
-        let (rows, weights) = self.taps(traj, modes, levels, cameras, n_cams);
+        let (mut rows, weights) = self.taps(traj, modes, levels, cameras, n_cams);
         let slots = rows.len() / n.max(1);
+        // rows of the flattened `[B·M·rows]` coefficient matrix
+        for (i, row) in rows.iter_mut().enumerate() {
+            *row += ((i / slots) * rows_per_scene) as u32;
+        }
         let device = f_traj.device();
-        let rows = Tensor::from_vec(rows, (n, slots), device)?;
+        let rows = Tensor::from_vec(rows, n * slots, device)?;
         let per_sample = slots / (self.horizon * self.heights.len() * levels.len());
         let weights = Tensor::from_vec(weights, (n, slots / per_sample, per_sample), device)?;
         // α over the samples, in the logits' (point, level) order, as the taps
         let alpha = candle_nn::ops::softmax(&self.attn.forward(f_traj)?, D::Minus1)?;
         let coef = weights
             .broadcast_mul(&alpha.unsqueeze(2)?)?
-            .reshape((n, slots))?;
-        let dense = Tensor::zeros((n, rows_per_scene), coef.dtype(), device)?
-            .scatter_add(&rows, &coef, 1)?
+            .reshape(n * slots)?;
+        // index_add, not scatter_add: candle 0.11's scatter_add backward builds its mask in the
+        // destination's shape and fails whenever the source's differs.
+        let dense = Tensor::zeros(n * rows_per_scene, coef.dtype(), device)?
+            .index_add(&rows, &coef, 0)?
             .reshape((b, n / b, rows_per_scene))?;
         let pooled = dense.matmul(features)?.reshape((n, d))?;
         f_traj + self.mlp.forward(&pooled)?

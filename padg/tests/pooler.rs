@@ -88,3 +88,51 @@ fn im2col_conv_matches_candle_conv2d() {
         assert!(diff < 1e-4, "{h}x{w}: max diff {diff}");
     }
 }
+
+#[test]
+fn channels_last_conv_matches_candle_conv2d() {
+    use candle_core::Module;
+    use candle_nn::{Conv2dConfig, VarBuilder, VarMap, conv2d};
+    use diver_padg::image_encoder::{conv3x3_s2_nhwc, pointwise_nhwc};
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, candle_core::DType::F32, &Device::Cpu);
+    let down = Conv2dConfig {
+        padding: 1,
+        stride: 2,
+        ..Default::default()
+    };
+    let conv = conv2d(3, 5, 3, down, vb.pp("c")).unwrap();
+    let point = conv2d(5, 4, 1, Conv2dConfig::default(), vb.pp("p")).unwrap();
+    for (h, w) in [(8, 12), (7, 9), (48, 96)] {
+        let n = 2 * 3 * h * w;
+        let x: Vec<f32> = (0..n)
+            .map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0)
+            .collect();
+        let x = Tensor::from_vec(x, (2, 3, h, w), &Device::Cpu).unwrap();
+        let want = point.forward(&conv.forward(&x).unwrap()).unwrap(); // [2, 4, Ho, Wo]
+        let rows = x
+            .permute((0, 2, 3, 1))
+            .unwrap()
+            .reshape((2 * h * w, 3))
+            .unwrap();
+        let (y, ho, wo) = conv3x3_s2_nhwc(&rows, 2, h, w, &conv).unwrap();
+        let got = pointwise_nhwc(&y, &point).unwrap();
+        assert_eq!((ho, wo), (h.div_ceil(2), w.div_ceil(2)));
+        let want = want
+            .permute((0, 2, 3, 1))
+            .unwrap()
+            .reshape((2 * ho * wo, 4))
+            .unwrap();
+        let diff = (got - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-5, "{h}x{w}: max diff {diff}");
+    }
+}
