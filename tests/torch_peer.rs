@@ -1,0 +1,123 @@
+//! diver's PADG against its PyTorch peer on real scenes: perception frames of real CommonRoad
+//! maps (one world of recorded NGSIM traffic, one overtaking world) planned with the shipped IL
+//! checkpoint; modes, scores, chain and log-probs must agree within 1e-4. Needs
+//! `pip install torch` and `DIVER_DATA`; fails (never skips) without them.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use diver_padg::{Anchors, HostTensor, PadgConfig, SamplerConfig, SceneInputs};
+use diver_perception::scenarios::{Catalog, Family};
+use diver_perception::scene::{SceneFrame, SceneSource, SourceConfig, TensorData};
+use diver_planner::torch_peer::{PeerError, run_torch};
+use diver_planner::{Planner, PlannerConfig, SelectionLimits, SelectionWeights};
+
+fn data() -> PathBuf {
+    std::env::var_os("DIVER_DATA").map_or_else(
+        || PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data")),
+        Into::into,
+    )
+}
+
+fn f32s(frame: &SceneFrame, name: &str) -> HostTensor<f32> {
+    let t = frame.tensor(name).unwrap_or_else(|| panic!("no {name}"));
+    match &t.data {
+        TensorData::F32(v) => HostTensor::new(v.clone(), &t.shape),
+        _ => panic!("{name} is not f32"),
+    }
+}
+
+/// The model inputs of a frame, as the planner reads them off the bus.
+fn inputs(frame: &SceneFrame) -> SceneInputs {
+    let mut ego = [0f32; 8];
+    ego.copy_from_slice(frame.f32("ego").expect("ego"));
+    let target = frame.f32("target").expect("target");
+    let info = frame.i32("info").expect("info");
+    let cams = frame.tensor("cameras").expect("cameras");
+    let TensorData::U8(rgb) = &cams.data else {
+        panic!("cameras are not u8")
+    };
+    SceneInputs {
+        ego,
+        command: frame.i32("command").expect("command")[0],
+        target: [target[0], target[1]],
+        agents: f32s(frame, "agents"),
+        agent_hist: f32s(frame, "agent_hist"),
+        map_lanes: f32s(frame, "map_lanes"),
+        map_edges: f32s(frame, "map_edges"),
+        cameras: HostTensor::new(rgb.clone(), &cams.shape),
+        cam_k: f32s(frame, "cam_k"),
+        cam_t: f32s(frame, "cam_t"),
+        gt: f32s(frame, "gt"),
+        ref_gts: f32s(frame, "ref_gts"),
+        prev_plan: f32s(frame, "prev_plan"),
+        prev_plan_valid: info.get(5).is_some_and(|v| *v != 0),
+    }
+}
+
+#[test]
+fn real_scenes_match_torch() {
+    let catalog = Arc::new(Catalog::open(&data()).unwrap_or_else(|e| panic!("{e}")));
+    let cfg = SourceConfig {
+        worlds: 2,
+        seed: 5,
+        threads: 1,
+        families: vec![Family::Recorded, Family::Overtaking],
+        ..SourceConfig::default()
+    };
+    let mut src = SceneSource::new(cfg, catalog).unwrap_or_else(|e| panic!("{e}"));
+    let mut frames = Vec::new();
+    for _ in 0..2 {
+        let f = src.frames();
+        src.apply(&vec![None; f.len()])
+            .unwrap_or_else(|e| panic!("{e}"));
+        frames.extend(f);
+    }
+    assert_eq!(frames.len(), 4);
+
+    let ckpt = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/padg-il.safetensors");
+    let dir = tempfile::TempDir::new().unwrap();
+    for eta in [0.0, 1.0] {
+        let model = PadgConfig::default();
+        let anchors = Anchors::default_fan(model.modes, model.horizon, model.dt);
+        let planner = Planner::new(
+            PlannerConfig {
+                model,
+                sampler: SamplerConfig {
+                    eta,
+                    ..SamplerConfig::default()
+                },
+                weights: SelectionWeights::default(),
+                limits: SelectionLimits::default(),
+                seed: 3,
+            },
+            anchors,
+            Some(&ckpt),
+        )
+        .unwrap();
+        let weights = dir.path().join("weights.safetensors");
+        planner.write_weights(&weights).unwrap();
+        for (i, frame) in frames.iter().enumerate() {
+            let scene = inputs(frame);
+            let case = planner.peer_case(&[scene], &[77 + i as u64]).unwrap();
+            let (case_path, out) = (
+                dir.path().join(format!("case{i}.safetensors")),
+                dir.path().join(format!("out{i}.safetensors")),
+            );
+            case.write(&case_path).unwrap();
+            let theirs = match run_torch(&weights, &case_path, &out, 1) {
+                Ok(t) => t,
+                Err(e @ PeerError::TorchMissing { .. }) => {
+                    panic!("{e}\nthis test compares diver with PyTorch: run `pip install torch`")
+                }
+                Err(e) => panic!("{e}"),
+            };
+            let diffs = case.max_abs_diff(&theirs).unwrap();
+            eprintln!("frame {i} (world {}), eta {eta}: {diffs:?}", frame.world);
+            assert_eq!(diffs.len(), 4);
+            for (name, d) in diffs {
+                assert!(d <= 1e-4, "frame {i}, eta {eta}: `{name}` differs by {d}");
+            }
+        }
+    }
+}
