@@ -116,6 +116,30 @@ impl Anchors {
         })
     }
 
+    /// The anchors as the `__metadata__` value stored under [`ANCHORS_METADATA_KEY`] in a
+    /// weights file: a checkpoint plans with the anchors it was trained with, without a
+    /// separate file to keep next to it (issue #12).
+    pub fn to_metadata(&self) -> Result<String> {
+        Ok(serde_json::to_string(self)?)
+    }
+
+    /// The anchors stored in a safetensors file's metadata; `None` when it has none (a file
+    /// from before they were stored), an error when they are there but invalid.
+    pub fn from_safetensors(bytes: &[u8]) -> Result<Option<Self>> {
+        let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
+            .map_err(|e| PadgError::Weights(format!("not safetensors: {e}")))?;
+        let Some(json) = meta
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get(ANCHORS_METADATA_KEY))
+        else {
+            return Ok(None);
+        };
+        let a: Self = serde_json::from_str(json)?;
+        a.validate()?;
+        Ok(Some(a))
+    }
+
     pub fn load(path: &Path) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|source| PadgError::Io {
             path: crate::weights::describe_path("reading anchors", path),
@@ -126,6 +150,9 @@ impl Anchors {
         Ok(a)
     }
 }
+
+/// `__metadata__` key of a weights file's anchors (JSON of [`Anchors`]).
+pub const ANCHORS_METADATA_KEY: &str = "diver.anchors";
 
 /// `diver train anchors`: k-means (k = `modes`) over expert trajectories, each `T·2` values in
 /// metres. With `commands` given, one set is clustered per command (0, 1, 2); a command with

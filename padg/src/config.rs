@@ -136,6 +136,14 @@ pub struct SamplerConfig {
     pub eta: f64,
     /// Floor of the per-step policy std (normalised units), so every step has a density.
     pub std_floor: f64,
+    /// The last denoising step of a stochastic rollout takes its mean instead of a draw.
+    /// That step's σ is the std floor alone (σ_DDIM is 0 at the clean step): 0.04 normalised
+    /// ≈ 1 m per waypoint, noise that was driven and scored (r_LK's threshold is 0.5 m) while
+    /// carrying no decision (issue #12). With it set, the executed modes are that step's mean,
+    /// the step is not an action of the policy (its published log-prob is the density at the
+    /// mean and the learner leaves it out of the ratio), and exploration comes from the
+    /// earlier steps. Needs `steps ≥ 2` for a stochastic rollout to have an action at all.
+    pub final_mean: bool,
 }
 
 impl Default for SamplerConfig {
@@ -145,6 +153,7 @@ impl Default for SamplerConfig {
             steps: 2,
             eta: 0.0,
             std_floor: 0.04,
+            final_mean: true,
         }
     }
 }
@@ -153,5 +162,15 @@ impl SamplerConfig {
     /// A stochastic rollout draws `x_{t-1} = μθ + σ_t ξ`; a deterministic one takes `μθ`.
     pub fn stochastic(&self) -> bool {
         self.eta > 0.0
+    }
+
+    /// Whether denoising step `i` of `steps` draws noise (is an action of the policy).
+    pub fn draws_at(&self, i: usize, steps: usize) -> bool {
+        self.stochastic() && !(self.final_mean && i + 1 == steps)
+    }
+
+    /// How many of `steps` denoising steps are actions (draw noise).
+    pub fn actions(&self, steps: usize) -> usize {
+        (0..steps).filter(|i| self.draws_at(*i, steps)).count()
     }
 }

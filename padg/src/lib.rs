@@ -28,6 +28,7 @@ pub mod image_encoder;
 pub mod model;
 pub mod nn;
 pub mod sampler;
+pub mod sampler_info;
 pub mod scene;
 pub mod scene_encoders;
 pub mod schedule;

@@ -5,7 +5,9 @@
 //! clipped x0-prediction and `σ_i = max(η·σ_DDIM, std_floor)`; η = 0 takes the mean. The
 //! log-prob of a step is the Gaussian log-density of the stored `x_{τ_{i+1}}` under
 //! `N(μθ, σ_i²)`, summed over waypoints and coordinates. All noise comes from the caller's
-//! ChaCha8Rng, drawn row-major: first `ε` of `x_T` `[B, M, T, 2]`, then `ξ` of each step.
+//! ChaCha8Rng, drawn row-major: first `ε` of `x_T` `[B, M, T, 2]`, then `ξ` of each step that
+//! draws. With `final_mean` (the default) the last step takes its mean even when stochastic:
+//! what is driven carries no floor noise, and that step draws nothing from the generator.
 
 use candle_core::{D, Device, Result, Tensor};
 use rand::Rng;
@@ -132,7 +134,7 @@ impl Padg {
             let c = schedule.step(timesteps[i], prev, sampler);
             let (mu, s) = self.step_mean(ctx, &guidance, &x, timesteps[i], &c)?;
             let std = c.std;
-            let next = if sampler.stochastic() {
+            let next = if sampler.draws_at(i, last) {
                 (&mu + (noise(&shape)? * std)?)?
             } else {
                 mu.clone()

@@ -33,6 +33,7 @@ fn stochastic_log_prob_is_the_gaussian_density() {
         steps: 2,
         eta: 1.0,
         std_floor: 0.04,
+        final_mean: false,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(99);
     let r = fx.model.sample(&ctx, &sampler, &mut rng).unwrap();
@@ -145,4 +146,62 @@ fn deterministic_sampling_is_bit_identical_across_thread_counts() {
     }
     assert!(!outputs[0].is_empty());
     assert_eq!(outputs[0], outputs[1], "1 vs 2 threads differ");
+}
+
+/// With `final_mean` the executed modes are the last step's mean: the same seed gives the same
+/// chain up to the last state, the last state differs from the drawn one by the floor noise
+/// only (σ = 0.04 normalised, ≈ 1 m), and the last log-prob is the density at the mean.
+#[test]
+fn final_mean_executes_the_mean_of_the_last_step() {
+    let fx = common::fixture(2, 1, 5);
+    let ctx = fx.context();
+    let drawn = SamplerConfig {
+        eta: 1.0,
+        final_mean: false,
+        ..SamplerConfig::default()
+    };
+    let mean = SamplerConfig {
+        final_mean: true,
+        ..drawn
+    };
+    assert_eq!((drawn.actions(2), mean.actions(2)), (2, 1));
+    let a = fx
+        .model
+        .sample(&ctx, &drawn, &mut ChaCha8Rng::seed_from_u64(4))
+        .unwrap();
+    let b = fx
+        .model
+        .sample(&ctx, &mean, &mut ChaCha8Rng::seed_from_u64(4))
+        .unwrap();
+    let s = a.timesteps.len() - 1;
+    for i in 0..s {
+        assert_eq!(
+            to_vec(&a.chain.get(i).unwrap()),
+            to_vec(&b.chain.get(i).unwrap()),
+            "state {i}"
+        );
+    }
+    let (xa, xb) = (
+        to_vec(&a.chain.get(s).unwrap()),
+        to_vec(&b.chain.get(s).unwrap()),
+    );
+    let rms = (xa
+        .iter()
+        .zip(&xb)
+        .map(|(p, q)| (p - q).powi(2))
+        .sum::<f32>()
+        / xa.len() as f32)
+        .sqrt();
+    assert!((0.02..0.07).contains(&rms), "floor noise rms {rms}");
+    // Density of the mean itself: −Σ (ln σ + ½ ln 2π) over the T·2 coordinates of a mode.
+    let coords = (xa.len() / 2) as f64;
+    let at_mean = -coords * (0.04f64.ln() + 0.5 * (2.0 * std::f64::consts::PI).ln());
+    let lp = to_vec(&b.log_probs);
+    for m in 0..2 {
+        let got = f64::from(lp[(s - 1) * 2 + m]);
+        assert!(
+            (got - at_mean).abs() < 1e-3 * at_mean.abs(),
+            "{got} vs {at_mean}"
+        );
+    }
 }

@@ -49,6 +49,10 @@ pub struct PlannerArgs {
     /// Denoising steps.
     #[arg(long, default_value_t = 2)]
     pub steps: usize,
+    /// Draw noise at the last denoising step too (default: that step takes its mean, so the
+    /// executed plan carries no ≈1 m floor noise; the learner must use the same setting).
+    #[arg(long)]
+    pub final_noise: bool,
     /// Truncation step the anchors are noised to.
     #[arg(long, default_value_t = 8)]
     pub trunc_step: usize,
@@ -66,9 +70,30 @@ pub fn planner_from_args(args: &PlannerArgs) -> anyhow::Result<Planner> {
         }
         None => PadgConfig::default(),
     };
-    let anchors = match &args.anchors {
-        Some(path) => Anchors::load(path).with_context(|| format!("anchors {}", path.display()))?,
-        None => Anchors::default_fan(args.modes.unwrap_or(model.modes), model.horizon, model.dt),
+    // An anchors file wins; else the anchors stored in the checkpoint's metadata (the ones it
+    // was trained with); else the default fan.
+    let stored = match (&args.anchors, &args.checkpoint) {
+        (None, Some(ck)) => {
+            let bytes = std::fs::read(ck).with_context(|| format!("read {}", ck.display()))?;
+            Anchors::from_safetensors(&bytes)
+                .with_context(|| format!("anchors stored in {}", ck.display()))?
+        }
+        _ => None,
+    };
+    let anchors = match (&args.anchors, stored) {
+        (Some(path), _) => {
+            Anchors::load(path).with_context(|| format!("anchors {}", path.display()))?
+        }
+        (None, Some(a)) => {
+            info!(
+                "anchors from the checkpoint's metadata ({} modes)",
+                a.modes()
+            );
+            a
+        }
+        (None, None) => {
+            Anchors::default_fan(args.modes.unwrap_or(model.modes), model.horizon, model.dt)
+        }
     };
     if let Some(m) = args.modes
         && m != anchors.modes()
@@ -88,6 +113,7 @@ pub fn planner_from_args(args: &PlannerArgs) -> anyhow::Result<Planner> {
             0.0
         },
         std_floor: args.std_floor,
+        final_mean: !args.final_noise,
     };
     let cfg = PlannerConfig {
         model,

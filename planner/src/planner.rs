@@ -59,6 +59,8 @@ pub struct PlanOutput {
     pub seed: u64,
     pub stochastic: bool,
     pub weights_version: u64,
+    /// The sampler the chain was drawn with (published so the learner can refuse a mismatch).
+    pub sampler: SamplerConfig,
 }
 
 impl PlanOutput {
@@ -254,6 +256,7 @@ impl Planner {
                 seed: seeds[bi],
                 stochastic: sampler.stochastic(),
                 weights_version: self.weights_version,
+                sampler: *sampler,
             });
         }
         Ok(out)

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use diver_bus::{Bus, BusError, Frame, Publisher, TensorSpec, TensorsMut, topics};
-use diver_padg::scene_inputs_from_frame;
+use diver_padg::{sampler_info, scene_inputs_from_frame};
 use tracing::{debug, info, warn};
 
 use crate::planner::{PlanOutput, Planner, PlannerError};
@@ -29,6 +29,9 @@ pub fn plan_layout(m: usize, t: usize, s: usize) -> Vec<TensorSpec> {
         TensorSpec::f32("log_probs", &[s, m]),
         TensorSpec::i32("timesteps", &[s + 1]),
         TensorSpec::i64("plan_info", &[4]),
+        // SCHEMA (issue #12): the sampler row (η, std floor, final-mean, truncation, steps);
+        // its name `diver_padg::sampler_info::PLAN_SAMPLER` moves into bus/src/schema.rs.
+        sampler_info::spec(),
     ]
 }
 
@@ -54,6 +57,9 @@ pub fn write_plan(
         plan.weights_version as i64,
         scene_sequence as i64,
     ]);
+    // SCHEMA (issue #12): what the learner compares with its own sampler before training.
+    t.f32_mut(sampler_info::PLAN_SAMPLER)?
+        .copy_from_slice(&sampler_info::encode(&plan.sampler));
     Ok(())
 }
 

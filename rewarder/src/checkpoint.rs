@@ -74,6 +74,9 @@ pub struct CheckpointMeta {
     /// which are then only checked by parsing).
     #[serde(default)]
     pub files: Vec<FileDigest>,
+    /// The adaptive KL coefficient β at this step (absent before β adapted: the config's).
+    #[serde(default)]
+    pub beta: Option<f32>,
 }
 
 /// The three tensor files of a checkpoint.

@@ -27,6 +27,9 @@ pub enum Error {
         path: PathBuf,
         source: std::io::Error,
     },
+    /// Rollouts refused before training (sampler mismatch): the batch is skipped, not fatal.
+    #[error("refused: {0}")]
+    Refused(String),
     #[error("lock poisoned: {0}")]
     Poisoned(&'static str),
 }

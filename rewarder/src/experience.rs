@@ -2,7 +2,7 @@
 //! (a scene frame + the plan that answers it) or from the learner's own sampling (offline GRPO,
 //! the benchmark).
 
-use diver_padg::SceneInputs;
+use diver_padg::{SamplerConfig, SceneInputs};
 
 use crate::geometry::Point;
 use crate::rewards::{ModeReward, RewardScene};
@@ -25,6 +25,9 @@ pub struct Experience {
     /// `[S+1]` diffusion timesteps of the chain.
     pub timesteps: Vec<usize>,
     pub weights_version: u64,
+    /// The sampler the chain was drawn with, as the plan frame says (`None`: it did not say);
+    /// the learner refuses rollouts whose sampler differs from its own.
+    pub sampler: Option<SamplerConfig>,
     /// Per-mode rewards, when whoever ingested the rollout already scored it (the learner's
     /// receive thread publishes them) under the learner's reward configuration.
     pub rewards: Option<Vec<ModeReward>>,
@@ -64,6 +67,7 @@ impl Experience {
             log_probs: r.log_probs()?,
             timesteps,
             weights_version: r.weights_version(),
+            sampler: r.sampler()?,
             rewards: None,
         })
     }

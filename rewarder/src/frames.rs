@@ -3,7 +3,7 @@
 //! tests, the benchmark's ingest path and offline tools that need frames without perception.
 
 use diver_bus::{BusError, FrameLayout, OwnedFrame, TensorSpec, TensorsMut};
-use diver_padg::SceneInputs;
+use diver_padg::{SamplerConfig, SceneInputs, sampler_info};
 
 /// A `scene` frame with sequence `seq` for world `frame_id`.
 pub fn scene_frame(
@@ -69,6 +69,9 @@ pub struct PlanParts<'a> {
     pub m: usize,
     pub t: usize,
     pub weights_version: u64,
+    /// The sampler the chain was drawn with; `None` writes a frame without the sampler row
+    /// (a planner from before the row existed), which the learner refuses.
+    pub sampler: Option<SamplerConfig>,
 }
 
 /// A `plan` frame answering scene `scene_seq` of world `frame_id`.
@@ -79,7 +82,7 @@ pub fn plan_frame(
     frame_id: u64,
 ) -> Result<OwnedFrame, BusError> {
     let s = p.timesteps.len().saturating_sub(1);
-    let specs = [
+    let mut specs = vec![
         TensorSpec::f32("modes", &[p.m, p.t, 2]),
         TensorSpec::f32("scores", &[p.m]),
         TensorSpec::i32("chosen", &[1]),
@@ -89,6 +92,9 @@ pub fn plan_frame(
         TensorSpec::i32("timesteps", &[s + 1]),
         TensorSpec::i64("plan_info", &[4]),
     ];
+    if p.sampler.is_some() {
+        specs.push(sampler_info::spec());
+    }
     let mut f = OwnedFrame::with_layout(&FrameLayout::new(&specs)?);
     let h = f.header_mut();
     h.schema_id = diver_bus::topics::PLAN.schema_id;
@@ -106,5 +112,9 @@ pub fn plan_frame(
     }
     f.i64_mut("plan_info")?
         .copy_from_slice(&[0, 1, p.weights_version as i64, scene_seq as i64]);
+    if let Some(sampler) = &p.sampler {
+        f.f32_mut(sampler_info::PLAN_SAMPLER)?
+            .copy_from_slice(&sampler_info::encode(sampler));
+    }
     Ok(f)
 }

@@ -8,7 +8,11 @@
 //! 3. L_RL = −mean(min(w·A, clip(w, 1 − ε, 1 + ε)·A)) + β·KL(π_θ ‖ π_ref), π_ref the frozen
 //!    imitation policy. Each step is Gaussian with the same σₛ under both policies, so
 //!    KL = Σ_waypoints ‖μ_θ − μ_ref‖² / (2σₛ²), exact rather than sampled;
-//! 4. L_total = λ_match·L_match + λ_RL·L_RL.
+//! 4. L_total = λ_match·L_match + λ_RL·L_RL, L_match normalised by the references' squared
+//!    magnitude (scale-free like Div^(t); the learner computes it) so that λ_match = 1 weighs
+//!    it as the O(1) surrogate;
+//! 5. β adapts to a KL target (PPO's adaptive KL penalty): the fixed β = 0.01 let the policy
+//!    drift from KL 0.1 to 41 per step in 180 s (issue #12), scattering the modes.
 
 use candle_core::{D, DType, Tensor};
 use serde::{Deserialize, Serialize};
@@ -21,16 +25,24 @@ use crate::{Error, Result};
 pub struct GrpoConfig {
     /// Ratio clip ε.
     pub clip_eps: f32,
-    /// KL coefficient β. 0.01 lets the online run leave the imitation policy far enough for
-    /// r_div to keep rising over minutes (β = 0.04 plateaus after ~100 updates, measured).
+    /// Initial KL coefficient β (the coefficient itself when `kl_target` is 0).
     pub beta: f32,
+    /// Target of the mean per-step KL(π_θ ‖ π_ref); after each update β is multiplied by
+    /// `beta_factor` when the KL was above `kl_band`·target and divided by it when below
+    /// target/`kl_band` (PPO's adaptive KL). 0 keeps β fixed.
+    pub kl_target: f32,
+    pub kl_band: f32,
+    pub beta_factor: f32,
+    /// Bounds of the adaptive β.
+    pub beta_min: f32,
+    pub beta_max: f32,
     /// ε of the advantage normalisation (keeps constant-reward groups at A = 0).
     pub adv_eps: f32,
-    /// L_match is in m² (about 40 after imitation, ~1 000 from a random initialisation), L_RL
-    /// is O(1). Default 0: the online learner starts from imitation weights (`--init-weights`,
-    /// `models/padg-il.safetensors`), which already carry the matching objective; a positive
-    /// λ_match pulls the modes back onto the references, against r_div. From a random init
-    /// with λ_match = 1 the matching loss dominates and the reward falls (measured).
+    /// Weight of the normalised matching loss in online updates: the paper's hybrid objective
+    /// keeps the modes on feasible references while GRPO spreads them (λ_match = 0 let r_div
+    /// grow by scattering, issue #12). The raw L_match is in m² (about 40 after imitation);
+    /// the learner divides it by the mean squared magnitude of the references, so it is a
+    /// relative error (≈ 0.02 after imitation) and 1 is a weight on the scale of L_RL.
     pub lambda_match: f32,
     pub lambda_rl: f32,
     /// Repeated samplings G per scene (group size M·G); the online learner sees G = 1.
@@ -42,8 +54,13 @@ impl Default for GrpoConfig {
         Self {
             clip_eps: 0.2,
             beta: 0.01,
+            kl_target: 1.0,
+            kl_band: 1.5,
+            beta_factor: 1.5,
+            beta_min: 1e-4,
+            beta_max: 10.0,
             adv_eps: 1e-4,
-            lambda_match: 0.0,
+            lambda_match: 1.0,
             lambda_rl: 1.0,
             samplings: 1,
         }
@@ -108,8 +125,9 @@ pub struct GrpoStats {
     pub ratio_mean: f32,
 }
 
-/// L_RL and its statistics. `log_probs` (differentiable) and `old_log_probs` [S, B, N];
-/// `advantages` [B, N]; `kl` [S, B, N] (differentiable).
+/// L_RL and its statistics. `log_probs` (differentiable) and `old_log_probs` [S, B, N] of the
+/// steps that are actions; `advantages` [B, N]; `kl` [S', B, N] (differentiable) of every
+/// step, S' ≥ S (a final mean step is no action but its KL to π_ref still counts).
 pub fn grpo_loss(
     cfg: &GrpoConfig,
     log_probs: &Tensor,
@@ -117,7 +135,10 @@ pub fn grpo_loss(
     advantages: &Tensor,
     kl: &Tensor,
 ) -> Result<(Tensor, GrpoStats)> {
-    if log_probs.dims() != old_log_probs.dims() || log_probs.dims() != kl.dims() {
+    if log_probs.dims() != old_log_probs.dims()
+        || log_probs.rank() != kl.rank()
+        || log_probs.dims().get(1..) != kl.dims().get(1..)
+    {
         return Err(Error::Shape(format!(
             "grpo: log_probs {:?}, old {:?}, kl {:?}",
             log_probs.dims(),
@@ -148,6 +169,24 @@ pub fn grpo_loss(
         ratio_mean: ratio_host.iter().sum::<f32>() / n,
     };
     Ok((loss, stats))
+}
+
+/// β after an update whose mean per-step KL was `kl` (PPO's adaptive KL penalty); unchanged
+/// inside the band, when `kl_target` is 0, or when `kl` is not finite.
+pub fn adapt_beta(cfg: &GrpoConfig, beta: f32, kl: f32) -> f32 {
+    if cfg.kl_target <= 0.0 || !kl.is_finite() {
+        return beta;
+    }
+    let band = cfg.kl_band.max(1.0);
+    let factor = cfg.beta_factor.max(1.0);
+    let next = if kl > cfg.kl_target * band {
+        beta * factor
+    } else if kl < cfg.kl_target / band {
+        beta / factor
+    } else {
+        beta
+    };
+    next.clamp(cfg.beta_min, cfg.beta_max.max(cfg.beta_min))
 }
 
 /// L_total = λ_match·L_match + λ_RL·L_RL.
@@ -329,6 +368,31 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn beta_adapts_to_the_kl_target() {
+        let cfg = GrpoConfig {
+            beta: 0.1,
+            kl_target: 1.0,
+            ..GrpoConfig::default()
+        };
+        assert!((adapt_beta(&cfg, 0.1, 41.0) - 0.15).abs() < 1e-7);
+        assert!((adapt_beta(&cfg, 0.1, 0.1) - 0.1 / 1.5).abs() < 1e-7);
+        assert_eq!(adapt_beta(&cfg, 0.1, 1.2), 0.1);
+        assert_eq!(adapt_beta(&cfg, 0.1, f32::NAN), 0.1);
+        assert_eq!(adapt_beta(&cfg, 10.0, 1e6), cfg.beta_max);
+        let fixed = GrpoConfig {
+            kl_target: 0.0,
+            ..cfg
+        };
+        assert_eq!(adapt_beta(&fixed, 0.1, 41.0), 0.1);
+        // A KL that stays high keeps raising β geometrically until the bound.
+        let mut b = 0.01;
+        for _ in 0..30 {
+            b = adapt_beta(&cfg, b, 5.0);
+        }
+        assert_eq!(b, cfg.beta_max);
     }
 
     #[test]

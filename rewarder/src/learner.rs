@@ -10,7 +10,13 @@
 //! 3. L_RL from [`crate::grpo`]; L_match from the Hungarian matching of the x̂₀-predictions of
 //!    noised anchors to the reference GTs; plus a score cross-entropy toward the GT-nearest mode
 //!    (the planning head's classification target, weight `score_weight`);
-//! 4. backward, global-norm clipping, AdamW at the scheduled rate.
+//! 4. backward, global-norm clipping, AdamW at the scheduled rate; β adapts to the KL target.
+//!
+//! Rollouts whose plan frame names another sampler than the learner's (η, std floor,
+//! final-step rule, truncation, steps) or none are refused before step 1 (logged, counted in
+//! [`UpdateReport::refused_total`]): their published log-probs are densities under σ's the
+//! learner would not recompute, so their ratios would be meaningless. With the sampler's
+//! `final_mean` the last denoising step is not an action and is left out of the ratio.
 
 use std::path::{Path, PathBuf};
 
@@ -20,7 +26,7 @@ use diver_geom::metrics::{DivReport, div_report};
 use diver_geom::nalgebra::Point2;
 use diver_padg::{
     Anchors, DdimSchedule, Padg, PadgConfig, SamplerConfig, SceneBatch, SceneContext, SceneInputs,
-    build_seeded,
+    build_seeded, sampler_info,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -47,7 +53,9 @@ pub struct LearnerConfig {
     pub schedule: LrSchedule,
     /// Global ℓ₂ norm the gradients are clipped to.
     pub max_grad_norm: f64,
-    /// Weight of the mode-score cross-entropy in GRPO updates (0: not computed).
+    /// Weight of the mode-score cross-entropy in GRPO updates (0: not computed). Positive by
+    /// default: the planner selects its executed mode by these scores, and a score head left
+    /// untrained while GRPO moves the modes stops pointing at the good one (issue #12).
     pub score_weight: f32,
     /// Weight of the mode-score cross-entropy in imitation updates.
     pub imitation_score_weight: f32,
@@ -63,7 +71,7 @@ impl Default for LearnerConfig {
             adamw: AdamWConfig::default(),
             schedule: LrSchedule::default(),
             max_grad_norm: 1.0,
-            score_weight: 0.0,
+            score_weight: 0.1,
             imitation_score_weight: 0.1,
             sampler: SamplerConfig {
                 eta: 1.0,
@@ -153,6 +161,11 @@ pub struct UpdateReport {
     #[serde(flatten)]
     pub grpo: GrpoStats,
     pub grad_norm: f64,
+    /// The KL coefficient this update used (adapted afterwards toward the KL target).
+    pub beta: f32,
+    /// Rollouts of this batch refused for a sampler mismatch, and since the learner started.
+    pub refused: u64,
+    pub refused_total: u64,
     pub rewards: RewardMeans,
     pub div: DivMetrics,
     /// Mean number of weight versions the rollouts lag behind the learner.
@@ -185,12 +198,32 @@ pub struct Learner {
     opt: AdamW,
     rng: ChaCha8Rng,
     weights_version: u64,
+    /// The adaptive KL coefficient.
+    beta: f32,
+    /// Rollouts refused for a sampler mismatch since the start.
+    refused: u64,
     /// Written into every weights file this learner saves (not into the bus payload).
     provenance: Option<crate::Provenance>,
 }
 
 /// A scene and its valid-reference count, the unit of imitation training.
 pub type ImitationScene = (SceneInputs, usize);
+
+/// Mean squared magnitude ‖τ_ref‖² (m²) of the valid reference GTs of `scenes`, plus 1 m² so
+/// that a stopped ego's references do not blow the ratio up: the denominator that makes
+/// L_match a relative error for the online objective.
+pub fn reference_scale(scenes: &[ImitationScene]) -> f32 {
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for (s, n_ref) in scenes {
+        let (refs, nv) = scene::references(s, *n_ref);
+        let per = s.gt.data.len().max(1);
+        for r in refs.chunks_exact(per).take(nv) {
+            sum += r.iter().map(|v| f64::from(*v).powi(2)).sum::<f64>();
+            n += 1;
+        }
+    }
+    (sum / n.max(1) as f64) as f32 + 1.0
+}
 
 impl Learner {
     /// A fresh learner: weights from `seed`, π_ref a copy of them.
@@ -209,6 +242,13 @@ impl Learner {
                 model_cfg.horizon
             )));
         }
+        let s = &cfg.sampler;
+        if s.stochastic() && s.actions(s.steps) == 0 {
+            return Err(Error::Shape(format!(
+                "a stochastic sampler with final_mean needs ≥ 2 steps to have an action (has {})",
+                s.steps
+            )));
+        }
         let device = Device::Cpu;
         let (varmap, model) = build_seeded(&model_cfg, seed, &device)?;
         let (ref_varmap, reference) = build_seeded(&model_cfg, seed, &device)?;
@@ -216,6 +256,8 @@ impl Learner {
         let schedule = DdimSchedule::new(&model_cfg.diffusion)?;
         let rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6c65_6172_6e65_7231);
         Ok(Self {
+            beta: cfg.grpo.beta,
+            refused: 0,
             cfg,
             model_cfg,
             anchors,
@@ -295,6 +337,9 @@ impl Learner {
         l.opt.load_state(&ck.optimizer, ck.meta.step)?;
         l.rng = ck.meta.rng.restore()?;
         l.weights_version = ck.meta.weights_version;
+        if let Some(beta) = ck.meta.beta {
+            l.beta = beta;
+        }
         tracing::info!(path = %ck.path.display(), step = ck.meta.step, version = ck.meta.weights_version, "resumed learner");
         Ok(l)
     }
@@ -307,8 +352,9 @@ impl Learner {
             rng: RngState::capture(&self.rng),
             model_config: serde_json::json!({ "padg": self.model_cfg, "learner": self.cfg }),
             files: Vec::new(),
+            beta: Some(self.beta),
         };
-        let metadata = self.provenance.as_ref().map(crate::Provenance::metadata);
+        let metadata = Some(self.file_metadata()?);
         checkpoint::save(
             dir,
             &self.varmap,
@@ -329,8 +375,22 @@ impl Learner {
     pub fn weights_file(&self) -> Result<Vec<u8>> {
         Ok(diver_padg::weights_to_safetensors_with(
             &self.varmap,
-            self.provenance.as_ref().map(crate::Provenance::metadata),
+            Some(self.file_metadata()?),
         )?)
+    }
+
+    /// Provenance (when set) and the anchors the weights plan with.
+    fn file_metadata(&self) -> Result<std::collections::HashMap<String, String>> {
+        let mut md = self
+            .provenance
+            .as_ref()
+            .map(crate::Provenance::metadata)
+            .unwrap_or_default();
+        md.insert(
+            diver_padg::anchors::ANCHORS_METADATA_KEY.to_string(),
+            self.anchors.to_metadata()?,
+        );
+        Ok(md)
     }
 
     pub fn config(&self) -> &LearnerConfig {
@@ -435,6 +495,7 @@ impl Learner {
                 log_probs: logp[i * s * m..(i + 1) * s * m].to_vec(),
                 timesteps: r.timesteps.clone(),
                 weights_version: self.weights_version,
+                sampler: Some(self.cfg.sampler),
                 rewards: None,
             })
             .collect())
@@ -489,9 +550,74 @@ impl Learner {
         Ok((chain, old))
     }
 
+    /// The current adaptive KL coefficient β.
+    pub fn beta(&self) -> f32 {
+        self.beta
+    }
+
+    /// Rollouts refused for a sampler mismatch since the start.
+    pub fn refused_rollouts(&self) -> u64 {
+        self.refused
+    }
+
+    /// Why a rollout may not be trained on: its plan named no sampler, or another one.
+    pub fn sampler_mismatch(&self, e: &Experience) -> Option<String> {
+        match &e.sampler {
+            None => Some("the plan frame names no sampler".into()),
+            Some(s) => sampler_info::mismatch(s, &self.cfg.sampler),
+        }
+    }
+
+    /// The rollouts of `batch` that may be trained on: a group of G (one scene) goes whole
+    /// when any of its rollouts has a sampler mismatch. Refusals are logged and counted.
+    fn admit(&mut self, batch: &[Experience]) -> (Vec<usize>, u64) {
+        let g = self.cfg.grpo.samplings.max(1);
+        let mut keep = Vec::with_capacity(batch.len());
+        let mut refused = 0u64;
+        for (gi, group) in batch.chunks(g).enumerate() {
+            let why = group.iter().find_map(|e| self.sampler_mismatch(e));
+            match why {
+                None => keep.extend(gi * g..gi * g + group.len()),
+                Some(why) => {
+                    refused += group.len() as u64;
+                    tracing::warn!(
+                        rollouts = group.len(),
+                        refused_total = self.refused + refused,
+                        "refused rollouts with another sampler: {why}"
+                    );
+                }
+            }
+        }
+        self.refused += refused;
+        (keep, refused)
+    }
+
     /// One GRPO update on a batch of rollouts (B·G of them; each consecutive run of G shares
-    /// a scene and forms one group with its M modes).
+    /// a scene and forms one group with its M modes). Rollouts drawn with another sampler
+    /// are refused first; a batch with none left is an error (nothing is updated).
     pub fn grpo_update(&mut self, batch: &[Experience]) -> Result<UpdateReport> {
+        let (keep, refused) = self.admit(batch);
+        if keep.is_empty() && !batch.is_empty() {
+            return Err(Error::Refused(format!(
+                "all {} rollouts of the batch had another sampler ({} refused so far)",
+                batch.len(),
+                self.refused
+            )));
+        }
+        let admitted: Vec<Experience>;
+        let batch = if refused == 0 {
+            batch
+        } else {
+            admitted = keep.iter().map(|&i| batch[i].clone()).collect();
+            &admitted
+        };
+        let mut report = self.grpo_update_admitted(batch)?;
+        report.refused = refused;
+        report.refused_total = self.refused;
+        Ok(report)
+    }
+
+    fn grpo_update_admitted(&mut self, batch: &[Experience]) -> Result<UpdateReport> {
         let first = batch
             .first()
             .ok_or_else(|| Error::Shape("empty GRPO batch".into()))?;
@@ -540,16 +666,27 @@ impl Learner {
         let next = chain.narrow(0, 1, s)?;
         let log_probs = grpo::gaussian_log_prob(&next, &mean, &sigma)?;
         let kl = grpo::gaussian_kl_same_sigma(&mean, &mean_ref.detach(), &sigma)?;
+        // Only the steps that drew noise are actions: a final mean step is left out of the
+        // ratio (its stored state is the mean, not a sample); its KL still counts.
+        let actions = self.cfg.sampler.actions(s);
+        let (log_probs, old) = (log_probs.narrow(0, 0, actions)?, old.narrow(0, 0, actions)?);
 
         // 3. L_RL, L_match and the score loss.
-        let (l_rl, stats) = grpo::grpo_loss(&self.cfg.grpo, &log_probs, &old, &adv, &kl)?;
+        let beta = self.beta;
+        let grpo_cfg = GrpoConfig {
+            beta,
+            ..self.cfg.grpo.clone()
+        };
+        let (l_rl, stats) = grpo::grpo_loss(&grpo_cfg, &log_probs, &old, &adv, &kl)?;
         let imitation: Vec<ImitationScene> = batch
             .iter()
             .map(|e| (e.scene.clone(), e.n_ref_valid))
             .collect();
         let (l_match, l_score) = if self.cfg.grpo.lambda_match > 0.0 || self.cfg.score_weight > 0.0
         {
-            self.matching_terms(&ctx, &imitation)?
+            let (l, score) = self.matching_terms(&ctx, &imitation)?;
+            let scale = reference_scale(&imitation);
+            (l.affine(1.0 / f64::from(scale), 0.0)?, score)
         } else {
             let zero = Tensor::new(0f32, &self.device)?;
             (zero.clone(), zero)
@@ -557,8 +694,9 @@ impl Learner {
         let total = (grpo::total_loss(&self.cfg.grpo, &l_match, &l_rl)?
             + l_score.affine(f64::from(self.cfg.score_weight), 0.0)?)?;
 
-        // 4. Backward, clip, AdamW.
+        // 4. Backward, clip, AdamW; β toward the KL target.
         let (lr, grad_norm) = self.apply_gradients(&total)?;
+        self.beta = grpo::adapt_beta(&self.cfg.grpo, beta, stats.kl);
         let mode_sets: Vec<&[Vec<[f32; 2]>]> = batch.iter().map(|e| e.modes.as_slice()).collect();
         let staleness = batch
             .iter()
@@ -574,6 +712,9 @@ impl Learner {
             loss_rl: l_rl.to_scalar::<f32>()?,
             grpo: stats,
             grad_norm,
+            beta,
+            refused: 0,
+            refused_total: self.refused,
             rewards: RewardMeans::of(&rewards),
             div: DivMetrics::of(&mode_sets, self.model_cfg.dt),
             staleness,

@@ -174,6 +174,16 @@ impl Rollout {
             .to_vec())
     }
 
+    /// The sampler settings the plan says it was drawn with (`plan_sampler`); `None` when the
+    /// plan has no such row (a planner from before it existed) or the row is no sampler.
+    pub fn sampler(&self) -> Result<Option<diver_padg::SamplerConfig>> {
+        let view = self.plan_view()?;
+        Ok(view
+            .f32(diver_padg::sampler_info::PLAN_SAMPLER)
+            .ok()
+            .and_then(|row| diver_padg::sampler_info::decode(row.data)))
+    }
+
     /// Weights version the planner sampled with.
     pub fn weights_version(&self) -> u64 {
         self.plan.header().weights_version

@@ -29,6 +29,26 @@ pub struct ModelArgs {
     /// Base learning rate (overrides the configuration).
     #[arg(long)]
     pub lr: Option<f64>,
+    /// λ_match of the online hybrid objective (normalised matching loss; overrides the
+    /// configuration, default 1).
+    #[arg(long)]
+    pub lambda_match: Option<f32>,
+    /// λ_RL of the online hybrid objective (overrides the configuration, default 1).
+    #[arg(long)]
+    pub lambda_rl: Option<f32>,
+    /// Target mean per-step KL to π_ref that β adapts to (0: fixed β; default 1).
+    #[arg(long)]
+    pub kl_target: Option<f32>,
+    /// Initial KL coefficient β (overrides the configuration, default 0.01).
+    #[arg(long)]
+    pub beta: Option<f32>,
+    /// Weight of the score-head cross-entropy in online updates (default 0.1).
+    #[arg(long)]
+    pub score_weight: Option<f32>,
+    /// The planner draws noise at its last denoising step too (its `--final-noise`): the
+    /// learner's sampler must say the same, or every rollout is refused.
+    #[arg(long)]
+    pub final_noise: bool,
 }
 
 /// Loaded configuration.
@@ -63,17 +83,43 @@ impl ModelArgs {
         if let Some(lr) = self.lr {
             learner.schedule.base_lr = lr;
         }
-        let anchors = match &self.anchors {
-            Some(p) => {
-                Anchors::load(p).with_context(|| format!("loading anchors {}", p.display()))?
+        let g = &mut learner.grpo;
+        for (flag, slot) in [
+            (self.lambda_match, &mut g.lambda_match),
+            (self.lambda_rl, &mut g.lambda_rl),
+            (self.kl_target, &mut g.kl_target),
+            (self.beta, &mut g.beta),
+        ] {
+            if let Some(v) = flag {
+                *slot = v;
             }
-            None => Anchors::default_fan(padg.modes, padg.horizon, padg.dt),
-        };
+        }
+        if let Some(w) = self.score_weight {
+            learner.score_weight = w;
+        }
+        if self.final_noise {
+            learner.sampler.final_mean = false;
+        }
         let init_weights = self
             .init_weights
             .as_ref()
             .map(|p| std::fs::read(p).with_context(|| format!("reading {}", p.display())))
             .transpose()?;
+        // An anchors file wins; else the anchors the initial weights were trained with; else
+        // the fan.
+        let stored = match (&self.anchors, &init_weights) {
+            (None, Some(bytes)) => {
+                Anchors::from_safetensors(bytes).context("anchors of the initial weights")?
+            }
+            _ => None,
+        };
+        let anchors = match (&self.anchors, stored) {
+            (Some(p), _) => {
+                Anchors::load(p).with_context(|| format!("loading anchors {}", p.display()))?
+            }
+            (None, Some(a)) => a,
+            (None, None) => Anchors::default_fan(padg.modes, padg.horizon, padg.dt),
+        };
         Ok(Setup {
             padg,
             learner,

@@ -31,6 +31,7 @@ fn plan_for(
         m,
         t,
         weights_version: 0,
+        sampler: exp.sampler,
     };
     plan_frame(&parts, seq, scene_seq, world).unwrap()
 }

@@ -120,8 +120,8 @@ fn checkpoint_resumes_bit_identically() {
 /// The point of the learner: GRPO on the diversity reward spreads the modes that imitation
 /// pulled onto the references. As in the pipeline, imitation comes first and becomes π_ref;
 /// fresh rollouts of the same scenes are scored before and after on-policy GRPO updates
-/// (λ_div only, so the signal is the one the paper adds to imitation), and the mean r_div
-/// must rise clearly.
+/// (λ_div only, so the signal is the one the paper adds to imitation), and the mean
+/// (normalised) r_div must rise clearly.
 #[test]
 fn grpo_updates_raise_the_diversity_reward() {
     let cfg = common::tiny_config();
@@ -153,9 +153,50 @@ fn grpo_updates_raise_the_diversity_reward() {
         assert!(r.loss_total.is_finite() && r.grpo.kl.is_finite());
     }
     let after = mean_div(&mut l);
-    eprintln!("mean r_div {before:.3} m → {after:.3} m");
+    eprintln!("mean r_div {before:.3} → {after:.3}");
+    // r_div is normalised (∈ [0, 1], issue #12) and starts near 0.77 with the hand-made fan,
+    // so the rise is asked for in absolute terms (measured: 0.774 → 0.873; raw metres
+    // 20.4 → 22.2, where the un-normalised reward used to rise > 1.2×).
     assert!(
-        after > before * 1.2,
-        "mean r_div {before:.3} m → {after:.3} m after 60 GRPO updates"
+        after > before + 0.05,
+        "mean r_div {before:.3} → {after:.3} after 60 GRPO updates"
     );
+}
+
+/// A weights file carries the anchors it was trained with (issue #12): k-means anchors given
+/// to the learner come back from the file's metadata, so a planner or learner started from it
+/// needs no separate anchors file.
+#[test]
+fn weights_file_carries_its_anchors() {
+    let cfg = common::tiny_config();
+    let trajs: Vec<Vec<f32>> = (0..12)
+        .map(|i| {
+            (1..=cfg.horizon)
+                .flat_map(|k| {
+                    [
+                        k as f32 * (1.0 + i as f32 * 0.5),
+                        (i % 3) as f32 * 0.3 * k as f32,
+                    ]
+                })
+                .collect()
+        })
+        .collect();
+    let centres = diver_padg::kmeans(&trajs, cfg.modes, 20, 3).unwrap();
+    let anchors = diver_padg::Anchors::new(cfg.modes, cfg.horizon, vec![centres]).unwrap();
+    assert_ne!(
+        anchors,
+        diver_padg::Anchors::default_fan(cfg.modes, cfg.horizon, cfg.dt)
+    );
+    let l = diver_rewarder::learner::Learner::new(
+        cfg,
+        anchors.clone(),
+        diver_rewarder::learner::LearnerConfig::default(),
+        1,
+    )
+    .unwrap();
+    let bytes = l.weights_file().unwrap();
+    let back = diver_padg::Anchors::from_safetensors(&bytes).unwrap();
+    assert_eq!(back, Some(anchors));
+    let bare = l.weights_safetensors().unwrap();
+    assert_eq!(diver_padg::Anchors::from_safetensors(&bare).unwrap(), None);
 }
