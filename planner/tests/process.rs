@@ -104,6 +104,7 @@ fn bad_weights_are_rejected_while_planning_continues() {
             std_floor: 0.04,
             modes: None,
             steps: 2,
+            final_noise: false,
             trunc_step: 8,
             max_frames: Some(3),
         };
