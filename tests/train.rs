@@ -20,6 +20,7 @@ fn imitation_from_in_process_expert_worlds_writes_loadable_weights() {
                 "3",
                 "--batch",
                 "4",
+                "--kmeans-anchors",
             ])
             .arg("--out")
             .arg(dir.join("il")),
@@ -28,6 +29,13 @@ fn imitation_from_in_process_expert_worlds_writes_loadable_weights() {
     let weights = dir.join("il/weights.safetensors");
     assert!(std::fs::metadata(&weights).unwrap().len() > 100_000);
     assert!(dir.join("il/il_curves.csv").is_file());
+    // k-means anchors of the training scenes: written next to the weights and stored in them.
+    let anchors = diver_padg::Anchors::load(&dir.join("il/anchors.json")).unwrap();
+    let bytes = std::fs::read(&weights).unwrap();
+    let stored = diver_padg::Anchors::from_safetensors(&bytes).unwrap();
+    assert_eq!(stored.as_ref(), Some(&anchors));
+    let fan = diver_padg::Anchors::default_fan(anchors.modes(), anchors.horizon(), 0.5);
+    assert_ne!(anchors, fan, "k-means, not the hand-made fan");
 
     // The planner accepts them as its starting checkpoint.
     let plan = common::diver("train_il")
@@ -37,6 +45,10 @@ fn imitation_from_in_process_expert_worlds_writes_loadable_weights() {
         .unwrap();
     let log = String::from_utf8_lossy(&plan.stderr);
     assert!(log.contains("weights from checkpoint"), "{log}");
+    assert!(
+        log.contains("anchors from the checkpoint's metadata"),
+        "{log}"
+    );
 
     // Neither a session nor expert frames: a clear refusal, nothing trained.
     let none = common::diver("train_il")

@@ -149,6 +149,18 @@ impl DivMetrics {
     }
 }
 
+/// Inference-path validation: what `diver planner` would plan (deterministic, η = 0, from
+/// the anchors), not the training path's x̂₀ of noised references (issue #12).
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+pub struct InferenceMetrics {
+    /// Mean over scenes of the smallest mode ADE to the expert GT (m).
+    pub min_ade: f64,
+    /// Mean over scenes of the ADE of the highest-scored mode (the one the planner executes).
+    pub top_ade: f64,
+    pub div: DivMetrics,
+    pub scenes: usize,
+}
+
 /// What one GRPO update did.
 #[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
 pub struct UpdateReport {
@@ -871,6 +883,65 @@ impl Learner {
         let l1 = matching::best_mode_l1(&x0, &gt)?;
         let best: Vec<usize> = l1.targets.iter().map(|v| v[0]).collect();
         Ok((l1.loss, matching::score_loss(&scores, &best)?))
+    }
+
+    /// [`InferenceMetrics`] of `scenes` (in chunks of 16), from a fixed seed so that two
+    /// calls on the same weights agree.
+    pub fn inference_metrics(&self, scenes: &[ImitationScene]) -> Result<InferenceMetrics> {
+        let sampler = SamplerConfig {
+            eta: 0.0,
+            ..self.cfg.sampler
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(0x7661_6c69_6461_7465);
+        let (m, t) = (self.model_cfg.modes, self.model_cfg.horizon);
+        let mut out = InferenceMetrics::default();
+        let mut all_modes: Vec<Vec<Vec<[f32; 2]>>> = Vec::with_capacity(scenes.len());
+        for chunk in scenes.chunks(16) {
+            let inputs: Vec<SceneInputs> = chunk.iter().map(|(s, _)| s.clone()).collect();
+            let ctx = self.model.encode_scene(&self.batch(&inputs)?)?;
+            let r = self.model.sample(&ctx, &sampler, &mut rng)?;
+            let modes = r.modes.detach().flatten_all()?.to_vec1::<f32>()?;
+            let scores = r.scores.detach().flatten_all()?.to_vec1::<f32>()?;
+            for (i, (s, _)) in chunk.iter().enumerate() {
+                let ade = |k: usize| -> f64 {
+                    let base = (i * m + k) * t * 2;
+                    (0..t)
+                        .map(|w| {
+                            let (dx, dy) = (
+                                modes[base + 2 * w] - s.gt.data[2 * w],
+                                modes[base + 2 * w + 1] - s.gt.data[2 * w + 1],
+                            );
+                            f64::from((dx * dx + dy * dy).sqrt())
+                        })
+                        .sum::<f64>()
+                        / t as f64
+                };
+                let ades: Vec<f64> = (0..m).map(ade).collect();
+                let top = (0..m)
+                    .max_by(|a, b| scores[i * m + a].total_cmp(&scores[i * m + b]))
+                    .unwrap_or(0);
+                out.min_ade += ades.iter().copied().fold(f64::INFINITY, f64::min);
+                out.top_ade += ades[top];
+                all_modes.push(
+                    (0..m)
+                        .map(|k| {
+                            let base = (i * m + k) * t * 2;
+                            modes[base..base + t * 2]
+                                .chunks_exact(2)
+                                .map(|p| [p[0], p[1]])
+                                .collect()
+                        })
+                        .collect(),
+                );
+            }
+        }
+        let n = scenes.len().max(1) as f64;
+        out.min_ade /= n;
+        out.top_ade /= n;
+        out.scenes = scenes.len();
+        let sets: Vec<&[Vec<[f32; 2]>]> = all_modes.iter().map(Vec::as_slice).collect();
+        out.div = DivMetrics::of(&sets, self.model_cfg.dt);
+        Ok(out)
     }
 
     /// Mean squared difference of current and published log-probs of rollouts sampled under

@@ -55,6 +55,11 @@ pub struct TrainIlArgs {
     pub splits: Option<PathBuf>,
     #[arg(long, default_value = "sessions/train-il")]
     pub out: PathBuf,
+    /// Anchors from k-means (k = M) over the training scenes' expert GTs (DiffusionDrive's
+    /// recipe; the held-out scenes are not used), written to `OUT/anchors.json` and stored in
+    /// the weights' metadata. Ignored when `--anchors` names a file.
+    #[arg(long)]
+    pub kmeans_anchors: bool,
     #[command(flatten)]
     pub model: ModelArgs,
     /// Set by the binary: written into the weights files' metadata.
@@ -107,6 +112,8 @@ pub struct TrainGrpoArgs {
 /// What an offline run ended with.
 #[derive(Debug, Clone, Serialize)]
 pub struct TrainSummary {
+    /// Held-out scenes planned on the inference path (imitation only).
+    pub inference: Option<crate::learner::InferenceMetrics>,
     pub steps: u64,
     pub scenes: usize,
     pub rejected_frames: usize,
@@ -220,6 +227,21 @@ pub fn train_il_on(
     scenes.shuffle(&mut rng);
     let n_val = ((scenes.len() as f64 * args.val_fraction).round() as usize).min(scenes.len() - 1);
     let val: Vec<ImitationScene> = scenes.drain(..n_val).collect();
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    if args.kmeans_anchors && args.model.anchors.is_none() {
+        let trajectories: Vec<Vec<f32>> = scenes.iter().map(|(s, _)| s.gt.data.clone()).collect();
+        setup.anchors = diver_padg::train_anchors(
+            &trajectories,
+            None,
+            setup.padg.modes,
+            setup.padg.horizon,
+            args.model.seed,
+        )?;
+        let path = args.out.join("anchors.json");
+        setup.anchors.save(&path)?;
+        tracing::info!(path = %path.display(), scenes = scenes.len(), "k-means anchors from the training scenes");
+    }
     let mut learner = setup.new_learner()?;
     if let Some(p) = &args.provenance {
         learner.set_provenance(p.clone());
@@ -232,12 +254,14 @@ pub fn train_il_on(
         "loss_imitation",
         "loss_score",
         "val_loss",
+        "val_min_ade",
         "lr",
     ]);
     let pb = bar(args.steps, "train il");
     let mut order: Vec<usize> = (0..scenes.len()).collect();
     let mut cursor = order.len();
     let (mut first, mut last, mut val_loss) = (f32::NAN, f32::NAN, f64::NAN);
+    let mut val_min_ade = f64::NAN;
     for step in 0..args.steps {
         if cursor + args.batch > order.len() {
             order.shuffle(&mut rng);
@@ -259,6 +283,9 @@ pub fn train_il_on(
             let chunk: Vec<ImitationScene> =
                 val.iter().take(args.batch.max(1) * 2).cloned().collect();
             val_loss = f64::from(learner.imitation_loss(&chunk, args.loss)?);
+            // The inference path (η = 0 from the anchors, what the planner runs), whose
+            // error the training path's noisy-reference loss does not show.
+            val_min_ade = learner.inference_metrics(&chunk)?.min_ade;
         }
         curves.push(&[
             step as f64,
@@ -266,6 +293,7 @@ pub fn train_il_on(
             f64::from(r.loss_imitation),
             f64::from(r.loss_score),
             val_loss,
+            val_min_ade,
             r.lr,
         ])?;
         pb.set_message(format!("loss {:.4} val {:.4}", r.loss_imitation, val_loss));
@@ -282,7 +310,21 @@ pub fn train_il_on(
         smooth,
     )?;
     let weights = write_weights(&learner, &args.out)?;
+    // The whole held-out set on the inference path, once at the end.
+    let inference = (!val.is_empty())
+        .then(|| learner.inference_metrics(&val))
+        .transpose()?;
+    if let Some(i) = &inference {
+        tracing::info!(
+            scenes = i.scenes,
+            min_ade = i.min_ade,
+            top_ade = i.top_ade,
+            div_avg = i.div.mean,
+            "held-out scenes on the inference path (deterministic, from the anchors)"
+        );
+    }
     Ok(TrainSummary {
+        inference,
         steps: args.steps,
         scenes: scenes.len() + val.len(),
         rejected_frames: 0,
@@ -434,6 +476,7 @@ pub fn train_grpo(args: &TrainGrpoArgs) -> anyhow::Result<TrainSummary> {
     )?;
     let weights = write_weights(&learner, &args.out)?;
     Ok(TrainSummary {
+        inference: None,
         steps: args.steps,
         scenes: scenes.len(),
         rejected_frames: rejected_scenes + recorded.1,

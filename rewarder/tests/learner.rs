@@ -200,3 +200,32 @@ fn weights_file_carries_its_anchors() {
     let bare = l.weights_safetensors().unwrap();
     assert_eq!(diver_padg::Anchors::from_safetensors(&bare).unwrap(), None);
 }
+
+/// The inference path (what `diver planner` plans: η = 0 from the anchors) is validated, not
+/// only the training path's loss: it is deterministic, the executed (top-scored) mode is never
+/// closer than the best mode, and imitation brings the best mode closer to the expert GT
+/// (measured 4.91 → 1.94 m after 150 updates; after 40 it was still 5.43 m, worse than the
+/// initialisation, while the training-path loss already fell — the mismatch issue #12 names).
+#[test]
+fn imitation_improves_the_inference_path() {
+    let mut l = common::learner(11);
+    let scenes = common::scenes(4, 90);
+    let before = l.inference_metrics(&scenes).unwrap();
+    assert_eq!(before, l.inference_metrics(&scenes).unwrap());
+    assert!(before.min_ade <= before.top_ade && before.scenes == 4);
+    for _ in 0..150 {
+        l.imitation_update(&scenes, ImitationKind::Matching)
+            .unwrap();
+    }
+    let after = l.inference_metrics(&scenes).unwrap();
+    eprintln!(
+        "inference min ADE {:.3} → {:.3} m",
+        before.min_ade, after.min_ade
+    );
+    assert!(
+        after.min_ade < before.min_ade * 0.8,
+        "min ADE {:.3} → {:.3} m",
+        before.min_ade,
+        after.min_ade
+    );
+}
