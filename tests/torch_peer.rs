@@ -4,9 +4,12 @@
 //! `pip install torch` (skipped with a SKIP line without it, unless `DIVER_REQUIRE_TORCH=1`) and
 //! `DIVER_DATA`.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use diver_bus::schema::scene;
 use diver_padg::{Anchors, HostTensor, PadgConfig, SamplerConfig, SceneInputs};
 use diver_perception::scenarios::{Catalog, Family};
 use diver_perception::scene::{SceneFrame, SceneSource, SourceConfig, TensorData};
@@ -31,28 +34,30 @@ fn f32s(frame: &SceneFrame, name: &str) -> HostTensor<f32> {
 /// The model inputs of a frame, as the planner reads them off the bus.
 fn inputs(frame: &SceneFrame) -> SceneInputs {
     let mut ego = [0f32; 8];
-    ego.copy_from_slice(frame.f32("ego").expect("ego"));
-    let target = frame.f32("target").expect("target");
-    let info = frame.i32("info").expect("info");
-    let cams = frame.tensor("cameras").expect("cameras");
+    ego.copy_from_slice(frame.f32(scene::EGO.name).unwrap());
+    let target = frame.f32(scene::TARGET.name).unwrap();
+    let info = frame.i32(scene::INFO.name).unwrap();
+    let cams = frame.tensor(scene::CAMERAS.name).unwrap();
     let TensorData::U8(rgb) = &cams.data else {
         panic!("cameras are not u8")
     };
     SceneInputs {
         ego,
-        command: frame.i32("command").expect("command")[0],
+        command: frame.i32(scene::COMMAND.name).unwrap()[0],
         target: [target[0], target[1]],
-        agents: f32s(frame, "agents"),
-        agent_hist: f32s(frame, "agent_hist"),
-        map_lanes: f32s(frame, "map_lanes"),
-        map_edges: f32s(frame, "map_edges"),
+        agents: f32s(frame, scene::AGENTS.name),
+        agent_hist: f32s(frame, scene::AGENT_HIST.name),
+        map_lanes: f32s(frame, scene::MAP_LANES.name),
+        map_edges: f32s(frame, scene::MAP_EDGES.name),
         cameras: HostTensor::new(rgb.clone(), &cams.shape),
-        cam_k: f32s(frame, "cam_k"),
-        cam_t: f32s(frame, "cam_t"),
-        gt: f32s(frame, "gt"),
-        ref_gts: f32s(frame, "ref_gts"),
-        prev_plan: f32s(frame, "prev_plan"),
-        prev_plan_valid: info.get(5).is_some_and(|v| *v != 0),
+        cam_k: f32s(frame, scene::CAM_K.name),
+        cam_t: f32s(frame, scene::CAM_T.name),
+        gt: f32s(frame, scene::GT.name),
+        ref_gts: f32s(frame, scene::REF_GTS.name),
+        prev_plan: f32s(frame, scene::PREV_PLAN.name),
+        prev_plan_valid: info
+            .get(scene::info::PREV_PLAN_VALID)
+            .is_some_and(|v| *v != 0),
     }
 }
 

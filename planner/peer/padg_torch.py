@@ -150,18 +150,18 @@ class Padg:
 
     def encode_scene(self, case):
         cfg, w = self.cfg, self.w
-        ctx = {"levels": self.image_levels(case["images"])}
-        agents = self.tokens("agent_encoder", case["agents"], case["agent_valid"])
-        mp = self.tokens("map_encoder", case["map"], case["map_valid"])
+        ctx = {"levels": self.image_levels(case["x_images"])}
+        agents = self.tokens("agent_encoder", case["x_agents"], case["x_agent_valid"])
+        mp = self.tokens("map_encoder", case["x_map"], case["x_map_valid"])
         ctx["memories"] = []
         for i in range(cfg.n_layers):
             aa = Attention(w, f"decoder{i}.agent_attn", cfg.heads)
             ma = Attention(w, f"decoder{i}.map_attn", cfg.heads)
             ctx["memories"].append((aa.project(*agents), ma.project(*mp)))
-        ego = layer_norm(w, "ego_encoder.norm", mlp(w, "ego_encoder.mlp", case["ego"]))
+        ego = layer_norm(w, "ego_encoder.norm", mlp(w, "ego_encoder.mlp", case["x_ego"]))
         ctx["ego"] = ego.unsqueeze(1)
-        ctx["cam_k"] = case["cam_k"].reshape(-1, 3, 3)
-        ctx["cam_t"] = case["cam_t"].reshape(-1, 4, 4)
+        ctx["cam_k"] = case["x_cam_k"].reshape(-1, 3, 3)
+        ctx["cam_t"] = case["x_cam_t"].reshape(-1, 4, 4)
         return ctx
 
     def guidance(self, ctx, anchors):
@@ -264,7 +264,7 @@ class Padg:
     def sample(self, case):
         cfg = self.cfg
         ctx = self.encode_scene(case)
-        anchors = case["anchors"]
+        anchors = case["x_anchors"]
         t0, s = cfg.trunc_step, cfg.steps
         ts = [round(t0 * (s - i) / s) for i in range(s + 1)]
         kv, query = self.guidance(ctx, anchors)
@@ -285,10 +285,10 @@ class Padg:
             chain.append(nxt)
             x = nxt
         return {
-            "modes": x * self.scale + self.center,
-            "scores": scores,
-            "chain": torch.stack(chain),
-            "log_probs": torch.stack(lps),
+            "y_modes": x * self.scale + self.center,
+            "y_scores": scores,
+            "y_chain": torch.stack(chain),
+            "y_log_probs": torch.stack(lps),
         }
 
 

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use diver_bus::schema::{plan, weights as weights_schema};
 use diver_bus::{Bus, BusError, Frame, Publisher, TensorSpec, TensorsMut, topics};
-use diver_padg::scene_inputs_from_frame;
+use diver_padg::{sampler_info, scene_inputs_from_frame};
 use tracing::{debug, info, warn};
 
 use crate::planner::{PlanOutput, Planner, PlannerError};
@@ -53,6 +53,9 @@ pub fn write_plan(
             plan.weights_version,
             scene_sequence,
         ));
+    // What the learner compares with its own sampler before training (issue #12).
+    t.f32_mut(plan::SAMPLER.name)?
+        .copy_from_slice(&sampler_info::encode(&plan.sampler));
     Ok(())
 }
 

@@ -70,21 +70,21 @@ impl Planner {
         let batch = SceneBatch::from_inputs(&cfg.model, scenes, self.anchors(), &device)?;
         let mut inputs = HashMap::new();
         for (name, t) in [
-            ("ego", &batch.ego),
-            ("agents", &batch.agents),
-            ("agent_valid", &batch.agent_valid),
-            ("map", &batch.map),
-            ("map_valid", &batch.map_valid),
-            ("images", &batch.images),
-            ("anchors", &batch.anchors),
+            ("x_ego", &batch.ego),
+            ("x_agents", &batch.agents),
+            ("x_agent_valid", &batch.agent_valid),
+            ("x_map", &batch.map),
+            ("x_map_valid", &batch.map_valid),
+            ("x_images", &batch.images),
+            ("x_anchors", &batch.anchors),
         ] {
             inputs.insert(name.to_string(), t.contiguous()?);
         }
         let n_img = batch.cameras.len();
         let k: Vec<f32> = batch.cameras.iter().flat_map(|c| c.k).collect();
         let t: Vec<f32> = batch.cameras.iter().flat_map(|c| c.t).collect();
-        inputs.insert("cam_k".into(), Tensor::from_vec(k, (n_img, 9), &device)?);
-        inputs.insert("cam_t".into(), Tensor::from_vec(t, (n_img, 16), &device)?);
+        inputs.insert("x_cam_k".into(), Tensor::from_vec(k, (n_img, 9), &device)?);
+        inputs.insert("x_cam_t".into(), Tensor::from_vec(t, (n_img, 16), &device)?);
         // the draws of `sample_per_scene`: ε of x_T, then ξ of each stochastic step
         let mut rngs: Vec<ChaCha8Rng> = seeds
             .iter()
@@ -143,10 +143,10 @@ impl Planner {
             .collect();
         let rollout = self.model().sample_per_scene(&ctx, s, &mut rngs)?;
         let outputs = [
-            ("modes", rollout.modes),
-            ("scores", rollout.scores),
-            ("chain", rollout.chain),
-            ("log_probs", rollout.log_probs),
+            ("y_modes", rollout.modes),
+            ("y_scores", rollout.scores),
+            ("y_chain", rollout.chain),
+            ("y_log_probs", rollout.log_probs),
         ]
         .into_iter()
         .map(|(k, v)| (k.to_string(), v))

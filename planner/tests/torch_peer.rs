@@ -3,6 +3,8 @@
 //! give the same modes, scores, chain and log-probs within 1e-4. Needs `pip install torch`;
 //! without it the test prints SKIP (a failure when `DIVER_REQUIRE_TORCH=1`).
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
 use std::path::Path;
 
 use diver_padg::synthetic::{SyntheticSizes, synthetic_scene};

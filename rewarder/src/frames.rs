@@ -6,6 +6,7 @@
 
 use diver_bus::schema::plan;
 use diver_bus::{BusError, FrameLayout, OwnedFrame, TensorsMut};
+use diver_padg::{SamplerConfig, sampler_info};
 
 /// A `scene` frame with sequence `seq` for world `frame_id` (padg's writer, shared with the
 /// planner's tests).
@@ -23,6 +24,9 @@ pub struct PlanParts<'a> {
     pub m: usize,
     pub t: usize,
     pub weights_version: u64,
+    /// The sampler the chain was drawn with; `None` writes a frame without the sampler row
+    /// (a planner from before the row existed), which the learner refuses.
+    pub sampler: Option<SamplerConfig>,
 }
 
 /// A `plan` frame answering scene `scene_seq` of world `frame_id`: the executed mode is mode 0,
@@ -38,7 +42,11 @@ pub fn plan_frame(
         waypoints: p.t,
         steps: p.timesteps.len().saturating_sub(1),
     };
-    let mut f = OwnedFrame::with_layout(&FrameLayout::new(&plan::layout(&sizes)?)?);
+    let mut specs = plan::layout(&sizes)?;
+    if p.sampler.is_none() {
+        specs.retain(|s| s.name != plan::SAMPLER.name);
+    }
+    let mut f = OwnedFrame::with_layout(&FrameLayout::new(&specs)?);
     let h = f.header_mut();
     h.schema_id = diver_bus::topics::PLAN.schema_id;
     h.sequence = seq;
@@ -73,5 +81,9 @@ pub fn plan_frame(
     }
     f.i64_mut(plan::PLAN_INFO.name)?
         .copy_from_slice(&plan::plan_info(0, true, p.weights_version, scene_seq));
+    if let Some(sampler) = &p.sampler {
+        f.f32_mut(plan::SAMPLER.name)?
+            .copy_from_slice(&sampler_info::encode(sampler));
+    }
     Ok(f)
 }

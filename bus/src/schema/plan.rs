@@ -64,12 +64,22 @@ pub const PLAN_INFO: TensorDef = TensorDef::new(
     "integer slots, see `info`",
 );
 
+pub const SAMPLER: TensorDef = TensorDef::new(
+    "plan_sampler",
+    DType::F32,
+    &[Dim::Fixed(SAMPLER_COLUMNS)],
+    "the sampler it was drawn with: eta, std floor, final-mean (0/1), truncation step, steps; \
+     the learner refuses a rollout whose sampler differs from its own",
+);
+
 /// Columns of `selection`.
 pub const SELECTION_COLUMNS: usize = 5;
+/// Columns of `plan_sampler` (encoded by `diver_padg::sampler_info`).
+pub const SAMPLER_COLUMNS: usize = 5;
 
 /// Every tensor, in the order writers lay them out.
 pub const TENSORS: &[TensorDef] = &[
-    MODES, SCORES, CHOSEN, TRAJECTORY, SELECTION, CHAIN, LOG_PROBS, TIMESTEPS, PLAN_INFO,
+    MODES, SCORES, CHOSEN, TRAJECTORY, SELECTION, CHAIN, LOG_PROBS, TIMESTEPS, PLAN_INFO, SAMPLER,
 ];
 
 pub const SCHEMA: TopicSchema = TopicSchema {
