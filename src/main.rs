@@ -11,6 +11,7 @@ mod exit_code;
 mod launch;
 mod monitor;
 mod provenance;
+mod recipe;
 mod scaleout;
 mod sessions;
 mod topics_cmd;
@@ -94,6 +95,8 @@ enum Train {
     Anchors(diver_rewarder::TrainAnchorsArgs),
     /// Offline GRPO on a recorded session.
     Grpo(diver_rewarder::TrainGrpoArgs),
+    /// Both shipped checkpoints from one seed: IL (k-means anchors) → closed-loop GRPO → eval on val.
+    Recipe(recipe::RecipeArgs),
 }
 
 /// `diver train il --expert-frames N`: perception's expert-driven worlds in this process
@@ -215,6 +218,7 @@ fn main() -> std::process::ExitCode {
                 diver_rewarder::train_grpo(&a, &sessions::RecordedSessions)
                     .map(|s| println!("{s:?}"))
             }),
+            Train::Recipe(a) => recipe::run(a),
         },
         Command::Monitor(a) => monitor::run(a),
         Command::Eval(a) => eval::run(a),

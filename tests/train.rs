@@ -159,3 +159,53 @@ fn weights_trained_on_a_split_record_it_and_eval_refuses_that_split() {
     assert!(out.contains("split train of splits/v1.toml"), "{out}");
     assert!(out.contains("--split train"), "{out}");
 }
+
+/// `diver train recipe --toy`: the recipe's whole chain at toy size — imitation on the train
+/// split with k-means anchors, closed-loop GRPO from it (a real launch of perception, planner and
+/// learner), both evaluated on `val` — leaves two shipped-style checkpoints that carry their
+/// anchors and split, a val evaluation of both, and refuses to write over a finished run.
+#[test]
+fn recipe_runs_imitation_grpo_and_val_eval_at_toy_size() {
+    let data = common::data_dir();
+    let scratch = common::tmpdir("recipe");
+    let out = scratch.path().join("recipe");
+    let stdout = common::stdout_of_success(
+        common::diver("recipe")
+            .env("DIVER_DATA", &data)
+            .args(["train", "recipe", "--toy", "--seed", "3", "--out"])
+            .arg(&out),
+    );
+    let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let names: Vec<&str> = report["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["il", "grpo", "eval-val"], "{report}");
+    assert_ne!(
+        report["il"]["sha256"], report["diver"]["sha256"],
+        "GRPO changed nothing"
+    );
+    for file in ["padg-il.safetensors", "padg-diver.safetensors"] {
+        let bytes = std::fs::read(out.join(file)).unwrap();
+        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+        let meta = header.metadata().clone().unwrap();
+        assert_eq!(meta["diver.split"], "train", "{file}: {meta:?}");
+        assert!(meta.contains_key("diver.anchors"), "{file}: {meta:?}");
+    }
+    let eval = std::fs::read_to_string(out.join("eval-val.json")).unwrap();
+    assert!(
+        eval.contains("padg-il.safetensors") && eval.contains("padg-diver.safetensors"),
+        "{eval}"
+    );
+    assert!(eval.contains("\"val\""), "evaluated on val: {eval}");
+    let again = common::diver("recipe")
+        .env("DIVER_DATA", &data)
+        .args(["train", "recipe", "--toy", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("not empty"));
+}

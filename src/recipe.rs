@@ -1,0 +1,327 @@
+//! `diver train recipe`: both shipped checkpoints from one seed, as one command.
+//!
+//! 1. **IL** — `diver train il --expert-frames N --split train --kmeans-anchors`: the expert
+//!    drives `train`-split worlds in-process, k-means anchors (k = M) over their expert
+//!    trajectories (DiffusionDrive's recipe), the matching loss against the reference GTs.
+//! 2. **DIVER** — a closed-loop launch (perception on `train`, the stochastic planner and the
+//!    online GRPO learner, both starting from the IL weights and its anchors) for a fixed time;
+//!    the learner's newest checkpoint is the result.
+//! 3. **Choose on val** — `diver eval --split val` of both (deterministic planner); `test` is
+//!    never looked at here.
+//!
+//! Each stage is the same `diver` subcommand a user would run (its command line is in the
+//! recipe's JSON and each weights file's metadata); logs go to `OUT/logs/<stage>.log`.
+//! `--toy` shrinks every stage so the whole chain runs in CI in about a minute.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use sha2::{Digest, Sha256};
+
+#[derive(clap::Args)]
+pub struct RecipeArgs {
+    /// Seed of every stage (expert worlds, weight init, sampling, perception).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output folder: padg-il.safetensors, padg-diver.safetensors, eval-val.{json,md},
+    /// recipe.json, logs/, and each stage's own folder. Must not exist or be empty.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Expert scene frames the imitation stage trains on.
+    #[arg(long, default_value_t = 20_000)]
+    pub il_frames: u64,
+    /// Imitation updates.
+    #[arg(long, default_value_t = 3000)]
+    pub il_steps: u64,
+    /// Seconds of closed-loop GRPO.
+    #[arg(long, default_value_t = 1800)]
+    pub grpo_seconds: u64,
+    /// Closed-loop `val` episodes per scenario family for the choice.
+    #[arg(long, default_value_t = 10)]
+    pub val_episodes: u64,
+    /// Every stage at toy size (CI: the chain runs end to end in about a minute).
+    #[arg(long)]
+    pub toy: bool,
+}
+
+/// What the recipe ran and made (`OUT/recipe.json`).
+#[derive(Debug, serde::Serialize)]
+struct Report {
+    seed: u64,
+    toy: bool,
+    stages: Vec<Stage>,
+    il: FileInfo,
+    diver: FileInfo,
+    eval_val: PathBuf,
+    total_s: f64,
+}
+
+#[derive(Debug, serde::Serialize)]
+struct Stage {
+    name: &'static str,
+    command: Vec<String>,
+    seconds: f64,
+    log: PathBuf,
+}
+
+#[derive(Debug, serde::Serialize)]
+struct FileInfo {
+    path: PathBuf,
+    sha256: String,
+    bytes: u64,
+}
+
+/// Sizes of one run of the recipe.
+struct Sizes {
+    il_frames: u64,
+    il_steps: u64,
+    il_batch: u64,
+    grpo: Duration,
+    val_episodes: u64,
+    open_loop: u64,
+    episode_timeout: u64,
+}
+
+impl Sizes {
+    fn of(a: &RecipeArgs) -> Sizes {
+        if a.toy {
+            Sizes {
+                il_frames: 48,
+                il_steps: 4,
+                il_batch: 2,
+                grpo: Duration::from_secs(12),
+                val_episodes: 1,
+                open_loop: 4,
+                episode_timeout: 4,
+            }
+        } else {
+            Sizes {
+                il_frames: a.il_frames,
+                il_steps: a.il_steps,
+                il_batch: 8,
+                grpo: Duration::from_secs(a.grpo_seconds),
+                val_episodes: a.val_episodes,
+                open_loop: 200,
+                episode_timeout: 30,
+            }
+        }
+    }
+}
+
+pub fn run(args: RecipeArgs) -> Result<()> {
+    let out = &args.out;
+    if out.exists()
+        && std::fs::read_dir(out)
+            .with_context(|| format!("reading {}", out.display()))?
+            .next()
+            .is_some()
+    {
+        bail!(
+            "{} is not empty: the recipe never writes over an earlier run",
+            out.display()
+        );
+    }
+    std::fs::create_dir_all(out.join("logs"))
+        .with_context(|| format!("creating {}", out.display()))?;
+    let sizes = Sizes::of(&args);
+    let seed = args.seed.to_string();
+    let started = Instant::now();
+    let bar = ProgressBar::new(3);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix} [{elapsed_precise}] {bar:20} {pos}/{len} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_prefix("recipe");
+    let mut stages = Vec::new();
+
+    // 1. Imitation on the train split, k-means anchors.
+    bar.set_message("imitation (train il)");
+    let il_dir = out.join("il");
+    let il_cmd: Vec<String> = vec![
+        "train".into(),
+        "il".into(),
+        "--expert-frames".into(),
+        sizes.il_frames.to_string(),
+        "--split".into(),
+        "train".into(),
+        "--kmeans-anchors".into(),
+        "--steps".into(),
+        sizes.il_steps.to_string(),
+        "--batch".into(),
+        sizes.il_batch.to_string(),
+        "--eval-every".into(),
+        (sizes.il_steps / 10).max(1).to_string(),
+        "--seed".into(),
+        seed.clone(),
+        "--out".into(),
+        il_dir.display().to_string(),
+    ];
+    stages.push(stage(out, "il", &il_cmd)?);
+    let il = copy_weights(
+        &il_dir.join("weights.safetensors"),
+        &out.join("padg-il.safetensors"),
+    )?;
+    bar.inc(1);
+
+    // 2. Closed-loop GRPO from the IL weights (and their anchors).
+    bar.set_message("closed-loop GRPO (launch)");
+    let grpo_dir = out.join("grpo");
+    let launch = out.join("grpo-launch.toml");
+    write_grpo_launch(&launch, &il.path, &seed)?;
+    let grpo_cmd: Vec<String> = vec![
+        "launch".into(),
+        launch.display().to_string(),
+        "--for".into(),
+        format!("{}s", sizes.grpo.as_secs()),
+        "--session-dir".into(),
+        grpo_dir.display().to_string(),
+    ];
+    stages.push(stage(out, "grpo", &grpo_cmd)?);
+    let diver_src = latest_checkpoint(&grpo_dir.join("learner").join("checkpoints"))?;
+    let diver = copy_weights(&diver_src, &out.join("padg-diver.safetensors"))?;
+    bar.inc(1);
+
+    // 3. Both on val, deterministic planner: the choice is made here, never on test.
+    bar.set_message("eval on val");
+    let eval_json = out.join("eval-val.json");
+    let eval_cmd: Vec<String> = vec![
+        "eval".into(),
+        "--split".into(),
+        "val".into(),
+        "--checkpoint".into(),
+        il.path.display().to_string(),
+        "--checkpoint".into(),
+        diver.path.display().to_string(),
+        "--episodes".into(),
+        sizes.val_episodes.to_string(),
+        "--open-loop".into(),
+        sizes.open_loop.to_string(),
+        "--episode-timeout".into(),
+        sizes.episode_timeout.to_string(),
+        "--json".into(),
+        eval_json.display().to_string(),
+        "--md".into(),
+        out.join("eval-val.md").display().to_string(),
+    ];
+    stages.push(stage(out, "eval-val", &eval_cmd)?);
+    bar.inc(1);
+    bar.finish_with_message("done");
+
+    let report = Report {
+        seed: args.seed,
+        toy: args.toy,
+        stages,
+        il,
+        diver,
+        eval_val: eval_json,
+        total_s: started.elapsed().as_secs_f64(),
+    };
+    let json = serde_json::to_string_pretty(&report)?;
+    std::fs::write(out.join("recipe.json"), &json)
+        .with_context(|| format!("writing {}", out.join("recipe.json").display()))?;
+    println!("{json}");
+    Ok(())
+}
+
+/// Runs `diver ARGS` to the end with its output in `OUT/logs/NAME.log`; a failure names the log.
+fn stage(out: &Path, name: &'static str, args: &[String]) -> Result<Stage> {
+    let exe = std::env::current_exe().context("locating the diver binary")?;
+    let log = out.join("logs").join(format!("{name}.log"));
+    let file =
+        std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
+    let err = file.try_clone()?;
+    let mut cmd = Command::new(exe);
+    cmd.args(args).stdin(Stdio::null()).stdout(file).stderr(err);
+    tracing::info!(stage = name, command = %args.join(" "), "recipe stage");
+    let t = Instant::now();
+    let status = cmd
+        .status()
+        .with_context(|| format!("starting stage {name}"))?;
+    if !status.success() {
+        bail!(
+            "recipe stage {name} failed ({status}); its log: {}",
+            log.display()
+        );
+    }
+    Ok(Stage {
+        name,
+        command: std::iter::once("diver".to_string())
+            .chain(args.iter().cloned())
+            .collect(),
+        seconds: t.elapsed().as_secs_f64(),
+        log,
+    })
+}
+
+/// The launch file of the GRPO stage: the default pipeline's perception (train split), planner
+/// and learner, from the IL weights; no recorder (the checkpoints are what the recipe keeps).
+fn write_grpo_launch(path: &Path, il: &Path, seed: &str) -> Result<()> {
+    let il = il
+        .canonicalize()
+        .with_context(|| format!("resolving {}", il.display()))?;
+    let il = il.display();
+    let text = format!(
+        r#"# Written by `diver train recipe`: closed-loop GRPO from the IL weights.
+[session]
+seed = {seed}
+
+[[node]]
+name = "planner"
+cmd = "planner"
+args = ["--stochastic", "--seed", "{seed}", "--checkpoint", "{il}"]
+env = {{ RAYON_NUM_THREADS = "1" }}
+restart = "on-failure"
+
+[[node]]
+name = "rewarder"
+cmd = "rewarder"
+args = ["--publish-every", "4", "--init-weights", "{il}", "--seed", "{seed}", "--checkpoint-every-s", "10"]
+env = {{ RAYON_NUM_THREADS = "1" }}
+restart = "on-failure"
+depends_on = ["planner"]
+stop_timeout_s = 20
+
+[[node]]
+name = "perception"
+cmd = "perception"
+args = ["--worlds", "2", "--scenario", "all", "--split", "train", "--seed", "{seed}", "--rate", "10"]
+restart = "on-failure"
+depends_on = ["planner", "rewarder"]
+"#
+    );
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
+/// `DIR/<latest>/weights.safetensors` of a learner's checkpoint folder.
+fn latest_checkpoint(dir: &Path) -> Result<PathBuf> {
+    let name = std::fs::read_to_string(dir.join("latest")).with_context(|| {
+        format!(
+            "the GRPO stage left no checkpoint in {} (did the learner make an update?)",
+            dir.display()
+        )
+    })?;
+    Ok(dir.join(name.trim()).join("weights.safetensors"))
+}
+
+/// Copies a weights file to its shipped name after checking it is safetensors with the
+/// provenance the evaluation relies on (split, anchors).
+fn copy_weights(from: &Path, to: &Path) -> Result<FileInfo> {
+    let bytes = std::fs::read(from).with_context(|| format!("reading {}", from.display()))?;
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
+        .with_context(|| format!("{} is not a safetensors file", from.display()))?;
+    let meta = header.metadata().clone().unwrap_or_default();
+    for key in ["diver.split", "diver.anchors"] {
+        if !meta.contains_key(key) {
+            bail!("{} lacks `{key}` in its metadata", from.display());
+        }
+    }
+    std::fs::write(to, &bytes).with_context(|| format!("writing {}", to.display()))?;
+    Ok(FileInfo {
+        path: to.to_path_buf(),
+        sha256: format!("{:x}", Sha256::digest(&bytes)),
+        bytes: bytes.len() as u64,
+    })
+}
