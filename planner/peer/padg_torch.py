@@ -50,6 +50,8 @@ class Cfg:
         self.steps = int(meta["steps"])
         self.eta = float(meta["eta"])
         self.std_floor = float(meta["std_floor"])
+        # The last step takes its mean even when stochastic (diver's SamplerConfig::final_mean).
+        self.final_mean = meta.get("final_mean", "false") == "true"
 
 
 def linear(w, p, x):
@@ -279,7 +281,8 @@ class Padg:
             std = max(sig, cfg.std_floor)
             x0, scores = self.denoise(ctx, kv, query, x, ts[i])
             mu = x0.clamp(-1, 1) * (math.sqrt(a_p) - eps_scale * math.sqrt(a_t)) + x * eps_scale
-            nxt = mu + case[f"noise{i + 1}"] * std if cfg.eta > 0 else mu
+            draws = cfg.eta > 0 and not (cfg.final_mean and i + 1 == s)
+            nxt = mu + case[f"noise{i + 1}"] * std if draws else mu
             z = (nxt - mu) / std
             lps.append((-0.5 * z * z - math.log(std) - 0.5 * math.log(2 * math.pi)).sum((-1, -2)))
             chain.append(nxt)

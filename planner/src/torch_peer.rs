@@ -131,6 +131,7 @@ impl Planner {
             ("steps", s.steps.to_string()),
             ("eta", s.eta.to_string()),
             ("std_floor", s.std_floor.to_string()),
+            ("final_mean", s.final_mean.to_string()),
         ]
         .into_iter()
         .map(|(k, v)| (k.to_string(), v))
