@@ -7,7 +7,7 @@
 
 use diver_geom::{OrientedBox, P2, Polyline, Se2, metrics};
 
-use crate::world::World;
+use crate::world::{Behaviour, World};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct ExpertConfig {
@@ -30,6 +30,11 @@ pub struct ExpertConfig {
     pub margin: f64,
     /// Time between collision checks (s).
     pub check_dt: f64,
+    /// How far ahead (s) candidates are checked against the agents, past the plan's own
+    /// horizon (each candidate continues its speed profile). With only the 3 s of the plan a
+    /// crossing vehicle 20 m out was invisible, the ego crept into the conflict zone, and once
+    /// the vehicle came in range no plan could leave it in time.
+    pub check_horizon: f64,
 }
 
 impl Default for ExpertConfig {
@@ -44,6 +49,7 @@ impl Default for ExpertConfig {
             min_distinct: 1.0,
             margin: 0.25,
             check_dt: 0.2,
+            check_horizon: 6.0,
         }
     }
 }
@@ -67,12 +73,15 @@ pub struct Manoeuvre {
 pub struct Candidate {
     pub manoeuvre: Manoeuvre,
     pub offset: f64,
-    /// World poses every world step (dt) from dt to the horizon.
+    /// World poses every world step (dt) from dt to the check horizon (the plan's horizon
+    /// is its first `horizon · substeps` entries).
     pub fine: Vec<Se2>,
     /// Ego-frame waypoints at plan_dt, 2·plan_dt, …
     pub waypoints: Vec<P2>,
     pub cost: f64,
     pub collision: bool,
+    /// Time (s) of the first predicted overlap with an agent (infinite if none).
+    pub collision_t: f64,
     pub off_road: bool,
     pub kinematic_ok: bool,
 }
@@ -112,6 +121,19 @@ fn quintic(d0: f64, v0: f64, d1: f64, tl: f64, t: f64) -> f64 {
     d0 + v0 * t + c3 * t.powi(3) + c4 * t.powi(4) + c5 * t.powi(5)
 }
 
+/// Slope dd/dx of the same quintic at `t` (zero once the move is done).
+fn quintic_slope(d0: f64, v0: f64, d1: f64, tl: f64, t: f64) -> f64 {
+    if t >= tl {
+        return 0.0;
+    }
+    let a = d1 - d0 - v0 * tl;
+    let b = -v0;
+    let c3 = (10.0 * a - 4.0 * b * tl) / tl.powi(3);
+    let c4 = (-15.0 * a + 7.0 * b * tl) / tl.powi(4);
+    let c5 = (6.0 * a - 3.0 * b * tl) / tl.powi(5);
+    v0 + 3.0 * c3 * t * t + 4.0 * c4 * t.powi(3) + 5.0 * c5 * t.powi(4)
+}
+
 /// Candidate target lanes: the route path and the same-direction neighbours of the ego's lane.
 fn target_paths(world: &World) -> Vec<(TargetLane, Polyline)> {
     let mut out = vec![(TargetLane::Route, world.route.path.clone())];
@@ -136,7 +158,8 @@ fn target_paths(world: &World) -> Vec<(TargetLane, Polyline)> {
 pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
     let wc = &world.cfg;
     let dt = wc.dt;
-    let n_fine = wc.horizon * wc.substeps();
+    let n_plan = wc.horizon * wc.substeps();
+    let n_fine = n_plan.max((cfg.check_horizon / dt).round() as usize);
     let per_wp = wc.substeps();
     let v_des = world.route.speed;
     let ego = world.ego;
@@ -145,7 +168,7 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
     let check_every = ((cfg.check_dt / dt).round() as usize).max(1);
     let n_checks = n_fine / check_every;
     // Agents that can matter within the horizon.
-    let reach = 20.0 + (ego.speed + 15.0) * wc.horizon as f64 * wc.plan_dt;
+    let reach = 20.0 + (ego.speed + 15.0) * n_fine as f64 * dt;
     let near: Vec<usize> = world
         .agents
         .iter()
@@ -157,7 +180,7 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
         .iter()
         .map(|&i| {
             let a = &world.agents[i];
-            a.predict(world.step, dt, cfg.check_dt, n_checks)
+            predict_agent(a, world, cfg.check_dt, n_checks)
                 .iter()
                 .map(|p| OrientedBox::from_pose(p, a.length, a.width, 0.0))
                 .collect()
@@ -182,8 +205,6 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
             for &offset in &cfg.offsets {
                 let mut fine = Vec::with_capacity(n_fine);
                 let (mut s, mut v) = (pr.s, vs.max(0.0));
-                let mut prev = pose.position();
-                let mut yaw = pose.yaw;
                 for _ in 0..n_fine {
                     let v_next = if a >= 0.0 {
                         (v + a * dt).min(v_target.max(v))
@@ -192,12 +213,15 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
                     };
                     s += 0.5 * (v + v_next) * dt;
                     v = v_next;
-                    let d = quintic(pr.lateral, slope, offset, lateral_len, s - pr.s);
+                    let x = s - pr.s;
+                    let d = quintic(pr.lateral, slope, offset, lateral_len, x);
                     let p = path.point_at(s) + path.normal_at(s) * d;
-                    if (p - prev).norm() > 1e-3 {
-                        yaw = (p.y - prev.y).atan2(p.x - prev.x);
-                    }
-                    prev = p;
+                    // The heading is the path's plus the lateral move's slope, not the direction
+                    // between consecutive samples: at walking pace those are millimetres apart
+                    // and their direction is noise (a stopped ego then found every moving
+                    // candidate over the curvature limit and waited until the time-out).
+                    let yaw = path.heading_at(s)
+                        + quintic_slope(pr.lateral, slope, offset, lateral_len, x).atan();
                     fine.push(Se2::new(p.x, p.y, yaw));
                 }
                 let waypoints = (1..=wc.horizon)
@@ -224,7 +248,7 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
     let best = candidates
         .iter()
         .find(|c| c.feasible())
-        .or(candidates.first());
+        .or_else(|| fallback(&candidates));
     let gt_feasible = best.is_some_and(Candidate::feasible);
     let lattice_gt = best
         .map(|c| c.waypoints.clone())
@@ -248,6 +272,9 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
     }
 }
 
+/// Arc length (m) over which the curvature limit is checked.
+const CURV_WINDOW: f64 = 1.5;
+
 #[allow(clippy::too_many_arguments)]
 fn evaluate(
     world: &World,
@@ -263,8 +290,10 @@ fn evaluate(
 ) -> Candidate {
     let dt = world.cfg.dt;
     let mut collision = false;
+    let mut collision_t = f64::INFINITY;
     let mut clearance_cost = 0.0;
-    let n_checks = (fine.len() / check_every).max(1) as f64;
+    let n_plan = world.cfg.horizon * world.cfg.substeps();
+    let n_checks = (n_plan / check_every).max(1) as f64;
     for (c, pred_idx) in (check_every..=fine.len()).step_by(check_every).zip(0..) {
         let p = &fine[c - 1];
         let inflated = OrientedBox::from_pose(
@@ -287,6 +316,10 @@ fn evaluate(
             };
             if inflated.overlaps(b) {
                 collision = true;
+                collision_t = collision_t.min(t);
+            }
+            if c > n_plan {
+                continue;
             }
             let rel = p.to_local(b.center);
             let in_corridor = rel.x > 0.0 && rel.y.abs() < 0.5 * (vp.width + b.width) + 0.5;
@@ -310,19 +343,27 @@ fn evaluate(
     let max_curv = vp.max_steer.tan() / vp.wheelbase;
     let mut kinematic_ok = true;
     let mut lat_cost = 0.0;
-    for w in fine.windows(2) {
-        let ds = (w[1].position() - w[0].position()).norm();
-        if ds < 0.05 {
+    // Measured over windows of at least `CURV_WINDOW` metres: the centerlines are polylines
+    // whose heading turns at vertices, so a per-step heading change over a few centimetres
+    // reads as an unbounded curvature.
+    let (mut anchor_yaw, mut acc_s, mut acc_t) = (world.ego.pose.yaw, 0.0, 0.0);
+    let mut prev = world.ego.pose.position();
+    for p in &fine[..n_plan.min(fine.len())] {
+        acc_s += (p.position() - prev).norm();
+        acc_t += dt;
+        prev = p.position();
+        if acc_s < CURV_WINDOW {
             continue;
         }
-        let k = diver_geom::wrap_angle(w[1].yaw - w[0].yaw).abs() / ds;
-        let v = ds / dt;
+        let k = diver_geom::wrap_angle(p.yaw - anchor_yaw).abs() / acc_s;
+        let v = acc_s / acc_t;
         if k > max_curv * 1.05 || v * v * k > 6.0 {
             kinematic_ok = false;
         }
-        lat_cost += (v * v * k).powi(2) * dt;
+        lat_cost += (v * v * k).powi(2) * acc_t;
+        (anchor_yaw, acc_s, acc_t) = (p.yaw, 0.0, 0.0);
     }
-    let end_v = fine.len().checked_sub(2).map_or(0.0, |i| {
+    let end_v = n_plan.min(fine.len()).checked_sub(2).map_or(0.0, |i| {
         (fine[i + 1].position() - fine[i].position()).norm() / dt
     });
     let speed_cost = ((end_v - v_des) / v_des.max(1.0)).powi(2) * 4.0;
@@ -343,9 +384,72 @@ fn evaluate(
         waypoints,
         cost,
         collision,
+        collision_t,
         off_road,
         kinematic_ok,
     }
+}
+
+/// When no candidate is feasible: among those that stay on the road and within the bicycle's
+/// limits, the one whose predicted collision comes last (braking hardest on ties, then the
+/// cheapest). Taking the cheapest overall, as before, drove at cruise speed into an agent the
+/// lattice could no longer avoid, where braking would have hit later, softer, or not at all.
+fn fallback(cands: &[Candidate]) -> Option<&Candidate> {
+    let drivable: Vec<&Candidate> = cands
+        .iter()
+        .filter(|c| c.kinematic_ok && !c.off_road)
+        .collect();
+    let pool: Vec<&Candidate> = if drivable.is_empty() {
+        cands.iter().collect()
+    } else {
+        drivable
+    };
+    pool.into_iter().min_by(|a, b| {
+        b.collision_t
+            .total_cmp(&a.collision_t)
+            .then(a.manoeuvre.speed.cmp(&b.manoeuvre.speed))
+            .then(a.cost.total_cmp(&b.cost))
+    })
+}
+
+/// Predicted poses of agent `a` at `dt`, 2dt, … (n steps). Replayed tracks: their log. Reactive
+/// agents: along their path with their current acceleration held (down to a stop, up to their
+/// desired speed), so a lead that brakes hard is seen stopping rather than cruising on; a lane
+/// change in progress continues its lateral blend. Constant speed, as before, hid every
+/// emergency stop until the ego was too close to brake behind it.
+fn predict_agent(a: &crate::world::Agent, world: &World, dt: f64, n: usize) -> Vec<Se2> {
+    let Behaviour::Reactive {
+        path,
+        s,
+        d,
+        d_start,
+        change_t,
+        idm,
+        mobil,
+        ..
+    } = &a.behaviour
+    else {
+        return a.predict(world.step, world.cfg.dt, dt, n);
+    };
+    let duration = mobil.map_or(3.0, |m| m.duration);
+    let (mut sk, mut v) = (*s, a.speed);
+    let acc = a.accel;
+    (1..=n)
+        .map(|k| {
+            let v_next = (v + acc * dt).clamp(0.0, v.max(idm.v0));
+            sk += 0.5 * (v + v_next) * dt;
+            v = v_next;
+            let t = world.t + k as f64 * dt;
+            let dk = if change_t.is_finite() && world.t >= *change_t {
+                let f = ((t - change_t) / duration).clamp(0.0, 1.0);
+                d_start * (1.0 - f * f * (3.0 - 2.0 * f))
+            } else {
+                *d
+            };
+            let c = path.point_at(sk) + path.normal_at(sk) * dk;
+            Se2::new(c.x, c.y, path.heading_at(sk))
+        })
+        .collect()
 }
 
 /// Greedy pick of up to K feasible candidates, cheapest first: one per manoeuvre first, then

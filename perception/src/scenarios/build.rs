@@ -58,7 +58,10 @@ pub fn build(
         for _ in 0..TRIES_PER_FILE {
             if let Some(mut w) = try_build(&loaded, family, &mut rng, cfg, idx, seed) {
                 w.scene_name = catalog.name(idx);
-                if w.colliding_agent().is_none() && !w.is_off_road(&w.ego_box()) {
+                if w.colliding_agent().is_none()
+                    && !w.is_off_road(&w.ego_box())
+                    && super::route_check::routes_drivable(&w)
+                {
                     return Ok(w);
                 }
             }
@@ -501,8 +504,15 @@ fn conflict(map: &RoadMap, rng: &mut ChaCha8Rng, crossing: bool) -> Option<Confl
     let (l1, l2) = (map.lanes[p1].length(), map.lanes[p2].length());
     timed_pair(map, p1, l1, p2, l2, approach).map(|(mut ea, sa, mut eb, sb)| {
         let tail = map.graph.follow(m, 60.0, |_| 0);
-        ea.extend(&tail);
-        eb.extend(&tail);
+        // timed_pair already went on past the predecessor's end (into `m` or another
+        // successor): cut there, or the path ran through `m`, jumped back to its start and
+        // drove it again (a reversal the ego cannot turn and the other vehicle drove head-on).
+        for seq in [&mut ea, &mut eb] {
+            if let Some(i) = seq.iter().rposition(|&l| l == p1 || l == p2) {
+                seq.truncate(i + 1);
+            }
+            seq.extend(&tail);
+        }
         (ea, sa, eb, sb)
     })
 }

@@ -4,6 +4,7 @@ pub mod build;
 pub mod catalog;
 pub mod family;
 pub mod pseudo_ego;
+pub mod route_check;
 
 pub use build::{ScenarioError, build, build_on_map};
 pub use catalog::{Catalog, CatalogError, Loaded};
