@@ -58,6 +58,8 @@ impl Default for ExpertConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum TargetLane {
     Route,
+    /// The lane the ego is in, where that is not the route's.
+    Current,
     Left,
     Right,
 }
@@ -134,21 +136,36 @@ fn quintic_slope(d0: f64, v0: f64, d1: f64, tl: f64, t: f64) -> f64 {
     v0 + 3.0 * c3 * t * t + 4.0 * c4 * t.powi(3) + 5.0 * c5 * t.powi(4)
 }
 
-/// Candidate target lanes: the route path and the same-direction neighbours of the ego's lane.
+/// How far (m) a neighbour lane may be from the route 30 m ahead to serve as a target lane.
+const MAX_NEIGHBOUR_DIVERGENCE: f64 = 6.0;
+
+/// Candidate target lanes: the route path, the ego's own lane where that is not the route
+/// (half-way through an overtake), and the same-direction neighbours of the ego's lane.
 fn target_paths(world: &World) -> Vec<(TargetLane, Polyline)> {
     let mut out = vec![(TargetLane::Route, world.route.path.clone())];
     let map = &world.map;
-    if let Some(lp) = map.locate(world.ego.pose.position(), world.ego.pose.yaw) {
-        for (lane, side) in [
-            (TargetLane::Left, &map.graph.left),
-            (TargetLane::Right, &map.graph.right),
-        ] {
-            if let Some(n) = side[lp.lane] {
-                let seq = map.graph.follow(n, lp.s + 120.0, |_| 0);
-                if let Some(p) = map.path_centerline(&seq) {
-                    out.push((lane, p));
-                }
-            }
+    let ego = world.ego.pose.position();
+    let Some(lp) = map.locate(ego, world.ego.pose.yaw) else {
+        return out;
+    };
+    for (lane, id) in [
+        (TargetLane::Current, Some(lp.lane)),
+        (TargetLane::Left, map.graph.left[lp.lane]),
+        (TargetLane::Right, map.graph.right[lp.lane]),
+    ] {
+        let Some(n) = id else { continue };
+        let seq = map.graph.follow(n, lp.s + 120.0, |_| 0);
+        let Some(p) = map.path_centerline(&seq) else {
+            continue;
+        };
+        // A lane that leaves the route (another exit of a roundabout, a lane that turns off)
+        // is no alternative: following it took the ego tens of metres off its route, where
+        // no candidate could bring it back.
+        let ahead = p.point_at((p.project(ego).s + 30.0).min(p.length()));
+        let off_route = world.route.path.distance_to(ahead);
+        let same_as_route = lane == TargetLane::Current && off_route < 1.0;
+        if off_route <= MAX_NEIGHBOUR_DIVERGENCE && !same_as_route {
+            out.push((lane, p));
         }
     }
     out
@@ -194,7 +211,7 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
         // The lateral move is a quintic in arc length (not time), so a stopping candidate
         // does not keep swerving at walking pace.
         let slope = heading_err.tan().clamp(-1.0, 1.0);
-        let lateral_len = (vs.max(3.0) * cfg.lateral_time).max(10.0);
+        let base_len = (vs.max(3.0) * cfg.lateral_time).max(10.0);
         for (si, frac) in cfg.speed_fractions.iter().enumerate() {
             let v_target = frac.max(0.0) * v_des;
             let a = if *frac < 0.0 {
@@ -203,7 +220,13 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
                 ((v_target - vs) / 2.0).clamp(-cfg.max_decel, cfg.max_accel)
             };
             for &offset in &cfg.offsets {
+                // Longer for a larger correction: a stopped ego 1 m off the path and 0.6 rad
+                // askew cannot get back within 10 m under the curvature limit, and waited.
+                let lateral_len = base_len
+                    .max(4.0 * (pr.lateral - offset).abs())
+                    .max(20.0 * slope.abs());
                 let mut fine = Vec::with_capacity(n_fine);
+                let mut n_on_path = 0;
                 let (mut s, mut v) = (pr.s, vs.max(0.0));
                 for _ in 0..n_fine {
                     let v_next = if a >= 0.0 {
@@ -213,6 +236,9 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
                     };
                     s += 0.5 * (v + v_next) * dt;
                     v = v_next;
+                    if s <= path.length() {
+                        n_on_path += 1;
+                    }
                     let x = s - pr.s;
                     let d = quintic(pr.lateral, slope, offset, lateral_len, x);
                     let p = path.point_at(s) + path.normal_at(s) * d;
@@ -236,6 +262,7 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
                     waypoints,
                     &predictions,
                     check_every,
+                    n_on_path,
                     v_des,
                     vp,
                 ));
@@ -285,6 +312,7 @@ fn evaluate(
     waypoints: Vec<P2>,
     predictions: &[Vec<OrientedBox>],
     check_every: usize,
+    n_on_path: usize,
     v_des: f64,
     vp: &crate::world::BicycleParams,
 ) -> Candidate {
@@ -331,14 +359,18 @@ fn evaluate(
         }
     }
     let per_wp = world.cfg.substeps();
-    let off_road = (1..=world.cfg.horizon).any(|j| {
-        world.is_off_road(&OrientedBox::from_pose(
-            &fine[j * per_wp - 1],
-            vp.length,
-            vp.width,
-            0.0,
-        ))
-    });
+    // Poses past the end of the target path are extrapolated off it (and the goal lies before
+    // that end): checking them held the ego a few metres short of its goal until the time-out.
+    let off_road = (1..=world.cfg.horizon)
+        .filter(|j| j * per_wp <= n_on_path)
+        .any(|j| {
+            world.is_off_road(&OrientedBox::from_pose(
+                &fine[j * per_wp - 1],
+                vp.length,
+                vp.width,
+                0.0,
+            ))
+        });
     // Curvature and lateral acceleration along the candidate.
     let max_curv = vp.max_steer.tan() / vp.wheelbase;
     let mut kinematic_ok = true;
