@@ -28,6 +28,8 @@ pub struct ExpertConfig {
     pub min_distinct: f64,
     /// Extra clearance (m) added around the ego box in the collision check.
     pub margin: f64,
+    /// Extra longitudinal clearance per m/s of ego speed (s) in the collision check.
+    pub speed_margin: f64,
     /// Time between collision checks (s).
     pub check_dt: f64,
     /// How far ahead (s) candidates are checked against the agents, past the plan's own
@@ -48,6 +50,7 @@ impl Default for ExpertConfig {
             max_decel: 6.0,
             min_distinct: 1.0,
             margin: 0.25,
+            speed_margin: 0.3,
             check_dt: 0.2,
             check_horizon: 6.0,
         }
@@ -324,18 +327,21 @@ fn evaluate(
     let n_checks = (n_plan / check_every).max(1) as f64;
     for (c, pred_idx) in (check_every..=fine.len()).step_by(check_every).zip(0..) {
         let p = &fine[c - 1];
-        let inflated = OrientedBox::from_pose(
-            p,
-            vp.length + 2.0 * cfg.margin,
-            vp.width + 2.0 * cfg.margin,
-            0.0,
-        );
         let t = c as f64 * dt;
         let v = if c >= 2 {
             (fine[c - 1].position() - fine[c - 2].position()).norm() / dt
         } else {
             world.ego.speed
         };
+        // Longitudinally the box grows with speed: a candidate that clears a vehicle merging
+        // or crossing beside it by a quarter metre at speed is not a plan to commit to (the
+        // next frame it was infeasible, and braking came too late).
+        let inflated = OrientedBox::from_pose(
+            p,
+            vp.length + 2.0 * (cfg.margin + cfg.speed_margin * v),
+            vp.width + 2.0 * cfg.margin,
+            0.0,
+        );
         // Desired clearance: a 1 s time gap to agents ahead in the candidate's own corridor,
         // 1 m to agents beside it (passing a slow car is fine, tailgating it is not).
         for pred in predictions {
