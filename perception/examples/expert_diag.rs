@@ -39,6 +39,7 @@ fn main() -> anyhow::Result<()> {
     for family in fams {
         let mut tally = std::collections::BTreeMap::<String, u32>::new();
         let mut ok = 0;
+        let mut possible_n = episodes as i64;
         for seed in first..first + episodes {
             let mut w = build(&catalog, family, seed, &cfg)?;
             let mut log: Vec<String> = Vec::new();
@@ -80,6 +81,10 @@ fn main() -> anyhow::Result<()> {
             }
             let s = w.summary(0, "expert");
             *tally.entry(format!("{:?}", s.end)).or_default() += 1;
+            if let Some(why) = s.impossible {
+                *tally.entry(format!("impossible:{why:?}")).or_default() += 1;
+                possible_n -= 1;
+            }
             if s.success {
                 ok += 1;
                 continue;
@@ -106,7 +111,11 @@ fn main() -> anyhow::Result<()> {
                 }
             }
         }
-        println!("== {} success {ok}/{episodes} {:?}", family.name(), tally);
+        println!(
+            "== {} success {ok}/{episodes} (of possible {ok}/{possible_n}) {:?}",
+            family.name(),
+            tally
+        );
     }
     println!(
         "{frames} expert frames in {:.1} s",

@@ -15,6 +15,10 @@ pub struct ClosedLoop {
     pub episodes: usize,
     pub driving_score: f64,
     pub success_rate: f64,
+    /// Episodes labelled impossible (rear-ended, held up by traffic at the time-out) and the
+    /// success rate over the others.
+    pub impossible: usize,
+    pub success_rate_possible: f64,
     pub collision_rate: f64,
     pub offroad_rate: f64,
     pub route_completion: f64,
@@ -80,6 +84,15 @@ fn closed(eps: &[&EpisodeSummary]) -> ClosedLoop {
         episodes: n,
         driving_score: mean(&|e| e.driving_score),
         success_rate: mean(&|e| f64::from(u8::from(e.success))),
+        impossible: eps.iter().filter(|e| e.impossible.is_some()).count(),
+        success_rate_possible: {
+            let possible: Vec<_> = eps.iter().filter(|e| e.impossible.is_none()).collect();
+            if possible.is_empty() {
+                0.0
+            } else {
+                possible.iter().filter(|e| e.success).count() as f64 / possible.len() as f64
+            }
+        },
         collision_rate: rate(EndReason::Collision),
         offroad_rate: rate(EndReason::OffRoad),
         route_completion: mean(&|e| e.route_completion),

@@ -53,6 +53,8 @@ pub struct EpisodeSummary {
     pub comfort: f64,
     pub driving_score: f64,
     pub success: bool,
+    /// Set where no driver could have succeeded (see `no_fault`).
+    pub impossible: Option<super::no_fault::Impossible>,
 }
 
 impl EpisodeStats {

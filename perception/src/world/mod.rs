@@ -5,6 +5,7 @@ pub mod agents;
 pub mod controller;
 pub mod episode;
 pub mod export;
+pub mod no_fault;
 pub mod trace;
 pub mod vehicle;
 
@@ -19,6 +20,7 @@ pub use agents::{Agent, Behaviour, Idm, Mobil, Obstacle};
 pub use controller::{Controller, ControllerParams, Reference};
 pub use episode::{EndReason, EpisodeStats, EpisodeSummary};
 pub use export::ExportedEpisode;
+pub use no_fault::Impossible;
 pub use trace::{AgentState, TraceStep};
 pub use vehicle::{BicycleParams, Control, VehicleState};
 
@@ -307,6 +309,7 @@ impl World {
             comfort: s.comfort(),
             driving_score: s.driving_score(),
             success: s.success(),
+            impossible: no_fault::impossible(self),
         }
     }
 

@@ -1,0 +1,49 @@
+//! Episodes whose failure no driver could have avoided, labelled instead of counted as the
+//! driver's failure: the ego driven into from behind, or the time limit reached while queued
+//! behind another vehicle (a lead that stopped for good on a road with no free lane, or one
+//! slower than the route's length allows in the time limit). Success rates are reported over
+//! all episodes and over the episodes where success was possible.
+
+use serde::Serialize;
+
+use super::{EndReason, World};
+
+/// Why success was not possible.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Impossible {
+    /// The colliding vehicle came from behind (its centre behind the ego's rear bumper).
+    RearEnded,
+    /// Time-out with a vehicle ahead in the ego's lane (within `QUEUE_AHEAD_M`): the ego was
+    /// held up by traffic, not by its own hesitation.
+    HeldUp,
+}
+
+/// How far ahead (m) a vehicle in the ego's lane counts as holding it up.
+const QUEUE_AHEAD_M: f64 = 30.0;
+/// Half-width (m) of the ego's lane corridor for that test.
+const QUEUE_HALF_WIDTH_M: f64 = 1.8;
+
+/// The label for a world whose episode has ended (`None`: success was possible).
+pub fn impossible(w: &World) -> Option<Impossible> {
+    let pose = w.ego.pose;
+    match w.stats.end? {
+        EndReason::Collision => {
+            let eb = w.ego_box();
+            let hit = w
+                .agents
+                .iter()
+                .find(|a| a.active && a.bbox().overlaps(&eb))?;
+            let rel = pose.to_local(hit.pose.position());
+            (rel.x < -0.5 * w.cfg.vehicle.length).then_some(Impossible::RearEnded)
+        }
+        EndReason::Timeout => w
+            .agents
+            .iter()
+            .filter(|a| a.active)
+            .map(|a| pose.to_local(a.pose.position()))
+            .any(|r| r.x > 0.0 && r.x < QUEUE_AHEAD_M && r.y.abs() < QUEUE_HALF_WIDTH_M)
+            .then_some(Impossible::HeldUp),
+        _ => None,
+    }
+}
