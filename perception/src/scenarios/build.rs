@@ -47,6 +47,9 @@ pub fn build(
         .flat_map(|d| catalog.files_in(d))
         .collect();
     files.shuffle(&mut rng);
+    // The first placement that only failed the route check: used (and labelled) when no file
+    // offers a drivable one, so a seed still gives an episode.
+    let mut undrivable: Option<World> = None;
     for &idx in files.iter().take(FILES_PER_BUILD) {
         let loaded = match catalog.load(idx) {
             Ok(l) => l,
@@ -58,14 +61,25 @@ pub fn build(
         for _ in 0..TRIES_PER_FILE {
             if let Some(mut w) = try_build(&loaded, family, &mut rng, cfg, idx, seed) {
                 w.scene_name = catalog.name(idx);
-                if w.colliding_agent().is_none()
-                    && !w.is_off_road(&w.ego_box())
-                    && super::route_check::routes_drivable(&w)
-                {
-                    return Ok(w);
+                if w.colliding_agent().is_none() && !w.is_off_road(&w.ego_box()) {
+                    if super::route_check::routes_drivable(&w) {
+                        return Ok(w);
+                    }
+                    if undrivable.is_none() {
+                        w.undrivable_route = true;
+                        undrivable = Some(w);
+                    }
                 }
             }
         }
+    }
+    if let Some(w) = undrivable {
+        tracing::warn!(
+            family = family.name(),
+            seed,
+            "only placements whose routes exceed the bicycle's curvature: the episode is labelled impossible"
+        );
+        return Ok(w);
     }
     Err(ScenarioError::NoSuitableScene {
         family: family.name(),

@@ -102,6 +102,9 @@ pub struct World {
     pub planning_steps: u64,
     /// Every simulation step, when [`World::start_trace`] was called (export only).
     pub trace: Option<Vec<TraceStep>>,
+    /// Set by the scenario builder when no placement had routes the bicycle can turn (the
+    /// episode is then labelled impossible).
+    pub undrivable_route: bool,
 }
 
 impl World {
@@ -146,6 +149,7 @@ impl World {
             prev_accel: 0.0,
             planning_steps: 0,
             trace: None,
+            undrivable_route: false,
         }
     }
 

@@ -14,6 +14,9 @@ use super::{EndReason, World};
 pub enum Impossible {
     /// The colliding vehicle came from behind (its centre behind the ego's rear bumper).
     RearEnded,
+    /// No placement of this seed had routes within the bicycle's curvature (a lane sequence
+    /// that doubles back); any ending but the goal is then not the driver's failure.
+    UndrivableRoute,
     /// Time-out with a vehicle ahead in the ego's lane (within `QUEUE_AHEAD_M`): the ego was
     /// held up by traffic, not by its own hesitation.
     HeldUp,
@@ -27,7 +30,11 @@ const QUEUE_HALF_WIDTH_M: f64 = 1.8;
 /// The label for a world whose episode has ended (`None`: success was possible).
 pub fn impossible(w: &World) -> Option<Impossible> {
     let pose = w.ego.pose;
-    match w.stats.end? {
+    let end = w.stats.end?;
+    if w.undrivable_route && end != EndReason::GoalReached {
+        return Some(Impossible::UndrivableRoute);
+    }
+    match end {
         EndReason::Collision => {
             let eb = w.ego_box();
             let hit = w
