@@ -7,7 +7,7 @@
 
 use diver_geom::{OrientedBox, P2, Polyline, Se2, metrics};
 
-use crate::world::World;
+use crate::world::{Behaviour, World};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct ExpertConfig {
@@ -28,8 +28,15 @@ pub struct ExpertConfig {
     pub min_distinct: f64,
     /// Extra clearance (m) added around the ego box in the collision check.
     pub margin: f64,
+    /// Extra longitudinal clearance per m/s of ego speed (s) in the collision check.
+    pub speed_margin: f64,
     /// Time between collision checks (s).
     pub check_dt: f64,
+    /// How far ahead (s) candidates are checked against the agents, past the plan's own
+    /// horizon (each candidate continues its speed profile). With only the 3 s of the plan a
+    /// crossing vehicle 20 m out was invisible, the ego crept into the conflict zone, and once
+    /// the vehicle came in range no plan could leave it in time.
+    pub check_horizon: f64,
 }
 
 impl Default for ExpertConfig {
@@ -43,7 +50,9 @@ impl Default for ExpertConfig {
             max_decel: 6.0,
             min_distinct: 1.0,
             margin: 0.25,
+            speed_margin: 0.3,
             check_dt: 0.2,
+            check_horizon: 6.0,
         }
     }
 }
@@ -52,6 +61,8 @@ impl Default for ExpertConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum TargetLane {
     Route,
+    /// The lane the ego is in, where that is not the route's.
+    Current,
     Left,
     Right,
 }
@@ -67,12 +78,15 @@ pub struct Manoeuvre {
 pub struct Candidate {
     pub manoeuvre: Manoeuvre,
     pub offset: f64,
-    /// World poses every world step (dt) from dt to the horizon.
+    /// World poses every world step (dt) from dt to the check horizon (the plan's horizon
+    /// is its first `horizon · substeps` entries).
     pub fine: Vec<Se2>,
     /// Ego-frame waypoints at plan_dt, 2·plan_dt, …
     pub waypoints: Vec<P2>,
     pub cost: f64,
     pub collision: bool,
+    /// Time (s) of the first predicted overlap with an agent (infinite if none).
+    pub collision_t: f64,
     pub off_road: bool,
     pub kinematic_ok: bool,
 }
@@ -112,21 +126,49 @@ fn quintic(d0: f64, v0: f64, d1: f64, tl: f64, t: f64) -> f64 {
     d0 + v0 * t + c3 * t.powi(3) + c4 * t.powi(4) + c5 * t.powi(5)
 }
 
-/// Candidate target lanes: the route path and the same-direction neighbours of the ego's lane.
+/// Slope dd/dx of the same quintic at `t` (zero once the move is done).
+fn quintic_slope(d0: f64, v0: f64, d1: f64, tl: f64, t: f64) -> f64 {
+    if t >= tl {
+        return 0.0;
+    }
+    let a = d1 - d0 - v0 * tl;
+    let b = -v0;
+    let c3 = (10.0 * a - 4.0 * b * tl) / tl.powi(3);
+    let c4 = (-15.0 * a + 7.0 * b * tl) / tl.powi(4);
+    let c5 = (6.0 * a - 3.0 * b * tl) / tl.powi(5);
+    v0 + 3.0 * c3 * t * t + 4.0 * c4 * t.powi(3) + 5.0 * c5 * t.powi(4)
+}
+
+/// How far (m) a neighbour lane may be from the route 30 m ahead to serve as a target lane.
+const MAX_NEIGHBOUR_DIVERGENCE: f64 = 6.0;
+
+/// Candidate target lanes: the route path, the ego's own lane where that is not the route
+/// (half-way through an overtake), and the same-direction neighbours of the ego's lane.
 fn target_paths(world: &World) -> Vec<(TargetLane, Polyline)> {
     let mut out = vec![(TargetLane::Route, world.route.path.clone())];
     let map = &world.map;
-    if let Some(lp) = map.locate(world.ego.pose.position(), world.ego.pose.yaw) {
-        for (lane, side) in [
-            (TargetLane::Left, &map.graph.left),
-            (TargetLane::Right, &map.graph.right),
-        ] {
-            if let Some(n) = side[lp.lane] {
-                let seq = map.graph.follow(n, lp.s + 120.0, |_| 0);
-                if let Some(p) = map.path_centerline(&seq) {
-                    out.push((lane, p));
-                }
-            }
+    let ego = world.ego.pose.position();
+    let Some(lp) = map.locate(ego, world.ego.pose.yaw) else {
+        return out;
+    };
+    for (lane, id) in [
+        (TargetLane::Current, Some(lp.lane)),
+        (TargetLane::Left, map.graph.left[lp.lane]),
+        (TargetLane::Right, map.graph.right[lp.lane]),
+    ] {
+        let Some(n) = id else { continue };
+        let seq = map.graph.follow(n, lp.s + 120.0, |_| 0);
+        let Some(p) = map.path_centerline(&seq) else {
+            continue;
+        };
+        // A lane that leaves the route (another exit of a roundabout, a lane that turns off)
+        // is no alternative: following it took the ego tens of metres off its route, where
+        // no candidate could bring it back.
+        let ahead = p.point_at((p.project(ego).s + 30.0).min(p.length()));
+        let off_route = world.route.path.distance_to(ahead);
+        let same_as_route = lane == TargetLane::Current && off_route < 1.0;
+        if off_route <= MAX_NEIGHBOUR_DIVERGENCE && !same_as_route {
+            out.push((lane, p));
         }
     }
     out
@@ -136,7 +178,8 @@ fn target_paths(world: &World) -> Vec<(TargetLane, Polyline)> {
 pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
     let wc = &world.cfg;
     let dt = wc.dt;
-    let n_fine = wc.horizon * wc.substeps();
+    let n_plan = wc.horizon * wc.substeps();
+    let n_fine = n_plan.max((cfg.check_horizon / dt).round() as usize);
     let per_wp = wc.substeps();
     let v_des = world.route.speed;
     let ego = world.ego;
@@ -145,7 +188,7 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
     let check_every = ((cfg.check_dt / dt).round() as usize).max(1);
     let n_checks = n_fine / check_every;
     // Agents that can matter within the horizon.
-    let reach = 20.0 + (ego.speed + 15.0) * wc.horizon as f64 * wc.plan_dt;
+    let reach = 20.0 + (ego.speed + 15.0) * n_fine as f64 * dt;
     let near: Vec<usize> = world
         .agents
         .iter()
@@ -157,7 +200,7 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
         .iter()
         .map(|&i| {
             let a = &world.agents[i];
-            a.predict(world.step, dt, cfg.check_dt, n_checks)
+            predict_agent(a, world, cfg.check_dt, n_checks)
                 .iter()
                 .map(|p| OrientedBox::from_pose(p, a.length, a.width, 0.0))
                 .collect()
@@ -171,7 +214,7 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
         // The lateral move is a quintic in arc length (not time), so a stopping candidate
         // does not keep swerving at walking pace.
         let slope = heading_err.tan().clamp(-1.0, 1.0);
-        let lateral_len = (vs.max(3.0) * cfg.lateral_time).max(10.0);
+        let base_len = (vs.max(3.0) * cfg.lateral_time).max(10.0);
         for (si, frac) in cfg.speed_fractions.iter().enumerate() {
             let v_target = frac.max(0.0) * v_des;
             let a = if *frac < 0.0 {
@@ -180,10 +223,14 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
                 ((v_target - vs) / 2.0).clamp(-cfg.max_decel, cfg.max_accel)
             };
             for &offset in &cfg.offsets {
+                // Longer for a larger correction: a stopped ego 1 m off the path and 0.6 rad
+                // askew cannot get back within 10 m under the curvature limit, and waited.
+                let lateral_len = base_len
+                    .max(4.0 * (pr.lateral - offset).abs())
+                    .max(20.0 * slope.abs());
                 let mut fine = Vec::with_capacity(n_fine);
+                let mut n_on_path = 0;
                 let (mut s, mut v) = (pr.s, vs.max(0.0));
-                let mut prev = pose.position();
-                let mut yaw = pose.yaw;
                 for _ in 0..n_fine {
                     let v_next = if a >= 0.0 {
                         (v + a * dt).min(v_target.max(v))
@@ -192,12 +239,18 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
                     };
                     s += 0.5 * (v + v_next) * dt;
                     v = v_next;
-                    let d = quintic(pr.lateral, slope, offset, lateral_len, s - pr.s);
-                    let p = path.point_at(s) + path.normal_at(s) * d;
-                    if (p - prev).norm() > 1e-3 {
-                        yaw = (p.y - prev.y).atan2(p.x - prev.x);
+                    if s <= path.length() {
+                        n_on_path += 1;
                     }
-                    prev = p;
+                    let x = s - pr.s;
+                    let d = quintic(pr.lateral, slope, offset, lateral_len, x);
+                    let p = path.point_at(s) + path.normal_at(s) * d;
+                    // The heading is the path's plus the lateral move's slope, not the direction
+                    // between consecutive samples: at walking pace those are millimetres apart
+                    // and their direction is noise (a stopped ego then found every moving
+                    // candidate over the curvature limit and waited until the time-out).
+                    let yaw = path.heading_at(s)
+                        + quintic_slope(pr.lateral, slope, offset, lateral_len, x).atan();
                     fine.push(Se2::new(p.x, p.y, yaw));
                 }
                 let waypoints = (1..=wc.horizon)
@@ -212,6 +265,7 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
                     waypoints,
                     &predictions,
                     check_every,
+                    n_on_path,
                     v_des,
                     vp,
                 ));
@@ -224,7 +278,7 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
     let best = candidates
         .iter()
         .find(|c| c.feasible())
-        .or(candidates.first());
+        .or_else(|| fallback(&candidates));
     let gt_feasible = best.is_some_and(Candidate::feasible);
     let lattice_gt = best
         .map(|c| c.waypoints.clone())
@@ -248,6 +302,9 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
     }
 }
 
+/// Arc length (m) over which the curvature limit is checked.
+const CURV_WINDOW: f64 = 1.5;
+
 #[allow(clippy::too_many_arguments)]
 fn evaluate(
     world: &World,
@@ -258,27 +315,33 @@ fn evaluate(
     waypoints: Vec<P2>,
     predictions: &[Vec<OrientedBox>],
     check_every: usize,
+    n_on_path: usize,
     v_des: f64,
     vp: &crate::world::BicycleParams,
 ) -> Candidate {
     let dt = world.cfg.dt;
     let mut collision = false;
+    let mut collision_t = f64::INFINITY;
     let mut clearance_cost = 0.0;
-    let n_checks = (fine.len() / check_every).max(1) as f64;
+    let n_plan = world.cfg.horizon * world.cfg.substeps();
+    let n_checks = (n_plan / check_every).max(1) as f64;
     for (c, pred_idx) in (check_every..=fine.len()).step_by(check_every).zip(0..) {
         let p = &fine[c - 1];
-        let inflated = OrientedBox::from_pose(
-            p,
-            vp.length + 2.0 * cfg.margin,
-            vp.width + 2.0 * cfg.margin,
-            0.0,
-        );
         let t = c as f64 * dt;
         let v = if c >= 2 {
             (fine[c - 1].position() - fine[c - 2].position()).norm() / dt
         } else {
             world.ego.speed
         };
+        // Longitudinally the box grows with speed: a candidate that clears a vehicle merging
+        // or crossing beside it by a quarter metre at speed is not a plan to commit to (the
+        // next frame it was infeasible, and braking came too late).
+        let inflated = OrientedBox::from_pose(
+            p,
+            vp.length + 2.0 * (cfg.margin + cfg.speed_margin * v),
+            vp.width + 2.0 * cfg.margin,
+            0.0,
+        );
         // Desired clearance: a 1 s time gap to agents ahead in the candidate's own corridor,
         // 1 m to agents beside it (passing a slow car is fine, tailgating it is not).
         for pred in predictions {
@@ -287,6 +350,10 @@ fn evaluate(
             };
             if inflated.overlaps(b) {
                 collision = true;
+                collision_t = collision_t.min(t);
+            }
+            if c > n_plan {
+                continue;
             }
             let rel = p.to_local(b.center);
             let in_corridor = rel.x > 0.0 && rel.y.abs() < 0.5 * (vp.width + b.width) + 0.5;
@@ -298,31 +365,43 @@ fn evaluate(
         }
     }
     let per_wp = world.cfg.substeps();
-    let off_road = (1..=world.cfg.horizon).any(|j| {
-        world.is_off_road(&OrientedBox::from_pose(
-            &fine[j * per_wp - 1],
-            vp.length,
-            vp.width,
-            0.0,
-        ))
-    });
+    // Poses past the end of the target path are extrapolated off it (and the goal lies before
+    // that end): checking them held the ego a few metres short of its goal until the time-out.
+    let off_road = (1..=world.cfg.horizon)
+        .filter(|j| j * per_wp <= n_on_path)
+        .any(|j| {
+            world.is_off_road(&OrientedBox::from_pose(
+                &fine[j * per_wp - 1],
+                vp.length,
+                vp.width,
+                0.0,
+            ))
+        });
     // Curvature and lateral acceleration along the candidate.
     let max_curv = vp.max_steer.tan() / vp.wheelbase;
     let mut kinematic_ok = true;
     let mut lat_cost = 0.0;
-    for w in fine.windows(2) {
-        let ds = (w[1].position() - w[0].position()).norm();
-        if ds < 0.05 {
+    // Measured over windows of at least `CURV_WINDOW` metres: the centerlines are polylines
+    // whose heading turns at vertices, so a per-step heading change over a few centimetres
+    // reads as an unbounded curvature.
+    let (mut anchor_yaw, mut acc_s, mut acc_t) = (world.ego.pose.yaw, 0.0, 0.0);
+    let mut prev = world.ego.pose.position();
+    for p in &fine[..n_plan.min(fine.len())] {
+        acc_s += (p.position() - prev).norm();
+        acc_t += dt;
+        prev = p.position();
+        if acc_s < CURV_WINDOW {
             continue;
         }
-        let k = diver_geom::wrap_angle(w[1].yaw - w[0].yaw).abs() / ds;
-        let v = ds / dt;
+        let k = diver_geom::wrap_angle(p.yaw - anchor_yaw).abs() / acc_s;
+        let v = acc_s / acc_t;
         if k > max_curv * 1.05 || v * v * k > 6.0 {
             kinematic_ok = false;
         }
-        lat_cost += (v * v * k).powi(2) * dt;
+        lat_cost += (v * v * k).powi(2) * acc_t;
+        (anchor_yaw, acc_s, acc_t) = (p.yaw, 0.0, 0.0);
     }
-    let end_v = fine.len().checked_sub(2).map_or(0.0, |i| {
+    let end_v = n_plan.min(fine.len()).checked_sub(2).map_or(0.0, |i| {
         (fine[i + 1].position() - fine[i].position()).norm() / dt
     });
     let speed_cost = ((end_v - v_des) / v_des.max(1.0)).powi(2) * 4.0;
@@ -343,9 +422,72 @@ fn evaluate(
         waypoints,
         cost,
         collision,
+        collision_t,
         off_road,
         kinematic_ok,
     }
+}
+
+/// When no candidate is feasible: among those that stay on the road and within the bicycle's
+/// limits, the one whose predicted collision comes last (braking hardest on ties, then the
+/// cheapest). Taking the cheapest overall, as before, drove at cruise speed into an agent the
+/// lattice could no longer avoid, where braking would have hit later, softer, or not at all.
+fn fallback(cands: &[Candidate]) -> Option<&Candidate> {
+    let drivable: Vec<&Candidate> = cands
+        .iter()
+        .filter(|c| c.kinematic_ok && !c.off_road)
+        .collect();
+    let pool: Vec<&Candidate> = if drivable.is_empty() {
+        cands.iter().collect()
+    } else {
+        drivable
+    };
+    pool.into_iter().min_by(|a, b| {
+        b.collision_t
+            .total_cmp(&a.collision_t)
+            .then(a.manoeuvre.speed.cmp(&b.manoeuvre.speed))
+            .then(a.cost.total_cmp(&b.cost))
+    })
+}
+
+/// Predicted poses of agent `a` at `dt`, 2dt, … (n steps). Replayed tracks: their log. Reactive
+/// agents: along their path with their current acceleration held (down to a stop, up to their
+/// desired speed), so a lead that brakes hard is seen stopping rather than cruising on; a lane
+/// change in progress continues its lateral blend. Constant speed, as before, hid every
+/// emergency stop until the ego was too close to brake behind it.
+fn predict_agent(a: &crate::world::Agent, world: &World, dt: f64, n: usize) -> Vec<Se2> {
+    let Behaviour::Reactive {
+        path,
+        s,
+        d,
+        d_start,
+        change_t,
+        idm,
+        mobil,
+        ..
+    } = &a.behaviour
+    else {
+        return a.predict(world.step, world.cfg.dt, dt, n);
+    };
+    let duration = mobil.map_or(3.0, |m| m.duration);
+    let (mut sk, mut v) = (*s, a.speed);
+    let acc = a.accel;
+    (1..=n)
+        .map(|k| {
+            let v_next = (v + acc * dt).clamp(0.0, v.max(idm.v0));
+            sk += 0.5 * (v + v_next) * dt;
+            v = v_next;
+            let t = world.t + k as f64 * dt;
+            let dk = if change_t.is_finite() && world.t >= *change_t {
+                let f = ((t - change_t) / duration).clamp(0.0, 1.0);
+                d_start * (1.0 - f * f * (3.0 - 2.0 * f))
+            } else {
+                *d
+            };
+            let c = path.point_at(sk) + path.normal_at(sk) * dk;
+            Se2::new(c.x, c.y, path.heading_at(sk))
+        })
+        .collect()
 }
 
 /// Greedy pick of up to K feasible candidates, cheapest first: one per manoeuvre first, then

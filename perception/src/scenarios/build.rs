@@ -47,6 +47,9 @@ pub fn build(
         .flat_map(|d| catalog.files_in(d))
         .collect();
     files.shuffle(&mut rng);
+    // The first placement that only failed the route check: used (and labelled) when no file
+    // offers a drivable one, so a seed still gives an episode.
+    let mut undrivable: Option<World> = None;
     for &idx in files.iter().take(FILES_PER_BUILD) {
         let loaded = match catalog.load(idx) {
             Ok(l) => l,
@@ -59,10 +62,24 @@ pub fn build(
             if let Some(mut w) = try_build(&loaded, family, &mut rng, cfg, idx, seed) {
                 w.scene_name = catalog.name(idx);
                 if w.colliding_agent().is_none() && !w.is_off_road(&w.ego_box()) {
-                    return Ok(w);
+                    if super::route_check::routes_drivable(&w) {
+                        return Ok(w);
+                    }
+                    if undrivable.is_none() {
+                        w.undrivable_route = true;
+                        undrivable = Some(w);
+                    }
                 }
             }
         }
+    }
+    if let Some(w) = undrivable {
+        tracing::warn!(
+            family = family.name(),
+            seed,
+            "only placements whose routes exceed the bicycle's curvature: the episode is labelled impossible"
+        );
+        return Ok(w);
     }
     Err(ScenarioError::NoSuitableScene {
         family: family.name(),
@@ -539,8 +556,15 @@ fn conflict(map: &RoadMap, rng: &mut ChaCha8Rng, crossing: bool) -> Option<Confl
     let (l1, l2) = (map.lanes[p1].length(), map.lanes[p2].length());
     timed_pair(map, p1, l1, p2, l2, approach).map(|(mut ea, sa, mut eb, sb)| {
         let tail = map.graph.follow(m, 60.0, |_| 0);
-        ea.extend(&tail);
-        eb.extend(&tail);
+        // timed_pair already went on past the predecessor's end (into `m` or another
+        // successor): cut there, or the path ran through `m`, jumped back to its start and
+        // drove it again (a reversal the ego cannot turn and the other vehicle drove head-on).
+        for seq in [&mut ea, &mut eb] {
+            if let Some(i) = seq.iter().rposition(|&l| l == p1 || l == p2) {
+                seq.truncate(i + 1);
+            }
+            seq.extend(&tail);
+        }
         (ea, sa, eb, sb)
     })
 }

@@ -5,6 +5,7 @@ pub mod agents;
 pub mod controller;
 pub mod episode;
 pub mod export;
+pub mod no_fault;
 pub mod trace;
 pub mod vehicle;
 
@@ -19,6 +20,7 @@ pub use agents::{Agent, Behaviour, Idm, Mobil, Obstacle};
 pub use controller::{Controller, ControllerParams, Reference};
 pub use episode::{EndReason, EpisodeStats, EpisodeSummary};
 pub use export::ExportedEpisode;
+pub use no_fault::Impossible;
 pub use trace::{AgentState, TraceStep};
 pub use vehicle::{BicycleParams, Control, VehicleState};
 
@@ -100,6 +102,9 @@ pub struct World {
     pub planning_steps: u64,
     /// Every simulation step, when [`World::start_trace`] was called (export only).
     pub trace: Option<Vec<TraceStep>>,
+    /// Set by the scenario builder when no placement had routes the bicycle can turn (the
+    /// episode is then labelled impossible).
+    pub undrivable_route: bool,
 }
 
 impl World {
@@ -144,6 +149,7 @@ impl World {
             prev_accel: 0.0,
             planning_steps: 0,
             trace: None,
+            undrivable_route: false,
         }
     }
 
@@ -307,6 +313,7 @@ impl World {
             comfort: s.comfort(),
             driving_score: s.driving_score(),
             success: s.success(),
+            impossible: no_fault::impossible(self),
         }
     }
 
