@@ -81,6 +81,14 @@ impl Polyline {
         V2::new(-h.sin(), h.cos())
     }
 
+    /// Curvature estimate at `s` from the heading change over ±`ds` (the scenario builder's
+    /// check that a route is drivable by a car).
+    pub fn curvature_at(&self, s: f64, ds: f64) -> f64 {
+        let h0 = self.heading_at(s - ds);
+        let h1 = self.heading_at(s + ds);
+        crate::wrap_angle(h1 - h0) / (2.0 * ds)
+    }
+
     /// Nearest point on the polyline (segments clamped to the ends).
     pub fn project(&self, p: P2) -> Projection {
         let mut best = Projection {
