@@ -148,3 +148,39 @@ fn bench_ipc_reports_the_floor_of_the_same_run() {
     let r = v["ratio_1k_over_floor"].as_f64().unwrap_or(f64::NAN);
     assert!(r > 0.0 && r.is_finite(), "{v}");
 }
+
+/// `diver bench pipeline`: the default launch unpaced, with the learner's accounting of what it
+/// trained on read back from the recorded session and each node's CPU share from /proc.
+#[test]
+fn bench_pipeline_accounts_for_every_rollout() {
+    let scratch = tmpdir("bench_pipeline");
+    let out = stdout_of_success(
+        diver("bench_pipeline")
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .env("DIVER_DATA", data_dir())
+            .args([
+                "bench", "pipeline", "--for", "20s", "--warmup", "6s", "--json",
+            ])
+            .arg("--session-dir")
+            .arg(scratch.path().join("s")),
+    );
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    let n = |k: &str| v[k].as_u64().unwrap();
+    assert!(
+        n("scenes") > 0 && n("rollouts_offered") > 0 && n("updates") > 0,
+        "{v}"
+    );
+    assert_eq!(
+        n("rollouts_trained")
+            + n("rollouts_skipped")
+            + n("rollouts_refused")
+            + n("rollouts_waiting"),
+        n("rollouts_offered"),
+        "{v}"
+    );
+    assert!(!v["paced"].as_bool().unwrap(), "{v}");
+    for node in ["perception", "planner", "rewarder"] {
+        let c = v["cpu_cores"][node].as_f64().unwrap_or(-1.0);
+        assert!(c > 0.0 && c <= 2.05, "{node}: {v}");
+    }
+}

@@ -208,7 +208,7 @@ fn rss_kib(pid: i32) -> Option<u64> {
 }
 
 /// The value of `key=` in a tracing line.
-fn field<'a>(line: &'a str, key: &str) -> Option<&'a str> {
+pub(super) fn field<'a>(line: &'a str, key: &str) -> Option<&'a str> {
     line.split_whitespace()
         .find_map(|w| w.strip_prefix(key))
         .map(|v| v.trim_matches('"'))

@@ -4,6 +4,7 @@ pub mod faults;
 pub mod ipc;
 mod ipc_floor;
 pub mod nodes;
+pub mod pipeline;
 pub mod scale_out;
 
 #[derive(clap::Args)]
@@ -31,6 +32,9 @@ enum Bench {
     /// Rollouts/s a learner ingests over zenoh vs iceoryx2, wire bytes, ingress CPU, weights
     /// fan-out latency to N actors, and how many actors one learner keeps up with.
     ScaleOut(scale_out::ScaleOutArgs),
+    /// The default launch unpaced (perception without `--rate`) for 60 s: scenes produced,
+    /// rollouts the learner trained on vs skipped, GRPO updates/s, CPU share of each node.
+    Pipeline(pipeline::PipelineArgs),
 }
 
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
@@ -45,6 +49,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         Bench::Sink(a) => nodes::sink(a),
         Bench::Faults(a) => faults::run(a),
         Bench::ScaleOut(a) => scale_out::run(a),
+        Bench::Pipeline(a) => pipeline::run(a),
     }
 }
 
