@@ -551,8 +551,18 @@ fn actors_on_other_hosts_feed_one_learner_over_zenoh() {
     let r2 = stats_of(&mut ingress)["actors"]["2"]["rollouts"]
         .as_u64()
         .unwrap_or(0);
-    let end = Instant::now() + Duration::from_secs(45);
-    while updates(&mut rewarder) < before + 2 && Instant::now() < end {
+    // Wait for both: two more updates, and a new rollout from actor 2 (on a loaded machine the
+    // learner can make its two updates from rollouts already buffered before actor 2's next
+    // one arrives; that is not the learner stopping).
+    let r2_now = |ingress: &mut Running| {
+        stats_of(ingress)["actors"]["2"]["rollouts"]
+            .as_u64()
+            .unwrap_or(0)
+    };
+    let end = Instant::now() + Duration::from_secs(60);
+    while (updates(&mut rewarder) < before + 2 || r2_now(&mut ingress) <= r2)
+        && Instant::now() < end
+    {
         std::thread::sleep(Duration::from_millis(200));
     }
     assert!(
