@@ -13,6 +13,7 @@ mod monitor;
 mod provenance;
 mod recipe;
 mod scaleout;
+mod self_exe;
 mod sessions;
 mod topics_cmd;
 mod verify;

@@ -228,7 +228,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
 
 /// Runs `diver ARGS` to the end with its output in `OUT/logs/NAME.log`; a failure names the log.
 fn stage(out: &Path, name: &'static str, args: &[String]) -> Result<Stage> {
-    let exe = std::env::current_exe().context("locating the diver binary")?;
+    let exe = crate::self_exe::diver_exe()?;
     let log = out.join("logs").join(format!("{name}.log"));
     let file =
         std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;

@@ -251,3 +251,46 @@ fn a_missing_checkpoint_is_not_restarted() {
     );
     assert!(seen.contains("missing.safetensors"), "{seen}");
 }
+
+/// A rebuilt (replaced or deleted) `diver` binary under a running launch: the launcher still
+/// restarts its diver nodes, running the image it runs itself. (It used to spawn
+/// `…/diver (deleted)` and every restart failed with "No such file or directory".)
+#[test]
+fn nodes_restart_after_the_binary_file_is_deleted() {
+    let scratch = tmpdir("deleted_exe");
+    let dir = scratch.path();
+    let exe = dir.join("diver-copy");
+    std::fs::copy(env!("CARGO_BIN_EXE_diver"), &exe).unwrap();
+    let path = write(
+        dir,
+        "l.toml",
+        "[[node]]\nname = 'src'\ncmd = 'bench'\nargs = ['source', '--topic', 'scene', '--hz', '5']\n\
+         restart = 'always'\nrestart_delay_ms = 10\npublishes = ['scene']\nsubscribes = []\n",
+    );
+    let mut c = std::process::Command::new(&exe);
+    c.env("DIVER_IPC_PREFIX", prefix("deleted_exe"))
+        .env("RUST_LOG", "info")
+        .env_remove("DIVER_NODE_NAME")
+        .stdin(std::process::Stdio::null())
+        .arg("launch")
+        .arg(&path)
+        .arg("--session-dir")
+        .arg(dir.join("s"));
+    let mut run = Running::spawn(c);
+    let first = pid_in(&run.wait_for("node=src pid=", Duration::from_secs(20)));
+    std::fs::remove_file(&exe).unwrap();
+    kill(first, 9);
+    let line = run.wait_for("generation=2", Duration::from_secs(20));
+    let second = pid_in(&line);
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(
+        !gone(second),
+        "the restarted node died: {}",
+        run.seen.join("\n")
+    );
+    kill(run.child.id() as i32, 2);
+    let status = run
+        .wait_exit(Duration::from_secs(10))
+        .expect("launcher did not stop");
+    assert!(status.success(), "{}", run.seen.join("\n"));
+}

@@ -482,7 +482,7 @@ pub fn faults(args: &FaultsArgs) -> Result<FaultsReport> {
         None => PathBuf::from(format!("sessions/faults-{}", unix_ns() / 1_000_000_000)),
     };
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let exe = std::env::current_exe().context("locating the diver binary")?;
+    let exe = crate::self_exe::diver_exe()?;
     let log = Arc::new(Mutex::new(
         std::fs::File::create(dir.join("faults-launcher.log"))
             .with_context(|| format!("creating the launcher log in {}", dir.display()))?,

@@ -85,7 +85,7 @@ pub(super) struct PeerProc {
 
 impl PeerProc {
     pub(super) fn spawn(args: &[&str], prefix: &str) -> Result<PeerProc> {
-        let exe = std::env::current_exe().context("locating the diver binary")?;
+        let exe = crate::self_exe::diver_exe()?;
         let mut child = Command::new(exe)
             .arg("bench-ipc-peer")
             .args(args)

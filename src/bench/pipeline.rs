@@ -159,7 +159,7 @@ pub fn pipeline(args: &PipelineArgs) -> Result<PipelineReport> {
     } else {
         unpaced(&args.launch, &launch)?;
     }
-    let exe = std::env::current_exe().context("locating the diver binary")?;
+    let exe = crate::self_exe::diver_exe()?;
     let mut child = Command::new(exe)
         .arg("launch")
         .arg(&launch)

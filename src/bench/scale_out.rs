@@ -178,7 +178,7 @@ struct Proc {
 
 impl Proc {
     fn spawn(prefix: &str, args: &[&str]) -> Result<Proc> {
-        let exe = std::env::current_exe()?;
+        let exe = crate::self_exe::diver_exe()?;
         let mut child = Command::new(exe)
             .args(args)
             .env("DIVER_IPC_PREFIX", prefix)

@@ -132,7 +132,7 @@ impl Supervisor {
 
     fn command_for(&self, cfg: &NodeConfig) -> Result<Command> {
         let mut cmd = if cfg.is_diver() {
-            let mut c = Command::new(std::env::current_exe().context("locating diver")?);
+            let mut c = Command::new(crate::self_exe::diver_exe()?);
             c.arg(&cfg.cmd);
             c
         } else {
