@@ -13,7 +13,7 @@ use diver_bus::schema::scene;
 use diver_padg::{Anchors, HostTensor, PadgConfig, SamplerConfig, SceneInputs};
 use diver_perception::scenarios::{Catalog, Family};
 use diver_perception::scene::{SceneFrame, SceneSource, SourceConfig, TensorData};
-use diver_planner::torch_peer::{PeerError, run_torch};
+use diver_planner::torch_peer::run_torch_if_installed;
 use diver_planner::{Planner, PlannerConfig, SelectionLimits, SelectionWeights};
 
 fn data() -> PathBuf {
@@ -111,16 +111,11 @@ fn real_scenes_match_torch() {
                 dir.path().join(format!("out{i}.safetensors")),
             );
             case.write(&case_path).unwrap();
-            let theirs = match run_torch(&weights, &case_path, &out, 1) {
-                Ok(t) => t,
-                Err(e @ PeerError::TorchMissing { .. }) => {
-                    // PyPI's only Linux torch is the CUDA build (≈ 4 GB with its nvidia-* wheels), which
-                    // CI does not install; DIVER_REQUIRE_TORCH=1 makes a missing torch a failure.
-                    assert!(std::env::var_os("DIVER_REQUIRE_TORCH").is_none(), "{e}");
-                    eprintln!("SKIP: {e}");
-                    return;
-                }
-                Err(e) => panic!("{e}"),
+            let Some(theirs) = run_torch_if_installed(&weights, &case_path, &out, 1)
+                .unwrap_or_else(|e| panic!("{e}"))
+            else {
+                eprintln!("SKIP: torch is missing: pip install torch");
+                return;
             };
             let diffs = case.max_abs_diff(&theirs).unwrap();
             eprintln!("frame {i} (world {}), eta {eta}: {diffs:?}", frame.world);

@@ -241,6 +241,27 @@ fn run_peer(args: &[&std::ffi::OsStr]) -> Result<String, PeerError> {
 }
 
 /// Runs the peer's sampler on `case` with `weights`; returns its outputs.
+/// [`run_torch`] for tests: `Ok(None)` when torch is missing, so the test can skip (PyPI's only
+/// Linux torch is the ≈ 4 GB CUDA build, which CI does not install), unless
+/// `DIVER_REQUIRE_TORCH` is set, which makes a missing torch the error it is.
+pub fn run_torch_if_installed(
+    weights: &Path,
+    case: &Path,
+    out: &Path,
+    threads: usize,
+) -> Result<Option<HashMap<String, Tensor>>, PeerError> {
+    match run_torch(weights, case, out, threads) {
+        Ok(t) => Ok(Some(t)),
+        Err(PeerError::TorchMissing { python, detail })
+            if std::env::var_os("DIVER_REQUIRE_TORCH").is_none() =>
+        {
+            tracing::warn!(%python, %detail, "torch is missing");
+            Ok(None)
+        }
+        Err(e) => Err(e),
+    }
+}
+
 pub fn run_torch(
     weights: &Path,
     case: &Path,

@@ -9,7 +9,7 @@ use std::path::Path;
 
 use diver_padg::synthetic::{SyntheticSizes, synthetic_scene};
 use diver_padg::{Anchors, PadgConfig, SamplerConfig, SceneInputs};
-use diver_planner::torch_peer::{PeerError, run_torch};
+use diver_planner::torch_peer::run_torch_if_installed;
 use diver_planner::{Planner, PlannerConfig, SelectionLimits, SelectionWeights};
 
 const TOLERANCE: f32 = 1e-4;
@@ -51,16 +51,11 @@ fn check(planner: &Planner, scenes: &[SceneInputs], label: &str) {
     let seeds: Vec<u64> = (0..scenes.len() as u64).map(|i| 1000 + i).collect();
     let peer_case = planner.peer_case(scenes, &seeds).unwrap();
     peer_case.write(&case).unwrap();
-    let theirs = match run_torch(&weights, &case, &out, 1) {
-        Ok(t) => t,
-        Err(e @ PeerError::TorchMissing { .. }) => {
-            // PyPI's only Linux torch is the CUDA build (≈ 4 GB with its nvidia-* wheels), which
-            // CI does not install; DIVER_REQUIRE_TORCH=1 makes a missing torch a failure.
-            assert!(std::env::var_os("DIVER_REQUIRE_TORCH").is_none(), "{e}");
-            eprintln!("SKIP: {e}");
-            return;
-        }
-        Err(e) => panic!("{label}: {e}"),
+    let Some(theirs) =
+        run_torch_if_installed(&weights, &case, &out, 1).unwrap_or_else(|e| panic!("{label}: {e}"))
+    else {
+        eprintln!("SKIP: torch is missing: pip install torch");
+        return;
     };
     let diffs = peer_case.max_abs_diff(&theirs).unwrap();
     eprintln!("{label}: max |diver - torch| {diffs:?}");

@@ -90,9 +90,4 @@ impl VizDeriver {
         self.map = Some((map, now));
         out
     }
-
-    /// The newest map frame, if one arrived.
-    pub fn map_frame(&self) -> Option<&OwnedFrame> {
-        self.map.as_ref().map(|(f, _)| f)
-    }
 }
