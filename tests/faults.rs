@@ -179,6 +179,10 @@ fn bench_pipeline_accounts_for_every_rollout() {
         "{v}"
     );
     assert!(!v["paced"].as_bool().unwrap(), "{v}");
+    // launch.toml paces perception by the learner's backlog, not by a clock: whatever the
+    // machine's speed, the learner trains on (nearly) every rollout.
+    assert!(v["learner_paced"].as_bool().unwrap(), "{v}");
+    assert!(v["trained_fraction"].as_f64().unwrap() >= 0.9, "{v}");
     for node in ["perception", "planner", "rewarder"] {
         let c = v["cpu_cores"][node].as_f64().unwrap_or(-1.0);
         assert!(c > 0.0 && c <= 2.05, "{node}: {v}");

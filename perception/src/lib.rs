@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod commonroad;
 pub mod expert;
+pub mod learner_pace;
 pub mod map;
 pub mod process;
 pub mod render;

@@ -72,6 +72,14 @@ pub struct PerceptionArgs {
     /// Planning steps per second of wall time (default: as fast as possible).
     #[arg(long)]
     pub rate: Option<f64>,
+    /// Step as fast as the online learner trains: hold the worlds while the learner's FIFO
+    /// (the `backlog` of its `metrics`) has two batches waiting (see `learner_pace.rs`).
+    /// Fails open when the learner is quiet for `--learner-quiet-s`.
+    #[arg(long)]
+    pub learner_paced: bool,
+    /// With `--learner-paced`: step freely once the learner has published nothing this long.
+    #[arg(long, default_value_t = 2.0)]
+    pub learner_quiet_s: f64,
     /// Worker threads stepping the worlds.
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
@@ -461,6 +469,14 @@ pub fn run(args: PerceptionArgs) -> anyhow::Result<()> {
         Driver::Planner => Some(bus.subscriber(&topics::PLAN)?),
         Driver::Expert => None,
     };
+    let mut pace = match args.learner_paced {
+        true => Some(crate::learner_pace::LearnerPace::new(
+            &bus,
+            Duration::try_from_secs_f64(args.learner_quiet_s)
+                .context("--learner-quiet-s must be a non-negative number of seconds")?,
+        )?),
+        false => None,
+    };
     bus.ready()?;
     tracing::info!(worlds = n, driver = args.driver.name(), scenario = %args.scenario, seed = args.seed, split = args.split.as_deref().unwrap_or("none"), "perception running");
     for w in 0..n {
@@ -483,6 +499,11 @@ pub fn run(args: PerceptionArgs) -> anyhow::Result<()> {
     };
     let mut counts = PlanCounts::default();
     'run: loop {
+        if let Some(p) = pace.as_mut()
+            && !p.wait_for_room(&bus, frames_sent, n as u64)?
+        {
+            break 'run;
+        }
         let step_start = Instant::now();
         let frames = src.frames();
         let mut in_flight = Vec::with_capacity(n);
@@ -557,6 +578,9 @@ pub fn run(args: PerceptionArgs) -> anyhow::Result<()> {
         resends = counts.resends,
         duplicate_plans = counts.duplicate_plans,
         stale_plans = counts.stale_plans,
+        learner_holds = pace.as_ref().map_or(0, |p| p.stats.holds),
+        learner_held_s = pace.as_ref().map_or(0.0, |p| p.stats.held.as_secs_f64()),
+        learner_quiet_opens = pace.as_ref().map_or(0, |p| p.stats.stale_opens),
         "perception stopped"
     );
     Ok(())

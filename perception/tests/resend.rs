@@ -28,6 +28,8 @@ fn args(max_frames: u64, give_up_s: f64) -> PerceptionArgs {
         max_episodes: None,
         duration: Some(120.0),
         rate: None,
+        learner_paced: false,
+        learner_quiet_s: 2.0,
         threads: 1,
         plan_dt: 0.5,
         horizon: 6,

@@ -87,6 +87,19 @@ pub struct Metrics {
     pub scenes_per_s: f64,
     pub failed_updates: u64,
     pub ingest: IngestStats,
+    /// The FIFO as these metrics leave: what a learner-paced perception steps by.
+    pub backlog: Backlog,
+}
+
+/// Rollouts waiting in the learner's FIFO when its metrics are published, the FIFO's size and
+/// the batch an update takes. Perception's `--learner-paced` holds its worlds while
+/// `waiting` (plus what it sent since) would leave no room, so rollouts are trained on instead
+/// of dropped when the learner is the slow stage (the rate limiter of Reverb-style replay).
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Backlog {
+    pub waiting: u64,
+    pub capacity: u64,
+    pub batch: u64,
 }
 
 /// State shared by the receive and training threads.
@@ -238,13 +251,19 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
                 continue;
             }
         };
+        // The FIFO now, not at the take: rollouts that came during the update count.
+        let backlog = Backlog {
+            waiting: shared.ingest.lock().map(|i| i.len() as u64).unwrap_or(0),
+            capacity: args.buffer as u64,
+            batch: args.batch as u64,
+        };
         state.after_update(
             &args,
             &mut learner,
             &mut out,
             &report,
             batch.len(),
-            ingest_stats,
+            (ingest_stats, backlog),
         )?;
     };
     shared.stop.store(true, Ordering::SeqCst);
@@ -359,7 +378,7 @@ impl UpdateLoop {
         out: &mut Outputs,
         report: &UpdateReport,
         batch: usize,
-        ingest: IngestStats,
+        (ingest, backlog): (IngestStats, Backlog),
     ) -> anyhow::Result<()> {
         self.updates_here += 1;
         let now = Instant::now();
@@ -379,6 +398,7 @@ impl UpdateLoop {
             scenes_per_s: sps,
             failed_updates: self.failed,
             ingest,
+            backlog,
         };
         publish_json(
             &mut out.metrics,

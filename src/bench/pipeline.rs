@@ -33,6 +33,10 @@ pub struct PipelineArgs {
     /// Keep perception's `--rate` (measure the paced pipeline instead).
     #[arg(long)]
     paced: bool,
+    /// Also remove perception's `--learner-paced` (the learner's rate limiter): the
+    /// free-running pipeline, where the learner drops what it cannot train on.
+    #[arg(long, conflicts_with = "paced")]
+    free_running: bool,
     /// Session folder (default: a new folder under sessions/).
     #[arg(long)]
     session_dir: Option<PathBuf>,
@@ -45,6 +49,8 @@ pub struct PipelineArgs {
 pub struct PipelineReport {
     pub seconds: f64,
     pub paced: bool,
+    /// Perception held its worlds for the learner (`--learner-paced` in the launch file run).
+    pub learner_paced: bool,
     /// Scene frames perception produced (recorded; re-sent copies excluded).
     pub scenes: u64,
     pub scenes_per_s: f64,
@@ -67,13 +73,15 @@ pub struct PipelineReport {
     pub session: PathBuf,
 }
 
-/// The launch file with perception unpaced (its `--rate N` removed).
-fn unpaced(launch: &Path, out: &Path) -> Result<()> {
+/// The launch file with perception unpaced (its `--rate N` removed; with `free_running` its
+/// `--learner-paced` too). Returns whether perception still waits for the learner.
+fn unpaced(launch: &Path, out: &Path, free_running: bool) -> Result<bool> {
     let text =
         std::fs::read_to_string(launch).with_context(|| format!("reading {}", launch.display()))?;
     let mut doc: toml::Table =
         toml::from_str(&text).with_context(|| format!("parsing {}", launch.display()))?;
     let mut found = false;
+    let mut learner_paced = false;
     if let Some(toml::Value::Array(nodes)) = doc.get_mut("node") {
         for node in nodes.iter_mut() {
             let Some(t) = node.as_table_mut() else {
@@ -95,6 +103,12 @@ fn unpaced(launch: &Path, out: &Path) -> Result<()> {
                         skip = true;
                         continue;
                     }
+                    if a.as_str() == Some("--learner-paced") {
+                        if free_running {
+                            continue;
+                        }
+                        learner_paced = true;
+                    }
                     kept.push(a);
                 }
                 *args = kept;
@@ -105,7 +119,8 @@ fn unpaced(launch: &Path, out: &Path) -> Result<()> {
         bail!("{} has no perception node", launch.display());
     }
     std::fs::write(out, toml::to_string(&doc)?)
-        .with_context(|| format!("writing {}", out.display()))
+        .with_context(|| format!("writing {}", out.display()))?;
+    Ok(learner_paced)
 }
 
 /// utime + stime of a process in seconds, if it is alive.
@@ -129,7 +144,11 @@ pub fn run(args: PipelineArgs) -> Result<()> {
     println!(
         "{} s{}: {} scenes ({:.1}/s); rollouts offered {}, trained {} ({:.1} %), skipped {}, refused {}; {} updates ({:.2}/s)",
         r.seconds.round(),
-        if r.paced { " (paced)" } else { " unpaced" },
+        match (r.paced, r.learner_paced) {
+            (true, _) => " (paced)",
+            (false, true) => " unpaced, learner-paced",
+            (false, false) => " free-running",
+        },
         r.scenes,
         r.scenes_per_s,
         r.rollouts_offered,
@@ -153,12 +172,13 @@ pub fn pipeline(args: &PipelineArgs) -> Result<PipelineReport> {
     };
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let launch = dir.join("bench-launch.toml");
-    if args.paced {
+    let learner_paced = if args.paced {
         std::fs::copy(&args.launch, &launch)
             .with_context(|| format!("copying {}", args.launch.display()))?;
+        false
     } else {
-        unpaced(&args.launch, &launch)?;
-    }
+        unpaced(&args.launch, &launch, args.free_running)?
+    };
     let exe = crate::self_exe::diver_exe()?;
     let mut child = Command::new(exe)
         .arg("launch")
@@ -232,6 +252,7 @@ pub fn pipeline(args: &PipelineArgs) -> Result<PipelineReport> {
     let mut report = PipelineReport {
         seconds: started.elapsed().as_secs_f64(),
         paced: args.paced,
+        learner_paced,
         session: dir.clone(),
         ..Default::default()
     };
