@@ -512,6 +512,29 @@ impl Publisher {
 
     /// Like [`Publisher::loan`] with a precomputed layout (saves the layout work per frame).
     pub fn loan_layout(&mut self, layout: &FrameLayout) -> Result<Loan<'_>> {
+        // SAFETY: `zeroed = true` initialises every payload byte.
+        unsafe { self.loan_inner(layout, true) }
+    }
+
+    /// Like [`Publisher::loan`] but the payload is not zeroed first: for writers that fill
+    /// every byte (a 16 MiB camera frame zeroed and then overwritten is written twice; the
+    /// IPC bench fills its payloads this way). The bytes are those of an earlier sample of
+    /// this publisher's pool (mmap'd shared memory, zero pages when new), not compiler-level
+    /// uninitialised memory; the contract is about not leaking stale bytes to readers.
+    ///
+    /// # Safety
+    /// The caller writes every payload byte of the layout (tensor data and the alignment
+    /// padding between tensors) before sending; otherwise uninitialised shared memory is
+    /// published and read.
+    pub unsafe fn loan_uninit(&mut self, specs: &[TensorSpec]) -> Result<Loan<'_>> {
+        let layout = FrameLayout::new(specs)?;
+        // SAFETY: forwarded to the caller.
+        unsafe { self.loan_inner(&layout, false) }
+    }
+
+    /// # Safety
+    /// With `zeroed = false` the caller must initialise every payload byte before sending.
+    unsafe fn loan_inner(&mut self, layout: &FrameLayout, zeroed: bool) -> Result<Loan<'_>> {
         let len = layout.payload_len();
         if len > self.spec.max_payload {
             return Err(BusError::TooLarge {
@@ -525,9 +548,12 @@ impl Publisher {
             .loan_slice_uninit(len.max(1))
             .map_err(|e| BusError::ipc("loan", self.spec.name, e))?;
         // Zero the payload once (padding included) so no uninitialised byte is ever published.
-        let p = uninit.payload_mut();
-        // SAFETY: writing zeros into MaybeUninit<u8> storage of exactly p.len() bytes.
-        unsafe { std::ptr::write_bytes(p.as_mut_ptr(), 0, p.len()) };
+        if zeroed {
+            let p = uninit.payload_mut();
+            // SAFETY: writing zeros into MaybeUninit<u8> storage of exactly p.len() bytes.
+            unsafe { std::ptr::write_bytes(p.as_mut_ptr(), 0, p.len()) };
+        }
+        // SAFETY: zeroed above, or the caller of `loan_uninit` fills every byte before sending.
         let mut sample = unsafe { uninit.assume_init() };
         let h = sample.user_header_mut();
         *h = FrameHeader::default();

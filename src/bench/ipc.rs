@@ -143,7 +143,8 @@ fn bench_iceoryx2(args: &IpcArgs, prefix: &str) -> Result<(Latencies, f64)> {
     let peer = PeerProc::spawn(&["--transport", "iceoryx2"], prefix)?;
     peer.expect("ready", Duration::from_secs(20))?;
     let mut send = |size: usize, mark: u64| -> Result<()> {
-        let mut loan = publisher.loan(&[TensorSpec::u8(DATA.name, &[size])])?;
+        // SAFETY: one tensor spans the whole payload, and every byte of it is written below.
+        let mut loan = unsafe { publisher.loan_uninit(&[TensorSpec::u8(DATA.name, &[size])])? };
         loan.header_mut().frame_id = mark;
         let data = loan.u8_mut(DATA.name)?;
         data[16..].fill(0xA5); // the producer writes its payload in place
