@@ -49,6 +49,11 @@ pub struct ModelArgs {
     /// learner's sampler must say the same, or every rollout is refused.
     #[arg(long)]
     pub final_noise: bool,
+    /// Reward weights `λ_div,λ_safe,λ_TC,λ_LK` (overrides the configuration's; the paper's
+    /// default is 0.5,0.3,0.1,0.1). On the command line so that an ablation's rows differ in
+    /// a flag that every weights file's `diver.command` metadata records.
+    #[arg(long, value_delimiter = ',', num_args = 1)]
+    pub reward_weights: Vec<f32>,
 }
 
 /// Loaded configuration.
@@ -93,6 +98,16 @@ impl ModelArgs {
             if let Some(v) = flag {
                 *slot = v;
             }
+        }
+        match self.reward_weights.as_slice() {
+            [] => {}
+            [div, safe, tc, lk] if [div, safe, tc, lk].iter().all(|v| v.is_finite()) => {
+                let r = &mut learner.rewards;
+                (r.lambda_div, r.lambda_safe, r.lambda_tc, r.lambda_lk) = (*div, *safe, *tc, *lk);
+            }
+            other => anyhow::bail!(
+                "--reward-weights takes 4 finite values (div,safe,tc,lk), got {other:?}"
+            ),
         }
         if let Some(w) = self.score_weight {
             learner.score_weight = w;
@@ -143,5 +158,49 @@ impl Setup {
             l.load_initial_weights(w)?;
         }
         Ok(l)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rewards::RewardConfig;
+
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        model: ModelArgs,
+    }
+
+    fn parse(args: &[&str]) -> ModelArgs {
+        <Cli as clap::Parser>::try_parse_from(std::iter::once("t").chain(args.iter().copied()))
+            .unwrap()
+            .model
+    }
+
+    /// `--reward-weights` sets exactly the four λ it names and leaves the rest of the reward
+    /// configuration (thresholds, λ_PDMS) at the defaults; without it the paper's λ hold.
+    #[test]
+    fn reward_weights_flag_sets_the_four_lambdas() {
+        let r = parse(&["--reward-weights", "0.5,0.3,0,0"])
+            .load()
+            .unwrap()
+            .learner
+            .rewards;
+        assert_eq!(
+            (r.lambda_div, r.lambda_safe, r.lambda_tc, r.lambda_lk),
+            (0.5, 0.3, 0.0, 0.0)
+        );
+        let d = RewardConfig::default();
+        assert_eq!((r.lambda_pdms, r.d_thresh), (d.lambda_pdms, d.d_thresh));
+        assert_eq!(parse(&[]).load().unwrap().learner.rewards, d);
+    }
+
+    #[test]
+    fn reward_weights_flag_refuses_a_wrong_count_or_nan() {
+        for bad in ["0.5,0.3,0.1", "0.5,0.3,0.1,0.1,0", "0.5,NaN,0.1,0.1"] {
+            let e = parse(&["--reward-weights", bad]).load().unwrap_err();
+            assert!(e.to_string().contains("--reward-weights"), "{bad}: {e}");
+        }
     }
 }
