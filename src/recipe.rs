@@ -60,18 +60,18 @@ struct Report {
 }
 
 #[derive(Debug, serde::Serialize)]
-struct Stage {
-    name: &'static str,
-    command: Vec<String>,
-    seconds: f64,
-    log: PathBuf,
+pub(crate) struct Stage {
+    pub(crate) name: &'static str,
+    pub(crate) command: Vec<String>,
+    pub(crate) seconds: f64,
+    pub(crate) log: PathBuf,
 }
 
 #[derive(Debug, serde::Serialize)]
-struct FileInfo {
-    path: PathBuf,
-    sha256: String,
-    bytes: u64,
+pub(crate) struct FileInfo {
+    pub(crate) path: PathBuf,
+    pub(crate) sha256: String,
+    pub(crate) bytes: u64,
 }
 
 /// Sizes of one run of the recipe.
@@ -227,7 +227,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
 }
 
 /// Runs `diver ARGS` to the end with its output in `OUT/logs/NAME.log`; a failure names the log.
-fn stage(out: &Path, name: &'static str, args: &[String]) -> Result<Stage> {
+pub(crate) fn stage(out: &Path, name: &'static str, args: &[String]) -> Result<Stage> {
     let exe = crate::self_exe::diver_exe()?;
     let log = out.join("logs").join(format!("{name}.log"));
     let file =
@@ -296,7 +296,7 @@ depends_on = ["planner", "rewarder"]
 }
 
 /// `DIR/<latest>/weights.safetensors` of a learner's checkpoint folder.
-fn latest_checkpoint(dir: &Path) -> Result<PathBuf> {
+pub(crate) fn latest_checkpoint(dir: &Path) -> Result<PathBuf> {
     let name = std::fs::read_to_string(dir.join("latest")).with_context(|| {
         format!(
             "the GRPO stage left no checkpoint in {} (did the learner make an update?)",
@@ -308,7 +308,7 @@ fn latest_checkpoint(dir: &Path) -> Result<PathBuf> {
 
 /// Copies a weights file to its shipped name after checking it is safetensors with the
 /// provenance the evaluation relies on (split, anchors).
-fn copy_weights(from: &Path, to: &Path) -> Result<FileInfo> {
+pub(crate) fn copy_weights(from: &Path, to: &Path) -> Result<FileInfo> {
     let bytes = std::fs::read(from).with_context(|| format!("reading {}", from.display()))?;
     let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
         .with_context(|| format!("{} is not a safetensors file", from.display()))?;

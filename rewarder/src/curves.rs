@@ -14,10 +14,11 @@ use crate::{Error, Result};
 
 /// The plots' font (DejaVu Sans Mono, free licence in `assets/DejaVuSansMono.LICENSE`).
 static FONT: &[u8] = include_bytes!("../assets/DejaVuSansMono.ttf");
-const FAMILY: &str = "diver-mono";
+pub const FAMILY: &str = "diver-mono";
 
-/// Registers the font with plotters once per process.
-fn font_ready() -> bool {
+/// Registers the font with plotters once per process (other plots of the binary draw their
+/// text with it too); false when plotters refused it, and then plots go without text.
+pub fn font_ready() -> bool {
     static REGISTERED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *REGISTERED
         .get_or_init(|| plotters::style::register_font(FAMILY, FontStyle::Normal, FONT).is_ok())

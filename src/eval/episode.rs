@@ -214,14 +214,14 @@ fn points(flat: &[f32]) -> Vec<P2> {
 }
 
 /// Per-episode streams: the detection noise (as perception seeds it) and the plan seeds.
-struct Streams {
-    ground: GroundCache,
-    rng: ChaCha8Rng,
-    key: u64,
+pub(crate) struct Streams {
+    pub(crate) ground: GroundCache,
+    pub(crate) rng: ChaCha8Rng,
+    pub(crate) key: u64,
 }
 
 impl Streams {
-    fn new(family: Family, seed: u64) -> Streams {
+    pub(crate) fn new(family: Family, seed: u64) -> Streams {
         let key = mix(seed ^ ((family.id() as u64) << 56));
         Streams {
             ground: GroundCache::default(),

@@ -4,6 +4,8 @@
 //! pseudo-ego against its log. `--export` writes every closed-loop episode as CommonRoad XML for
 //! an independent referee (`tests/referee.rs`).
 
+pub mod ablation;
+pub mod ablation_figures;
 pub mod checkpoint;
 pub mod episode;
 pub mod report;
@@ -34,7 +36,11 @@ pub enum DriverArg {
 }
 
 #[derive(Debug, Clone, clap::Args)]
+#[command(args_conflicts_with_subcommands = true)]
 pub struct EvalArgs {
+    /// `diver eval ablation`: the table of components (trains its rows, then evaluates them).
+    #[command(subcommand)]
+    pub command: Option<EvalCommand>,
     /// PADG checkpoint(s) to evaluate, one table row each.
     #[arg(long, default_value = "models/padg-il.safetensors")]
     pub checkpoint: Vec<PathBuf>,
@@ -81,6 +87,13 @@ pub struct EvalArgs {
     /// Data root (holds commonroad/); else $DIVER_DATA, else ../shared/data.
     #[arg(long)]
     pub data: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, clap::Subcommand)]
+pub enum EvalCommand {
+    /// The paper's ablation of components: IL-L1, + matching loss, + GRPO (r_div + r_safe),
+    /// + r_TC + r_LK, each trained from the same seed and data, then evaluated on one split.
+    Ablation(ablation::AblationArgs),
 }
 
 /// Parses `A..B`.
@@ -186,7 +199,10 @@ fn job_name(job: &Job, catalog: &Catalog) -> String {
 }
 
 /// `diver eval`.
-pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
+    if let Some(EvalCommand::Ablation(a)) = args.command.take() {
+        return ablation::run(a);
+    }
     let started = Instant::now();
     let data = diver_perception::data_root(args.data.as_deref());
     let splits = SplitSet::load(args.splits.as_deref())?;

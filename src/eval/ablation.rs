@@ -1,0 +1,622 @@
+//! `diver eval ablation`: the paper's table of components, trained and evaluated by one command.
+//!
+//! Four rows, each trained from the same seed on the same imitation data (the expert's frames of
+//! the `train` split are a function of the seed, and so are their k-means anchors):
+//!
+//! 1. `IL-L1` — `train il --loss l1`: the best mode against the single GT;
+//! 2. `IL + matching` — `train il --loss matching`: the same frames, steps and anchors, the
+//!    Hungarian matching loss against the reference GTs;
+//! 3. `+ GRPO (r_div + r_safe)` — closed-loop GRPO from row 2's weights with λ_TC = λ_LK = 0;
+//! 4. `+ r_TC + r_LK (DIVER)` — the same launch with all four terms at the paper's λ.
+//!
+//! Both GRPO rows get the same budget: a number of learner updates (the learner stops there and
+//! the launch ends with it) under the same wall-clock cap. Each row is then evaluated by the very
+//! `diver eval` command a user runs (deterministic planner, the split's fixed seeds), so the
+//! table compares rows on exactly the numbers `diver eval` reports. Every stage is a `diver`
+//! child process run by the recipe's stage runner; its command line lands in `ablation-run.json`
+//! and, through the trainers, in each weights file's `diver.command` metadata.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use diver_rewarder::rewards::RewardConfig;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::Value;
+
+use crate::recipe::{self, FileInfo, Stage};
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct AblationArgs {
+    /// Seed of every row (expert worlds, weight init, sampling, perception).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output folder (must not exist or be empty): ablation.{md,json}, ablation-run.json,
+    /// figures/, rows/<row>/{weights.safetensors,eval.json,eval.md}, logs/.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Split the rows are evaluated on (`test`; `val` for choosing without touching `test`).
+    #[arg(long, default_value = "test", value_parser = ["test", "val"])]
+    pub split: String,
+    /// Expert scene frames both imitation rows train on.
+    #[arg(long, default_value_t = 20_000)]
+    pub il_frames: u64,
+    /// Imitation updates of each imitation row.
+    #[arg(long, default_value_t = 3000)]
+    pub il_steps: u64,
+    /// Learner updates of each GRPO row.
+    #[arg(long, default_value_t = 4000)]
+    pub grpo_updates: u64,
+    /// Wall-clock cap of each GRPO row (s); a row stopped by it says so in ablation-run.json.
+    #[arg(long, default_value_t = 1800)]
+    pub grpo_seconds: u64,
+    /// Closed-loop episodes per scenario family of each row's evaluation.
+    #[arg(long, default_value_t = 50)]
+    pub episodes: u64,
+    /// Open-loop samples of each row's evaluation.
+    #[arg(long, default_value_t = 300)]
+    pub open_loop: u64,
+    /// Recorded frames of the BEV figure (IL + matching vs DIVER, side by side).
+    #[arg(long, default_value_t = 4)]
+    pub bev_frames: usize,
+    /// Every stage at toy size (CI: the whole table in about a minute; numbers mean nothing).
+    #[arg(long)]
+    pub toy: bool,
+}
+
+/// How a row is trained.
+#[derive(Debug, Clone, Copy)]
+enum Training {
+    /// `train il --loss <loss>` from the seed.
+    Imitation { loss: &'static str },
+    /// Closed-loop GRPO from the `IL + matching` weights with λ = (div, safe, TC, LK).
+    Grpo { lambda: [f32; 4] },
+}
+
+/// One row of the table.
+struct RowSpec {
+    name: &'static str,
+    /// Folder under `rows/` and the training stage's log name.
+    slug: &'static str,
+    eval_stage: &'static str,
+    training: Training,
+}
+
+/// The four rows, in the table's order; λ are the learner's defaults (the paper's).
+fn rows() -> [RowSpec; 4] {
+    let d = RewardConfig::default();
+    let paper = [d.lambda_div, d.lambda_safe, d.lambda_tc, d.lambda_lk];
+    [
+        RowSpec {
+            name: "IL-L1",
+            slug: "il-l1",
+            eval_stage: "eval-il-l1",
+            training: Training::Imitation { loss: "l1" },
+        },
+        RowSpec {
+            name: "IL + matching",
+            slug: "il-matching",
+            eval_stage: "eval-il-matching",
+            training: Training::Imitation { loss: "matching" },
+        },
+        RowSpec {
+            name: "+ GRPO (r_div + r_safe)",
+            slug: "grpo-div-safe",
+            eval_stage: "eval-grpo-div-safe",
+            training: Training::Grpo {
+                lambda: [paper[0], paper[1], 0.0, 0.0],
+            },
+        },
+        RowSpec {
+            name: "+ r_TC + r_LK (DIVER)",
+            slug: "diver",
+            eval_stage: "eval-diver",
+            training: Training::Grpo { lambda: paper },
+        },
+    ]
+}
+
+/// The sizes of one run.
+struct Sizes {
+    il_frames: u64,
+    il_steps: u64,
+    il_batch: u64,
+    grpo_updates: u64,
+    grpo_cap: Duration,
+    episodes: u64,
+    open_loop: u64,
+    episode_timeout: u64,
+    bev_frames: usize,
+}
+
+impl Sizes {
+    fn of(a: &AblationArgs) -> Sizes {
+        if a.toy {
+            Sizes {
+                il_frames: 48,
+                il_steps: 4,
+                il_batch: 2,
+                grpo_updates: 2,
+                grpo_cap: Duration::from_secs(25),
+                episodes: 1,
+                open_loop: 4,
+                episode_timeout: 4,
+                bev_frames: a.bev_frames.min(2),
+            }
+        } else {
+            Sizes {
+                il_frames: a.il_frames,
+                il_steps: a.il_steps,
+                il_batch: 8,
+                grpo_updates: a.grpo_updates,
+                grpo_cap: Duration::from_secs(a.grpo_seconds),
+                episodes: a.episodes,
+                open_loop: a.open_loop,
+                episode_timeout: 30,
+                bev_frames: a.bev_frames,
+            }
+        }
+    }
+}
+
+/// What one row was trained with and produced (`ablation-run.json`).
+#[derive(Debug, serde::Serialize)]
+struct RowRun {
+    name: &'static str,
+    slug: &'static str,
+    kind: &'static str,
+    /// The imitation loss (`l1` / `matching`), or the loss of the weights GRPO started from.
+    imitation_loss: &'static str,
+    /// λ (div, safe, TC, LK) of the GRPO rows; none for the imitation rows.
+    reward_weights: Option<[f32; 4]>,
+    /// The `diver` command line that trained the row.
+    command: Vec<String>,
+    /// The weights file's own `diver.command` metadata (what the trainer says made it).
+    weights_command: String,
+    weights: FileInfo,
+    /// Learner updates the row made (the imitation steps for the imitation rows).
+    updates: u64,
+    /// A GRPO row that hit the wall-clock cap before its update budget.
+    stopped_by_time_cap: bool,
+    eval_json: PathBuf,
+}
+
+#[derive(Debug, serde::Serialize)]
+struct RunReport {
+    seed: u64,
+    split: String,
+    toy: bool,
+    grpo_update_budget: u64,
+    grpo_cap_s: u64,
+    rows: Vec<RowRun>,
+    stages: Vec<Stage>,
+    figures: Vec<PathBuf>,
+    total_s: f64,
+}
+
+pub fn run(args: AblationArgs) -> Result<()> {
+    let out = &args.out;
+    if out.exists()
+        && std::fs::read_dir(out)
+            .with_context(|| format!("reading {}", out.display()))?
+            .next()
+            .is_some()
+    {
+        bail!(
+            "{} is not empty: the ablation never writes over an earlier run",
+            out.display()
+        );
+    }
+    std::fs::create_dir_all(out.join("logs"))
+        .with_context(|| format!("creating {}", out.display()))?;
+    let sizes = Sizes::of(&args);
+    let started = Instant::now();
+    let specs = rows();
+    let bar = ProgressBar::new(2 * specs.len() as u64 + 1);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix} [{elapsed_precise}] {bar:20} {pos}/{len} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_prefix("ablation");
+    let mut stages = Vec::new();
+    let mut runs = Vec::new();
+    let mut matching_weights: Option<PathBuf> = None;
+    for spec in &specs {
+        bar.set_message(format!("training {}", spec.name));
+        let row_dir = out.join("rows").join(spec.slug);
+        std::fs::create_dir_all(&row_dir)
+            .with_context(|| format!("creating {}", row_dir.display()))?;
+        let (stage, weights_src, imitation_loss, updates, capped) = match spec.training {
+            Training::Imitation { loss } => {
+                let train_dir = row_dir.join("train");
+                let cmd = imitation_command(&sizes, args.seed, loss, &train_dir);
+                let stage = recipe::stage(out, spec.slug, &cmd)?;
+                (
+                    stage,
+                    train_dir.join("weights.safetensors"),
+                    loss,
+                    sizes.il_steps,
+                    false,
+                )
+            }
+            Training::Grpo { lambda } => {
+                let init = matching_weights.as_deref().context(
+                    "the GRPO rows start from the `IL + matching` row, which is missing",
+                )?;
+                let session = row_dir.join("grpo");
+                let launch = row_dir.join("grpo-launch.toml");
+                write_grpo_launch(&launch, init, args.seed, lambda, sizes.grpo_updates)?;
+                let cmd: Vec<String> = vec![
+                    "launch".into(),
+                    launch.display().to_string(),
+                    "--for".into(),
+                    format!("{}s", sizes.grpo_cap.as_secs()),
+                    "--session-dir".into(),
+                    session.display().to_string(),
+                ];
+                let stage = recipe::stage(out, spec.slug, &cmd)?;
+                let learner = session.join("learner");
+                let updates = learner_updates(&learner.join("metrics.csv"))?;
+                let src = recipe::latest_checkpoint(&learner.join("checkpoints"))?;
+                (
+                    stage,
+                    src,
+                    "matching",
+                    updates,
+                    updates < sizes.grpo_updates,
+                )
+            }
+        };
+        let command = stage.command.clone();
+        stages.push(stage);
+        let weights = recipe::copy_weights(&weights_src, &row_dir.join("weights.safetensors"))?;
+        if let Training::Imitation { loss: "matching" } = spec.training {
+            matching_weights = Some(weights.path.clone());
+        }
+        bar.inc(1);
+
+        bar.set_message(format!("evaluating {} on {}", spec.name, args.split));
+        let eval_json = row_dir.join("eval.json");
+        let cmd = eval_command(&sizes, &args.split, &weights.path, &eval_json, &row_dir);
+        stages.push(recipe::stage(out, spec.eval_stage, &cmd)?);
+        bar.inc(1);
+        runs.push(RowRun {
+            name: spec.name,
+            slug: spec.slug,
+            kind: match spec.training {
+                Training::Imitation { .. } => "imitation",
+                Training::Grpo { .. } => "grpo",
+            },
+            imitation_loss,
+            reward_weights: match spec.training {
+                Training::Grpo { lambda } => Some(lambda),
+                Training::Imitation { .. } => None,
+            },
+            command,
+            weights_command: weights_command(&weights.path)?,
+            weights,
+            updates,
+            stopped_by_time_cap: capped,
+            eval_json,
+        });
+    }
+
+    // The table and the JSON: row name → that row's `diver eval` JSON.
+    let mut evals = serde_json::Map::new();
+    let mut loaded = Vec::new();
+    for r in &runs {
+        let text = std::fs::read_to_string(&r.eval_json)
+            .with_context(|| format!("reading {}", r.eval_json.display()))?;
+        let v: Value = serde_json::from_str(&text)
+            .with_context(|| format!("parsing {}", r.eval_json.display()))?;
+        evals.insert(r.name.to_string(), v.clone());
+        loaded.push((r, v));
+    }
+    let md = markdown(&args, &loaded)?;
+    write(&out.join("ablation.md"), md.as_bytes())?;
+    write(
+        &out.join("ablation.json"),
+        &serde_json::to_vec_pretty(&Value::Object(evals))?,
+    )?;
+
+    bar.set_message("figures");
+    let figures_dir = out.join("figures");
+    std::fs::create_dir_all(&figures_dir)
+        .with_context(|| format!("creating {}", figures_dir.display()))?;
+    let figure_rows: Vec<super::ablation_figures::RowCurves> = loaded
+        .iter()
+        .map(|(r, v)| super::ablation_figures::RowCurves {
+            name: r.name.to_string(),
+            csv: match r.kind {
+                "imitation" => out.join("rows").join(r.slug).join("train/il_curves.csv"),
+                _ => out
+                    .join("rows")
+                    .join(r.slug)
+                    .join("grpo/learner/metrics.csv"),
+            },
+            imitation: r.kind == "imitation",
+            driving_score: num(v, &["closed_loop", "driving_score"]).unwrap_or(f64::NAN),
+            div_avg: num(v, &["open_loop", "div", "avg"]).unwrap_or(f64::NAN),
+        })
+        .collect();
+    let mut figures = vec![super::ablation_figures::training_curves(
+        &figure_rows,
+        &figures_dir.join("training_curves.png"),
+    )?];
+    let (il, diver) = (&runs[1], &runs[3]);
+    figures.push(super::ablation_figures::bev_comparison(
+        &args.split,
+        [
+            (il.name, il.weights.path.as_path()),
+            (diver.name, diver.weights.path.as_path()),
+        ],
+        sizes.bev_frames,
+        &figures_dir.join("bev_il_vs_diver.png"),
+    )?);
+    bar.inc(1);
+    bar.finish_with_message("done");
+
+    let report = RunReport {
+        seed: args.seed,
+        split: args.split.clone(),
+        toy: args.toy,
+        grpo_update_budget: sizes.grpo_updates,
+        grpo_cap_s: sizes.grpo_cap.as_secs(),
+        rows: runs,
+        stages,
+        figures,
+        total_s: started.elapsed().as_secs_f64(),
+    };
+    let json = serde_json::to_string_pretty(&report)?;
+    write(&out.join("ablation-run.json"), json.as_bytes())?;
+    println!("{md}");
+    println!(
+        "ablation written to {} in {:.1} s",
+        out.display(),
+        report.total_s
+    );
+    Ok(())
+}
+
+fn write(path: &Path, bytes: &[u8]) -> Result<()> {
+    std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
+}
+
+/// `train il` of an imitation row: the recipe's imitation stage with the row's loss.
+fn imitation_command(sizes: &Sizes, seed: u64, loss: &str, out: &Path) -> Vec<String> {
+    [
+        "train",
+        "il",
+        "--loss",
+        loss,
+        "--expert-frames",
+        &sizes.il_frames.to_string(),
+        "--split",
+        "train",
+        "--kmeans-anchors",
+        "--steps",
+        &sizes.il_steps.to_string(),
+        "--batch",
+        &sizes.il_batch.to_string(),
+        "--eval-every",
+        &(sizes.il_steps / 10).max(1).to_string(),
+        "--seed",
+        &seed.to_string(),
+        "--out",
+        &out.display().to_string(),
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
+/// `diver eval` of one row: the same code path, split seeds and sizes for every row.
+fn eval_command(
+    sizes: &Sizes,
+    split: &str,
+    weights: &Path,
+    json: &Path,
+    row_dir: &Path,
+) -> Vec<String> {
+    [
+        "eval",
+        "--split",
+        split,
+        "--checkpoint",
+        &weights.display().to_string(),
+        "--episodes",
+        &sizes.episodes.to_string(),
+        "--open-loop",
+        &sizes.open_loop.to_string(),
+        "--episode-timeout",
+        &sizes.episode_timeout.to_string(),
+        "--json",
+        &json.display().to_string(),
+        "--md",
+        &row_dir.join("eval.md").display().to_string(),
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
+/// The λ flag value as the rewarder parses it (`0.5,0.3,0,0`).
+fn lambda_flag(l: [f32; 4]) -> String {
+    l.map(|v| v.to_string()).join(",")
+}
+
+/// The launch file of a GRPO row: the recipe's closed-loop GRPO (perception on `train`, the
+/// stochastic planner and the learner, both from the initial weights) with the row's λ and an
+/// update budget. The learner is `restart = "never"`: when it stops at its budget the launch
+/// ends cleanly, so both GRPO rows stop after the same number of updates.
+fn write_grpo_launch(
+    path: &Path,
+    init: &Path,
+    seed: u64,
+    lambda: [f32; 4],
+    updates: u64,
+) -> Result<()> {
+    let init = init
+        .canonicalize()
+        .with_context(|| format!("resolving {}", init.display()))?;
+    let init = init.display();
+    let weights = lambda_flag(lambda);
+    let text = format!(
+        r#"# Written by `diver eval ablation`: closed-loop GRPO from the IL + matching weights.
+[session]
+seed = {seed}
+
+[[node]]
+name = "planner"
+cmd = "planner"
+args = ["--stochastic", "--seed", "{seed}", "--checkpoint", "{init}"]
+env = {{ RAYON_NUM_THREADS = "1" }}
+restart = "on-failure"
+
+[[node]]
+name = "rewarder"
+cmd = "rewarder"
+args = ["--publish-every", "4", "--init-weights", "{init}", "--seed", "{seed}", "--checkpoint-every-s", "10", "--reward-weights", "{weights}", "--max-updates", "{updates}"]
+env = {{ RAYON_NUM_THREADS = "1" }}
+restart = "never"
+depends_on = ["planner"]
+stop_timeout_s = 20
+
+[[node]]
+name = "perception"
+cmd = "perception"
+args = ["--worlds", "2", "--scenario", "all", "--split", "train", "--seed", "{seed}", "--rate", "10"]
+restart = "on-failure"
+depends_on = ["planner", "rewarder"]
+"#
+    );
+    write(path, text.as_bytes())
+}
+
+/// Updates the learner made: the last `step` of its metrics CSV (0 without a row).
+fn learner_updates(csv: &Path) -> Result<u64> {
+    let text = match std::fs::read_to_string(csv) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", csv.display())),
+    };
+    let mut lines = text.lines();
+    let step = lines
+        .next()
+        .and_then(|h| h.split(',').position(|c| c == "step"))
+        .with_context(|| format!("{} has no `step` column", csv.display()))?;
+    Ok(lines
+        .filter_map(|l| l.split(',').nth(step)?.parse::<f64>().ok())
+        .fold(0.0f64, f64::max) as u64)
+}
+
+/// The `diver.command` metadata of a weights file.
+fn weights_command(path: &Path) -> Result<String> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
+        .with_context(|| format!("{} is not a safetensors file", path.display()))?;
+    Ok(header
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(diver_rewarder::provenance::COMMAND_KEY).cloned())
+        .unwrap_or_default())
+}
+
+/// A number at `path` of an eval JSON; a missing key is an error naming it.
+fn num(v: &Value, path: &[&str]) -> Result<f64> {
+    let mut cur = v;
+    for k in path {
+        cur = cur
+            .get(k)
+            .with_context(|| format!("eval JSON has no `{}`", path.join(".")))?;
+    }
+    cur.as_f64()
+        .with_context(|| format!("eval JSON `{}` is not a number", path.join(".")))
+}
+
+/// The ablation table (Markdown), from each row's eval JSON.
+fn markdown(args: &AblationArgs, rows: &[(&RowRun, Value)]) -> Result<String> {
+    let mut s = format!(
+        "# Ablation of components (seed {}, `{}` split{})\n\n",
+        args.seed,
+        args.split,
+        if args.toy {
+            ", toy size: the numbers mean nothing"
+        } else {
+            ""
+        }
+    );
+    s.push_str("| row | training | Div avg | Div 1s / 2s / 3s | mode feasibility | L2 1s / 2s / 3s (m) | collision | off-road | driving score | success |\n");
+    s.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
+    for (r, v) in rows {
+        let training = match r.reward_weights {
+            Some(l) => format!("GRPO λ = ({}), {} updates", lambda_flag(l), r.updates),
+            None => format!("IL `--loss {}`, {} steps", r.imitation_loss, r.updates),
+        };
+        let o = |k: &[&str]| num(v, &[&["open_loop"], k].concat());
+        let c = |k: &str| num(v, &["closed_loop", k]);
+        s.push_str(&format!(
+            "| {} | {} | {:.3} | {:.3} / {:.3} / {:.3} | {:.3} | {:.2} / {:.2} / {:.2} | {:.3} | {:.3} | {:.3} | {:.3} |\n",
+            r.name,
+            training,
+            o(&["div", "avg"])?,
+            o(&["div", "1s"])?,
+            o(&["div", "2s"])?,
+            o(&["div", "3s"])?,
+            o(&["mode_feasibility"])?,
+            o(&["l2_m", "1s"])?,
+            o(&["l2_m", "2s"])?,
+            o(&["l2_m", "3s"])?,
+            c("collision_rate")?,
+            c("offroad_rate")?,
+            c("driving_score")?,
+            c("success_rate")?,
+        ));
+    }
+    s.push_str(
+        "\nDiv, mode feasibility and L2 are open loop (recorded scenes at t0); collision, off-road, \
+         driving score and success are closed-loop rates over all episodes. Each row's full \
+         `diver eval` report is `rows/<row>/eval.{json,md}`; `ablation-run.json` has every \
+         stage's command line and time.\n",
+    );
+    Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The rows differ in exactly what the ablation ablates: the imitation loss, then λ_TC and
+    /// λ_LK; the GRPO rows keep the paper's λ_div and λ_safe.
+    #[test]
+    fn rows_ablate_one_component_each() {
+        let r = rows();
+        let names: Vec<&str> = r.iter().map(|r| r.name).collect();
+        assert_eq!(
+            names,
+            [
+                "IL-L1",
+                "IL + matching",
+                "+ GRPO (r_div + r_safe)",
+                "+ r_TC + r_LK (DIVER)"
+            ]
+        );
+        let d = RewardConfig::default();
+        match (r[2].training, r[3].training) {
+            (Training::Grpo { lambda: a }, Training::Grpo { lambda: b }) => {
+                assert_eq!(a, [d.lambda_div, d.lambda_safe, 0.0, 0.0]);
+                assert_eq!(b, [d.lambda_div, d.lambda_safe, d.lambda_tc, d.lambda_lk]);
+                assert!(b[2] > 0.0 && b[3] > 0.0);
+            }
+            _ => panic!("rows 3 and 4 must be GRPO rows"),
+        }
+        assert_eq!(lambda_flag([0.5, 0.3, 0.0, 0.0]), "0.5,0.3,0,0");
+    }
+
+    #[test]
+    fn learner_updates_reads_the_last_step() {
+        let dir = tempfile::TempDir::new().unwrap();
+        let p = dir.path().join("metrics.csv");
+        assert_eq!(learner_updates(&p).unwrap(), 0);
+        std::fs::write(&p, "step,time_s\n1,0.5\n2,1.0\n3,1.5\n").unwrap();
+        assert_eq!(learner_updates(&p).unwrap(), 3);
+    }
+}

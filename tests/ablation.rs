@@ -1,0 +1,156 @@
+//! `diver eval ablation --toy`: the table of components end to end at toy size — two imitation
+//! rows, two closed-loop GRPO launches, four `diver eval` runs on `test`, the table, the JSON and
+//! both figures.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
+mod common;
+
+use std::collections::HashMap;
+use std::path::Path;
+
+const ROWS: [&str; 4] = [
+    "IL-L1",
+    "IL + matching",
+    "+ GRPO (r_div + r_safe)",
+    "+ r_TC + r_LK (DIVER)",
+];
+
+fn metadata(path: &Path) -> HashMap<String, String> {
+    let bytes = std::fs::read(path).unwrap();
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    header.metadata().clone().unwrap()
+}
+
+/// Decodes a PNG and checks it is a real picture: its size, and more than a few colours (a
+/// blank or single-colour canvas fails).
+fn assert_png(path: &Path, min_w: u32, min_h: u32) {
+    let img = image::open(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .to_rgb8();
+    assert!(
+        img.width() >= min_w && img.height() >= min_h,
+        "{}: {}×{}",
+        path.display(),
+        img.width(),
+        img.height()
+    );
+    let colours: std::collections::HashSet<[u8; 3]> = img.pixels().map(|p| p.0).collect();
+    assert!(
+        colours.len() > 20,
+        "{}: only {} colours",
+        path.display(),
+        colours.len()
+    );
+}
+
+#[test]
+fn ablation_trains_four_rows_from_one_seed_and_evaluates_them_on_test() {
+    let data = common::data_dir();
+    let scratch = common::tmpdir("ablation");
+    let out = scratch.path().join("ablation");
+    common::stdout_of_success(
+        common::diver("ablation")
+            .env("DIVER_DATA", &data)
+            .args(["eval", "ablation", "--toy", "--seed", "5", "--out"])
+            .arg(&out),
+    );
+
+    // The JSON: row name → that row's `diver eval` JSON, on test, one checkpoint each.
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("ablation.json")).unwrap()).unwrap();
+    let obj = json.as_object().unwrap();
+    assert_eq!(obj.len(), 4, "{json}");
+    let mut shas = Vec::new();
+    for row in ROWS {
+        let e = &obj[row];
+        assert_eq!(e["split"], "test", "{row}: {e}");
+        assert_eq!(e["driver"], "planner", "{row}: {e}");
+        for key in [
+            "driving_score",
+            "success_rate",
+            "collision_rate",
+            "offroad_rate",
+        ] {
+            assert!(e["closed_loop"][key].is_number(), "{row}: {key} in {e}");
+        }
+        assert!(e["closed_loop"]["episodes"].as_u64().unwrap() > 0, "{row}");
+        for key in ["1s", "2s", "3s", "avg"] {
+            assert!(e["open_loop"]["div"][key].is_number(), "{row}: div {key}");
+        }
+        assert!(e["open_loop"]["mode_feasibility"].is_number(), "{row}");
+        assert!(e["open_loop"]["samples"].as_u64().unwrap() > 0, "{row}");
+        shas.push(e["checkpoint_sha256"].as_str().unwrap().to_string());
+    }
+    let distinct: std::collections::HashSet<&String> = shas.iter().collect();
+    assert_eq!(distinct.len(), 4, "every row has its own weights: {shas:?}");
+
+    // The table names every row and has the columns the paper's table has.
+    let md = std::fs::read_to_string(out.join("ablation.md")).unwrap();
+    for row in ROWS {
+        assert!(md.contains(&format!("| {row} |")), "{row} missing:\n{md}");
+    }
+    for col in [
+        "Div avg",
+        "mode feasibility",
+        "collision",
+        "off-road",
+        "driving score",
+    ] {
+        assert!(md.contains(col), "column {col} missing:\n{md}");
+    }
+
+    // The rows differ in exactly their training configuration, as the weights files say.
+    let rows = ["il-l1", "il-matching", "grpo-div-safe", "diver"]
+        .map(|r| metadata(&out.join("rows").join(r).join("weights.safetensors")));
+    let cmd = |i: usize| rows[i]["diver.command"].clone();
+    assert!(cmd(0).contains("--loss l1"), "{}", cmd(0));
+    assert!(cmd(1).contains("--loss matching"), "{}", cmd(1));
+    assert!(
+        cmd(2).contains("--reward-weights 0.5,0.3,0,0"),
+        "{}",
+        cmd(2)
+    );
+    assert!(
+        cmd(3).contains("--reward-weights 0.5,0.3,0.1,0.1"),
+        "{}",
+        cmd(3)
+    );
+    for m in &rows {
+        assert_eq!(m["diver.split"], "train", "{m:?}");
+    }
+    // Same seed and data: both imitation rows saw the same frames and got the same anchors,
+    // and both GRPO rows start from the same IL + matching weights (so the same anchors).
+    assert_eq!(rows[0]["diver.data_sha256"], rows[1]["diver.data_sha256"]);
+    for m in &rows[1..] {
+        assert_eq!(m["diver.anchors"], rows[0]["diver.anchors"]);
+    }
+    let run: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("ablation-run.json")).unwrap())
+            .unwrap();
+    let runs = run["rows"].as_array().unwrap();
+    assert_eq!(runs.len(), 4);
+    assert_eq!(
+        runs[2]["reward_weights"],
+        serde_json::json!([0.5, 0.3, 0.0, 0.0])
+    );
+    assert!(runs[2]["updates"].as_u64().unwrap() > 0, "{run}");
+    assert_eq!(
+        runs[2]["updates"], runs[3]["updates"],
+        "same GRPO budget: {run}"
+    );
+
+    // The figures decode and are pictures.
+    assert_png(&out.join("figures/training_curves.png"), 1000, 400);
+    assert_png(&out.join("figures/bev_il_vs_diver.png"), 800, 600);
+
+    // A finished run is never written over.
+    let again = common::diver("ablation")
+        .env("DIVER_DATA", &data)
+        .args(["eval", "ablation", "--toy", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("not empty"));
+}
