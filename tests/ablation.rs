@@ -144,6 +144,62 @@ fn ablation_trains_four_rows_from_one_seed_and_evaluates_them_on_test() {
     assert_png(&out.join("figures/training_curves.png"), 1000, 400);
     assert_png(&out.join("figures/bev_il_vs_diver.png"), 800, 600);
 
+    // `--from-il`: the imitation rows of the first run (the same weights, evaluated again), the
+    // GRPO rows trained anew from them; another seed is refused.
+    let out2 = scratch.path().join("ablation-from-il");
+    common::stdout_of_success(
+        common::diver("ablation")
+            .env("DIVER_DATA", &data)
+            .args(["eval", "ablation", "--toy", "--seed", "5", "--from-il"])
+            .arg(&out)
+            .arg("--out")
+            .arg(&out2),
+    );
+    let json2: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out2.join("ablation.json")).unwrap())
+            .unwrap();
+    for (i, row) in ROWS.iter().enumerate().take(2) {
+        assert_eq!(
+            json2[row]["checkpoint_sha256"].as_str().unwrap(),
+            shas[i],
+            "{row}"
+        );
+        assert_eq!(
+            json2[row]["closed_loop"], obj[*row]["closed_loop"],
+            "{row}: same eval"
+        );
+    }
+    let run2: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out2.join("ablation-run.json")).unwrap())
+            .unwrap();
+    assert!(run2["rows"][0]["reused_from"].is_string(), "{run2}");
+    assert!(run2["rows"][2]["reused_from"].is_null(), "{run2}");
+    assert_eq!(run2["rows"][0]["command"], runs[0]["command"]);
+    let names: Vec<&str> = run2["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
+    assert!(
+        !names.contains(&"il-l1") && names.contains(&"diver"),
+        "{names:?}"
+    );
+    let other_seed = common::diver("ablation")
+        .env("DIVER_DATA", &data)
+        .args(["eval", "ablation", "--toy", "--seed", "6", "--from-il"])
+        .arg(&out)
+        .arg("--out")
+        .arg(scratch.path().join("ablation-seed-6"))
+        .output()
+        .unwrap();
+    assert!(!other_seed.status.success());
+    assert!(
+        String::from_utf8_lossy(&other_seed.stderr).contains("seed"),
+        "{}",
+        String::from_utf8_lossy(&other_seed.stderr)
+    );
+
     // A finished run is never written over.
     let again = common::diver("ablation")
         .env("DIVER_DATA", &data)

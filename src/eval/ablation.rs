@@ -62,6 +62,11 @@ pub struct AblationArgs {
     /// Every stage at toy size (CI: the whole table in about a minute; numbers mean nothing).
     #[arg(long)]
     pub toy: bool,
+    /// Take both imitation rows (weights and curves) from an earlier ablation's output folder
+    /// trained from the same seed instead of training them again (they are the slow rows); the
+    /// GRPO rows and every evaluation run anew.
+    #[arg(long)]
+    pub from_il: Option<PathBuf>,
 }
 
 /// How a row is trained.
@@ -178,6 +183,8 @@ struct RowRun {
     updates: u64,
     /// A GRPO row that hit the wall-clock cap before its update budget.
     stopped_by_time_cap: bool,
+    /// The earlier ablation folder an imitation row was taken from (`--from-il`).
+    reused_from: Option<PathBuf>,
     eval_json: PathBuf,
 }
 
@@ -226,19 +233,27 @@ pub fn run(args: AblationArgs) -> Result<()> {
         let row_dir = out.join("rows").join(spec.slug);
         std::fs::create_dir_all(&row_dir)
             .with_context(|| format!("creating {}", row_dir.display()))?;
-        let (stage, weights_src, imitation_loss, updates, capped) = match spec.training {
-            Training::Imitation { loss } => {
-                let train_dir = row_dir.join("train");
-                let cmd = imitation_command(&sizes, args.seed, loss, &train_dir);
-                let stage = recipe::stage(out, spec.slug, &cmd)?;
-                (
-                    stage,
-                    train_dir.join("weights.safetensors"),
-                    loss,
-                    sizes.il_steps,
-                    false,
-                )
-            }
+        let (command, stage, weights_src, imitation_loss, updates, capped) = match spec.training {
+            Training::Imitation { loss } => match &args.from_il {
+                Some(earlier) => {
+                    let (command, updates, weights) =
+                        reuse_imitation(earlier, spec, args.seed, &row_dir)?;
+                    (command, None, weights, loss, updates, false)
+                }
+                None => {
+                    let train_dir = row_dir.join("train");
+                    let cmd = imitation_command(&sizes, args.seed, loss, &train_dir);
+                    let stage = recipe::stage(out, spec.slug, &cmd)?;
+                    (
+                        stage.command.clone(),
+                        Some(stage),
+                        train_dir.join("weights.safetensors"),
+                        loss,
+                        sizes.il_steps,
+                        false,
+                    )
+                }
+            },
             Training::Grpo { lambda } => {
                 let init = matching_weights.as_deref().context(
                     "the GRPO rows start from the `IL + matching` row, which is missing",
@@ -259,7 +274,8 @@ pub fn run(args: AblationArgs) -> Result<()> {
                 let updates = learner_updates(&learner.join("metrics.csv"))?;
                 let src = recipe::latest_checkpoint(&learner.join("checkpoints"))?;
                 (
-                    stage,
+                    stage.command.clone(),
+                    Some(stage),
                     src,
                     "matching",
                     updates,
@@ -267,8 +283,7 @@ pub fn run(args: AblationArgs) -> Result<()> {
                 )
             }
         };
-        let command = stage.command.clone();
-        stages.push(stage);
+        stages.extend(stage);
         let weights = recipe::copy_weights(&weights_src, &row_dir.join("weights.safetensors"))?;
         if let Training::Imitation { loss: "matching" } = spec.training {
             matching_weights = Some(weights.path.clone());
@@ -297,6 +312,10 @@ pub fn run(args: AblationArgs) -> Result<()> {
             weights,
             updates,
             stopped_by_time_cap: capped,
+            reused_from: match spec.training {
+                Training::Imitation { .. } => args.from_il.clone(),
+                Training::Grpo { .. } => None,
+            },
             eval_json,
         });
     }
@@ -380,6 +399,60 @@ pub fn run(args: AblationArgs) -> Result<()> {
 
 fn write(path: &Path, bytes: &[u8]) -> Result<()> {
     std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
+}
+
+/// An imitation row of an earlier ablation (`--from-il`): its command line and steps from that
+/// run's `ablation-run.json`, its curves copied into `row_dir`, the path of its weights. Refused
+/// when that run had another seed: the table's rows must come from one seed.
+fn reuse_imitation(
+    earlier: &Path,
+    spec: &RowSpec,
+    seed: u64,
+    row_dir: &Path,
+) -> Result<(Vec<String>, u64, PathBuf)> {
+    let run_json = earlier.join("ablation-run.json");
+    let text = std::fs::read_to_string(&run_json).with_context(|| {
+        format!(
+            "--from-il {}: no finished ablation there ({})",
+            earlier.display(),
+            run_json.display()
+        )
+    })?;
+    let run: Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", run_json.display()))?;
+    let theirs = run.get("seed").and_then(Value::as_u64);
+    if theirs != Some(seed) {
+        bail!(
+            "--from-il {}: its rows were trained from seed {theirs:?}, this run's seed is {seed}",
+            earlier.display()
+        );
+    }
+    let row = run
+        .get("rows")
+        .and_then(Value::as_array)
+        .and_then(|rows| {
+            rows.iter()
+                .find(|r| r.get("slug").and_then(Value::as_str) == Some(spec.slug))
+        })
+        .with_context(|| format!("{} has no row {}", run_json.display(), spec.slug))?;
+    let command: Vec<String> = row
+        .get("command")
+        .and_then(Value::as_array)
+        .map(|c| {
+            c.iter()
+                .filter_map(|a| a.as_str().map(String::from))
+                .collect()
+        })
+        .unwrap_or_default();
+    let updates = row.get("updates").and_then(Value::as_u64).unwrap_or(0);
+    let from = earlier.join("rows").join(spec.slug);
+    let train_dir = row_dir.join("train");
+    std::fs::create_dir_all(&train_dir)
+        .with_context(|| format!("creating {}", train_dir.display()))?;
+    let csv = from.join("train").join("il_curves.csv");
+    std::fs::copy(&csv, train_dir.join("il_curves.csv"))
+        .with_context(|| format!("copying {}", csv.display()))?;
+    Ok((command, updates, from.join("weights.safetensors")))
 }
 
 /// `train il` of an imitation row: the recipe's imitation stage with the row's loss.
