@@ -556,7 +556,7 @@ stop_timeout_s = 20
 [[node]]
 name = "perception"
 cmd = "perception"
-args = ["--worlds", "2", "--scenario", "all", "--split", "train", "--seed", "{seed}", "--rate", "10"]
+args = ["--worlds", "2", "--scenario", "all", "--split", "train", "--seed", "{seed}", "--learner-paced"]
 restart = "on-failure"
 depends_on = ["planner", "rewarder"]
 "#
