@@ -83,6 +83,11 @@ pub struct PerceptionArgs {
     /// Episode time limit (s).
     #[arg(long, default_value_t = 30.0)]
     pub episode_timeout: f64,
+    /// Start-state perturbation of every episode (0 = off): at 1 the ego starts up to 1 m
+    /// sideways, 0.15 rad off heading and ±30 % off speed, seeded by the episode's seed, so
+    /// the expert's labels include recoveries (imitation data; `diver train cache --perturb`).
+    #[arg(long, default_value_t = 0.0)]
+    pub perturb: f64,
     /// Write PNG renders (cameras, depth, BEV of GT + references) of each episode's first frame here.
     #[arg(long)]
     pub render_dir: Option<PathBuf>,
@@ -137,6 +142,7 @@ pub fn source(args: &PerceptionArgs) -> anyhow::Result<SceneSource> {
         driver: args.driver,
         threads: args.threads.max(1),
         world,
+        perturb: crate::scenarios::Perturbation::scaled(args.perturb),
         ..SourceConfig::default()
     };
     Ok(SceneSource::new(cfg, catalog)?)

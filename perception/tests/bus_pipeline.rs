@@ -33,6 +33,7 @@ fn args(driver: Driver, max_frames: u64) -> PerceptionArgs {
         horizon: 6,
         episode_timeout: 30.0,
         render_dir: None,
+        perturb: 0.0,
     }
 }
 

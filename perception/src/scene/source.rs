@@ -10,7 +10,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::frame::{SceneConfig, SceneFrame};
 use crate::expert::{ExpertConfig, ExpertOutput, plan};
-use crate::scenarios::{Catalog, Family, ScenarioError, build};
+use crate::scenarios::{Catalog, Family, Perturbation, ScenarioError, build, perturb_start};
 use crate::sensors::{CameraRig, DetectionModel, GroundCache, RigConfig};
 use crate::world::{EpisodeSummary, World, WorldConfig};
 
@@ -48,6 +48,8 @@ pub struct SourceConfig {
     pub expert: ExpertConfig,
     pub rig: RigConfig,
     pub detector: DetectionModel,
+    /// Start-state perturbation of every episode's ego (off by default; imitation data only).
+    pub perturb: Perturbation,
 }
 
 impl Default for SourceConfig {
@@ -64,6 +66,7 @@ impl Default for SourceConfig {
             expert: ExpertConfig::default(),
             rig: RigConfig::default(),
             detector: DetectionModel::default(),
+            perturb: Perturbation::scaled(0.0),
         }
     }
 }
@@ -129,6 +132,7 @@ fn episode(
     let seed = episode_seed(cfg, world_idx, k, episode_id);
     let mut world = build(catalog, fam, seed, &cfg.world)?;
     world.episode_id = episode_id;
+    perturb_start(&mut world, &cfg.perturb, seed);
     Ok(Slot {
         world,
         ground: GroundCache::default(),
