@@ -6,6 +6,7 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod bridge;
+mod cache;
 mod eval;
 mod exit_code;
 mod launch;
@@ -92,6 +93,8 @@ struct TrainArgs {
 enum Train {
     /// Imitation learning (matching loss or the L1 baseline) from recorded expert sessions.
     Il(diver_rewarder::TrainIlArgs),
+    /// Expert scene frames of a split's worlds into MCAP shards on disk (for `train il --cache`).
+    Cache(cache::CacheArgs),
     /// k-means anchors over the expert trajectories of recorded sessions.
     Anchors(diver_rewarder::TrainAnchorsArgs),
     /// Offline GRPO on a recorded session.
@@ -204,9 +207,10 @@ fn main() -> std::process::ExitCode {
             diver_rewarder::run(a)
         }
         Command::Train(t) => match t.what {
-            Train::Il(mut a) => match a.expert_frames {
-                Some(n) => train_il_on_expert(&a, n),
-                None => provenance::for_sessions(&a.session).and_then(|p| {
+            Train::Il(mut a) => match (a.expert_frames, a.cache.clone()) {
+                (Some(n), _) => train_il_on_expert(&a, n),
+                (None, Some(dir)) => cache::train_il(&a, &dir),
+                (None, None) => provenance::for_sessions(&a.session).and_then(|p| {
                     a.provenance = Some(p);
                     diver_rewarder::train_il(&a, &sessions::RecordedSessions)
                 }),
@@ -220,6 +224,7 @@ fn main() -> std::process::ExitCode {
                     .map(|s| println!("{s:?}"))
             }),
             Train::Recipe(a) => recipe::run(a),
+            Train::Cache(a) => cache::run(a),
         },
         Command::Monitor(a) => monitor::run(a),
         Command::Eval(a) => eval::run(a),

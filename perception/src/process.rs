@@ -201,6 +201,20 @@ fn resend_scene(
     Ok(())
 }
 
+/// A scene as the `scene` topic carries it (bus layout, header filled as `publish_scene`
+/// would, wall time 0), for writers that keep frames instead of publishing them.
+pub fn owned_scene(f: &SceneFrame, sequence: u64) -> anyhow::Result<OwnedFrame> {
+    let layout = FrameLayout::new(&specs(f))?;
+    let mut owned = OwnedFrame::with_layout(&layout);
+    let h = owned.header_mut();
+    h.schema_id = topics::SCENE.schema_id;
+    h.sequence = sequence;
+    h.sim_time_ns = f.sim_time_ns;
+    h.frame_id = f.world as u64;
+    fill_scene(&mut owned, f)?;
+    Ok(owned)
+}
+
 /// `n` scene frames of expert-driven worlds, in memory and in the bus layout (what
 /// `examples/launch/expert.toml` would record), for imitation learning without a session file.
 /// The expert drives every ego, so no planner is involved.
@@ -220,16 +234,8 @@ pub fn expert_frames(
             if out.len() as u64 >= n {
                 break;
             }
-            let layout = FrameLayout::new(&specs(&f))?;
-            let mut owned = OwnedFrame::with_layout(&layout);
-            let h = owned.header_mut();
-            h.schema_id = topics::SCENE.schema_id;
-            h.sequence = sequence;
-            h.sim_time_ns = f.sim_time_ns;
-            h.frame_id = f.world as u64;
+            out.push(owned_scene(&f, sequence)?);
             sequence += 1;
-            fill_scene(&mut owned, &f)?;
-            out.push(owned);
         }
         src.apply(&vec![None; worlds])?;
         progress(out.len() as u64);

@@ -28,7 +28,10 @@ fn starts(catalog: &Arc<Catalog>, seed: u64, scale: f64) -> Vec<VehicleState> {
     };
     let src = SceneSource::new(cfg, catalog.clone()).unwrap_or_else(|e| panic!("{e}"));
     for w in src.worlds() {
-        assert!(!w.is_off_road(&w.ego_box()), "perturbed start is off the road");
+        assert!(
+            !w.is_off_road(&w.ego_box()),
+            "perturbed start is off the road"
+        );
     }
     src.worlds().map(|w| w.ego).collect()
 }
@@ -52,7 +55,10 @@ fn perturbation_is_seeded_and_off_at_zero() {
     assert!(moved >= 3, "only {moved} of 4 starts were perturbed");
     for (c, p) in clean.iter().zip(&a) {
         let d = (c.pose.position() - p.pose.position()).norm();
-        assert!(d <= 1.0 + 1e-9, "lateral offset {d} m beyond the 1 m maximum");
+        assert!(
+            d <= 1.0 + 1e-9,
+            "lateral offset {d} m beyond the 1 m maximum"
+        );
         assert!((c.pose.yaw - p.pose.yaw).abs() <= 0.15 + 1e-9);
     }
     let other = starts(&catalog, 22, 1.0);

@@ -26,6 +26,7 @@ pub mod scene;
 pub mod schedule;
 pub mod session;
 pub mod setup;
+pub mod stream;
 pub mod train;
 
 pub use bench::{BenchArgs, BenchReport, bench};
@@ -34,5 +35,5 @@ pub use process::{RewarderArgs, run};
 pub use provenance::Provenance;
 pub use train::{
     TrainAnchorsArgs, TrainGrpoArgs, TrainIlArgs, TrainSummary, train_anchors, train_grpo,
-    train_il, train_il_on,
+    train_il, train_il_cached, train_il_on,
 };

@@ -17,6 +17,7 @@ use crate::curves::Curves;
 use crate::learner::{ImitationKind, ImitationScene, Learner};
 use crate::session::{self, SessionReader};
 use crate::setup::ModelArgs;
+use crate::stream::Batches;
 
 /// Imitation learns from scratch at a rate ten times the online GRPO default (5e-5); this is
 /// the rate `models/padg-il.safetensors` was trained with.
@@ -26,12 +27,27 @@ pub const IL_DEFAULT_LR: f64 = 5e-4;
 #[derive(clap::Args, Debug, Clone)]
 pub struct TrainIlArgs {
     /// Recorded session(s) (MCAP) whose scene frames carry the expert GT and reference GTs.
-    #[arg(long, required_unless_present = "expert_frames")]
+    #[arg(long, required_unless_present_any = ["expert_frames", "cache"])]
     pub session: Vec<PathBuf>,
     /// Instead of a session: run expert-driven perception worlds in-process for this many
     /// scene frames (2 worlds, every scenario family, seeded by `--seed`).
-    #[arg(long, conflicts_with = "session")]
+    #[arg(long, conflicts_with_all = ["session", "cache"])]
     pub expert_frames: Option<u64>,
+    /// Instead of a session: stream the shards of a scene cache (`diver train cache --out
+    /// DIR`) through a shuffle buffer; the first `--val-scenes` scenes of its last shard are
+    /// the held-out set (the split is the cache's).
+    #[arg(long, conflicts_with_all = ["session", "split"])]
+    pub cache: Option<PathBuf>,
+    /// With `--cache`: scenes in the shuffle buffer (with the validation scenes, all that is
+    /// held in memory; ~100 kB each).
+    #[arg(long, default_value_t = 2000, requires = "cache")]
+    pub shuffle_buffer: usize,
+    /// With `--cache`: held-out scenes (from the last shard).
+    #[arg(long, default_value_t = 256, requires = "cache")]
+    pub val_scenes: usize,
+    /// With `--cache --kmeans-anchors`: expert GTs sampled (seeded shard order) for k-means.
+    #[arg(long, default_value_t = 20_000, requires = "cache")]
+    pub anchor_sample: usize,
     /// Imitation loss: the paper's matching loss, or the L1 single-GT baseline.
     #[arg(long, value_enum, default_value = "matching")]
     pub loss: ImitationKind,
@@ -117,6 +133,11 @@ pub struct TrainSummary {
     pub steps: u64,
     pub scenes: usize,
     pub rejected_frames: usize,
+    /// The most scenes held in memory at once (the whole set in memory; buffer + validation
+    /// scenes when streaming a cache).
+    pub resident_scenes: usize,
+    /// Imitation updates per second of the training loop (validation included).
+    pub steps_per_s: f64,
     pub first_loss: f32,
     pub last_loss: f32,
     pub weights: PathBuf,
@@ -206,15 +227,6 @@ pub fn train_il_on(
     args: &TrainIlArgs,
     scenes: Vec<ImitationScene>,
 ) -> anyhow::Result<TrainSummary> {
-    let mut setup = args.model.load()?;
-    if args.model.lr.is_none() && args.model.learner_config.is_none() {
-        setup.learner.schedule.base_lr = IL_DEFAULT_LR;
-    }
-    if setup.learner.schedule.decay_steps == 0 {
-        setup.learner.schedule.decay_steps = args
-            .steps
-            .saturating_sub(setup.learner.schedule.warmup_steps);
-    }
     let mut scenes = uniform_scenes(scenes);
     anyhow::ensure!(
         scenes.len() >= 2,
@@ -225,10 +237,77 @@ pub fn train_il_on(
     scenes.shuffle(&mut rng);
     let n_val = ((scenes.len() as f64 * args.val_fraction).round() as usize).min(scenes.len() - 1);
     let val: Vec<ImitationScene> = scenes.drain(..n_val).collect();
+    let n_train = scenes.len();
+    // Taken only when k-means anchors are asked for (the held-out scenes are not used).
+    let trajectories: Vec<Vec<f32>> = if args.kmeans_anchors && args.model.anchors.is_none() {
+        scenes.iter().map(|(s, _)| s.gt.data.clone()).collect()
+    } else {
+        Vec::new()
+    };
+    let mut batches = crate::stream::InMemory::new(scenes);
+    run_il(
+        args,
+        val,
+        n_train,
+        move || Ok(trajectories),
+        &mut batches,
+        &mut rng,
+    )
+}
+
+/// `diver train il --cache`: the cache's shards streamed through a shuffle buffer.
+pub fn train_il_cached(
+    args: &TrainIlArgs,
+    cache: &crate::stream::SceneCache,
+) -> anyhow::Result<TrainSummary> {
+    let mut rng = ChaCha8Rng::seed_from_u64(args.model.seed);
+    let (val, val_frames) = crate::stream::validation(cache, args.val_scenes)?;
+    anyhow::ensure!(!val.is_empty(), "the cache's last shard has no valid scene");
+    let key = val.first().map(crate::stream::shape_key);
+    let val: Vec<ImitationScene> = val
+        .into_iter()
+        .filter(|s| Some(crate::stream::shape_key(s)) == key)
+        .collect();
+    let mut anchor_rng = ChaCha8Rng::seed_from_u64(args.model.seed ^ 0x616e_6368_6f72);
+    let sample = args.anchor_sample;
+    let anchors = || crate::stream::anchor_sample(cache, sample, val_frames, &mut anchor_rng);
+    let mut batches =
+        crate::stream::Streamed::new(cache, args.shuffle_buffer, val_frames, val.len(), key);
+    let n_train = (cache.frames as usize).saturating_sub(val_frames);
+    let mut s = run_il(args, val, n_train, anchors, &mut batches, &mut rng)?;
+    s.rejected_frames += batches.rejected();
+    tracing::info!(
+        epochs = batches.epochs,
+        peak_resident = s.resident_scenes,
+        "streamed the cache"
+    );
+    Ok(s)
+}
+
+/// The imitation loop shared by every source: learning rate, k-means anchors (from
+/// `anchor_gts`, the training scenes' expert GTs, only when asked), updates on `batches`, the
+/// validation curve on `val`, weights, checkpoint, curves.
+fn run_il(
+    args: &TrainIlArgs,
+    val: Vec<ImitationScene>,
+    n_train: usize,
+    anchor_gts: impl FnOnce() -> anyhow::Result<Vec<Vec<f32>>>,
+    batches: &mut dyn crate::stream::Batches,
+    rng: &mut ChaCha8Rng,
+) -> anyhow::Result<TrainSummary> {
+    let mut setup = args.model.load()?;
+    if args.model.lr.is_none() && args.model.learner_config.is_none() {
+        setup.learner.schedule.base_lr = IL_DEFAULT_LR;
+    }
+    if setup.learner.schedule.decay_steps == 0 {
+        setup.learner.schedule.decay_steps = args
+            .steps
+            .saturating_sub(setup.learner.schedule.warmup_steps);
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     if args.kmeans_anchors && args.model.anchors.is_none() {
-        let trajectories: Vec<Vec<f32>> = scenes.iter().map(|(s, _)| s.gt.data.clone()).collect();
+        let trajectories = anchor_gts()?;
         setup.anchors = diver_padg::train_anchors(
             &trajectories,
             None,
@@ -238,14 +317,12 @@ pub fn train_il_on(
         )?;
         let path = args.out.join("anchors.json");
         setup.anchors.save(&path)?;
-        tracing::info!(path = %path.display(), scenes = scenes.len(), "k-means anchors from the training scenes");
+        tracing::info!(path = %path.display(), scenes = trajectories.len(), "k-means anchors from the training scenes");
     }
     let mut learner = setup.new_learner()?;
     if let Some(p) = &args.provenance {
         learner.set_provenance(p.clone());
     }
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
     let mut curves = Curves::new(&[
         "step",
         "loss",
@@ -256,20 +333,11 @@ pub fn train_il_on(
         "lr",
     ]);
     let pb = bar(args.steps, "train il");
-    let mut order: Vec<usize> = (0..scenes.len()).collect();
-    let mut cursor = order.len();
     let (mut first, mut last, mut val_loss) = (f32::NAN, f32::NAN, f64::NAN);
     let mut val_min_ade = f64::NAN;
+    let started = std::time::Instant::now();
     for step in 0..args.steps {
-        if cursor + args.batch > order.len() {
-            order.shuffle(&mut rng);
-            cursor = 0;
-        }
-        let batch: Vec<ImitationScene> = order[cursor..(cursor + args.batch).min(order.len())]
-            .iter()
-            .map(|&i| scenes[i].clone())
-            .collect();
-        cursor += args.batch;
+        let batch = batches.next_batch(rng, args.batch)?;
         let r = learner.imitation_update(&batch, args.loss)?;
         if step == 0 {
             first = r.loss_imitation;
@@ -298,6 +366,8 @@ pub fn train_il_on(
         pb.inc(1);
     }
     pb.finish();
+    let steps_per_s = args.steps as f64 / started.elapsed().as_secs_f64().max(1e-9);
+    tracing::info!(steps = args.steps, steps_per_s, "imitation loop done");
     curves.write_csv(&args.out.join("il_curves.csv"))?;
     let smooth = (curves.len() / 50).max(1);
     curves.write_png(
@@ -321,11 +391,14 @@ pub fn train_il_on(
             "held-out scenes on the inference path (deterministic, from the anchors)"
         );
     }
+    let resident_scenes = batches.peak_resident().max(val.len());
     Ok(TrainSummary {
         inference,
         steps: args.steps,
-        scenes: scenes.len() + val.len(),
+        scenes: n_train + val.len(),
         rejected_frames: 0,
+        resident_scenes,
+        steps_per_s,
         first_loss: first,
         last_loss: last,
         weights,
@@ -485,6 +558,8 @@ pub fn train_grpo(
         steps: args.steps,
         scenes: scenes.len(),
         rejected_frames: rejected_scenes + recorded.1,
+        resident_scenes: scenes.len(),
+        steps_per_s: f64::NAN,
         first_loss: first,
         last_loss: last,
         weights,

@@ -117,7 +117,7 @@ enum RowDriver {
     Planner(Box<diver_planner::Planner>, Checkpoint),
 }
 
-fn planner_for(ck: &Path) -> anyhow::Result<diver_planner::Planner> {
+pub(crate) fn planner_for(ck: &Path) -> anyhow::Result<diver_planner::Planner> {
     #[derive(clap::Parser)]
     struct Cli {
         #[command(flatten)]

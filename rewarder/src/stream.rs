@@ -1,0 +1,286 @@
+//! Imitation from an on-disk scene cache (`diver train il --cache DIR`), streamed: 200 000
+//! scenes of ~100 kB each do not fit in memory, so the trainer holds only a shuffle buffer
+//! (refilled from the shards as batches are drawn from it, shard order reshuffled every epoch
+//! with the seed) and a small fixed validation set (the first scenes of the last shard, which
+//! training skips). The shard format belongs to the binary (it alone sees the recorder), so
+//! it hands the shards in through [`ShardReader`].
+
+use std::path::{Path, PathBuf};
+
+use diver_bus::OwnedFrame;
+use rand::Rng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+
+use crate::learner::ImitationScene;
+use crate::session;
+
+/// One shard's scene frames in file order; an unreadable or truncated shard is an error that
+/// names it (never a panic, never silently fewer scenes).
+pub trait ShardReader {
+    fn frames<'a>(
+        &'a self,
+        shard: &Path,
+    ) -> anyhow::Result<Box<dyn Iterator<Item = anyhow::Result<OwnedFrame>> + 'a>>;
+}
+
+/// A finished cache as the binary read it from its manifest.
+pub struct SceneCache<'a> {
+    /// Shard files in manifest order (the last one holds the validation scenes).
+    pub shards: Vec<PathBuf>,
+    /// Frames in all the shards (from the manifest).
+    pub frames: u64,
+    /// sha256 of the manifest's bytes (written into the weights' provenance).
+    pub manifest_sha256: String,
+    pub reader: &'a dyn ShardReader,
+}
+
+/// A source of training batches (in memory or streamed).
+pub trait Batches {
+    fn next_batch(&mut self, rng: &mut ChaCha8Rng, n: usize)
+    -> anyhow::Result<Vec<ImitationScene>>;
+    /// The most scenes this source held in memory at once.
+    fn peak_resident(&self) -> usize;
+    /// Frames skipped as invalid or of another size.
+    fn rejected(&self) -> usize;
+}
+
+/// Every scene in memory, reshuffled each epoch (the `--session` / `--expert-frames` path).
+pub struct InMemory {
+    pub scenes: Vec<ImitationScene>,
+    order: Vec<usize>,
+    cursor: usize,
+}
+
+impl InMemory {
+    pub fn new(scenes: Vec<ImitationScene>) -> InMemory {
+        let order: Vec<usize> = (0..scenes.len()).collect();
+        let cursor = order.len();
+        InMemory {
+            scenes,
+            order,
+            cursor,
+        }
+    }
+}
+
+impl Batches for InMemory {
+    fn next_batch(
+        &mut self,
+        rng: &mut ChaCha8Rng,
+        n: usize,
+    ) -> anyhow::Result<Vec<ImitationScene>> {
+        if self.cursor + n > self.order.len() {
+            self.order.shuffle(rng);
+            self.cursor = 0;
+        }
+        let end = (self.cursor + n).min(self.order.len());
+        let batch = self.order[self.cursor..end]
+            .iter()
+            .map(|&i| self.scenes[i].clone())
+            .collect();
+        self.cursor += n;
+        Ok(batch)
+    }
+    fn peak_resident(&self) -> usize {
+        self.scenes.len()
+    }
+    fn rejected(&self) -> usize {
+        0
+    }
+}
+
+/// The tensor sizes a batch must agree on (NA, NL, NE, NC, H, W, references).
+pub fn shape_key(s: &ImitationScene) -> Vec<usize> {
+    [
+        &s.0.agents.shape,
+        &s.0.map_lanes.shape,
+        &s.0.map_edges.shape,
+        &s.0.ref_gts.shape,
+        &s.0.cameras.shape,
+    ]
+    .iter()
+    .flat_map(|v| v.iter().copied())
+    .collect()
+}
+
+fn parse(frame: OwnedFrame) -> Option<ImitationScene> {
+    let (mut s, _) =
+        session::imitation_scenes(&[(diver_bus::topics::SCENE.name.to_string(), frame)]);
+    s.pop()
+}
+
+/// Reads the validation scenes: the first `n` valid scenes of the last shard. Returns them
+/// and how many frames of that shard they used (training skips those frames).
+pub fn validation(cache: &SceneCache, n: usize) -> anyhow::Result<(Vec<ImitationScene>, usize)> {
+    let last = cache
+        .shards
+        .last()
+        .ok_or_else(|| anyhow::anyhow!("the cache has no shards"))?;
+    let mut val = Vec::with_capacity(n);
+    let mut used = 0;
+    for f in cache.reader.frames(last)? {
+        if val.len() >= n {
+            break;
+        }
+        used += 1;
+        if let Some(s) = parse(f?) {
+            val.push(s);
+        }
+    }
+    Ok((val, used))
+}
+
+/// Expert GTs of a seeded sample of the training scenes (for k-means anchors): whole shards in
+/// a seeded order until `n` GTs are read, the validation frames left out.
+pub fn anchor_sample(
+    cache: &SceneCache,
+    n: usize,
+    val_frames: usize,
+    rng: &mut ChaCha8Rng,
+) -> anyhow::Result<Vec<Vec<f32>>> {
+    let mut order: Vec<usize> = (0..cache.shards.len()).collect();
+    order.shuffle(rng);
+    let last = cache.shards.len().saturating_sub(1);
+    let mut out = Vec::with_capacity(n);
+    'shards: for i in order {
+        let skip = if i == last { val_frames } else { 0 };
+        for f in cache.reader.frames(&cache.shards[i])?.skip(skip) {
+            if out.len() >= n {
+                break 'shards;
+            }
+            let f = f?;
+            let gt = f
+                .view(true)
+                .and_then(|v| Ok(v.f32(diver_bus::schema::scene::GT.name)?.data.to_vec()));
+            if let Ok(gt) = gt {
+                out.push(gt);
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Batches drawn from a shuffle buffer that is refilled from the shards.
+pub struct Streamed<'a> {
+    cache: &'a SceneCache<'a>,
+    capacity: usize,
+    val_frames: usize,
+    order: Vec<usize>,
+    /// Index into `order` of the shard being read.
+    next_shard: usize,
+    current: Option<Box<dyn Iterator<Item = anyhow::Result<OwnedFrame>> + 'a>>,
+    buffer: Vec<ImitationScene>,
+    key: Option<Vec<usize>>,
+    resident_extra: usize,
+    peak: usize,
+    rejected: usize,
+    /// Scenes read in the current epoch (an epoch without any is an error, not a hang).
+    epoch_scenes: usize,
+    pub epochs: u64,
+}
+
+impl<'a> Streamed<'a> {
+    /// `capacity` scenes in the buffer; `val_frames` leading frames of the last shard are
+    /// skipped (they are the validation set, of `val_scenes` scenes held beside the buffer).
+    pub fn new(
+        cache: &'a SceneCache<'a>,
+        capacity: usize,
+        val_frames: usize,
+        val_scenes: usize,
+        key: Option<Vec<usize>>,
+    ) -> Streamed<'a> {
+        Streamed {
+            cache,
+            capacity: capacity.max(1),
+            val_frames,
+            order: Vec::new(),
+            next_shard: 0,
+            current: None,
+            buffer: Vec::with_capacity(capacity.max(1)),
+            key,
+            resident_extra: val_scenes,
+            peak: 0,
+            rejected: 0,
+            epoch_scenes: 0,
+            epochs: 0,
+        }
+    }
+
+    /// The next valid scene of the stream, starting a new epoch (shards reshuffled) when the
+    /// last one ends.
+    fn next_scene(&mut self, rng: &mut ChaCha8Rng) -> anyhow::Result<ImitationScene> {
+        loop {
+            if let Some(it) = self.current.as_mut() {
+                match it.next() {
+                    Some(f) => {
+                        let Some(s) = parse(f?) else {
+                            self.rejected += 1;
+                            continue;
+                        };
+                        let k = shape_key(&s);
+                        match &self.key {
+                            Some(key) if *key != k => {
+                                self.rejected += 1;
+                                continue;
+                            }
+                            Some(_) => {}
+                            None => self.key = Some(k),
+                        }
+                        self.epoch_scenes += 1;
+                        return Ok(s);
+                    }
+                    None => self.current = None,
+                }
+            }
+            if self.next_shard >= self.order.len() {
+                anyhow::ensure!(
+                    self.epochs == 0 || self.epoch_scenes > 0,
+                    "the cache's shards hold no usable training scene"
+                );
+                self.order = (0..self.cache.shards.len()).collect();
+                self.order.shuffle(rng);
+                self.next_shard = 0;
+                self.epoch_scenes = 0;
+                self.epochs += 1;
+                anyhow::ensure!(!self.order.is_empty(), "the cache has no shards");
+            }
+            let i = self.order[self.next_shard];
+            self.next_shard += 1;
+            let skip = if i + 1 == self.cache.shards.len() {
+                self.val_frames
+            } else {
+                0
+            };
+            self.current = Some(Box::new(
+                self.cache.reader.frames(&self.cache.shards[i])?.skip(skip),
+            ));
+        }
+    }
+}
+
+impl Batches for Streamed<'_> {
+    fn next_batch(
+        &mut self,
+        rng: &mut ChaCha8Rng,
+        n: usize,
+    ) -> anyhow::Result<Vec<ImitationScene>> {
+        while self.buffer.len() < self.capacity.max(n) {
+            let s = self.next_scene(rng)?;
+            self.buffer.push(s);
+            self.peak = self.peak.max(self.buffer.len() + self.resident_extra);
+        }
+        Ok((0..n)
+            .map(|_| {
+                let i = rng.random_range(0..self.buffer.len());
+                self.buffer.swap_remove(i)
+            })
+            .collect())
+    }
+    fn peak_resident(&self) -> usize {
+        self.peak
+    }
+    fn rejected(&self) -> usize {
+        self.rejected
+    }
+}

@@ -1,0 +1,314 @@
+//! `diver train cache`: `train`-split scene frames (what the `scene` topic carries) generated
+//! in-process into MCAP shards on disk, with a manifest, for `diver train il --cache DIR` to
+//! stream. See [`manifest`] for how a killed run is detected and resumed, [`shard`] for the
+//! file format, [`generate`] for seeding, perturbation and DAgger.
+
+pub mod generate;
+pub mod manifest;
+pub mod shard;
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+
+use manifest::{DaggerParams, GENERATOR_VERSION, Manifest, Params};
+
+/// `diver train cache`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct CacheArgs {
+    /// The split whose CommonRoad files and seed range the worlds use.
+    #[arg(long, default_value = "train")]
+    pub split: String,
+    /// Split file for `--split` (default: the built-in splits/v1.toml).
+    #[arg(long)]
+    pub splits: Option<PathBuf>,
+    /// Data root (holds commonroad/); else $DIVER_DATA, else ../shared/data.
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Scene frames in all.
+    #[arg(long)]
+    pub frames: u64,
+    /// Output folder: cache.json and shard-NNNNN.mcap. A folder with an unfinished cache of the
+    /// same parameters is resumed; anything else that is not empty is refused.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Frames per shard.
+    #[arg(long, default_value_t = 10_000)]
+    pub shard_frames: u64,
+    /// Worlds stepped in lockstep per shard (one frame each per step).
+    #[arg(long, default_value_t = 2)]
+    pub worlds: usize,
+    /// Start-state perturbation scale (0 = off; 1 = up to 1 m, 0.15 rad, ±30 % speed).
+    #[arg(long, default_value_t = 0.0)]
+    pub perturb: f64,
+    /// DAgger: PADG weights that drive a fraction of the episodes (their frames keep the
+    /// expert's GTs for the states the planner reaches).
+    #[arg(long)]
+    pub dagger: Option<PathBuf>,
+    /// Fraction of episodes the `--dagger` planner drives.
+    #[arg(long, default_value_t = 0.5, requires = "dagger")]
+    pub dagger_fraction: f64,
+}
+
+fn params(args: &CacheArgs) -> anyhow::Result<Params> {
+    anyhow::ensure!(args.frames > 0, "--frames must be at least 1");
+    anyhow::ensure!(args.shard_frames > 0, "--shard-frames must be at least 1");
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&args.dagger_fraction),
+        "--dagger-fraction must be in [0, 1]"
+    );
+    anyhow::ensure!(
+        args.perturb.is_finite() && args.perturb >= 0.0,
+        "--perturb must be a finite number ≥ 0"
+    );
+    let data = diver_perception::data_root(args.data.as_deref());
+    let worlds =
+        crate::provenance::for_worlds(&data, Some(&args.split), args.splits.as_deref(), args.seed)?;
+    let dagger = match &args.dagger {
+        Some(w) => Some(DaggerParams {
+            weights: w.clone(),
+            weights_sha256: manifest::file_sha256(w)
+                .with_context(|| format!("--dagger weights {}", w.display()))?,
+            fraction: args.dagger_fraction,
+        }),
+        None => None,
+    };
+    Ok(Params {
+        split: args.split.clone(),
+        split_file: worlds.split_file,
+        worlds_sha256: worlds.data_sha256,
+        seed: args.seed,
+        frames: args.frames,
+        shard_frames: args.shard_frames,
+        worlds: args.worlds.max(1),
+        perturb: args.perturb,
+        dagger,
+        generator_version: GENERATOR_VERSION,
+        contract_version: diver_bus::CONTRACT_VERSION,
+    })
+}
+
+/// The scene source of shard `index`.
+fn shard_source(
+    args: &CacheArgs,
+    p: &Params,
+    index: u64,
+) -> anyhow::Result<diver_perception::scene::SceneSource> {
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: diver_perception::PerceptionArgs,
+    }
+    let seed = p.seed.wrapping_add(index.wrapping_mul(p.shard_frames));
+    let mut argv: Vec<String> = vec![
+        "perception".into(),
+        "--worlds".into(),
+        p.worlds.to_string(),
+        "--scenario".into(),
+        "all".into(),
+        "--seed".into(),
+        seed.to_string(),
+        "--split".into(),
+        p.split.clone(),
+        "--perturb".into(),
+        p.perturb.to_string(),
+        "--driver".into(),
+        if p.dagger.is_some() {
+            "planner"
+        } else {
+            "expert"
+        }
+        .into(),
+    ];
+    if let Some(f) = &args.splits {
+        argv.extend(["--splits".into(), f.display().to_string()]);
+    }
+    if let Some(d) = &args.data {
+        argv.extend(["--data".into(), d.display().to_string()]);
+    }
+    let cli = <Cli as clap::Parser>::try_parse_from(argv)?;
+    diver_perception::process::source(&cli.args)
+}
+
+/// `diver train cache`.
+pub fn run(args: CacheArgs) -> anyhow::Result<()> {
+    let p = params(&args)?;
+    let dir = &args.out;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut m = match Manifest::load(dir)? {
+        Some((m, _)) => {
+            let diff = manifest::differences(&m.params, &p);
+            if !diff.is_empty() {
+                bail!(
+                    "{} holds a cache made with other parameters; delete it or choose another \
+                     --out:\n  {}",
+                    dir.display(),
+                    diff.join("\n  ")
+                );
+            }
+            // Finished shards must be intact before anything is added to them.
+            shard::verify(dir, &m, true)?;
+            if m.complete {
+                println!(
+                    "cache {} is complete ({} frames in {} shards): nothing to do",
+                    dir.display(),
+                    m.frames(),
+                    m.shards.len()
+                );
+                return Ok(());
+            }
+            tracing::info!(
+                shards = m.shards.len(),
+                frames = m.frames(),
+                "resuming an unfinished cache"
+            );
+            m
+        }
+        None => {
+            let foreign = std::fs::read_dir(dir)
+                .with_context(|| format!("reading {}", dir.display()))?
+                .next()
+                .is_some();
+            if foreign {
+                bail!(
+                    "{} is not empty and holds no scene-cache manifest: the cache never writes \
+                     over other files",
+                    dir.display()
+                );
+            }
+            let m = Manifest {
+                format: manifest::FORMAT.to_string(),
+                diver_version: env!("CARGO_PKG_VERSION").to_string(),
+                command: diver_rewarder::provenance::command_line(),
+                params: p.clone(),
+                complete: false,
+                shards: Vec::new(),
+            };
+            m.save(dir)?;
+            m
+        }
+    };
+    let dagger = match &args.dagger {
+        Some(w) => Some(generate::Dagger {
+            planner: crate::eval::planner_for(w)?,
+            fraction: args.dagger_fraction,
+            seed: p.seed,
+        }),
+        None => None,
+    };
+    let n_shards = p.frames.div_ceil(p.shard_frames);
+    let pb = indicatif::ProgressBar::new(p.frames);
+    if let Ok(style) = indicatif::ProgressStyle::with_template(
+        "{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} {per_sec} eta {eta}",
+    ) {
+        pb.set_style(style);
+    }
+    pb.set_prefix("scene cache");
+    pb.set_position(m.frames());
+    let started = Instant::now();
+    let mut generated = 0u64;
+    for index in m.shards.len() as u64..n_shards {
+        let n = p.shard_frames.min(p.frames - index * p.shard_frames);
+        let t = Instant::now();
+        let meta = BTreeMap::from([
+            ("shard".to_string(), index.to_string()),
+            ("split".to_string(), p.split.clone()),
+            ("seed".to_string(), p.seed.to_string()),
+            (
+                "generator_version".to_string(),
+                GENERATOR_VERSION.to_string(),
+            ),
+        ]);
+        let mut w = shard::ShardWriter::create(dir, index, meta)?;
+        let mut src = shard_source(&args, &p, index)?;
+        let mut planner_frames = 0u64;
+        let mut sequence = index * p.shard_frames;
+        while w.frames() < n {
+            for s in generate::step(&mut src, dagger.as_ref())? {
+                if w.frames() >= n {
+                    break;
+                }
+                w.write(&diver_perception::process::owned_scene(&s.frame, sequence)?)?;
+                sequence += 1;
+                planner_frames += u64::from(s.planner_driven);
+                pb.inc(1);
+            }
+        }
+        let (path, bytes, sha256) = w.finish()?;
+        let seconds = t.elapsed().as_secs_f64();
+        generated += n;
+        tracing::info!(
+            shard = %path.display(),
+            frames = n,
+            planner_frames,
+            mb = bytes as f64 / 1e6,
+            frames_per_s = n as f64 / seconds.max(1e-9),
+            "shard finished"
+        );
+        m.shards.push(manifest::Shard {
+            file: shard::shard_name(index),
+            frames: n,
+            planner_frames,
+            bytes,
+            sha256,
+            seconds,
+        });
+        m.save(dir)?;
+    }
+    m.complete = true;
+    m.save(dir)?;
+    pb.finish_and_clear();
+    let secs = started.elapsed().as_secs_f64();
+    let bytes: u64 = m.shards.iter().map(|s| s.bytes).sum();
+    tracing::info!(
+        frames = generated,
+        seconds = secs,
+        frames_per_s = generated as f64 / secs.max(1e-9),
+        mb_per_1000_frames = bytes as f64 / 1e6 / (m.frames() as f64 / 1000.0),
+        "scene cache complete"
+    );
+    println!(
+        "cache {}: {} frames in {} shards, {:.1} MB ({:.1} frames/s this run)",
+        dir.display(),
+        m.frames(),
+        m.shards.len(),
+        bytes as f64 / 1e6,
+        generated as f64 / secs.max(1e-9)
+    );
+    Ok(())
+}
+
+/// `diver train il --cache DIR`: the cache's shards streamed into the imitation trainer; the
+/// weights' provenance is the cache's split, and `diver.data_sha256` is the sha256 of its
+/// manifest (which names every shard's sha256).
+pub fn train_il(
+    args: &diver_rewarder::TrainIlArgs,
+    dir: &std::path::Path,
+) -> anyhow::Result<diver_rewarder::TrainSummary> {
+    let (m, manifest_sha256, shards, reader) = shard::open(dir)?;
+    let mut args = args.clone();
+    args.provenance = Some(diver_rewarder::Provenance {
+        split: m.params.split.clone(),
+        split_file: m.params.split_file.clone(),
+        data_sha256: manifest_sha256.clone(),
+        command: diver_rewarder::provenance::command_line(),
+    });
+    tracing::info!(
+        cache = %dir.display(),
+        frames = m.frames(),
+        shards = shards.len(),
+        manifest_sha256 = %manifest_sha256,
+        "imitation on a scene cache"
+    );
+    let cache = diver_rewarder::stream::SceneCache {
+        shards,
+        frames: m.frames(),
+        manifest_sha256,
+        reader: &reader,
+    };
+    diver_rewarder::train_il_cached(&args, &cache)
+}
