@@ -207,10 +207,10 @@ fn main() -> std::process::ExitCode {
             diver_rewarder::run(a)
         }
         Command::Train(t) => match t.what {
-            Train::Il(mut a) => match (a.expert_frames, a.cache.clone()) {
+            Train::Il(mut a) => match (a.expert_frames, a.cache.is_empty()) {
                 (Some(n), _) => train_il_on_expert(&a, n),
-                (None, Some(dir)) => cache::train_il(&a, &dir),
-                (None, None) => provenance::for_sessions(&a.session).and_then(|p| {
+                (None, false) => cache::train_il(&a),
+                (None, true) => provenance::for_sessions(&a.session).and_then(|p| {
                     a.provenance = Some(p);
                     diver_rewarder::train_il(&a, &sessions::RecordedSessions)
                 }),

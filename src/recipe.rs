@@ -1,12 +1,19 @@
 //! `diver train recipe`: both shipped checkpoints from one seed, as one command.
 //!
-//! 1. **IL** — `diver train il --expert-frames N --split train --kmeans-anchors`: the expert
-//!    drives `train`-split worlds in-process, k-means anchors (k = M) over their expert
+//! 1. **Cache** — `diver train cache --split train --frames N --perturb P`: the expert drives
+//!    `train`-split worlds in-process (start states perturbed, so its labels include
+//!    recoveries) into MCAP shards on disk.
+//! 2. **IL** — `diver train il --cache DIR --kmeans-anchors`: the shards streamed through a
+//!    shuffle buffer, k-means anchors (k = M) from a seeded sample of the cache's expert
 //!    trajectories (DiffusionDrive's recipe), the matching loss against the reference GTs.
-//! 2. **DIVER** — a closed-loop launch (perception on `train`, the stochastic planner and the
+//! 3. **DAgger** (unless `--dagger-frames 0`) — `diver train cache --dagger IL_WEIGHTS`: a
+//!    fraction of the episodes driven by the IL planner, every frame labelled by the expert for
+//!    the state the planner reached; then `diver train il --cache DIR --cache DAGGER_DIR
+//!    --init-weights IL_WEIGHTS` continues imitation on both (the IL anchors kept).
+//! 4. **DIVER** — a closed-loop launch (perception on `train`, the stochastic planner and the
 //!    online GRPO learner, both starting from the IL weights and its anchors) for a fixed time;
 //!    the learner's newest checkpoint is the result.
-//! 3. **Choose on val** — `diver eval --split val` of both (deterministic planner); `test` is
+//! 5. **Choose on val** — `diver eval --split val` of both (deterministic planner); `test` is
 //!    never looked at here.
 //!
 //! Each stage is the same `diver` subcommand a user would run (its command line is in the
@@ -30,12 +37,23 @@ pub struct RecipeArgs {
     /// recipe.json, logs/, and each stage's own folder. Must not exist or be empty.
     #[arg(long)]
     pub out: PathBuf,
-    /// Expert scene frames the imitation stage trains on.
-    #[arg(long, default_value_t = 20_000)]
-    pub il_frames: u64,
+    /// Expert scene frames cached for the imitation stage (the issue's ≥ 200 000 `train`
+    /// scenes; 5.8 MB per 1000 on disk).
+    #[arg(long, alias = "il-frames", default_value_t = 200_000)]
+    pub cache_frames: u64,
+    /// Start-state perturbation scale of the cached expert episodes (0 = off).
+    #[arg(long, default_value_t = 0.5)]
+    pub perturb: f64,
     /// Imitation updates.
     #[arg(long, default_value_t = 3000)]
     pub il_steps: u64,
+    /// DAgger frames (half the episodes driven by the IL planner, labelled by the expert);
+    /// 0 skips the DAgger round.
+    #[arg(long, default_value_t = 20_000)]
+    pub dagger_frames: u64,
+    /// Imitation updates of the DAgger round (on the expert and DAgger caches together).
+    #[arg(long, default_value_t = 1000)]
+    pub dagger_steps: u64,
     /// Seconds of closed-loop GRPO.
     #[arg(long, default_value_t = 1800)]
     pub grpo_seconds: u64,
@@ -76,8 +94,12 @@ struct FileInfo {
 
 /// Sizes of one run of the recipe.
 struct Sizes {
-    il_frames: u64,
+    cache_frames: u64,
+    shard_frames: u64,
+    shuffle_buffer: u64,
     il_steps: u64,
+    dagger_frames: u64,
+    dagger_steps: u64,
     il_batch: u64,
     grpo: Duration,
     val_episodes: u64,
@@ -89,8 +111,12 @@ impl Sizes {
     fn of(a: &RecipeArgs) -> Sizes {
         if a.toy {
             Sizes {
-                il_frames: 48,
+                cache_frames: 48,
+                shard_frames: 24,
+                shuffle_buffer: 16,
                 il_steps: 4,
+                dagger_frames: 24,
+                dagger_steps: 2,
                 il_batch: 2,
                 grpo: Duration::from_secs(12),
                 val_episodes: 1,
@@ -99,8 +125,12 @@ impl Sizes {
             }
         } else {
             Sizes {
-                il_frames: a.il_frames,
+                cache_frames: a.cache_frames,
+                shard_frames: 10_000,
+                shuffle_buffer: 2000,
                 il_steps: a.il_steps,
+                dagger_frames: a.dagger_frames,
+                dagger_steps: a.dagger_steps,
                 il_batch: 8,
                 grpo: Duration::from_secs(a.grpo_seconds),
                 val_episodes: a.val_episodes,
@@ -129,7 +159,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     let sizes = Sizes::of(&args);
     let seed = args.seed.to_string();
     let started = Instant::now();
-    let bar = ProgressBar::new(3);
+    let bar = ProgressBar::new(5);
     bar.set_style(
         ProgressStyle::with_template("{prefix} [{elapsed_precise}] {bar:20} {pos}/{len} {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
@@ -137,34 +167,42 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     bar.set_prefix("recipe");
     let mut stages = Vec::new();
 
-    // 1. Imitation on the train split, k-means anchors.
-    bar.set_message("imitation (train il)");
-    let il_dir = out.join("il");
-    let il_cmd: Vec<String> = vec![
-        "train".into(),
-        "il".into(),
-        "--expert-frames".into(),
-        sizes.il_frames.to_string(),
-        "--split".into(),
-        "train".into(),
-        "--kmeans-anchors".into(),
-        "--steps".into(),
-        sizes.il_steps.to_string(),
-        "--batch".into(),
-        sizes.il_batch.to_string(),
-        "--eval-every".into(),
-        (sizes.il_steps / 10).max(1).to_string(),
-        "--seed".into(),
-        seed.clone(),
-        "--out".into(),
-        il_dir.display().to_string(),
-    ];
-    stages.push(stage(out, "il", &il_cmd)?);
-    let il = copy_weights(
-        &il_dir.join("weights.safetensors"),
-        &out.join("padg-il.safetensors"),
-    )?;
+    // 1. The expert's train-split frames on disk (perturbed starts).
+    bar.set_message("scene cache (train cache)");
+    let cache_dir = out.join("cache");
+    let cache_cmd = cache_command(&sizes, &cache_dir, &seed, args.perturb, None);
+    stages.push(stage(out, "cache", &cache_cmd)?);
     bar.inc(1);
+
+    // 2. Imitation streamed from the cache, k-means anchors.
+    bar.set_message("imitation (train il --cache)");
+    let il_dir = out.join("il");
+    let mut il_cmd = il_command(&sizes, sizes.il_steps, &[&cache_dir], &il_dir, &seed);
+    il_cmd.push("--kmeans-anchors".into());
+    stages.push(stage(out, "il", &il_cmd)?);
+    let mut il_weights = il_dir.join("weights.safetensors");
+    bar.inc(1);
+
+    // 3. DAgger: the IL planner drives, the expert labels; more imitation on both caches.
+    if sizes.dagger_frames > 0 {
+        bar.set_message("DAgger (train cache --dagger, train il)");
+        let dagger_dir = out.join("cache-dagger");
+        let cmd = cache_command(&sizes, &dagger_dir, &seed, args.perturb, Some(&il_weights));
+        stages.push(stage(out, "cache-dagger", &cmd)?);
+        let il2_dir = out.join("il-dagger");
+        let mut cmd = il_command(
+            &sizes,
+            sizes.dagger_steps,
+            &[&cache_dir, &dagger_dir],
+            &il2_dir,
+            &seed,
+        );
+        cmd.extend(["--init-weights".into(), il_weights.display().to_string()]);
+        stages.push(stage(out, "il-dagger", &cmd)?);
+        il_weights = il2_dir.join("weights.safetensors");
+    }
+    bar.inc(1);
+    let il = copy_weights(&il_weights, &out.join("padg-il.safetensors"))?;
 
     // 2. Closed-loop GRPO from the IL weights (and their anchors).
     bar.set_message("closed-loop GRPO (launch)");
@@ -224,6 +262,77 @@ pub fn run(args: RecipeArgs) -> Result<()> {
         .with_context(|| format!("writing {}", out.join("recipe.json").display()))?;
     println!("{json}");
     Ok(())
+}
+
+/// `diver train cache` of the recipe (DAgger with `dagger`'s weights driving half the episodes).
+fn cache_command(
+    sizes: &Sizes,
+    dir: &Path,
+    seed: &str,
+    perturb: f64,
+    dagger: Option<&Path>,
+) -> Vec<String> {
+    let frames = if dagger.is_some() {
+        sizes.dagger_frames
+    } else {
+        sizes.cache_frames
+    };
+    let mut cmd: Vec<String> = vec![
+        "train".into(),
+        "cache".into(),
+        "--split".into(),
+        "train".into(),
+        "--frames".into(),
+        frames.to_string(),
+        "--shard-frames".into(),
+        sizes.shard_frames.to_string(),
+        "--perturb".into(),
+        perturb.to_string(),
+        "--seed".into(),
+        seed.to_string(),
+        "--out".into(),
+        dir.display().to_string(),
+    ];
+    if let Some(w) = dagger {
+        // Other episodes than the expert cache's: the seed is offset past its episodes.
+        let offset = seed
+            .parse::<u64>()
+            .unwrap_or(0)
+            .wrapping_add(sizes.cache_frames);
+        if let Some(s) = cmd.iter().position(|a| a == "--seed") {
+            cmd[s + 1] = offset.to_string();
+        }
+        cmd.extend([
+            "--dagger".into(),
+            w.display().to_string(),
+            "--dagger-fraction".into(),
+            "0.5".into(),
+        ]);
+    }
+    cmd
+}
+
+/// `diver train il --cache ...` of the recipe.
+fn il_command(sizes: &Sizes, steps: u64, caches: &[&Path], dir: &Path, seed: &str) -> Vec<String> {
+    let mut cmd: Vec<String> = vec!["train".into(), "il".into()];
+    for c in caches {
+        cmd.extend(["--cache".into(), c.display().to_string()]);
+    }
+    cmd.extend([
+        "--shuffle-buffer".into(),
+        sizes.shuffle_buffer.to_string(),
+        "--steps".into(),
+        steps.to_string(),
+        "--batch".into(),
+        sizes.il_batch.to_string(),
+        "--eval-every".into(),
+        (steps / 10).max(1).to_string(),
+        "--seed".into(),
+        seed.to_string(),
+        "--out".into(),
+        dir.display().to_string(),
+    ]);
+    cmd
 }
 
 /// Runs `diver ARGS` to the end with its output in `OUT/logs/NAME.log`; a failure names the log.

@@ -29,8 +29,23 @@ fn cache_cmd(data: &str, out: &Path, frames: u64, shard: u64, seed: u64) -> Comm
 fn il_cmd(data: &str, cache: &Path, out: &Path) -> Command {
     let mut c = common::diver("cache");
     c.env("DIVER_DATA", data)
-        .args(["train", "il", "--steps", "6", "--batch", "4", "--eval-every", "3"])
-        .args(["--shuffle-buffer", "32", "--val-scenes", "16", "--kmeans-anchors"])
+        .args([
+            "train",
+            "il",
+            "--steps",
+            "6",
+            "--batch",
+            "4",
+            "--eval-every",
+            "3",
+        ])
+        .args([
+            "--shuffle-buffer",
+            "32",
+            "--val-scenes",
+            "16",
+            "--kmeans-anchors",
+        ])
         .arg("--cache")
         .arg(cache)
         .arg("--out")
@@ -67,11 +82,19 @@ fn cache_round_trip_and_bounded_streaming() {
     assert_eq!(m["params"]["generator_version"], 1);
     assert!(m["command"].as_str().unwrap().contains("train cache"));
     let shards = m["shards"].as_array().unwrap();
-    let frames: Vec<u64> = shards.iter().map(|s| s["frames"].as_u64().unwrap()).collect();
+    let frames: Vec<u64> = shards
+        .iter()
+        .map(|s| s["frames"].as_u64().unwrap())
+        .collect();
     assert_eq!(frames, [120, 120, 60]);
     for s in shards {
         let p = dir.join(s["file"].as_str().unwrap());
-        assert_eq!(sha256_file(&p), s["sha256"].as_str().unwrap(), "{}", p.display());
+        assert_eq!(
+            sha256_file(&p),
+            s["sha256"].as_str().unwrap(),
+            "{}",
+            p.display()
+        );
     }
 
     // `diver info` reads a shard independently: 120 exact scene messages, zstd, complete.
@@ -114,7 +137,10 @@ fn cache_round_trip_and_bounded_streaming() {
     let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
     let meta = header.metadata().clone().unwrap();
     assert_eq!(meta["diver.split"], "train");
-    assert_eq!(meta["diver.data_sha256"], sha256_file(&dir.join("cache.json")));
+    assert_eq!(
+        meta["diver.data_sha256"],
+        sha256_file(&dir.join("cache.json"))
+    );
     assert!(meta["diver.command"].contains("--cache"), "{meta:?}");
     assert!(il.join("anchors.json").is_file());
 
@@ -135,11 +161,17 @@ fn cache_round_trip_and_bounded_streaming() {
     }
     let shard = bad.join("shard-00001.mcap");
     let len = std::fs::metadata(&shard).unwrap().len();
-    let f = std::fs::OpenOptions::new().write(true).open(&shard).unwrap();
+    let f = std::fs::OpenOptions::new()
+        .write(true)
+        .open(&shard)
+        .unwrap();
     f.set_len(len / 2).unwrap();
     drop(f);
     let err = failure(&mut il_cmd(&data, &bad, &scratch.path().join("il-bad")));
-    assert!(err.contains("shard-00001.mcap") && err.contains("truncated"), "{err}");
+    assert!(
+        err.contains("shard-00001.mcap") && err.contains("truncated"),
+        "{err}"
+    );
     let mut m = manifest(&bad);
     m["shards"][1]["bytes"] = serde_json::json!(len / 2);
     std::fs::write(bad.join("cache.json"), serde_json::to_vec(&m).unwrap()).unwrap();
@@ -161,8 +193,14 @@ fn killed_generator_is_refused_then_resumed_bit_identically() {
     // Kill it while the second shard is being written (the first one is finished).
     let deadline = Instant::now() + Duration::from_secs(120);
     while !dir.join("shard-00001.mcap.part").exists() {
-        assert!(Instant::now() < deadline, "the generator never reached its second shard");
-        assert!(child.try_wait().unwrap().is_none(), "the generator ended before the kill");
+        assert!(
+            Instant::now() < deadline,
+            "the generator never reached its second shard"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the generator ended before the kill"
+        );
         std::thread::sleep(Duration::from_millis(10));
     }
     child.kill().unwrap();
@@ -173,7 +211,10 @@ fn killed_generator_is_refused_then_resumed_bit_identically() {
 
     // The trainer refuses the unfinished cache and says how to finish it.
     let err = failure(&mut il_cmd(&data, &dir, &scratch.path().join("il")));
-    assert!(err.contains("unfinished") && err.contains("resume"), "{err}");
+    assert!(
+        err.contains("unfinished") && err.contains("resume"),
+        "{err}"
+    );
 
     // The same command resumes; the result equals an uninterrupted run's, shard for shard.
     common::stdout_of_success(&mut cache_cmd(&data, &dir, 600, 200, 6));
@@ -191,5 +232,9 @@ fn killed_generator_is_refused_then_resumed_bit_identically() {
             .collect()
     };
     assert_eq!(shas(&a).len(), 3);
-    assert_eq!(shas(&a), shas(&b), "a resumed cache differs from an uninterrupted one");
+    assert_eq!(
+        shas(&a),
+        shas(&b),
+        "a resumed cache differs from an uninterrupted one"
+    );
 }

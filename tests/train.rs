@@ -182,7 +182,18 @@ fn recipe_runs_imitation_grpo_and_val_eval_at_toy_size() {
         .iter()
         .map(|s| s["name"].as_str().unwrap())
         .collect();
-    assert_eq!(names, ["il", "grpo", "eval-val"], "{report}");
+    assert_eq!(
+        names,
+        [
+            "cache",
+            "il",
+            "cache-dagger",
+            "il-dagger",
+            "grpo",
+            "eval-val"
+        ],
+        "{report}"
+    );
     assert_ne!(
         report["il"]["sha256"], report["diver"]["sha256"],
         "GRPO changed nothing"

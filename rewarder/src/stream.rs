@@ -117,6 +117,12 @@ pub fn validation(cache: &SceneCache, n: usize) -> anyhow::Result<(Vec<Imitation
         .shards
         .last()
         .ok_or_else(|| anyhow::anyhow!("the cache has no shards"))?;
+    // A single shard also has to leave scenes to train on.
+    let n = if cache.shards.len() == 1 {
+        n.min((cache.frames as usize / 10).max(1))
+    } else {
+        n
+    };
     let mut val = Vec::with_capacity(n);
     let mut used = 0;
     for f in cache.reader.frames(last)? {

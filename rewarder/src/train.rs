@@ -33,11 +33,11 @@ pub struct TrainIlArgs {
     /// scene frames (2 worlds, every scenario family, seeded by `--seed`).
     #[arg(long, conflicts_with_all = ["session", "cache"])]
     pub expert_frames: Option<u64>,
-    /// Instead of a session: stream the shards of a scene cache (`diver train cache --out
-    /// DIR`) through a shuffle buffer; the first `--val-scenes` scenes of its last shard are
-    /// the held-out set (the split is the cache's).
+    /// Instead of a session: stream the shards of scene caches (`diver train cache --out
+    /// DIR`; repeat for several, e.g. expert + DAgger) through a shuffle buffer; the first
+    /// `--val-scenes` scenes of the last shard are the held-out set (the split is the caches').
     #[arg(long, conflicts_with_all = ["session", "split"])]
-    pub cache: Option<PathBuf>,
+    pub cache: Vec<PathBuf>,
     /// With `--cache`: scenes in the shuffle buffer (with the validation scenes, all that is
     /// held in memory; ~100 kB each).
     #[arg(long, default_value_t = 2000, requires = "cache")]

@@ -282,31 +282,60 @@ pub fn run(args: CacheArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `diver train il --cache DIR`: the cache's shards streamed into the imitation trainer; the
-/// weights' provenance is the cache's split, and `diver.data_sha256` is the sha256 of its
-/// manifest (which names every shard's sha256).
+/// `diver train il --cache DIR...`: the caches' shards streamed into the imitation trainer;
+/// the weights' provenance is the caches' split, and `diver.data_sha256` is the sha256 of the
+/// manifest (which names every shard's sha256) — of the manifests' hashes, one per line, when
+/// several caches are streamed together.
 pub fn train_il(
     args: &diver_rewarder::TrainIlArgs,
-    dir: &std::path::Path,
 ) -> anyhow::Result<diver_rewarder::TrainSummary> {
-    let (m, manifest_sha256, shards, reader) = shard::open(dir)?;
+    let mut all_shards = Vec::new();
+    let mut expected = BTreeMap::new();
+    let mut hashes = Vec::new();
+    let mut frames = 0;
+    let mut split: Option<(String, String)> = None;
+    for dir in &args.cache {
+        let (m, sha, shards, reader) = shard::open(dir)?;
+        let this = (m.params.split.clone(), m.params.split_file.clone());
+        match &split {
+            Some(s) if *s != this => bail!(
+                "caches of different splits ({} of {} vs {} of {}) cannot train one checkpoint",
+                s.0,
+                s.1,
+                this.0,
+                this.1
+            ),
+            Some(_) => {}
+            None => split = Some(this),
+        }
+        tracing::info!(
+            cache = %dir.display(),
+            frames = m.frames(),
+            shards = shards.len(),
+            manifest_sha256 = %sha,
+            "imitation on a scene cache"
+        );
+        frames += m.frames();
+        hashes.push(sha);
+        expected.extend(reader.expected);
+        all_shards.extend(shards);
+    }
+    let (split, split_file) = split.context("train il --cache needs at least one cache")?;
+    let manifest_sha256 = match hashes.as_slice() {
+        [one] => one.clone(),
+        many => manifest::sha256_hex(many.join("\n").as_bytes()),
+    };
     let mut args = args.clone();
     args.provenance = Some(diver_rewarder::Provenance {
-        split: m.params.split.clone(),
-        split_file: m.params.split_file.clone(),
+        split,
+        split_file,
         data_sha256: manifest_sha256.clone(),
         command: diver_rewarder::provenance::command_line(),
     });
-    tracing::info!(
-        cache = %dir.display(),
-        frames = m.frames(),
-        shards = shards.len(),
-        manifest_sha256 = %manifest_sha256,
-        "imitation on a scene cache"
-    );
+    let reader = shard::CacheShards { expected };
     let cache = diver_rewarder::stream::SceneCache {
-        shards,
-        frames: m.frames(),
+        shards: all_shards,
+        frames,
         manifest_sha256,
         reader: &reader,
     };
