@@ -196,9 +196,12 @@ impl<'a> Streamed<'a> {
         val_scenes: usize,
         key: Option<Vec<usize>>,
     ) -> Streamed<'a> {
+        // A buffer larger than the cache would only hold copies of the same scenes.
+        let train_frames = (cache.frames as usize).saturating_sub(val_frames).max(1);
+        let capacity = capacity.min(train_frames).max(1);
         Streamed {
             cache,
-            capacity: capacity.max(1),
+            capacity,
             val_frames,
             order: Vec::new(),
             next_shard: 0,
