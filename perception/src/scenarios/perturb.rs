@@ -38,7 +38,7 @@ impl Perturbation {
     }
 
     pub fn is_off(&self) -> bool {
-        !(self.scale > 0.0)
+        self.scale.is_nan() || self.scale <= 0.0
     }
 }
 
