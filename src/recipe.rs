@@ -170,7 +170,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     // 1. The expert's train-split frames on disk (perturbed starts).
     bar.set_message("scene cache (train cache)");
     let cache_dir = out.join("cache");
-    let cache_cmd = cache_command(&sizes, &cache_dir, &seed, args.perturb, None);
+    let cache_cmd = cache_command(&sizes, &cache_dir, args.seed, args.perturb, None);
     stages.push(stage(out, "cache", &cache_cmd)?);
     bar.inc(1);
 
@@ -187,7 +187,13 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     if sizes.dagger_frames > 0 {
         bar.set_message("DAgger (train cache --dagger, train il)");
         let dagger_dir = out.join("cache-dagger");
-        let cmd = cache_command(&sizes, &dagger_dir, &seed, args.perturb, Some(&il_weights));
+        let cmd = cache_command(
+            &sizes,
+            &dagger_dir,
+            args.seed,
+            args.perturb,
+            Some(&il_weights),
+        );
         stages.push(stage(out, "cache-dagger", &cmd)?);
         let il2_dir = out.join("il-dagger");
         let mut cmd = il_command(
@@ -268,7 +274,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
 fn cache_command(
     sizes: &Sizes,
     dir: &Path,
-    seed: &str,
+    seed: u64,
     perturb: f64,
     dagger: Option<&Path>,
 ) -> Vec<String> {
@@ -289,19 +295,18 @@ fn cache_command(
         "--perturb".into(),
         perturb.to_string(),
         "--seed".into(),
-        seed.to_string(),
+        // The DAgger cache's episodes are other than the expert cache's: its seed starts past
+        // them (a cache of N frames uses at most N episode seeds from its own).
+        if dagger.is_some() {
+            seed.wrapping_add(sizes.cache_frames)
+        } else {
+            seed
+        }
+        .to_string(),
         "--out".into(),
         dir.display().to_string(),
     ];
     if let Some(w) = dagger {
-        // Other episodes than the expert cache's: the seed is offset past its episodes.
-        let offset = seed
-            .parse::<u64>()
-            .unwrap_or(0)
-            .wrapping_add(sizes.cache_frames);
-        if let Some(s) = cmd.iter().position(|a| a == "--seed") {
-            cmd[s + 1] = offset.to_string();
-        }
         cmd.extend([
             "--dagger".into(),
             w.display().to_string(),
