@@ -104,9 +104,14 @@ fn cache_round_trip_and_bounded_streaming() {
             .arg(dir.join("shard-00000.mcap")),
     );
     let info: serde_json::Value = serde_json::from_str(&info).unwrap();
-    let text = info.to_string();
-    assert!(text.contains("\"scene\""), "{text}");
-    assert!(text.contains("120"), "{text}");
+    assert_eq!(info["complete"], true, "{info}");
+    assert_eq!(info["messages"], 120, "{info}");
+    assert_eq!(info["channels"][0]["topic"], "scene", "{info}");
+    assert_eq!(info["channels"][0]["messages"], 120, "{info}");
+    assert!(
+        info["compression"]["zstd"].is_array(),
+        "zstd chunks: {info}"
+    );
     // So does the Python `mcap` reader (the one the README points users at).
     if common::require_python(&["mcap"]) {
         let py = common::stdout_of_success(Command::new("python3").args([

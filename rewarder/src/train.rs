@@ -56,7 +56,7 @@ pub struct TrainIlArgs {
     /// Scenes per update.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
-    /// Fraction of scenes held out for the validation curve.
+    /// Fraction of scenes held out for the validation curve (with `--cache`: `--val-scenes`).
     #[arg(long, default_value_t = 0.1)]
     pub val_fraction: f64,
     /// Evaluate the validation loss every N steps.
