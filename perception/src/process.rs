@@ -91,6 +91,11 @@ pub struct PerceptionArgs {
     /// Episode time limit (s).
     #[arg(long, default_value_t = 30.0)]
     pub episode_timeout: f64,
+    /// Start-state perturbation of every episode (0 = off): at 1 the ego starts up to 1 m
+    /// sideways, 0.15 rad off heading and ±30 % off speed, seeded by the episode's seed, so
+    /// the expert's labels include recoveries (imitation data; `diver train cache --perturb`).
+    #[arg(long, default_value_t = 0.0)]
+    pub perturb: f64,
     /// Write PNG renders (cameras, depth, BEV of GT + references) of each episode's first frame here.
     #[arg(long)]
     pub render_dir: Option<PathBuf>,
@@ -145,6 +150,7 @@ pub fn source(args: &PerceptionArgs) -> anyhow::Result<SceneSource> {
         driver: args.driver,
         threads: args.threads.max(1),
         world,
+        perturb: crate::scenarios::Perturbation::scaled(args.perturb),
         ..SourceConfig::default()
     };
     Ok(SceneSource::new(cfg, catalog)?)
@@ -203,6 +209,20 @@ fn resend_scene(
     Ok(())
 }
 
+/// A scene as the `scene` topic carries it (bus layout, header filled as `publish_scene`
+/// would, wall time 0), for writers that keep frames instead of publishing them.
+pub fn owned_scene(f: &SceneFrame, sequence: u64) -> anyhow::Result<OwnedFrame> {
+    let layout = FrameLayout::new(&specs(f))?;
+    let mut owned = OwnedFrame::with_layout(&layout);
+    let h = owned.header_mut();
+    h.schema_id = topics::SCENE.schema_id;
+    h.sequence = sequence;
+    h.sim_time_ns = f.sim_time_ns;
+    h.frame_id = f.world as u64;
+    fill_scene(&mut owned, f)?;
+    Ok(owned)
+}
+
 /// `n` scene frames of expert-driven worlds, in memory and in the bus layout (what
 /// `examples/launch/expert.toml` would record), for imitation learning without a session file.
 /// The expert drives every ego, so no planner is involved.
@@ -222,16 +242,8 @@ pub fn expert_frames(
             if out.len() as u64 >= n {
                 break;
             }
-            let layout = FrameLayout::new(&specs(&f))?;
-            let mut owned = OwnedFrame::with_layout(&layout);
-            let h = owned.header_mut();
-            h.schema_id = topics::SCENE.schema_id;
-            h.sequence = sequence;
-            h.sim_time_ns = f.sim_time_ns;
-            h.frame_id = f.world as u64;
+            out.push(owned_scene(&f, sequence)?);
             sequence += 1;
-            fill_scene(&mut owned, &f)?;
-            out.push(owned);
         }
         src.apply(&vec![None; worlds])?;
         progress(out.len() as u64);
