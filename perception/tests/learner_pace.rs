@@ -30,6 +30,7 @@ fn args(max_frames: u64) -> PerceptionArgs {
         rate: None,
         learner_paced: true,
         learner_quiet_s: 1.0,
+        perturb: 0.0,
         threads: 2,
         plan_dt: 0.5,
         horizon: 6,
