@@ -141,8 +141,9 @@ impl Sizes {
     }
 }
 
-pub fn run(args: RecipeArgs) -> Result<()> {
-    let out = &args.out;
+/// Creates `out` (with `out/logs`), refusing one that holds anything: a training run never
+/// writes over an earlier one (`what` names the command in the error).
+pub(crate) fn fresh_out_dir(out: &Path, what: &str) -> Result<()> {
     if out.exists()
         && std::fs::read_dir(out)
             .with_context(|| format!("reading {}", out.display()))?
@@ -150,21 +151,31 @@ pub fn run(args: RecipeArgs) -> Result<()> {
             .is_some()
     {
         bail!(
-            "{} is not empty: the recipe never writes over an earlier run",
+            "{} is not empty: the {what} never writes over an earlier run",
             out.display()
         );
     }
-    std::fs::create_dir_all(out.join("logs"))
-        .with_context(|| format!("creating {}", out.display()))?;
-    let sizes = Sizes::of(&args);
-    let seed = args.seed.to_string();
-    let started = Instant::now();
-    let bar = ProgressBar::new(5);
+    std::fs::create_dir_all(out.join("logs")).with_context(|| format!("creating {}", out.display()))
+}
+
+/// The stage bar of a multi-stage run (`prefix` [elapsed] bar pos/len message).
+pub(crate) fn stage_bar(prefix: &'static str, stages: u64) -> ProgressBar {
+    let bar = ProgressBar::new(stages);
     bar.set_style(
         ProgressStyle::with_template("{prefix} [{elapsed_precise}] {bar:20} {pos}/{len} {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    bar.set_prefix("recipe");
+    bar.set_prefix(prefix);
+    bar
+}
+
+pub fn run(args: RecipeArgs) -> Result<()> {
+    let out = &args.out;
+    fresh_out_dir(out, "recipe")?;
+    let sizes = Sizes::of(&args);
+    let seed = args.seed.to_string();
+    let started = Instant::now();
+    let bar = stage_bar("recipe", 5);
     let mut stages = Vec::new();
 
     // 1. The expert's train-split frames on disk (perturbed starts).
@@ -214,7 +225,16 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     bar.set_message("closed-loop GRPO (launch)");
     let grpo_dir = out.join("grpo");
     let launch = out.join("grpo-launch.toml");
-    write_grpo_launch(&launch, &il.path, &seed)?;
+    write_grpo_launch(
+        &launch,
+        &il.path,
+        &seed,
+        &GrpoLaunch {
+            by: "diver train recipe",
+            learner_args: &[],
+            learner_restart: "on-failure",
+        },
+    )?;
     let grpo_cmd: Vec<String> = vec![
         "launch".into(),
         launch.display().to_string(),
@@ -370,31 +390,54 @@ pub(crate) fn stage(out: &Path, name: &'static str, args: &[String]) -> Result<S
     })
 }
 
-/// The launch file of the GRPO stage: the default pipeline's perception (train split), planner
-/// and learner, from the IL weights; no recorder (the checkpoints are what the recipe keeps).
-fn write_grpo_launch(path: &Path, il: &Path, seed: &str) -> Result<()> {
-    let il = il
+/// How a closed-loop GRPO launch differs between its users (the recipe, the ablation rows).
+pub(crate) struct GrpoLaunch<'a> {
+    /// Who wrote the file (its first comment line).
+    pub by: &'a str,
+    /// Extra learner flags (the ablation's `--reward-weights`, `--max-updates`).
+    pub learner_args: &'a [String],
+    /// The learner's restart policy: `never` ends the launch when the learner stops at its
+    /// update budget.
+    pub learner_restart: &'a str,
+}
+
+/// The launch file of closed-loop GRPO: the default pipeline's perception (train split,
+/// learner-paced), the stochastic planner and the learner, both from `init`; no recorder (the
+/// checkpoints are what is kept).
+pub(crate) fn write_grpo_launch(
+    path: &Path,
+    init: &Path,
+    seed: &str,
+    how: &GrpoLaunch,
+) -> Result<()> {
+    let init = init
         .canonicalize()
-        .with_context(|| format!("resolving {}", il.display()))?;
-    let il = il.display();
+        .with_context(|| format!("resolving {}", init.display()))?;
+    let init = init.display();
+    let extra: String = how
+        .learner_args
+        .iter()
+        .map(|a| format!(", {}", toml::Value::String(a.clone())))
+        .collect();
+    let (by, restart) = (how.by, how.learner_restart);
     let text = format!(
-        r#"# Written by `diver train recipe`: closed-loop GRPO from the IL weights.
+        r#"# Written by `{by}`: closed-loop GRPO from {init}.
 [session]
 seed = {seed}
 
 [[node]]
 name = "planner"
 cmd = "planner"
-args = ["--stochastic", "--seed", "{seed}", "--checkpoint", "{il}"]
+args = ["--stochastic", "--seed", "{seed}", "--checkpoint", "{init}"]
 env = {{ RAYON_NUM_THREADS = "1" }}
 restart = "on-failure"
 
 [[node]]
 name = "rewarder"
 cmd = "rewarder"
-args = ["--publish-every", "4", "--init-weights", "{il}", "--seed", "{seed}", "--checkpoint-every-s", "10"]
+args = ["--publish-every", "4", "--init-weights", "{init}", "--seed", "{seed}", "--checkpoint-every-s", "10"{extra}]
 env = {{ RAYON_NUM_THREADS = "1" }}
-restart = "on-failure"
+restart = "{restart}"
 depends_on = ["planner"]
 stop_timeout_s = 20
 

@@ -21,7 +21,6 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use diver_rewarder::rewards::RewardConfig;
-use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::Value;
 
 use crate::recipe::{self, FileInfo, Stage};
@@ -203,28 +202,11 @@ struct RunReport {
 
 pub fn run(args: AblationArgs) -> Result<()> {
     let out = &args.out;
-    if out.exists()
-        && std::fs::read_dir(out)
-            .with_context(|| format!("reading {}", out.display()))?
-            .next()
-            .is_some()
-    {
-        bail!(
-            "{} is not empty: the ablation never writes over an earlier run",
-            out.display()
-        );
-    }
-    std::fs::create_dir_all(out.join("logs"))
-        .with_context(|| format!("creating {}", out.display()))?;
+    recipe::fresh_out_dir(out, "ablation")?;
     let sizes = Sizes::of(&args);
     let started = Instant::now();
     let specs = rows();
-    let bar = ProgressBar::new(2 * specs.len() as u64 + 1);
-    bar.set_style(
-        ProgressStyle::with_template("{prefix} [{elapsed_precise}] {bar:20} {pos}/{len} {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    bar.set_prefix("ablation");
+    let bar = recipe::stage_bar("ablation", 2 * specs.len() as u64 + 1);
     let mut stages = Vec::new();
     let mut runs = Vec::new();
     let mut matching_weights: Option<PathBuf> = None;
@@ -516,10 +498,9 @@ fn lambda_flag(l: [f32; 4]) -> String {
     l.map(|v| v.to_string()).join(",")
 }
 
-/// The launch file of a GRPO row: the recipe's closed-loop GRPO (perception on `train`, the
-/// stochastic planner and the learner, both from the initial weights) with the row's λ and an
-/// update budget. The learner is `restart = "never"`: when it stops at its budget the launch
-/// ends cleanly, so both GRPO rows stop after the same number of updates.
+/// The launch file of a GRPO row: the recipe's closed-loop GRPO with the row's λ and an update
+/// budget. The learner is `restart = "never"`: when it stops at its budget the launch ends
+/// cleanly, so both GRPO rows stop after the same number of updates.
 fn write_grpo_launch(
     path: &Path,
     init: &Path,
@@ -527,41 +508,21 @@ fn write_grpo_launch(
     lambda: [f32; 4],
     updates: u64,
 ) -> Result<()> {
-    let init = init
-        .canonicalize()
-        .with_context(|| format!("resolving {}", init.display()))?;
-    let init = init.display();
-    let weights = lambda_flag(lambda);
-    let text = format!(
-        r#"# Written by `diver eval ablation`: closed-loop GRPO from the IL + matching weights.
-[session]
-seed = {seed}
-
-[[node]]
-name = "planner"
-cmd = "planner"
-args = ["--stochastic", "--seed", "{seed}", "--checkpoint", "{init}"]
-env = {{ RAYON_NUM_THREADS = "1" }}
-restart = "on-failure"
-
-[[node]]
-name = "rewarder"
-cmd = "rewarder"
-args = ["--publish-every", "4", "--init-weights", "{init}", "--seed", "{seed}", "--checkpoint-every-s", "10", "--reward-weights", "{weights}", "--max-updates", "{updates}"]
-env = {{ RAYON_NUM_THREADS = "1" }}
-restart = "never"
-depends_on = ["planner"]
-stop_timeout_s = 20
-
-[[node]]
-name = "perception"
-cmd = "perception"
-args = ["--worlds", "2", "--scenario", "all", "--split", "train", "--seed", "{seed}", "--learner-paced"]
-restart = "on-failure"
-depends_on = ["planner", "rewarder"]
-"#
-    );
-    write(path, text.as_bytes())
+    recipe::write_grpo_launch(
+        path,
+        init,
+        &seed.to_string(),
+        &recipe::GrpoLaunch {
+            by: "diver eval ablation",
+            learner_args: &[
+                "--reward-weights".into(),
+                lambda_flag(lambda),
+                "--max-updates".into(),
+                updates.to_string(),
+            ],
+            learner_restart: "never",
+        },
+    )
 }
 
 /// Updates the learner made: the last `step` of its metrics CSV (0 without a row).

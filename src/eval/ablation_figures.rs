@@ -27,7 +27,7 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 
-use super::episode::{Job, Setup, Streams, scene_inputs, start_world};
+use super::episode::{Job, Setup, Streams, planner_frame, scene_inputs, start_world};
 
 /// One row's training curves and its evaluation, for `training_curves.png`.
 pub struct RowCurves {
@@ -213,17 +213,7 @@ fn view(setup: &Setup, planners: &[diver_planner::Planner], seed: u64) -> Result
     debug_assert_eq!(family, Family::Recorded);
     let mut streams = Streams::new(family, seed);
     let expert = expert_plan(&world, &setup.expert);
-    let frame = SceneFrame::build(
-        &world,
-        0,
-        &expert,
-        &setup.scene,
-        setup.rig,
-        &mut streams.ground,
-        &setup.detector,
-        &mut streams.rng,
-        false,
-    );
+    let frame = planner_frame(setup, &world, &expert, &mut streams);
     let inputs = scene_inputs(&frame)?;
     let mut plans = Vec::new();
     for p in planners {

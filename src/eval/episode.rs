@@ -158,6 +158,27 @@ fn host_f32(frame: &SceneFrame, name: &str) -> anyhow::Result<HostTensor<f32>> {
     }
 }
 
+/// The frame the planner sees in `world` now, built the way perception builds it (cameras,
+/// detections, map, the expert's GT and references).
+pub(crate) fn planner_frame(
+    setup: &Setup,
+    world: &World,
+    expert: &ExpertOutput,
+    streams: &mut Streams,
+) -> SceneFrame {
+    SceneFrame::build(
+        world,
+        0,
+        expert,
+        &setup.scene,
+        setup.rig,
+        &mut streams.ground,
+        &setup.detector,
+        &mut streams.rng,
+        false,
+    )
+}
+
 /// The model inputs of a scene frame: the fields `scene_inputs_from_frame` reads off the bus.
 pub fn scene_inputs(frame: &SceneFrame) -> anyhow::Result<SceneInputs> {
     let ego_v = frame
@@ -246,18 +267,7 @@ fn decide(
             Ok((expert, gt, refs))
         }
         Driver::Planner(planner) => {
-            let frame = SceneFrame::build(
-                world,
-                0,
-                &expert,
-                &setup.scene,
-                setup.rig,
-                &mut streams.ground,
-                &setup.detector,
-                &mut streams.rng,
-                false,
-            );
-            let inputs = scene_inputs(&frame)?;
+            let inputs = scene_inputs(&planner_frame(setup, world, &expert, streams))?;
             let seed = planner.frame_seed(streams.key.wrapping_add(world.planning_steps));
             let out = planner.plan(&inputs, seed)?;
             let t = out.horizon();
