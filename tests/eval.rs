@@ -179,10 +179,11 @@ fn eval_json_is_byte_identical_for_one_and_two_workers() {
         let out = cmd.output().unwrap();
         let err = String::from_utf8_lossy(&out.stderr).into_owned();
         assert!(out.status.success(), "{err}");
-        (p, err)
+        (p, String::from_utf8_lossy(&out.stdout).into_owned())
     };
-    let (a, err) = run("1", "a.json");
-    assert!(err.contains("training split is unknown"), "{err}");
+    let (a, said) = run("1", "a.json");
+    // The shipped IL checkpoint records its training split (train), which eval prints and checks.
+    assert!(said.contains("split train of"), "{said}");
     let (b, _) = run("2", "b.json");
     assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
     let v = json(&a);

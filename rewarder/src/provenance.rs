@@ -40,5 +40,13 @@ impl Provenance {
 
 /// This process's command line (`std::env::args` joined by spaces).
 pub fn command_line() -> String {
-    std::env::args().collect::<Vec<_>>().join(" ")
+    // A stage the recipe (or the launcher) started runs as `/proc/self/exe …`: say `diver`.
+    std::env::args()
+        .enumerate()
+        .map(|(i, a)| match (i, a.as_str()) {
+            (0, "/proc/self/exe") => "diver".to_string(),
+            _ => a,
+        })
+        .collect::<Vec<_>>()
+        .join(" ")
 }

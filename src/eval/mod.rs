@@ -42,7 +42,7 @@ pub struct EvalArgs {
     #[command(subcommand)]
     pub command: Option<EvalCommand>,
     /// PADG checkpoint(s) to evaluate, one table row each.
-    #[arg(long, default_value = "models/padg-il.safetensors")]
+    #[arg(long, default_value = "models/padg-diver.safetensors")]
     pub checkpoint: Vec<PathBuf>,
     /// Rows to produce: `planner` (one per checkpoint) and/or `expert`.
     #[arg(long, value_enum, default_values_t = [DriverArg::Planner])]
