@@ -59,6 +59,12 @@ pub struct LearnerConfig {
     pub score_weight: f32,
     /// Weight of the mode-score cross-entropy in imitation updates.
     pub imitation_score_weight: f32,
+    /// Weight of a second score cross-entropy in imitation updates, on the *inference path*:
+    /// the deterministic sampler from the anchors, its modes' GT-nearest as the target (0: off,
+    /// the default). The matching loss trains the score head on queries made from noised
+    /// reference GTs, one of which is the expert's own; the planner scores modes grown from the
+    /// anchors, and picked one 6.9 m (ADE) from the GT where its best mode was 1.7 m away.
+    pub imitation_inference_score_weight: f32,
     /// The planner's stochastic sampler (must match it: σ of every step comes from here).
     pub sampler: SamplerConfig,
 }
@@ -73,6 +79,7 @@ impl Default for LearnerConfig {
             max_grad_norm: 1.0,
             score_weight: 0.1,
             imitation_score_weight: 0.1,
+            imitation_inference_score_weight: 0.0,
             sampler: SamplerConfig {
                 eta: 1.0,
                 ..SamplerConfig::default()
@@ -746,8 +753,13 @@ impl Learner {
             ImitationKind::Matching => self.matching_terms(&ctx, scenes)?,
             ImitationKind::L1 => self.baseline_terms(&ctx, scenes)?,
         };
-        let total =
+        let mut total =
             (&l_imitation + l_score.affine(f64::from(self.cfg.imitation_score_weight), 0.0)?)?;
+        let w_inference = self.cfg.imitation_inference_score_weight;
+        if w_inference > 0.0 {
+            let l = self.inference_score_loss(&ctx, scenes)?;
+            total = (total + l.affine(f64::from(w_inference), 0.0)?)?;
+        }
         let (lr, grad_norm) = self.apply_gradients(&total)?;
         Ok(ImitationReport {
             step: self.step(),
@@ -883,6 +895,25 @@ impl Learner {
         let l1 = matching::best_mode_l1(&x0, &gt)?;
         let best: Vec<usize> = l1.targets.iter().map(|v| v[0]).collect();
         Ok((l1.loss, matching::score_loss(&scores, &best)?))
+    }
+
+    /// Score cross-entropy on the inference path: the deterministic sampler from the anchors
+    /// (what the planner runs), the target its mode nearest the GT.
+    fn inference_score_loss(
+        &mut self,
+        ctx: &SceneContext,
+        scenes: &[ImitationScene],
+    ) -> Result<Tensor> {
+        let sampler = SamplerConfig {
+            eta: 0.0,
+            ..self.cfg.sampler
+        };
+        let r = self.model.sample(ctx, &sampler, &mut self.rng)?;
+        let t = self.model_cfg.horizon;
+        let gt: Vec<f32> = scenes.iter().flat_map(|(s, _)| s.gt.data.clone()).collect();
+        let gt = Tensor::from_vec(gt, (scenes.len(), t, 2), &self.device)?;
+        let nearest = matching::nearest_mode(&r.modes, &gt)?;
+        Ok(matching::score_loss(&r.scores, &nearest)?)
     }
 
     /// [`InferenceMetrics`] of `scenes` (in chunks of 16), from a fixed seed so that two
