@@ -913,7 +913,7 @@ impl Learner {
         let gt: Vec<f32> = scenes.iter().flat_map(|(s, _)| s.gt.data.clone()).collect();
         let gt = Tensor::from_vec(gt, (scenes.len(), t, 2), &self.device)?;
         let nearest = matching::nearest_mode(&r.modes, &gt)?;
-        Ok(matching::score_loss(&r.scores, &nearest)?)
+        matching::score_loss(&r.scores, &nearest)
     }
 
     /// [`InferenceMetrics`] of `scenes` (in chunks of 16), from a fixed seed so that two
