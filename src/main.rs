@@ -109,11 +109,6 @@ fn train_il_on_expert(
     args: &diver_rewarder::TrainIlArgs,
     n: u64,
 ) -> anyhow::Result<diver_rewarder::TrainSummary> {
-    #[derive(clap::Parser)]
-    struct Cli {
-        #[command(flatten)]
-        args: diver_perception::PerceptionArgs,
-    }
     let seed = args.model.seed.to_string();
     let mut argv: Vec<String> = [
         "--worlds",
@@ -131,9 +126,7 @@ fn train_il_on_expert(
     if let Some(file) = &args.splits {
         argv.extend(["--splits".to_string(), file.display().to_string()]);
     }
-    let cli = <Cli as clap::Parser>::try_parse_from(
-        std::iter::once("perception".to_string()).chain(argv.iter().cloned()),
-    )?;
+    let perception = diver_perception::process::args_from(argv.iter().cloned())?;
     let mut args = args.clone();
     args.provenance = Some(provenance::for_perception_argv(&argv)?);
     let pb = indicatif::ProgressBar::new(n);
@@ -143,7 +136,7 @@ fn train_il_on_expert(
         pb.set_style(style);
     }
     pb.set_prefix("expert frames");
-    let frames = diver_perception::process::expert_frames(&cli.args, n, |k| pb.set_position(k))?;
+    let frames = diver_perception::process::expert_frames(&perception, n, |k| pb.set_position(k))?;
     pb.finish_and_clear();
     let frames: Vec<(String, diver_bus::OwnedFrame)> = frames
         .into_iter()

@@ -101,6 +101,24 @@ pub struct PerceptionArgs {
     pub render_dir: Option<PathBuf>,
 }
 
+/// Perception's options from command-line words (those after `diver perception`), for callers
+/// that build worlds in-process exactly as the process would: imitation frames, the scene
+/// cache, benches. One parser, so their defaults never drift from the process's.
+pub fn args_from<I, T>(words: I) -> Result<PerceptionArgs, clap::Error>
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString>,
+{
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: PerceptionArgs,
+    }
+    let argv = std::iter::once(std::ffi::OsString::from("perception"))
+        .chain(words.into_iter().map(Into::into));
+    Ok(<Cli as clap::Parser>::try_parse_from(argv)?.args)
+}
+
 /// Parses `--scenario`.
 pub fn families(arg: &str) -> anyhow::Result<Vec<Family>> {
     if arg == "all" {

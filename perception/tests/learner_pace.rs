@@ -7,36 +7,34 @@
 use std::time::{Duration, Instant};
 
 use diver_bus::{Bus, Publisher, Subscriber, TensorSpec, TensorsMut, schema, topics};
-use diver_perception::scene::Driver;
 use diver_perception::{PerceptionArgs, run};
 
 fn args(max_frames: u64) -> PerceptionArgs {
-    PerceptionArgs {
-        data: std::env::var_os("DIVER_DATA")
-            .map(Into::into)
-            .or_else(|| Some(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data").into())),
-        worlds: 2,
-        driver: Driver::Expert,
-        scenario: "car_following".into(),
-        seed: 5,
-        split: None,
-        splits: None,
-        plan_timeout_ms: 5000,
-        resend_timeout_ms: 0,
-        plan_give_up_s: 0.0,
-        max_frames: Some(max_frames),
-        max_episodes: None,
-        duration: Some(120.0),
-        rate: None,
-        learner_paced: true,
-        learner_quiet_s: 1.0,
-        perturb: 0.0,
-        threads: 2,
-        plan_dt: 0.5,
-        horizon: 6,
-        episode_timeout: 30.0,
-        render_dir: None,
-    }
+    let data = std::env::var("DIVER_DATA")
+        .unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data").into());
+    let max_frames = max_frames.to_string();
+    diver_perception::process::args_from([
+        "--data",
+        data.as_str(),
+        "--worlds",
+        "2",
+        "--driver",
+        "expert",
+        "--scenario",
+        "car_following",
+        "--seed",
+        "5",
+        "--resend-timeout-ms",
+        "0",
+        "--max-frames",
+        max_frames.as_str(),
+        "--duration",
+        "120",
+        "--learner-paced",
+        "--learner-quiet-s",
+        "1.0",
+    ])
+    .unwrap()
 }
 
 fn say_backlog(metrics: &mut Publisher, waiting: u64) {

@@ -174,17 +174,10 @@ fn session_frames(
 fn uniform_scenes(scenes: Vec<ImitationScene>) -> Vec<ImitationScene> {
     let mut groups: BTreeMap<Vec<usize>, Vec<ImitationScene>> = BTreeMap::new();
     for s in scenes {
-        let key = [
-            &s.0.agents.shape,
-            &s.0.map_lanes.shape,
-            &s.0.map_edges.shape,
-            &s.0.ref_gts.shape,
-        ]
-        .iter()
-        .flat_map(|v| v.iter().copied())
-        .chain(s.0.cameras.shape.iter().copied())
-        .collect();
-        groups.entry(key).or_default().push(s);
+        groups
+            .entry(crate::stream::shape_key(&s))
+            .or_default()
+            .push(s);
     }
     let n_groups = groups.len();
     let best = groups

@@ -62,13 +62,7 @@ struct Rollouts {
 }
 
 fn make_rollouts(n: usize) -> Result<Rollouts> {
-    #[derive(clap::Parser)]
-    struct Cli {
-        #[command(flatten)]
-        args: diver_perception::PerceptionArgs,
-    }
-    let cli = <Cli as clap::Parser>::try_parse_from([
-        "perception",
+    let args = diver_perception::process::args_from([
         "--worlds",
         "2",
         "--scenario",
@@ -76,7 +70,7 @@ fn make_rollouts(n: usize) -> Result<Rollouts> {
         "--seed",
         "0",
     ])?;
-    let scenes = diver_perception::process::expert_frames(&cli.args, 16, |_| {})
+    let scenes = diver_perception::process::expert_frames(&args, 16, |_| {})
         .context("expert scene frames (is DIVER_DATA set?)")?;
     let layout = FrameLayout::new(&diver_planner::process::plan_layout(20, 6, 2)?)?;
     let mut rng = 0x2545_f491_4f6c_dd1du64;

@@ -102,13 +102,7 @@ mod tests {
     use diver_perception::world::World;
 
     fn source(driver: &str, seed: u64) -> SceneSource {
-        #[derive(clap::Parser)]
-        struct Cli {
-            #[command(flatten)]
-            args: diver_perception::PerceptionArgs,
-        }
-        let cli = <Cli as clap::Parser>::try_parse_from([
-            "perception",
+        let args = diver_perception::process::args_from([
             "--worlds",
             "2",
             "--scenario",
@@ -121,7 +115,7 @@ mod tests {
             &seed.to_string(),
         ])
         .unwrap();
-        diver_perception::process::source(&cli.args).unwrap()
+        diver_perception::process::source(&args).unwrap()
     }
 
     /// Frames of planner-driven worlds carry the expert's plan for the state the planner

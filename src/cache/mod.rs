@@ -98,14 +98,8 @@ fn shard_source(
     p: &Params,
     index: u64,
 ) -> anyhow::Result<diver_perception::scene::SceneSource> {
-    #[derive(clap::Parser)]
-    struct Cli {
-        #[command(flatten)]
-        args: diver_perception::PerceptionArgs,
-    }
     let seed = p.seed.wrapping_add(index.wrapping_mul(p.shard_frames));
     let mut argv: Vec<String> = vec![
-        "perception".into(),
         "--worlds".into(),
         p.worlds.to_string(),
         "--scenario".into(),
@@ -130,8 +124,7 @@ fn shard_source(
     if let Some(d) = &args.data {
         argv.extend(["--data".into(), d.display().to_string()]);
     }
-    let cli = <Cli as clap::Parser>::try_parse_from(argv)?;
-    diver_perception::process::source(&cli.args)
+    diver_perception::process::source(&diver_perception::process::args_from(argv)?)
 }
 
 /// `diver train cache`.
