@@ -162,8 +162,9 @@ fn weights_trained_on_a_split_record_it_and_eval_refuses_that_split() {
 
 /// `diver train recipe --toy`: the recipe's whole chain at toy size — imitation on the train
 /// split with k-means anchors, closed-loop GRPO from it (a real launch of perception, planner and
-/// learner), both evaluated on `val` — leaves two shipped-style checkpoints that carry their
-/// anchors and split, a val evaluation of both, and refuses to write over a finished run.
+/// learner), the IL round and the GRPO snapshot chosen on `val` — leaves two shipped-style
+/// checkpoints that carry their anchors and split, a val evaluation of both, and refuses to
+/// write over a finished run.
 #[test]
 fn recipe_runs_imitation_grpo_and_val_eval_at_toy_size() {
     let data = common::data_dir();
@@ -189,10 +190,41 @@ fn recipe_runs_imitation_grpo_and_val_eval_at_toy_size() {
             "il",
             "cache-dagger",
             "il-dagger",
+            "val-il",
             "grpo",
+            "val-grpo",
             "eval-val"
         ],
         "{report}"
+    );
+    // Both choices were made on val among real candidates, and what was shipped is what was
+    // chosen: the IL round or its DAgger continuation, and one of the GRPO snapshots.
+    let choices = report["choices"].as_array().unwrap();
+    assert_eq!(choices.len(), 2, "{report}");
+    assert_eq!(choices[0]["candidates"].as_array().unwrap().len(), 2);
+    let snapshots = choices[1]["candidates"].as_array().unwrap();
+    assert!(!snapshots.is_empty(), "{report}");
+    for c in choices {
+        let chosen = c["chosen"].as_str().unwrap();
+        assert!(
+            c["candidates"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .any(|k| k["checkpoint"] == chosen && k["driving_score"].is_f64()),
+            "{c}"
+        );
+    }
+    let chosen_diver = std::fs::read(choices[1]["chosen"].as_str().unwrap()).unwrap();
+    assert_eq!(
+        std::fs::read(out.join("padg-diver.safetensors")).unwrap(),
+        chosen_diver
+    );
+    assert!(
+        std::fs::read_to_string(out.join("val-grpo.json"))
+            .unwrap()
+            .contains("\"val\""),
+        "snapshots chosen on val"
     );
     assert_ne!(
         report["il"]["sha256"], report["diver"]["sha256"],

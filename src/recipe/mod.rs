@@ -10,11 +10,14 @@
 //!    fraction of the episodes driven by the IL planner, every frame labelled by the expert for
 //!    the state the planner reached; then `diver train il --cache DIR --cache DAGGER_DIR
 //!    --init-weights IL_WEIGHTS` continues imitation on both (the IL anchors kept).
+//!    The IL checkpoint is chosen on `val` between the first round and the DAgger round
+//!    (`val-il`: DAgger is meant to help in closed loop, and `val` says whether it did).
 //! 4. **DIVER** — a closed-loop launch (perception on `train`, the stochastic planner and the
-//!    online GRPO learner, both starting from the IL weights and its anchors) for a fixed time;
-//!    the learner's newest checkpoint is the result.
-//! 5. **Choose on val** — `diver eval --split val` of both (deterministic planner); `test` is
-//!    never looked at here.
+//!    online GRPO learner, both starting from the chosen IL weights and their anchors) for a
+//!    fixed time; the learner's weights are snapshotted `--grpo-snapshots` times on the way
+//!    ([`snapshots`]) and the one with the best `val` driving score is DIVER (`val-grpo`).
+//! 5. **Report on val** — `diver eval --split val` of both shipped checkpoints (deterministic
+//!    planner); `test` is never looked at here.
 //!
 //! Each stage is the same `diver` subcommand a user would run (its command line is in the
 //! recipe's JSON and each weights file's metadata); logs go to `OUT/logs/<stage>.log`.
@@ -27,6 +30,9 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use sha2::{Digest, Sha256};
+
+mod choice;
+mod snapshots;
 
 #[derive(clap::Args)]
 pub struct RecipeArgs {
@@ -57,6 +63,10 @@ pub struct RecipeArgs {
     /// Seconds of closed-loop GRPO.
     #[arg(long, default_value_t = 1800)]
     pub grpo_seconds: u64,
+    /// GRPO weight snapshots, evenly spaced over the run (the last at its end), among which
+    /// DIVER is chosen on `val`.
+    #[arg(long, default_value_t = 6, value_parser = clap::value_parser!(u64).range(1..))]
+    pub grpo_snapshots: u64,
     /// Closed-loop `val` episodes per scenario family for the choice.
     #[arg(long, default_value_t = 10)]
     pub val_episodes: u64,
@@ -73,6 +83,8 @@ struct Report {
     stages: Vec<Stage>,
     il: FileInfo,
     diver: FileInfo,
+    /// The val choices (`val-il` when DAgger ran, `val-grpo`): every candidate's numbers.
+    choices: Vec<choice::Choice>,
     eval_val: PathBuf,
     total_s: f64,
 }
@@ -93,7 +105,7 @@ pub(crate) struct FileInfo {
 }
 
 /// Sizes of one run of the recipe.
-struct Sizes {
+pub(crate) struct Sizes {
     cache_frames: u64,
     shard_frames: u64,
     shuffle_buffer: u64,
@@ -195,6 +207,8 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     bar.inc(1);
 
     // 3. DAgger: the IL planner drives, the expert labels; more imitation on both caches.
+    //    Whether that helped in closed loop is `val`'s to say.
+    let mut choices = Vec::new();
     if sizes.dagger_frames > 0 {
         bar.set_message("DAgger (train cache --dagger, train il)");
         let dagger_dir = out.join("cache-dagger");
@@ -216,12 +230,18 @@ pub fn run(args: RecipeArgs) -> Result<()> {
         );
         cmd.extend(["--init-weights".into(), il_weights.display().to_string()]);
         stages.push(stage(out, "il-dagger", &cmd)?);
-        il_weights = il2_dir.join("weights.safetensors");
+        bar.set_message("IL round on val (eval)");
+        let candidates = [il_weights, il2_dir.join("weights.safetensors")];
+        let (st, chosen) = choice::choose_on_val(out, "val-il", &sizes, &candidates)?;
+        stages.push(st);
+        il_weights = chosen.chosen.clone();
+        choices.push(chosen);
     }
     bar.inc(1);
     let il = copy_weights(&il_weights, &out.join("padg-il.safetensors"))?;
 
-    // 2. Closed-loop GRPO from the IL weights (and their anchors).
+    // 4. Closed-loop GRPO from the IL weights (and their anchors), snapshotted on the way;
+    //    DIVER is the snapshot with the best val driving score.
     bar.set_message("closed-loop GRPO (launch)");
     let grpo_dir = out.join("grpo");
     let launch = out.join("grpo-launch.toml");
@@ -243,34 +263,30 @@ pub fn run(args: RecipeArgs) -> Result<()> {
         "--session-dir".into(),
         grpo_dir.display().to_string(),
     ];
-    stages.push(stage(out, "grpo", &grpo_cmd)?);
-    let diver_src = latest_checkpoint(&grpo_dir.join("learner").join("checkpoints"))?;
-    let diver = copy_weights(&diver_src, &out.join("padg-diver.safetensors"))?;
+    let snapshotter = snapshots::Snapshotter::start(
+        &grpo_dir.join("learner").join("checkpoints"),
+        &out.join("grpo-snapshots"),
+        sizes.grpo / u32::try_from(args.grpo_snapshots).unwrap_or(u32::MAX),
+    )?;
+    let grpo = stage(out, "grpo", &grpo_cmd);
+    let taken = snapshotter.finish();
+    stages.push(grpo?);
+    if taken.is_empty() {
+        // Names the folder and says why (no update made).
+        latest_checkpoint(&grpo_dir.join("learner").join("checkpoints"))?;
+        bail!("the GRPO stage left no weights to snapshot");
+    }
+    bar.set_message("GRPO snapshots on val (eval)");
+    let (st, chosen) = choice::choose_on_val(out, "val-grpo", &sizes, &taken)?;
+    stages.push(st);
+    let diver = copy_weights(&chosen.chosen, &out.join("padg-diver.safetensors"))?;
+    choices.push(chosen);
     bar.inc(1);
 
-    // 3. Both on val, deterministic planner: the choice is made here, never on test.
+    // 5. Both shipped checkpoints on val, deterministic planner (test is never touched here).
     bar.set_message("eval on val");
-    let eval_json = out.join("eval-val.json");
-    let eval_cmd: Vec<String> = vec![
-        "eval".into(),
-        "--split".into(),
-        "val".into(),
-        "--checkpoint".into(),
-        il.path.display().to_string(),
-        "--checkpoint".into(),
-        diver.path.display().to_string(),
-        "--episodes".into(),
-        sizes.val_episodes.to_string(),
-        "--open-loop".into(),
-        sizes.open_loop.to_string(),
-        "--episode-timeout".into(),
-        sizes.episode_timeout.to_string(),
-        "--json".into(),
-        eval_json.display().to_string(),
-        "--md".into(),
-        out.join("eval-val.md").display().to_string(),
-    ];
-    stages.push(stage(out, "eval-val", &eval_cmd)?);
+    let (st, eval_json) = choice::eval_val(out, "eval-val", &sizes, &[&il.path, &diver.path])?;
+    stages.push(st);
     bar.inc(1);
     bar.finish_with_message("done");
 
@@ -280,6 +296,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
         stages,
         il,
         diver,
+        choices,
         eval_val: eval_json,
         total_s: started.elapsed().as_secs_f64(),
     };

@@ -1,0 +1,149 @@
+//! Choosing a checkpoint on `val`: one `diver eval --split val` of every candidate
+//! (deterministic planner, the same episodes for each), the highest closed-loop driving score
+//! wins. `test` is never looked at.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use serde_json::Value;
+
+use super::{Sizes, Stage, stage};
+
+/// One candidate's val numbers, as the recipe's JSON records them.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Scored {
+    pub checkpoint: PathBuf,
+    pub driving_score: f64,
+    pub success_rate: f64,
+    pub collision_rate: f64,
+    pub offroad_rate: f64,
+}
+
+/// What a choice stage decided.
+#[derive(Debug, serde::Serialize)]
+pub struct Choice {
+    pub stage: &'static str,
+    pub rule: &'static str,
+    pub candidates: Vec<Scored>,
+    pub chosen: PathBuf,
+}
+
+/// `diver eval --split val --checkpoint C1 --checkpoint C2 ...` into `OUT/<name>.{json,md}`.
+pub fn eval_val(
+    out: &Path,
+    name: &'static str,
+    sizes: &Sizes,
+    checkpoints: &[&Path],
+) -> Result<(Stage, PathBuf)> {
+    let json = out.join(format!("{name}.json"));
+    let mut cmd: Vec<String> = vec!["eval".into(), "--split".into(), "val".into()];
+    for c in checkpoints {
+        cmd.extend(["--checkpoint".into(), c.display().to_string()]);
+    }
+    cmd.extend([
+        "--episodes".into(),
+        sizes.val_episodes.to_string(),
+        "--open-loop".into(),
+        sizes.open_loop.to_string(),
+        "--episode-timeout".into(),
+        sizes.episode_timeout.to_string(),
+        "--json".into(),
+        json.display().to_string(),
+        "--md".into(),
+        out.join(format!("{name}.md")).display().to_string(),
+    ]);
+    Ok((stage(out, name, &cmd)?, json))
+}
+
+/// Evaluates `candidates` on val and returns the stage and the choice: the highest driving
+/// score; a tie goes to the higher success rate, then to the later candidate (more training
+/// for the same val result).
+pub fn choose_on_val(
+    out: &Path,
+    name: &'static str,
+    sizes: &Sizes,
+    candidates: &[PathBuf],
+) -> Result<(Stage, Choice)> {
+    let refs: Vec<&Path> = candidates.iter().map(PathBuf::as_path).collect();
+    let (st, json) = eval_val(out, name, sizes, &refs)?;
+    let text =
+        std::fs::read_to_string(&json).with_context(|| format!("reading {}", json.display()))?;
+    let v: Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", json.display()))?;
+    let scored = scores(&v, candidates).with_context(|| format!("in {}", json.display()))?;
+    let best = scored
+        .iter()
+        .enumerate()
+        .max_by(|(i, a), (j, b)| {
+            a.driving_score
+                .total_cmp(&b.driving_score)
+                .then(a.success_rate.total_cmp(&b.success_rate))
+                .then(i.cmp(j))
+        })
+        .map(|(_, s)| s.checkpoint.clone())
+        .context("no candidate to choose from")?;
+    tracing::info!(stage = name, chosen = %best.display(), "chosen on val");
+    Ok((
+        st,
+        Choice {
+            stage: name,
+            rule: "highest val closed-loop driving score (then success rate, then the later)",
+            candidates: scored,
+            chosen: best,
+        },
+    ))
+}
+
+/// Each candidate's row of an eval JSON (an array for several checkpoints, an object for one),
+/// found by its checkpoint path.
+fn scores(v: &Value, candidates: &[PathBuf]) -> Result<Vec<Scored>> {
+    let rows: Vec<&Value> = match v {
+        Value::Array(a) => a.iter().collect(),
+        one => vec![one],
+    };
+    candidates
+        .iter()
+        .map(|c| {
+            let want = c.display().to_string();
+            let row = rows
+                .iter()
+                .find(|r| r["checkpoint"].as_str() == Some(want.as_str()))
+                .with_context(|| format!("no row for {want}"))?;
+            let num = |k: &str| {
+                row["closed_loop"][k]
+                    .as_f64()
+                    .with_context(|| format!("row for {want} has no closed_loop.{k}"))
+            };
+            if row["closed_loop"]["episodes"].as_u64() == Some(0) {
+                bail!("{want} ran no val episode");
+            }
+            Ok(Scored {
+                checkpoint: c.clone(),
+                driving_score: num("driving_score")?,
+                success_rate: num("success_rate")?,
+                collision_rate: num("collision_rate")?,
+                offroad_rate: num("offroad_rate")?,
+            })
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn finds_each_candidates_row_by_path() {
+        let v = serde_json::json!([
+            {"checkpoint": "a", "closed_loop": {"episodes": 7, "driving_score": 0.5,
+             "success_rate": 0.4, "collision_rate": 0.1, "offroad_rate": 0.2}},
+            {"checkpoint": "b", "closed_loop": {"episodes": 7, "driving_score": 0.6,
+             "success_rate": 0.3, "collision_rate": 0.0, "offroad_rate": 0.1}},
+        ]);
+        let s = scores(&v, &["b".into(), "a".into()]).unwrap();
+        assert_eq!(s[0].driving_score, 0.6);
+        assert_eq!(s[1].success_rate, 0.4);
+        let err = scores(&v, &["c".into()]).unwrap_err();
+        assert!(err.to_string().contains("no row for c"), "{err}");
+    }
+}

@@ -1,0 +1,121 @@
+//! Snapshots of an online GRPO run's weights, taken while it runs, so that the recipe can
+//! choose among them on `val` afterwards.
+//!
+//! The learner checkpoints every few seconds and prunes all but its newest few (a checkpoint
+//! with optimiser state is megabytes), so the history the choice needs would be gone by the
+//! end. The weights alone are ~1 MB: a copy every `every` seconds keeps the trajectory of the
+//! run at negligible cost. GRPO's closed-loop score is not monotone in the update count (the
+//! shipped run's val score went 0.34 → 0.53 → 0.48 over 20 min), which is why the newest
+//! checkpoint is not simply taken.
+
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{self, RecvTimeoutError};
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+
+/// Copies the learner's newest weights (`CHECKPOINTS/<latest>/weights.safetensors`) to
+/// `snapshots/<latest>.safetensors` every `every` until [`Snapshotter::finish`], and once more
+/// at the end. Sleeps on a channel between copies: no polling of the learner's folder.
+pub struct Snapshotter {
+    stop: mpsc::Sender<()>,
+    thread: std::thread::JoinHandle<Vec<PathBuf>>,
+    checkpoints: PathBuf,
+    snapshots: PathBuf,
+}
+
+impl Snapshotter {
+    pub fn start(checkpoints: &Path, snapshots: &Path, every: Duration) -> Result<Snapshotter> {
+        std::fs::create_dir_all(snapshots)
+            .with_context(|| format!("creating {}", snapshots.display()))?;
+        let (stop, rx) = mpsc::channel::<()>();
+        let (from, to) = (checkpoints.to_path_buf(), snapshots.to_path_buf());
+        let thread = std::thread::spawn(move || {
+            let mut taken = Vec::new();
+            while let Err(RecvTimeoutError::Timeout) = rx.recv_timeout(every) {
+                take(&from, &to, &mut taken);
+            }
+            taken
+        });
+        Ok(Snapshotter {
+            stop,
+            thread,
+            checkpoints: checkpoints.to_path_buf(),
+            snapshots: snapshots.to_path_buf(),
+        })
+    }
+
+    /// Stops the timer, takes the final snapshot and returns all of them, oldest first.
+    pub fn finish(self) -> Vec<PathBuf> {
+        // A send error means the thread already ended; join reports what it took either way.
+        let _ = self.stop.send(());
+        let mut taken = self.thread.join().unwrap_or_default();
+        take(&self.checkpoints, &self.snapshots, &mut taken);
+        taken
+    }
+}
+
+/// One snapshot of the newest checkpoint, unless it is the one taken last. A checkpoint that
+/// cannot be read now (none yet, or pruned between reading `latest` and copying) is skipped
+/// with a warning: the next tick takes a newer one.
+fn take(checkpoints: &Path, snapshots: &Path, taken: &mut Vec<PathBuf>) {
+    let Ok(name) = std::fs::read_to_string(checkpoints.join("latest")) else {
+        tracing::warn!(dir = %checkpoints.display(), "no checkpoint to snapshot yet");
+        return;
+    };
+    let name = name.trim();
+    let to = snapshots.join(format!("{name}.safetensors"));
+    if taken.last() == Some(&to) {
+        return;
+    }
+    let from = checkpoints.join(name).join("weights.safetensors");
+    // Copy to a temporary name and rename, so a snapshot is never half a file.
+    let part = snapshots.join(format!("{name}.safetensors.part"));
+    match std::fs::copy(&from, &part).and_then(|_| std::fs::rename(&part, &to)) {
+        Ok(()) => {
+            tracing::info!(snapshot = %to.display(), "GRPO snapshot");
+            taken.push(to);
+        }
+        Err(e) => {
+            let _ = std::fs::remove_file(&part);
+            tracing::warn!(from = %from.display(), error = %e, "GRPO snapshot skipped");
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn checkpoint(dir: &Path, name: &str, bytes: &[u8]) {
+        std::fs::create_dir_all(dir.join(name)).unwrap();
+        std::fs::write(dir.join(name).join("weights.safetensors"), bytes).unwrap();
+        std::fs::write(dir.join("latest"), name).unwrap();
+    }
+
+    #[test]
+    fn takes_each_new_checkpoint_once_and_the_last_at_the_end() {
+        let root = tempfile::tempdir().unwrap();
+        let (ck, snaps) = (root.path().join("ck"), root.path().join("snaps"));
+        std::fs::create_dir_all(&ck).unwrap();
+        let mut taken = Vec::new();
+        take(&ck, &snaps, &mut taken); // nothing yet: skipped, no panic
+        assert!(taken.is_empty());
+        std::fs::create_dir_all(&snaps).unwrap();
+        checkpoint(&ck, "step-00000010", b"a");
+        take(&ck, &snaps, &mut taken);
+        take(&ck, &snaps, &mut taken); // unchanged: not taken twice
+        assert_eq!(taken.len(), 1);
+        // A `latest` naming a pruned folder is skipped and leaves no partial file.
+        std::fs::write(ck.join("latest"), "step-00000020").unwrap();
+        take(&ck, &snaps, &mut taken);
+        assert_eq!(taken.len(), 1);
+        assert!(!snaps.join("step-00000020.safetensors.part").exists());
+
+        let s = Snapshotter::start(&ck, &snaps, Duration::from_secs(3600)).unwrap();
+        checkpoint(&ck, "step-00000030", b"c");
+        let all = s.finish();
+        assert_eq!(all, [snaps.join("step-00000030.safetensors")]);
+        assert_eq!(std::fs::read(&all[0]).unwrap(), b"c");
+    }
+}
