@@ -13,12 +13,15 @@ use diver_perception::world::{EndReason, WorldConfig};
 
 /// Seeds per family, from the start of the `val` seed range.
 const SEEDS: u64 = 12;
-/// What the expert reached on this set (issue 12: 58 of 72, 58 of the 69 possible, 4
-/// collisions; before it, 1 of 12 merges and 3 of 12 give-ways); below it is a regression.
-/// These first seeds are harder than the split's average (0.89 over 50 seeds per family).
-const MIN_SUCCESS: f64 = 0.80;
-const MIN_SUCCESS_POSSIBLE: f64 = 0.84;
-const MAX_COLLISION: f64 = 0.06;
+/// What the expert reached on this set: 62 of 72, 62 of the 69 possible, no collision, since
+/// reactive agents give way to an ego that reaches their path first (`world/give_way.rs`),
+/// merges no longer start abreast and no synthetic episode starts within 1.5 m of another car
+/// (before: 58 of 72 with 4 collisions; before issue 12: 1 of 12 merges and 3 of 12
+/// give-ways). Below it is a regression. These first seeds are harder than the split's average
+/// (0.93 over 50 seeds per family).
+const MIN_SUCCESS: f64 = 0.85;
+const MIN_SUCCESS_POSSIBLE: f64 = 0.89;
+const MAX_COLLISION: f64 = 0.02;
 
 fn data() -> PathBuf {
     std::env::var_os("DIVER_DATA").map_or_else(

@@ -26,6 +26,20 @@ pub enum ScenarioError {
     },
 }
 
+/// No synthetic episode starts with another vehicle closer to the ego than this (m, box to
+/// box): merges were drawn with the other car 0.1–1 m beside the ego at the same speed, a
+/// collision 0.1–1.6 s in that no braking avoids (the expert's diagnosis found a third of its
+/// merging collisions there). Recorded scenes keep their logged traffic as it is.
+pub const SPAWN_CLEARANCE_M: f64 = 1.5;
+
+/// Whether a built world may start: no overlap, the ego on the road, and (synthetic families)
+/// nobody within [`SPAWN_CLEARANCE_M`].
+fn startable(w: &World, family: Family) -> bool {
+    w.colliding_agent().is_none()
+        && !w.is_off_road(&w.ego_box())
+        && (family == Family::Recorded || w.nearest_agent_gap() >= SPAWN_CLEARANCE_M)
+}
+
 /// Placement attempts per file before moving to the next file.
 const TRIES_PER_FILE: usize = 40;
 /// Files tried per build; a file that fits no placement is rare but exists (e.g. recorded
@@ -61,7 +75,7 @@ pub fn build(
         for _ in 0..TRIES_PER_FILE {
             if let Some(mut w) = try_build(&loaded, family, &mut rng, cfg, idx, seed) {
                 w.scene_name = catalog.name(idx);
-                if w.colliding_agent().is_none() && !w.is_off_road(&w.ego_box()) {
+                if startable(&w, family) {
                     if super::route_check::routes_drivable(&w) {
                         return Ok(w);
                     }
@@ -101,8 +115,7 @@ pub fn build_on_map(
         map,
     };
     (0..TRIES_PER_FILE).find_map(|_| {
-        try_build(&loaded, family, &mut rng, cfg, 0, seed)
-            .filter(|w| w.colliding_agent().is_none() && !w.is_off_road(&w.ego_box()))
+        try_build(&loaded, family, &mut rng, cfg, 0, seed).filter(|w| startable(w, family))
     })
 }
 
@@ -310,9 +323,24 @@ fn merging(
     next_id: &mut impl FnMut() -> i64,
     crossing: bool,
 ) -> Option<Placement> {
-    let (ego_lanes, ego_s, other_lanes, other_s) = conflict(map, rng, crossing)?;
+    let (ego_lanes, ego_s, other_lanes, mut other_s) = conflict(map, rng, crossing)?;
     let path = map.path_centerline(&ego_lanes)?;
     let speed = 0.7 * v;
+    if !crossing {
+        // Merging lanes often run side by side before they join: two cars the same distance
+        // from the join at the same speed drove abreast into it, a tie that nobody's braking
+        // resolved in time. The other car arrives 0.8–2 s before or after the ego instead, so
+        // one of them is clearly first and the other has to fit in behind.
+        let lead_s = rng.random_range(0.8..2.0) * speed;
+        other_s += if rng.random_bool(0.5) {
+            lead_s
+        } else {
+            -lead_s
+        };
+        if other_s < 0.0 {
+            return None;
+        }
+    }
     let ego = ego_at(&path, ego_s, speed);
     let other = Agent::reactive(
         next_id(),

@@ -301,8 +301,17 @@ pub fn leader_follower(
 }
 
 impl Agent {
-    /// Advances one world step. `others` are all other vehicles (ego included).
-    pub fn step(&mut self, map: &RoadMap, t: f64, step: i64, dt: f64, others: &[Obstacle]) {
+    /// Advances one world step. `others` are all other vehicles (ego included); a reactive
+    /// agent also gives way to `ego` where their paths meet ([`super::give_way`]).
+    pub fn step(
+        &mut self,
+        map: &RoadMap,
+        t: f64,
+        step: i64,
+        dt: f64,
+        others: &[Obstacle],
+        ego: Option<&super::give_way::Mover>,
+    ) {
         if let Behaviour::Replay { .. } = self.behaviour {
             self.set_replay_step(step);
             return;
@@ -325,8 +334,14 @@ impl Agent {
         else {
             return;
         };
-        let (lead, _) = leader_follower(path, *s, len, 0.5 * width + 0.3, others);
+        let half_width = 0.5 * width + 0.3;
+        let (lead, _) = leader_follower(path, *s, len, half_width, others);
         let mut a = idm.accel(speed, lead);
+        if let Some(g) =
+            ego.and_then(|e| super::give_way::yield_gap(path, *s, len, speed, half_width, e))
+        {
+            a = a.min(idm.accel(speed, Some(g)));
+        }
         if let Some(b) = brake.filter(|b| t >= b.at) {
             a = a.min(if speed > b.to_speed { -b.decel } else { 0.0 });
         }
@@ -348,7 +363,7 @@ impl Agent {
                     continue;
                 };
                 let pr = np.project(path.point_at(*s));
-                let (nl, nf) = leader_follower(&np, pr.s, len, 0.5 * width + 0.3, others);
+                let (nl, nf) = leader_follower(&np, pr.s, len, half_width, others);
                 let a_new = idm.accel(speed, nl);
                 // The new follower's deceleration if we cut in front of it.
                 let follower_after = nf.map_or(0.0, |(gap, vf)| idm.accel(vf, Some((gap, speed))));

@@ -5,6 +5,7 @@ pub mod agents;
 pub mod controller;
 pub mod episode;
 pub mod export;
+pub mod give_way;
 pub mod no_fault;
 pub mod trace;
 pub mod vehicle;
@@ -209,6 +210,16 @@ impl World {
             .position(|a| a.active && a.bbox().overlaps(&eb))
     }
 
+    /// Smallest box-to-box distance (m) from the ego to an active agent (∞ with none).
+    pub fn nearest_agent_gap(&self) -> f64 {
+        let eb = self.ego_box();
+        self.agents
+            .iter()
+            .filter(|a| a.active)
+            .map(|a| a.bbox().distance_to_box(&eb))
+            .fold(f64::INFINITY, f64::min)
+    }
+
     /// Route progress (m) of the current pose.
     pub fn route_progress(&self) -> f64 {
         self.route.path.project(self.ego.pose.position()).s - self.route_s0
@@ -243,11 +254,18 @@ impl World {
                 * (self.ego.steer.tan() / self.cfg.vehicle.wheelbase);
             self.stats.record_comfort(self.ego.accel, jerk, lat);
             self.step += 1;
+            let ego = give_way::Mover {
+                center: self.ego.pose.position(),
+                heading: self.ego.pose.yaw,
+                speed: self.ego.speed,
+                length: self.cfg.vehicle.length,
+                width: self.cfg.vehicle.width,
+            };
             for i in 0..self.agents.len() {
                 self.agents[i].push_history();
                 let others = self.obstacles(Some(i));
                 let map = self.map.clone();
-                self.agents[i].step(&map, self.t, self.step, dt, &others);
+                self.agents[i].step(&map, self.t, self.step, dt, &others, Some(&ego));
             }
             self.t += dt;
             self.stats.progress_m = self.stats.progress_m.max(self.route_progress());
