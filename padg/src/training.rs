@@ -1,6 +1,13 @@
 //! What the learner's matching loss needs (PADG "Matching Loss for Diverse Trajectories"):
 //! x0-predictions of the anchors noised to `t ~ U{0..train_t_max-1}`, with the noisy reference
 //! GTs as the reference branch `F_ref` (forward diffusion of both at the same `t`).
+//!
+//! Reference dropout: at `t < train_t_max` the noised reference GTs are nearly clean, so a model
+//! trained only with them learns to copy its reference into its mode, and at inference, where the
+//! anchors are the reference, it returns the anchors whatever the scene (the IL planner's first
+//! mode ended 40 m straight ahead at 1 m/s and on curving roads, issue #12). With probability
+//! `ref_dropout` a scene's reference branch is the anchors instead, the inference path, so the
+//! scene encoders must carry the plan (as classifier-free guidance drops its condition).
 
 use candle_core::{Result, Tensor};
 use rand::Rng;
@@ -24,11 +31,13 @@ pub struct MatchingOutputs {
 impl Padg {
     /// `refs`: the M reference GTs of each scene in metres `[B, M, T, 2]`, matched one-to-one
     /// with the modes by index. Noise order: `t` per scene, then `ε` of the anchors, then `ε` of
-    /// the references, all from `rng`.
+    /// the references, then (only when `ref_dropout > 0`) one uniform per scene for the dropout,
+    /// all from `rng`.
     pub fn matching_outputs(
         &self,
         ctx: &SceneContext,
         refs: &Tensor,
+        ref_dropout: f64,
         rng: &mut ChaCha8Rng,
     ) -> Result<MatchingOutputs> {
         let cfg = self.config();
@@ -54,7 +63,15 @@ impl Padg {
             x0.broadcast_mul(&sqrt_a)? + eps.broadcast_mul(&sqrt_1ma)?
         };
         let x_t = diffuse(&ctx.anchors, gaussian_noise(rng, &shape, device)?)?;
-        let noisy_ref = diffuse(&self.normalise(refs)?, gaussian_noise(rng, &shape, device)?)?;
+        let mut noisy_ref = diffuse(&self.normalise(refs)?, gaussian_noise(rng, &shape, device)?)?;
+        if ref_dropout > 0.0 {
+            let keep: Vec<f32> = (0..ctx.batch)
+                .map(|_| f32::from(u8::from(rng.random::<f64>() >= ref_dropout)))
+                .collect();
+            let keep = per_scene(keep)?;
+            let drop = keep.affine(-1.0, 1.0)?;
+            noisy_ref = (noisy_ref.broadcast_mul(&keep)? + ctx.anchors.broadcast_mul(&drop)?)?;
+        }
         let (x0, scores) = self.denoise(ctx, &x_t, &t, &ctx.anchors, Some(&noisy_ref))?;
         Ok(MatchingOutputs {
             x0: self.denormalise(&x0)?,

@@ -24,7 +24,10 @@ fn every_parameter_gets_a_nonzero_gradient() {
         .map(|v| v * 1.1 + 0.3)
         .collect();
     let refs = Tensor::from_vec(refs, (2, 6, 6, 2), &candle_core::Device::Cpu).unwrap();
-    let out = fx.model.matching_outputs(&ctx, &refs, &mut rng).unwrap();
+    let out = fx
+        .model
+        .matching_outputs(&ctx, &refs, 0.0, &mut rng)
+        .unwrap();
     // matching loss (index-matched here) + score cross-entropy towards mode 0
     let matching = (&out.x0 - &refs)
         .unwrap()

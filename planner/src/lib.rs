@@ -56,6 +56,18 @@ pub struct PlannerArgs {
     /// Truncation step the anchors are noised to.
     #[arg(long, default_value_t = 8)]
     pub trunc_step: usize,
+    /// Selection weight of the model's softmax score (see `selection::SelectionWeights`).
+    #[arg(long, default_value_t = SelectionWeights::default().model)]
+    pub select_model: f32,
+    /// Selection weight of a predicted collision.
+    #[arg(long, default_value_t = SelectionWeights::default().collision)]
+    pub select_collision: f32,
+    /// Selection weight of lane / drivable-area compliance.
+    #[arg(long, default_value_t = SelectionWeights::default().compliance)]
+    pub select_compliance: f32,
+    /// Selection weight of comfort.
+    #[arg(long, default_value_t = SelectionWeights::default().comfort)]
+    pub select_comfort: f32,
     /// Stop after this many plans (tests); default: until SIGINT/SIGTERM.
     #[arg(long)]
     pub max_frames: Option<u64>,
@@ -118,7 +130,12 @@ pub fn planner_from_args(args: &PlannerArgs) -> anyhow::Result<Planner> {
     let cfg = PlannerConfig {
         model,
         sampler,
-        weights: SelectionWeights::default(),
+        weights: SelectionWeights {
+            model: args.select_model,
+            collision: args.select_collision,
+            compliance: args.select_compliance,
+            comfort: args.select_comfort,
+        },
         limits: SelectionLimits::default(),
         seed: args.seed,
     };

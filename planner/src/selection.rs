@@ -8,7 +8,12 @@ use diver_padg::SceneInputs;
 use serde::{Deserialize, Serialize};
 
 /// Weights of the selection terms. Collision outweighs all others together (each other term
-/// lies in [0, 1]), so a colliding mode is never chosen while a free one exists.
+/// lies in [0, 1]), so a colliding mode is never chosen while a free one exists. Compliance
+/// outweighs the model's softmax score: with equal weights the IL planner's confident mode kept
+/// driving straight where the road curved (it chose a less compliant mode than its best in 38 %
+/// of its val steps, and 66 % of its val episodes ended off the road). Chosen on `val` (350
+/// episodes, issue #12): compliance 1 / 2 / 3 / 4 gave the IL checkpoint driving score
+/// 0.449 / 0.509 / 0.510 / 0.518 and the DIVER checkpoint 0.564 / 0.563 / 0.576 / 0.578.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct SelectionWeights {
     pub model: f32,
@@ -22,7 +27,7 @@ impl Default for SelectionWeights {
         Self {
             model: 1.0,
             collision: 10.0,
-            compliance: 1.0,
+            compliance: 4.0,
             comfort: 0.5,
         }
     }

@@ -8,7 +8,7 @@ use std::time::Duration;
 use diver_bus::{Bus, BusOptions, Publisher, Subscriber, TensorSpec, TensorsMut, schema, topics};
 use diver_padg::synthetic::{SyntheticSizes, synthetic_scene};
 use diver_padg::{PadgConfig, SceneInputs, build_seeded, weights_to_safetensors};
-use diver_planner::{PlannerArgs, planner_from_args, process};
+use diver_planner::{PlannerArgs, SelectionWeights, planner_from_args, process};
 
 fn options(prefix: &str) -> BusOptions {
     BusOptions {
@@ -95,6 +95,10 @@ fn bad_weights_are_rejected_while_planning_continues() {
             steps: 2,
             final_noise: false,
             trunc_step: 8,
+            select_model: SelectionWeights::default().model,
+            select_collision: SelectionWeights::default().collision,
+            select_compliance: SelectionWeights::default().compliance,
+            select_comfort: SelectionWeights::default().comfort,
             max_frames: Some(3),
         };
         let mut p = planner_from_args(&args).unwrap();

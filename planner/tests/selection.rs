@@ -86,3 +86,36 @@ fn never_colliding_when_a_free_mode_exists_random_scenes() {
     }
     assert!(checked > 20, "only {checked} mixed scenes");
 }
+
+/// The IL planner's favourite mode used to drive straight on where the road curved (issue #12):
+/// a confident mode that leaves the lane must lose to a less likely one that keeps it.
+#[test]
+fn confident_mode_leaving_the_lane_loses_to_one_in_lane() {
+    let cfg = PadgConfig::default();
+    let mut scene = synthetic_scene(&cfg, &SyntheticSizes::default(), 2);
+    scene.agents.data.fill(0.0);
+    scene.map_edges.data.fill(0.0);
+    scene.map_lanes.data.fill(0.0);
+    // one straight centreline along +x (valid points), nothing else
+    let points = scene.map_lanes.shape[1];
+    for p in 0..points {
+        let x = 60.0 * p as f32 / (points - 1).max(1) as f32 - 5.0;
+        scene.map_lanes.data[3 * p..3 * p + 3].copy_from_slice(&[x, 0.0, 1.0]);
+    }
+    let geometry = SelectionScene::new(&scene, 0.5);
+    // 1 m further left at every waypoint: off the lane (> 2 m) from the third on
+    let drifting = straight(8.0, 6.0);
+    let modes: Vec<f32> = [drifting, straight(8.0, 0.0)].concat();
+    let scores = [10.0, -5.0];
+    let (chosen, rows) = select(
+        &geometry,
+        &modes,
+        &scores,
+        &SelectionWeights::default(),
+        &SelectionLimits::default(),
+    );
+    assert!(rows[0].compliance < 0.5, "{rows:?}");
+    assert_eq!(rows[1].compliance, 1.0, "{rows:?}");
+    assert!(rows[0].model > 0.99, "{rows:?}");
+    assert_eq!(chosen, 1, "picked the mode leaving the lane: {rows:?}");
+}

@@ -65,6 +65,9 @@ pub struct LearnerConfig {
     /// reference GTs, one of which is the expert's own; the planner scores modes grown from the
     /// anchors, and picked one 6.9 m (ADE) from the GT where its best mode was 1.7 m away.
     pub imitation_inference_score_weight: f32,
+    /// Probability that a scene's reference branch in the matching loss is the anchors (the
+    /// inference path) instead of its noised reference GTs: see `diver_padg::training`.
+    pub ref_dropout: f32,
     /// The planner's stochastic sampler (must match it: σ of every step comes from here).
     pub sampler: SamplerConfig,
 }
@@ -80,6 +83,7 @@ impl Default for LearnerConfig {
             score_weight: 0.1,
             imitation_score_weight: 0.1,
             imitation_inference_score_weight: 0.0,
+            ref_dropout: 0.0,
             sampler: SamplerConfig {
                 eta: 1.0,
                 ..SamplerConfig::default()
@@ -848,7 +852,12 @@ impl Learner {
         scenes: &[ImitationScene],
     ) -> Result<(Tensor, Tensor)> {
         let (ordered, padded, n_valid, gt) = self.reference_tensors(scenes)?;
-        let out = self.model.matching_outputs(ctx, &ordered, &mut self.rng)?;
+        let out = self.model.matching_outputs(
+            ctx,
+            &ordered,
+            f64::from(self.cfg.ref_dropout),
+            &mut self.rng,
+        )?;
         let l_match = matching::matching_loss(&out.x0, &padded, &n_valid)?.loss;
         let nearest = matching::nearest_mode(&out.x0, &gt)?;
         Ok((l_match, matching::score_loss(&out.scores, &nearest)?))
