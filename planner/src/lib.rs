@@ -127,15 +127,28 @@ pub fn planner_from_args(args: &PlannerArgs) -> anyhow::Result<Planner> {
         std_floor: args.std_floor,
         final_mean: !args.final_noise,
     };
+    let weights = SelectionWeights {
+        model: args.select_model,
+        collision: args.select_collision,
+        compliance: args.select_compliance,
+        comfort: args.select_comfort,
+    };
+    let w = [
+        weights.model,
+        weights.collision,
+        weights.compliance,
+        weights.comfort,
+    ];
+    if w.iter().any(|v| !v.is_finite() || *v < 0.0) {
+        anyhow::bail!(
+            "--select-model/--select-collision/--select-compliance/--select-comfort must be \
+             finite and ≥ 0, got {w:?}"
+        );
+    }
     let cfg = PlannerConfig {
         model,
         sampler,
-        weights: SelectionWeights {
-            model: args.select_model,
-            collision: args.select_collision,
-            compliance: args.select_compliance,
-            comfort: args.select_comfort,
-        },
+        weights,
         limits: SelectionLimits::default(),
         seed: args.seed,
     };

@@ -119,3 +119,24 @@ fn confident_mode_leaving_the_lane_loses_to_one_in_lane() {
     assert!(rows[0].model > 0.99, "{rows:?}");
     assert_eq!(chosen, 1, "picked the mode leaving the lane: {rows:?}");
 }
+
+/// Selection weights come from the command line: a negative or non-finite one is refused.
+#[test]
+fn bad_selection_weights_are_refused() {
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: diver_planner::PlannerArgs,
+    }
+    for bad in [
+        "--select-compliance=-1",
+        "--select-model=NaN",
+        "--select-collision=inf",
+    ] {
+        let cli = <Cli as clap::Parser>::try_parse_from(["planner", bad]).unwrap();
+        let err = diver_planner::planner_from_args(&cli.args)
+            .err()
+            .unwrap_or_else(|| panic!("{bad} accepted"));
+        assert!(err.to_string().contains("--select-"), "{bad}: {err}");
+    }
+}

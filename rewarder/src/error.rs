@@ -18,6 +18,9 @@ pub enum Error {
     NonFinite(String),
     #[error("shape mismatch: {0}")]
     Shape(String),
+    /// A learner configuration value outside its range.
+    #[error("configuration: {0}")]
+    Config(String),
     #[error("session: {0}")]
     Session(String),
     #[error("checkpoint: {0}")]

@@ -265,6 +265,12 @@ impl Learner {
                 model_cfg.horizon
             )));
         }
+        if !(0.0..=1.0).contains(&cfg.ref_dropout) {
+            return Err(Error::Config(format!(
+                "ref_dropout is a probability in [0, 1], got {}",
+                cfg.ref_dropout
+            )));
+        }
         let s = &cfg.sampler;
         if s.stochastic() && s.actions(s.steps) == 0 {
             return Err(Error::Shape(format!(

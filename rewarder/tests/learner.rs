@@ -231,3 +231,19 @@ fn imitation_improves_the_inference_path() {
         after.min_ade
     );
 }
+
+#[test]
+fn reference_dropout_outside_zero_one_is_refused() {
+    for bad in [-0.1f32, 1.5, f32::NAN] {
+        let cfg = diver_padg::PadgConfig::default();
+        let anchors = diver_padg::Anchors::default_fan(cfg.modes, cfg.horizon, cfg.dt);
+        let lc = diver_rewarder::learner::LearnerConfig {
+            ref_dropout: bad,
+            ..Default::default()
+        };
+        let err = diver_rewarder::learner::Learner::new(cfg, anchors, lc, 1)
+            .err()
+            .unwrap_or_else(|| panic!("ref_dropout {bad} accepted"));
+        assert!(err.to_string().contains("ref_dropout"), "{err}");
+    }
+}
