@@ -8,6 +8,21 @@ use diver_planner::selection::{SelectionLimits, SelectionScene, SelectionWeights
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// `select` with the default weights and limits.
+fn select_default(
+    geometry: &SelectionScene,
+    modes: &[f32],
+    scores: &[f32],
+) -> (usize, Vec<diver_planner::ModeScore>) {
+    select(
+        geometry,
+        modes,
+        scores,
+        &SelectionWeights::default(),
+        &SelectionLimits::default(),
+    )
+}
+
 fn straight(speed: f32, lateral: f32) -> Vec<f32> {
     (1..=6)
         .flat_map(|k| [speed * 0.5 * k as f32, lateral * k as f32 / 6.0])
@@ -27,13 +42,7 @@ fn blocked_favourite_loses_to_a_free_mode() {
     let modes: Vec<f32> = [straight(8.0, 0.0), left_lane, straight(1.0, 0.0)].concat();
     // the model loves the blocked straight mode
     let scores = [10.0, -5.0, -6.0];
-    let (chosen, rows) = select(
-        &geometry,
-        &modes,
-        &scores,
-        &SelectionWeights::default(),
-        &SelectionLimits::default(),
-    );
+    let (chosen, rows) = select_default(&geometry, &modes, &scores);
     assert_eq!(rows[0].collision, 1.0, "{rows:?}");
     assert_eq!(rows[1].collision, 0.0, "{rows:?}");
     assert_ne!(chosen, 0, "picked the colliding mode: {rows:?}");
@@ -69,13 +78,7 @@ fn never_colliding_when_a_free_mode_exists_random_scenes() {
             .flat_map(|_| straight(rng.random_range(0.0..12.0), rng.random_range(-6.0..6.0)))
             .collect();
         let scores: Vec<f32> = (0..m).map(|_| rng.random_range(-10.0..10.0)).collect();
-        let (chosen, rows) = select(
-            &geometry,
-            &modes,
-            &scores,
-            &SelectionWeights::default(),
-            &SelectionLimits::default(),
-        );
+        let (chosen, rows) = select_default(&geometry, &modes, &scores);
         if rows.iter().any(|r| r.collision == 0.0) && rows.iter().any(|r| r.collision == 1.0) {
             checked += 1;
             assert_eq!(rows[chosen].collision, 0.0, "seed {seed}: {rows:?}");
@@ -107,13 +110,7 @@ fn confident_mode_leaving_the_lane_loses_to_one_in_lane() {
     let drifting = straight(8.0, 6.0);
     let modes: Vec<f32> = [drifting, straight(8.0, 0.0)].concat();
     let scores = [10.0, -5.0];
-    let (chosen, rows) = select(
-        &geometry,
-        &modes,
-        &scores,
-        &SelectionWeights::default(),
-        &SelectionLimits::default(),
-    );
+    let (chosen, rows) = select_default(&geometry, &modes, &scores);
     assert!(rows[0].compliance < 0.5, "{rows:?}");
     assert_eq!(rows[1].compliance, 1.0, "{rows:?}");
     assert!(rows[0].model > 0.99, "{rows:?}");

@@ -64,6 +64,12 @@ fn take(checkpoints: &Path, snapshots: &Path, taken: &mut Vec<PathBuf>) {
         return;
     };
     let name = name.trim();
+    // `latest` is the learner's file: a name that is not one plain folder name (empty, a path,
+    // `..`) is refused rather than followed out of the checkpoint folder.
+    if name.is_empty() || name == ".." || name.contains(['/', '\\']) {
+        tracing::warn!(dir = %checkpoints.display(), latest = name, "latest names no checkpoint folder");
+        return;
+    }
     let to = snapshots.join(format!("{name}.safetensors"));
     if taken.last() == Some(&to) {
         return;
@@ -111,6 +117,11 @@ mod tests {
         take(&ck, &snaps, &mut taken);
         assert_eq!(taken.len(), 1);
         assert!(!snaps.join("step-00000020.safetensors.part").exists());
+        // A `latest` that points out of the checkpoint folder is not followed.
+        checkpoint(root.path(), "outside", b"x");
+        std::fs::write(ck.join("latest"), "../outside").unwrap();
+        take(&ck, &snaps, &mut taken);
+        assert_eq!(taken.len(), 1);
 
         let s = Snapshotter::start(&ck, &snaps, Duration::from_secs(3600)).unwrap();
         checkpoint(&ck, "step-00000030", b"c");
