@@ -150,6 +150,48 @@ fn missing_or_malformed_checkpoint_is_a_clear_error() {
         err.contains("junk.safetensors") && err.contains("not a safetensors file"),
         "{err}"
     );
+    // Planner flags that the planner refuses name --planner-args.
+    let (_, err) = eval_fails(
+        "eval_badck",
+        &["--planner-args", "--brake-fallback fast"],
+        &shipped(),
+    );
+    assert!(err.contains("--brake-fallback"), "{err}");
+    let (_, err) = eval_fails(
+        "eval_badck",
+        &["--planner-args", "--no-such-flag"],
+        &shipped(),
+    );
+    assert!(err.contains("--planner-args"), "{err}");
+}
+
+/// `--planner-args` evaluates the same weights under other planner flags and says so in the row.
+#[test]
+fn planner_args_are_applied_and_recorded() {
+    let scratch = common::tmpdir("eval_pargs");
+    let p = scratch.path().join("off.json");
+    let out = common::diver("eval_pargs")
+        .env("DIVER_DATA", common::data_dir())
+        .args(["eval", "--split", "test", "--scenario", "car_following"])
+        .args([
+            "--episodes",
+            "1",
+            "--open-loop",
+            "0",
+            "--episode-timeout",
+            "4",
+        ])
+        .args(["--planner-args", "--brake-fallback off", "--json"])
+        .arg(&p)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v = json(&p);
+    assert_eq!(v["planner_args"], "--brake-fallback off", "{v}");
 }
 
 #[test]

@@ -190,6 +190,8 @@ fn recipe_runs_imitation_grpo_and_val_eval_at_toy_size() {
             "il",
             "cache-dagger",
             "il-dagger",
+            "cache-dagger-2",
+            "il-dagger-2",
             "val-il",
             "grpo",
             "val-grpo",
@@ -201,7 +203,50 @@ fn recipe_runs_imitation_grpo_and_val_eval_at_toy_size() {
     // chosen: the IL round or its DAgger continuation, and one of the GRPO snapshots.
     let choices = report["choices"].as_array().unwrap();
     assert_eq!(choices.len(), 2, "{report}");
-    assert_eq!(choices[0]["candidates"].as_array().unwrap().len(), 2);
+    assert_eq!(choices[0]["candidates"].as_array().unwrap().len(), 3);
+    // Reference dropout reaches every imitation stage and GRPO's learner; each DAgger round is
+    // driven by the round before it, and rounds never share episode seeds.
+    let learner: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("learner.json")).unwrap()).unwrap();
+    assert_eq!(learner["ref_dropout"], 0.5, "{learner}");
+    let command = |name: &str| -> Vec<String> {
+        report["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["name"] == name)
+            .unwrap()["command"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|a| a.as_str().unwrap().to_string())
+            .collect()
+    };
+    let flag = |cmd: &[String], f: &str| -> String {
+        cmd[cmd
+            .iter()
+            .position(|a| a == f)
+            .unwrap_or_else(|| panic!("{f} in {cmd:?}"))
+            + 1]
+        .clone()
+    };
+    for name in ["il", "il-dagger", "il-dagger-2"] {
+        assert!(flag(&command(name), "--learner-config").ends_with("learner.json"));
+    }
+    assert!(flag(&command("cache-dagger"), "--dagger").ends_with("il/weights.safetensors"));
+    assert!(
+        flag(&command("cache-dagger-2"), "--dagger").ends_with("il-dagger/weights.safetensors")
+    );
+    assert_ne!(
+        flag(&command("cache-dagger"), "--seed"),
+        flag(&command("cache-dagger-2"), "--seed")
+    );
+    assert!(
+        std::fs::read_to_string(out.join("grpo-launch.toml"))
+            .unwrap()
+            .contains("learner.json"),
+        "GRPO's learner reads the same configuration"
+    );
     let snapshots = choices[1]["candidates"].as_array().unwrap();
     assert!(!snapshots.is_empty(), "{report}");
     for c in choices {
@@ -251,4 +296,17 @@ fn recipe_runs_imitation_grpo_and_val_eval_at_toy_size() {
         .unwrap();
     assert!(!again.status.success());
     assert!(String::from_utf8_lossy(&again.stderr).contains("not empty"));
+    // Out-of-range knobs are refused before anything is written.
+    for (flag, value) in [("--ref-dropout", "1.5"), ("--dagger-fraction", "-0.1")] {
+        let fresh = scratch.path().join("refused");
+        let bad = common::diver("recipe")
+            .env("DIVER_DATA", &data)
+            .args(["train", "recipe", "--toy", &format!("{flag}={value}"), "--out"])
+            .arg(&fresh)
+            .output()
+            .unwrap();
+        assert!(!bad.status.success(), "{flag} {value} accepted");
+        assert!(String::from_utf8_lossy(&bad.stderr).contains(flag));
+        assert!(!fresh.exists(), "{flag} {value}: wrote {}", fresh.display());
+    }
 }

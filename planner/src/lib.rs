@@ -68,9 +68,42 @@ pub struct PlannerArgs {
     /// Selection weight of comfort.
     #[arg(long, default_value_t = SelectionWeights::default().comfort)]
     pub select_comfort: f32,
+    /// Decelerations (m/s², up to two, comma-separated) of the braking fallback: when the
+    /// chosen mode collides, the modes' paths are also tried braked to a stop at these rates
+    /// (`off` disables it; see `selection::select_with_fallback`). The default, the vehicle's
+    /// full braking, was chosen on `val` (issue #12).
+    #[arg(long, default_value = "8")]
+    pub brake_fallback: String,
     /// Stop after this many plans (tests); default: until SIGINT/SIGTERM.
     #[arg(long)]
     pub max_frames: Option<u64>,
+}
+
+/// `--brake-fallback`: `off`, or one or two positive finite decelerations.
+fn brake_decels(text: &str) -> anyhow::Result<[f32; 2]> {
+    let text = text.trim();
+    if text == "off" {
+        return Ok([0.0; 2]);
+    }
+    let values: Vec<f32> = text
+        .split(',')
+        .map(|v| {
+            v.trim()
+                .parse::<f32>()
+                .ok()
+                .filter(|d| d.is_finite() && *d > 0.0)
+                .with_context(|| {
+                    format!("--brake-fallback: {v:?} is not a positive deceleration (m/s²)")
+                })
+        })
+        .collect::<anyhow::Result<_>>()?;
+    match values[..] {
+        [a] => Ok([a, 0.0]),
+        [a, b] => Ok([a, b]),
+        _ => {
+            anyhow::bail!("--brake-fallback takes `off` or one or two decelerations, got {text:?}")
+        }
+    }
 }
 
 /// Builds the planner that `args` describe (config, anchors, weights).
@@ -145,11 +178,15 @@ pub fn planner_from_args(args: &PlannerArgs) -> anyhow::Result<Planner> {
              finite and ≥ 0, got {w:?}"
         );
     }
+    let limits = SelectionLimits {
+        brake_decels: brake_decels(&args.brake_fallback)?,
+        ..SelectionLimits::default()
+    };
     let cfg = PlannerConfig {
         model,
         sampler,
         weights,
-        limits: SelectionLimits::default(),
+        limits,
         seed: args.seed,
     };
     let planner = Planner::new(cfg, anchors, args.checkpoint.as_deref())?;

@@ -14,7 +14,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use thiserror::Error;
 
-use crate::selection::{ModeScore, SelectionLimits, SelectionScene, SelectionWeights, select};
+use crate::selection::{
+    ModeScore, SelectionLimits, SelectionScene, SelectionWeights, select_with_fallback,
+};
 
 #[derive(Debug, Error)]
 pub enum PlannerError {
@@ -46,8 +48,12 @@ pub struct PlanOutput {
     /// `[M]`
     pub scores: Vec<f32>,
     pub chosen: usize,
-    /// `[T, 2]`
+    /// `[T, 2]` the executed plan: mode `chosen`, or its braked copy when the chosen mode
+    /// collided and braking was safer (`brake`)
     pub trajectory: Vec<f32>,
+    /// The braking fallback, when it replaced the chosen mode (see
+    /// [`crate::selection::select_with_fallback`])
+    pub brake: Option<crate::selection::BrakeFallback>,
     /// `[M]` selection components
     pub selection: Vec<ModeScore>,
     /// `[S+1, M, T, 2]` normalised x_T … x_0
@@ -235,7 +241,7 @@ impl Planner {
             let scene_modes = modes[bi * m * per_mode..(bi + 1) * m * per_mode].to_vec();
             let scene_scores = scores[bi * m..(bi + 1) * m].to_vec();
             let geometry = SelectionScene::new(scene, self.cfg.model.dt);
-            let (chosen, selection) = select(
+            let (chosen, selection, brake) = select_with_fallback(
                 &geometry,
                 &scene_modes,
                 &scene_scores,
@@ -253,7 +259,11 @@ impl Planner {
                 scene_lp.extend_from_slice(&log_probs[base..base + m]);
             }
             out.push(PlanOutput {
-                trajectory: scene_modes[chosen * per_mode..(chosen + 1) * per_mode].to_vec(),
+                trajectory: brake.as_ref().map_or_else(
+                    || scene_modes[chosen * per_mode..(chosen + 1) * per_mode].to_vec(),
+                    |b| b.trajectory.clone(),
+                ),
+                brake,
                 modes: scene_modes,
                 scores: scene_scores,
                 chosen,

@@ -44,6 +44,9 @@ pub struct SelectionLimits {
     pub max_accel: f32,
     pub max_lat_accel: f32,
     pub max_jerk: f32,
+    /// Decelerations (m/s²) of the braking fallback: when the chosen mode collides, each mode's
+    /// path is also tried at these constant decelerations from the current speed (0 = unused).
+    pub brake_decels: [f32; 2],
 }
 
 impl Default for SelectionLimits {
@@ -54,6 +57,7 @@ impl Default for SelectionLimits {
             max_accel: 4.0,
             max_lat_accel: 4.0,
             max_jerk: 8.0,
+            brake_decels: [8.0, 0.0],
         }
     }
 }
@@ -73,6 +77,13 @@ pub struct ModeScore {
 }
 
 impl ModeScore {
+    /// The selection total of these components under `weights`.
+    pub fn weighted(&self, w: &SelectionWeights) -> f32 {
+        w.model * self.model - w.collision * self.collision
+            + w.compliance * self.compliance
+            + w.comfort * self.comfort
+    }
+
     pub fn as_row(&self) -> [f32; 5] {
         [
             self.model,
@@ -240,6 +251,111 @@ impl SelectionScene {
     }
 }
 
+/// Mode `i` of `[M, T, 2]` `modes` as points.
+fn mode_points(modes: &[f32], i: usize, horizon: usize) -> Vec<[f64; 2]> {
+    modes[i * horizon * 2..(i + 1) * horizon * 2]
+        .chunks_exact(2)
+        .map(|p| [f64::from(p[0]), f64::from(p[1])])
+        .collect()
+}
+
+/// `traj`'s path driven from `v0` (m/s) at constant deceleration `decel` (m/s²) down to a stop,
+/// never further along at a waypoint than `traj` itself: the path-speed split of classical
+/// planners (a learned path, a safe speed profile) applied to one mode.
+pub fn braked(traj: &[[f64; 2]], v0: f64, decel: f64, dt: f64) -> Vec<[f64; 2]> {
+    let points = std::iter::once(P2::new(0.0, 0.0)).chain(traj.iter().map(|p| P2::new(p[0], p[1])));
+    let Some(path) = Polyline::new(points) else {
+        // A mode that does not move: already stopped.
+        return traj.to_vec();
+    };
+    let v0 = v0.max(0.0);
+    let stop_t = if decel > 0.0 {
+        v0 / decel
+    } else {
+        f64::INFINITY
+    };
+    let mut own = 0.0;
+    let mut prev = [0.0, 0.0];
+    traj.iter()
+        .enumerate()
+        .map(|(k, p)| {
+            own += (p[0] - prev[0]).hypot(p[1] - prev[1]);
+            prev = *p;
+            let t = (k + 1) as f64 * dt;
+            let tb = t.min(stop_t);
+            let s = (v0 * tb - 0.5 * decel * tb * tb).min(own);
+            let q = path.point_at(s);
+            [q.x, q.y]
+        })
+        .collect()
+}
+
+/// A braked copy of a mode, executed instead of the chosen mode (see [`select_with_fallback`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct BrakeFallback {
+    /// The mode whose path it follows.
+    pub mode: usize,
+    pub decel: f32,
+    /// `[T, 2]` ego frame, metres
+    pub trajectory: Vec<f32>,
+    pub score: ModeScore,
+}
+
+/// [`select`], then, when the chosen mode collides, the braked copies of every mode
+/// ([`braked`] at `limits.brake_decels`) scored with the same weights: the best of them is
+/// executed if it beats the chosen mode. Why: k-means modes are spread over speeds, but after
+/// imitation with the reference branch on the inference path they bunch around the expert's
+/// speed, and a scene where every mode runs into a braking lead left selection only colliding
+/// choices (rear-end collisions were most of the IL planner's val collisions).
+pub fn select_with_fallback(
+    scene: &SelectionScene,
+    modes: &[f32],
+    scores: &[f32],
+    weights: &SelectionWeights,
+    limits: &SelectionLimits,
+) -> (usize, Vec<ModeScore>, Option<BrakeFallback>) {
+    let (chosen, rows) = select(scene, modes, scores, weights, limits);
+    let decels: Vec<f32> = limits
+        .brake_decels
+        .iter()
+        .copied()
+        .filter(|d| d.is_finite() && *d > 0.0)
+        .collect();
+    if rows.get(chosen).is_none_or(|r| r.collision == 0.0) || decels.is_empty() {
+        return (chosen, rows, None);
+    }
+    let m = rows.len();
+    let horizon = modes.len() / (2 * m.max(1));
+    let mut best: Option<BrakeFallback> = None;
+    for (i, row) in rows.iter().enumerate() {
+        let traj = mode_points(modes, i, horizon);
+        if !traj.iter().all(|p| p[0].is_finite() && p[1].is_finite()) {
+            continue;
+        }
+        for &d in &decels {
+            let b = braked(&traj, scene.ego_speed, f64::from(d), scene.dt);
+            let mut s = ModeScore {
+                model: row.model,
+                collision: scene.collision(&b, limits),
+                compliance: scene.compliance(&b, limits),
+                comfort: scene.comfort(&b, limits),
+                total: 0.0,
+            };
+            s.total = s.weighted(weights);
+            if best.as_ref().is_none_or(|f| s.total > f.score.total) {
+                best = Some(BrakeFallback {
+                    mode: i,
+                    decel: d,
+                    trajectory: b.iter().flat_map(|p| [p[0] as f32, p[1] as f32]).collect(),
+                    score: s,
+                });
+            }
+        }
+    }
+    let best = best.filter(|f| f.score.total > rows[chosen].total);
+    (chosen, rows, best)
+}
+
 /// Scores every mode (`modes`: `[M, T, 2]` metres, `scores`: `[M]` model logits) and returns the
 /// index of the best total with all components.
 pub fn select(
@@ -256,10 +372,7 @@ pub fn select(
     let z: f32 = exp.iter().sum::<f32>().max(f32::MIN_POSITIVE);
     let rows: Vec<ModeScore> = (0..scores.len())
         .map(|i| {
-            let traj: Vec<[f64; 2]> = modes[i * horizon * 2..(i + 1) * horizon * 2]
-                .chunks_exact(2)
-                .map(|p| [f64::from(p[0]), f64::from(p[1])])
-                .collect();
+            let traj = mode_points(modes, i, horizon);
             let finite = traj.iter().all(|p| p[0].is_finite() && p[1].is_finite());
             let mut s = ModeScore {
                 model: if exp[i].is_finite() { exp[i] / z } else { 0.0 },
@@ -280,9 +393,7 @@ pub fn select(
                 },
                 total: 0.0,
             };
-            s.total = weights.model * s.model - weights.collision * s.collision
-                + weights.compliance * s.compliance
-                + weights.comfort * s.comfort;
+            s.total = s.weighted(weights);
             s
         })
         .collect();

@@ -99,6 +99,7 @@ fn bad_weights_are_rejected_while_planning_continues() {
             select_collision: SelectionWeights::default().collision,
             select_compliance: SelectionWeights::default().compliance,
             select_comfort: SelectionWeights::default().comfort,
+            brake_fallback: "8".into(),
             max_frames: Some(3),
         };
         let mut p = planner_from_args(&args).unwrap();

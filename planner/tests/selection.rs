@@ -4,7 +4,7 @@
 
 use diver_padg::PadgConfig;
 use diver_padg::synthetic::{SyntheticSizes, synthetic_scene};
-use diver_planner::selection::{SelectionLimits, SelectionScene, SelectionWeights, select};
+use diver_planner::selection::{self, SelectionLimits, SelectionScene, SelectionWeights, select};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -135,5 +135,98 @@ fn bad_selection_weights_are_refused() {
             .err()
             .unwrap_or_else(|| panic!("{bad} accepted"));
         assert!(err.to_string().contains("--select-"), "{bad}: {err}");
+    }
+}
+
+/// A braked copy follows its mode's path, never gets ahead of it, and stops.
+#[test]
+fn braked_copy_keeps_the_path_and_stops() {
+    let traj: Vec<[f64; 2]> = (1..=6).map(|k| [5.0 * k as f64, 0.2 * k as f64]).collect();
+    let b = selection::braked(&traj, 10.0, 8.0, 0.5);
+    assert_eq!(b.len(), traj.len());
+    let along = |p: &[f64; 2]| p[0].hypot(p[1]);
+    let stop = 10.0 * 10.0 / (2.0 * 8.0);
+    for (k, (q, p)) in b.iter().zip(&traj).enumerate() {
+        // on the path: the mode's points lie on the line y = x / 25
+        assert!((q[1] - q[0] / 25.0).abs() < 1e-9, "{k}: {q:?}");
+        assert!(along(q) <= along(p) + 1e-9, "{k}: ahead of the mode");
+        assert!(along(q) <= stop + 1e-9, "{k}: past the stopping distance");
+    }
+    assert!((along(&b[5]) - stop).abs() < 1e-9, "{b:?}");
+    assert_eq!(b[4], b[5], "stopped by 1.25 s and stays");
+    // A mode slower than the brake is left as it is.
+    let creep: Vec<[f64; 2]> = (1..=6).map(|k| [0.1 * k as f64, 0.0]).collect();
+    let c = selection::braked(&creep, 10.0, 8.0, 0.5);
+    for (q, p) in c.iter().zip(&creep) {
+        assert!((q[0] - p[0]).abs() < 1e-9 && q[1].abs() < 1e-9);
+    }
+}
+
+/// Every mode runs into a car stopped ahead: the braking fallback executes a braked copy that
+/// is free, keeps the chosen mode's index, and is not used while the chosen mode is free.
+#[test]
+fn braking_fallback_replaces_a_colliding_choice() {
+    let cfg = PadgConfig::default();
+    let mut scene = synthetic_scene(&cfg, &SyntheticSizes::default(), 1);
+    scene.agents.data.fill(0.0);
+    scene.map_edges.data.fill(0.0);
+    scene.ego[3] = 10.0;
+    // a stopped car 14 m ahead (box from 11.75 m): 10 m/s at 8 m/s² stops in 6.25 m
+    scene.agents.data[..10].copy_from_slice(&[14.0, 0.0, 0.0, 0.0, 0.0, 4.5, 1.9, 1.0, 1.0, 7.0]);
+    let geometry = SelectionScene::new(&scene, 0.5);
+    let modes: Vec<f32> = [straight(10.0, 0.0), straight(11.0, 0.3)].concat();
+    let scores = [1.0, 0.0];
+    let limits = SelectionLimits {
+        brake_decels: [8.0, 0.0],
+        ..SelectionLimits::default()
+    };
+    let w = SelectionWeights::default();
+    let (chosen, rows, fallback) =
+        selection::select_with_fallback(&geometry, &modes, &scores, &w, &limits);
+    assert!(rows.iter().all(|r| r.collision == 1.0), "{rows:?}");
+    let f = fallback.expect("no fallback while every mode collides");
+    assert_eq!(f.score.collision, 0.0, "{f:?}");
+    assert!(f.score.total > rows[chosen].total);
+    assert_eq!(f.trajectory.len(), modes.len() / 2);
+    let traj: Vec<[f64; 2]> = f
+        .trajectory
+        .chunks_exact(2)
+        .map(|p| [f64::from(p[0]), f64::from(p[1])])
+        .collect();
+    assert_eq!(geometry.collision(&traj, &limits), 0.0);
+    // Off: the colliding choice stands.
+    let off = SelectionLimits {
+        brake_decels: [0.0, 0.0],
+        ..limits
+    };
+    let (_, _, none) = selection::select_with_fallback(&geometry, &modes, &scores, &w, &off);
+    assert!(none.is_none());
+    // A free chosen mode is kept as it is.
+    scene.agents.data.fill(0.0);
+    let free = SelectionScene::new(&scene, 0.5);
+    let (_, rows, none) = selection::select_with_fallback(&free, &modes, &scores, &w, &limits);
+    assert!(rows.iter().all(|r| r.collision == 0.0) && none.is_none());
+}
+
+/// `--brake-fallback` takes `off` or one or two positive decelerations.
+#[test]
+fn bad_brake_fallback_is_refused() {
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: diver_planner::PlannerArgs,
+    }
+    for bad in [
+        "--brake-fallback=-3",
+        "--brake-fallback=0",
+        "--brake-fallback=3,6,9",
+        "--brake-fallback=fast",
+        "--brake-fallback=NaN",
+    ] {
+        let cli = <Cli as clap::Parser>::try_parse_from(["planner", bad]).unwrap();
+        let err = diver_planner::planner_from_args(&cli.args)
+            .err()
+            .unwrap_or_else(|| panic!("{bad} accepted"));
+        assert!(err.to_string().contains("--brake-fallback"), "{bad}: {err}");
     }
 }

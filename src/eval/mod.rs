@@ -87,6 +87,11 @@ pub struct EvalArgs {
     /// Data root (holds commonroad/); else $DIVER_DATA, else ../shared/data.
     #[arg(long)]
     pub data: Option<PathBuf>,
+    /// Planner flags for every checkpoint row, as `diver planner` takes them (e.g.
+    /// `--planner-args "--brake-fallback off --select-compliance 2"`): evaluates the same
+    /// weights under another selection. Recorded in each row. Default: the planner's defaults.
+    #[arg(long, default_value = "", allow_hyphen_values = true)]
+    pub planner_args: String,
 }
 
 #[derive(Debug, Clone, clap::Subcommand)]
@@ -131,13 +136,21 @@ enum RowDriver {
 }
 
 pub(crate) fn planner_for(ck: &Path) -> anyhow::Result<diver_planner::Planner> {
+    planner_with(ck, "")
+}
+
+/// The planner of `ck` with `diver planner` flags `extra` (whitespace-separated) over the
+/// process's defaults.
+pub(crate) fn planner_with(ck: &Path, extra: &str) -> anyhow::Result<diver_planner::Planner> {
     #[derive(clap::Parser)]
     struct Cli {
         #[command(flatten)]
         args: diver_planner::PlannerArgs,
     }
     // Exactly the planner process's defaults (deterministic: η = 0, seed 0) but the checkpoint.
-    let mut cli = <Cli as clap::Parser>::try_parse_from(["planner"])?;
+    let argv = std::iter::once("planner").chain(extra.split_whitespace());
+    let mut cli = <Cli as clap::Parser>::try_parse_from(argv)
+        .map_err(|e| anyhow::anyhow!("--planner-args {extra:?}: {e}"))?;
     cli.args.checkpoint = Some(ck.to_path_buf());
     diver_planner::planner_from_args(&cli.args)
         .with_context(|| format!("checkpoint {}", ck.display()))
@@ -217,7 +230,7 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
                     let ck = Checkpoint::open(path)?;
                     println!("{}", ck.provenance_line());
                     ck.check_split(&splits, &args.split)?;
-                    let planner = planner_for(path)?;
+                    let planner = planner_with(path, &args.planner_args)?;
                     rows_to_run.push(RowDriver::Planner(Box::new(planner), ck));
                 }
             }
@@ -339,6 +352,7 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
             driver: driver.name().to_string(),
             checkpoint: ck.map(|c| c.path.display().to_string()),
             checkpoint_sha256: ck.map(|c| c.sha256.clone()),
+            planner_args: ck.map(|_| args.planner_args.clone()),
             split: if args.scenarios.is_empty() {
                 split.name.clone()
             } else {

@@ -64,6 +64,9 @@ pub struct Row {
     pub driver: String,
     pub checkpoint: Option<String>,
     pub checkpoint_sha256: Option<String>,
+    /// `--planner-args` of a planner row (empty: the planner's defaults).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub planner_args: Option<String>,
     pub split: String,
     pub episodes: usize,
     pub closed_loop: ClosedLoopReport,
@@ -152,7 +155,15 @@ pub fn open_loop(samples: &[OpenResult]) -> OpenLoopReport {
 /// the open-loop metrics.
 pub fn markdown(rows: &[Row]) -> String {
     let name = |r: &Row| match (&r.checkpoint, &r.checkpoint_sha256) {
-        (Some(c), Some(h)) => format!("{c} (`{}`)", &h[..h.len().min(12)]),
+        (Some(c), Some(h)) => {
+            let flags = r.planner_args.as_deref().unwrap_or("").trim();
+            let flags = if flags.is_empty() {
+                String::new()
+            } else {
+                format!(" `{flags}`")
+            };
+            format!("{c} (`{}`){flags}", &h[..h.len().min(12)])
+        }
         _ => r.driver.clone(),
     };
     let mut s = String::new();

@@ -5,13 +5,20 @@
 //!    recoveries) into MCAP shards on disk.
 //! 2. **IL** — `diver train il --cache DIR --kmeans-anchors`: the shards streamed through a
 //!    shuffle buffer, k-means anchors (k = M) from a seeded sample of the cache's expert
-//!    trajectories (DiffusionDrive's recipe), the matching loss against the reference GTs.
-//! 3. **DAgger** (unless `--dagger-frames 0`) — `diver train cache --dagger IL_WEIGHTS`: a
-//!    fraction of the episodes driven by the IL planner, every frame labelled by the expert for
-//!    the state the planner reached; then `diver train il --cache DIR --cache DAGGER_DIR
-//!    --init-weights IL_WEIGHTS` continues imitation on both (the IL anchors kept).
-//!    The IL checkpoint is chosen on `val` between the first round and the DAgger round
-//!    (`val-il`: DAgger is meant to help in closed loop, and `val` says whether it did).
+//!    trajectories (DiffusionDrive's recipe), the matching loss against the reference GTs, with
+//!    reference dropout (`--ref-dropout`: a scene's reference branch is the anchors, the
+//!    inference path, with that probability; written to `OUT/learner.json`, which GRPO's
+//!    learner reads too, so its L_match trains the same way).
+//! 3. **DAgger**, `--dagger-rounds` rounds (unless `--dagger-frames 0`) — `diver train cache
+//!    --dagger LATEST_WEIGHTS`: a fraction of the episodes driven by the latest IL planner, every
+//!    frame labelled by the expert for the state the planner reached; then `diver train il
+//!    --cache DIR --cache DAGGER_DIR_1 … --init-weights LATEST_WEIGHTS` continues imitation on
+//!    all caches so far (the IL anchors kept). Why with reference dropout: an imitation that
+//!    never trains the inference path cannot learn from relabelled states what it does at
+//!    inference (issue #12: a DAgger round without it made val worse, 0.41 → 0.36; with it, at
+//!    the learner's rate 5e-5, val off-road fell from 0.51 to 0.25 in one round and 0.16 in
+//!    two). The IL checkpoint is chosen on `val` among the first round and every DAgger round
+//!    (`val-il`).
 //! 4. **DIVER** — a closed-loop launch (perception on `train`, the stochastic planner and the
 //!    online GRPO learner, both starting from the chosen IL weights and their anchors) for a
 //!    fixed time; the learner's weights are snapshotted `--grpo-snapshots` times on the way
@@ -34,6 +41,9 @@ use sha2::{Digest, Sha256};
 mod choice;
 mod snapshots;
 
+/// Learning rate of the recipe's imitation stages.
+const IL_LR: f64 = 5e-5;
+
 #[derive(clap::Args)]
 pub struct RecipeArgs {
     /// Seed of every stage (expert worlds, weight init, sampling, perception).
@@ -53,12 +63,23 @@ pub struct RecipeArgs {
     /// Imitation updates.
     #[arg(long, default_value_t = 3000)]
     pub il_steps: u64,
-    /// DAgger frames (half the episodes driven by the IL planner, labelled by the expert);
-    /// 0 skips the DAgger round.
-    #[arg(long, default_value_t = 20_000)]
+    /// Probability that a training scene's reference branch is the anchors, the inference
+    /// path (`ref_dropout` of the learner configuration), in imitation and in GRPO's L_match.
+    /// 0 = the reference branch always sees the noised reference GTs.
+    #[arg(long, default_value_t = 0.5)]
+    pub ref_dropout: f64,
+    /// DAgger frames per round (`--dagger-fraction` of the episodes driven by the latest IL
+    /// planner, every frame labelled by the expert); 0 skips DAgger.
+    #[arg(long, default_value_t = 15_000)]
     pub dagger_frames: u64,
-    /// Imitation updates of the DAgger round (on the expert and DAgger caches together).
-    #[arg(long, default_value_t = 1000)]
+    /// DAgger rounds: each relabels the states the previous round's planner visits.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u64).range(1..))]
+    pub dagger_rounds: u64,
+    /// Share of the DAgger episodes the IL planner drives (the rest the expert).
+    #[arg(long, default_value_t = 0.7)]
+    pub dagger_fraction: f64,
+    /// Imitation updates of each DAgger round (on the expert and all DAgger caches so far).
+    #[arg(long, default_value_t = 2000)]
     pub dagger_steps: u64,
     /// Seconds of closed-loop GRPO.
     #[arg(long, default_value_t = 1800)]
@@ -91,7 +112,7 @@ struct Report {
 
 #[derive(Debug, serde::Serialize)]
 pub(crate) struct Stage {
-    pub(crate) name: &'static str,
+    pub(crate) name: String,
     pub(crate) command: Vec<String>,
     pub(crate) seconds: f64,
     pub(crate) log: PathBuf,
@@ -111,6 +132,8 @@ pub(crate) struct Sizes {
     shuffle_buffer: u64,
     il_steps: u64,
     dagger_frames: u64,
+    dagger_rounds: u64,
+    dagger_fraction: f64,
     dagger_steps: u64,
     il_batch: u64,
     grpo: Duration,
@@ -128,6 +151,8 @@ impl Sizes {
                 shuffle_buffer: 16,
                 il_steps: 4,
                 dagger_frames: 24,
+                dagger_rounds: 2,
+                dagger_fraction: a.dagger_fraction,
                 dagger_steps: 2,
                 il_batch: 2,
                 grpo: Duration::from_secs(12),
@@ -142,6 +167,8 @@ impl Sizes {
                 shuffle_buffer: 2000,
                 il_steps: a.il_steps,
                 dagger_frames: a.dagger_frames,
+                dagger_rounds: a.dagger_rounds,
+                dagger_fraction: a.dagger_fraction,
                 dagger_steps: a.dagger_steps,
                 il_batch: 8,
                 grpo: Duration::from_secs(a.grpo_seconds),
@@ -182,6 +209,18 @@ pub(crate) fn stage_bar(prefix: &'static str, stages: u64) -> ProgressBar {
 }
 
 pub fn run(args: RecipeArgs) -> Result<()> {
+    if !(0.0..=1.0).contains(&args.ref_dropout) {
+        bail!(
+            "--ref-dropout is a probability in [0, 1], got {}",
+            args.ref_dropout
+        );
+    }
+    if !(0.0..=1.0).contains(&args.dagger_fraction) {
+        bail!(
+            "--dagger-fraction is a share in [0, 1], got {}",
+            args.dagger_fraction
+        );
+    }
     let out = &args.out;
     fresh_out_dir(out, "recipe")?;
     let sizes = Sizes::of(&args);
@@ -189,6 +228,26 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     let started = Instant::now();
     let bar = stage_bar("recipe", 5);
     let mut stages = Vec::new();
+
+    // The learner configuration every imitation stage and GRPO's L_match share.
+    let learner_cfg = out.join("learner.json");
+    std::fs::write(
+        &learner_cfg,
+        serde_json::to_string_pretty(&serde_json::json!({ "ref_dropout": args.ref_dropout }))?,
+    )
+    .with_context(|| format!("writing {}", learner_cfg.display()))?;
+    let learner_args = vec![
+        "--learner-config".to_string(),
+        learner_cfg.display().to_string(),
+    ];
+    // Imitation at the learner's base rate 5e-5, not `train il`'s 5e-4: the reference-dropout
+    // imitation and its DAgger rounds were measured at it (a learner configuration file sets the
+    // rate; issue #12's note has the numbers).
+    let il_args: Vec<String> = learner_args
+        .iter()
+        .cloned()
+        .chain(["--lr".to_string(), IL_LR.to_string()])
+        .collect();
 
     // 1. The expert's train-split frames on disk (perturbed starts).
     bar.set_message("scene cache (train cache)");
@@ -202,36 +261,46 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     let il_dir = out.join("il");
     let mut il_cmd = il_command(&sizes, sizes.il_steps, &[&cache_dir], &il_dir, &seed);
     il_cmd.push("--kmeans-anchors".into());
+    il_cmd.extend(il_args.iter().cloned());
     stages.push(stage(out, "il", &il_cmd)?);
     let mut il_weights = il_dir.join("weights.safetensors");
     bar.inc(1);
 
-    // 3. DAgger: the IL planner drives, the expert labels; more imitation on both caches.
-    //    Whether that helped in closed loop is `val`'s to say.
+    // 3. DAgger rounds: the latest IL planner drives, the expert labels the states it reaches;
+    //    more imitation on every cache so far. Which round drives best is `val`'s to say.
     let mut choices = Vec::new();
     if sizes.dagger_frames > 0 {
-        bar.set_message("DAgger (train cache --dagger, train il)");
-        let dagger_dir = out.join("cache-dagger");
-        let cmd = cache_command(
-            &sizes,
-            &dagger_dir,
-            args.seed,
-            args.perturb,
-            Some(&il_weights),
-        );
-        stages.push(stage(out, "cache-dagger", &cmd)?);
-        let il2_dir = out.join("il-dagger");
-        let mut cmd = il_command(
-            &sizes,
-            sizes.dagger_steps,
-            &[&cache_dir, &dagger_dir],
-            &il2_dir,
-            &seed,
-        );
-        cmd.extend(["--init-weights".into(), il_weights.display().to_string()]);
-        stages.push(stage(out, "il-dagger", &cmd)?);
-        bar.set_message("IL round on val (eval)");
-        let candidates = [il_weights, il2_dir.join("weights.safetensors")];
+        let mut caches = vec![cache_dir.clone()];
+        let mut candidates = vec![il_weights.clone()];
+        for round in 1..=sizes.dagger_rounds {
+            let suffix = if round == 1 {
+                String::new()
+            } else {
+                format!("-{round}")
+            };
+            bar.set_message(format!(
+                "DAgger round {round} (train cache --dagger, train il)"
+            ));
+            let dagger_dir = out.join(format!("cache-dagger{suffix}"));
+            let latest = candidates[candidates.len() - 1].clone();
+            let cmd = cache_command(
+                &sizes,
+                &dagger_dir,
+                args.seed.wrapping_add((round - 1) * sizes.dagger_frames),
+                args.perturb,
+                Some(&latest),
+            );
+            stages.push(stage(out, &format!("cache-dagger{suffix}"), &cmd)?);
+            caches.push(dagger_dir);
+            let il2_dir = out.join(format!("il-dagger{suffix}"));
+            let cache_refs: Vec<&Path> = caches.iter().map(PathBuf::as_path).collect();
+            let mut cmd = il_command(&sizes, sizes.dagger_steps, &cache_refs, &il2_dir, &seed);
+            cmd.extend(["--init-weights".into(), latest.display().to_string()]);
+            cmd.extend(il_args.iter().cloned());
+            stages.push(stage(out, &format!("il-dagger{suffix}"), &cmd)?);
+            candidates.push(il2_dir.join("weights.safetensors"));
+        }
+        bar.set_message("IL rounds on val (eval)");
         let (st, chosen) = choice::choose_on_val(out, "val-il", &sizes, &candidates)?;
         stages.push(st);
         il_weights = chosen.chosen.clone();
@@ -251,7 +320,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
         &seed,
         &GrpoLaunch {
             by: "diver train recipe",
-            learner_args: &[],
+            learner_args: &learner_args,
             learner_restart: "on-failure",
         },
     )?;
@@ -307,7 +376,8 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     Ok(())
 }
 
-/// `diver train cache` of the recipe (DAgger with `dagger`'s weights driving half the episodes).
+/// `diver train cache` of the recipe (DAgger: `dagger`'s weights drive `dagger_fraction` of the
+/// episodes).
 fn cache_command(
     sizes: &Sizes,
     dir: &Path,
@@ -334,6 +404,7 @@ fn cache_command(
         "--seed".into(),
         // The DAgger cache's episodes are other than the expert cache's: its seed starts past
         // them (a cache of N frames uses at most N episode seeds from its own).
+        // (Round r's caller passes seed + (r − 1)·dagger_frames, so rounds never share one.)
         if dagger.is_some() {
             seed.wrapping_add(sizes.cache_frames)
         } else {
@@ -348,7 +419,7 @@ fn cache_command(
             "--dagger".into(),
             w.display().to_string(),
             "--dagger-fraction".into(),
-            "0.5".into(),
+            sizes.dagger_fraction.to_string(),
         ]);
     }
     cmd
@@ -378,7 +449,7 @@ fn il_command(sizes: &Sizes, steps: u64, caches: &[&Path], dir: &Path, seed: &st
 }
 
 /// Runs `diver ARGS` to the end with its output in `OUT/logs/NAME.log`; a failure names the log.
-pub(crate) fn stage(out: &Path, name: &'static str, args: &[String]) -> Result<Stage> {
+pub(crate) fn stage(out: &Path, name: &str, args: &[String]) -> Result<Stage> {
     let exe = crate::self_exe::diver_exe()?;
     let log = out.join("logs").join(format!("{name}.log"));
     let file =
@@ -398,7 +469,7 @@ pub(crate) fn stage(out: &Path, name: &'static str, args: &[String]) -> Result<S
         );
     }
     Ok(Stage {
-        name,
+        name: name.to_string(),
         command: std::iter::once("diver".to_string())
             .chain(args.iter().cloned())
             .collect(),
