@@ -301,7 +301,13 @@ fn recipe_runs_imitation_grpo_and_val_eval_at_toy_size() {
         let fresh = scratch.path().join("refused");
         let bad = common::diver("recipe")
             .env("DIVER_DATA", &data)
-            .args(["train", "recipe", "--toy", &format!("{flag}={value}"), "--out"])
+            .args([
+                "train",
+                "recipe",
+                "--toy",
+                &format!("{flag}={value}"),
+                "--out",
+            ])
             .arg(&fresh)
             .output()
             .unwrap();

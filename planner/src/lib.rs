@@ -74,9 +74,24 @@ pub struct PlannerArgs {
     /// full braking, was chosen on `val` (issue #12).
     #[arg(long, default_value = "8")]
     pub brake_fallback: String,
+    /// How selection predicts the agents over the horizon: at constant velocity, or braking as
+    /// their `agent_hist` shows (see `SelectionLimits::predict_braking`). Constant velocity
+    /// stays the default: on `val` braking helped the shipped IL (0.601 → 0.619) but not the
+    /// shipped DIVER (0.681 → 0.676), issue #12.
+    #[arg(long, value_enum, default_value_t = AgentPrediction::ConstantVelocity)]
+    pub agent_prediction: AgentPrediction,
     /// Stop after this many plans (tests); default: until SIGINT/SIGTERM.
     #[arg(long)]
     pub max_frames: Option<u64>,
+}
+
+/// `--agent-prediction`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum AgentPrediction {
+    /// Constant velocity (SparseDrive's collision check).
+    ConstantVelocity,
+    /// Constant velocity, but a decelerating history keeps decelerating to a stop.
+    Braking,
 }
 
 /// `--brake-fallback`: `off`, or one or two positive finite decelerations.
@@ -180,6 +195,7 @@ pub fn planner_from_args(args: &PlannerArgs) -> anyhow::Result<Planner> {
     }
     let limits = SelectionLimits {
         brake_decels: brake_decels(&args.brake_fallback)?,
+        predict_braking: args.agent_prediction == AgentPrediction::Braking,
         ..SelectionLimits::default()
     };
     let cfg = PlannerConfig {

@@ -47,6 +47,11 @@ pub struct SelectionLimits {
     /// Decelerations (m/s²) of the braking fallback: when the chosen mode collides, each mode's
     /// path is also tried at these constant decelerations from the current speed (0 = unused).
     pub brake_decels: [f32; 2],
+    /// Predict each agent's along-track motion with the deceleration its `agent_hist` shows
+    /// (down to a stop), not only at constant velocity: a lead that brakes hard is seen braking.
+    pub predict_braking: bool,
+    /// Seconds between `agent_hist` samples (perception's world step, 0.1 s).
+    pub agent_hist_dt: f32,
 }
 
 impl Default for SelectionLimits {
@@ -58,6 +63,8 @@ impl Default for SelectionLimits {
             max_lat_accel: 4.0,
             max_jerk: 8.0,
             brake_decels: [8.0, 0.0],
+            predict_braking: false,
+            agent_hist_dt: 0.1,
         }
     }
 }
@@ -97,8 +104,9 @@ impl ModeScore {
 
 /// A scene's agents and map as geometry, built once per frame.
 pub struct SelectionScene {
-    /// (box at t = 0, velocity) of each valid agent
-    agents: Vec<(OrientedBox, [f64; 2])>,
+    /// (box at t = 0, velocity, along-track speed change per history step: last step's
+    /// displacement minus the first's, divided by the steps between them) of each valid agent
+    agents: Vec<(OrientedBox, [f64; 2], f64)>,
     lanes: Vec<Polyline>,
     edges: Vec<Polyline>,
     ego_length: f64,
@@ -122,19 +130,26 @@ fn polylines(data: &[f32], points: usize) -> Vec<Polyline> {
 
 impl SelectionScene {
     pub fn new(scene: &SceneInputs, dt: f32) -> Self {
+        let hist = scene.agent_hist.shape.get(1).copied().unwrap_or(0);
         let agents = scene
             .agents
             .data
             .chunks_exact(10)
-            .filter(|a| a[8] > 0.5 && a.iter().all(|v| v.is_finite()))
-            .map(|a| {
+            .enumerate()
+            .filter(|(_, a)| a[8] > 0.5 && a.iter().all(|v| v.is_finite()))
+            .map(|(i, a)| {
                 let b = OrientedBox::new(
                     P2::new(f64::from(a[0]), f64::from(a[1])),
                     f64::from(a[2]),
                     f64::from(a[5]),
                     f64::from(a[6]),
                 );
-                (b, [f64::from(a[3]), f64::from(a[4])])
+                let dv = scene
+                    .agent_hist
+                    .data
+                    .get(i * hist * 3..(i + 1) * hist * 3)
+                    .map_or(0.0, history_speed_change);
+                (b, [f64::from(a[3]), f64::from(a[4])], dv)
             })
             .collect();
         let points = scene.map_lanes.shape.get(1).copied().unwrap_or(1);
@@ -178,9 +193,10 @@ impl SelectionScene {
                 self.ego_length,
                 self.ego_width,
             );
-            for (b, v) in &self.agents {
+            for (b, v, dv) in &self.agents {
+                let f = along_track_factor(*v, *dv, t, limits);
                 let moved = OrientedBox::new(
-                    P2::new(b.center.x + v[0] * t, b.center.y + v[1] * t),
+                    P2::new(b.center.x + v[0] * f, b.center.y + v[1] * f),
                     b.yaw,
                     b.length,
                     b.width,
@@ -249,6 +265,38 @@ impl SelectionScene {
         }
         (1.0 / (1.0 + excess)) as f32
     }
+}
+
+/// Along-track speed change (m per history step, per step) over an agent's `[H, 3]` history:
+/// the last step's displacement minus the first's, over the steps between them; 0 with fewer
+/// than three samples or non-finite values. The history is exact (detections add noise only to
+/// the current box and velocity), so two differences are enough.
+fn history_speed_change(h: &[f32]) -> f64 {
+    let n = h.len() / 3;
+    if n < 3 || h.iter().any(|v| !v.is_finite()) {
+        return 0.0;
+    }
+    let step = |k: usize| {
+        let (a, b) = (&h[3 * k..3 * k + 2], &h[3 * (k + 1)..3 * (k + 1) + 2]);
+        f64::from(b[0] - a[0]).hypot(f64::from(b[1] - a[1]))
+    };
+    (step(n - 2) - step(0)) / (n - 2) as f64
+}
+
+/// How far along its velocity an agent is after `t` seconds, in units of `t` (`v · factor` is
+/// its displacement): `t` at constant velocity; with `predict_braking` and a decelerating history,
+/// `t + a·t²/(2v)` up to its stop.
+fn along_track_factor(v: [f64; 2], dv: f64, t: f64, limits: &SelectionLimits) -> f64 {
+    let speed = v[0].hypot(v[1]);
+    let dt = f64::from(limits.agent_hist_dt);
+    if !limits.predict_braking || speed < 0.1 || dv >= 0.0 || dt <= 0.0 {
+        return t;
+    }
+    // m/s² from m per step per step; a braking car stays above −10 m/s².
+    let a = (dv / (dt * dt)).max(-10.0);
+    let stop = speed / -a;
+    let tt = t.min(stop);
+    (speed * tt + 0.5 * a * tt * tt) / speed
 }
 
 /// Mode `i` of `[M, T, 2]` `modes` as points.

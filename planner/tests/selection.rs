@@ -230,3 +230,36 @@ fn bad_brake_fallback_is_refused() {
         assert!(err.to_string().contains("--brake-fallback"), "{bad}: {err}");
     }
 }
+
+/// A lead whose history shows it braking at 8 m/s² stops 21 m ahead: a mode at 8 m/s runs
+/// into it. At constant velocity the lead drives away and the check sees nothing.
+#[test]
+fn braking_prediction_sees_a_lead_that_brakes() {
+    let cfg = PadgConfig::default();
+    let mut scene = synthetic_scene(&cfg, &SyntheticSizes::default(), 1);
+    scene.agents.data.fill(0.0);
+    scene.agent_hist.data.fill(0.0);
+    scene.ego[3] = 8.0;
+    scene.agents.data[..10].copy_from_slice(&[15.0, 0.0, 0.0, 10.0, 0.0, 4.5, 1.9, 1.0, 1.0, 7.0]);
+    let h = scene.agent_hist.shape[1];
+    assert!(h >= 3, "history of {h}");
+    // x(t) = 15 + 10 t − 4 t² at t = −0.1·(h − j), oldest first
+    for j in 0..h {
+        let t = -0.1 * (h - j) as f32;
+        let x = 15.0 + 10.0 * t - 4.0 * t * t;
+        scene.agent_hist.data[3 * j..3 * j + 3].copy_from_slice(&[x, 0.0, 0.0]);
+    }
+    let geometry = SelectionScene::new(&scene, 0.5);
+    let mode: Vec<[f64; 2]> = (1..=6).map(|k| [4.0 * k as f64, 0.0]).collect();
+    let cv = SelectionLimits::default();
+    assert!(!cv.predict_braking, "constant velocity is the default");
+    assert_eq!(geometry.collision(&mode, &cv), 0.0);
+    let braking = SelectionLimits {
+        predict_braking: true,
+        ..cv
+    };
+    assert_eq!(geometry.collision(&mode, &braking), 1.0);
+    // Creeping at 1 m/s stays clear of the stopped lead either way.
+    let creep: Vec<[f64; 2]> = (1..=6).map(|k| [0.5 * k as f64, 0.0]).collect();
+    assert_eq!(geometry.collision(&creep, &braking), 0.0);
+}
