@@ -117,25 +117,33 @@ fn confident_mode_leaving_the_lane_loses_to_one_in_lane() {
     assert_eq!(chosen, 1, "picked the mode leaving the lane: {rows:?}");
 }
 
-/// Selection weights come from the command line: a negative or non-finite one is refused.
-#[test]
-fn bad_selection_weights_are_refused() {
+/// Each of `flags` makes `planner_from_args` fail with an error that names `names`.
+fn assert_refused(flags: &[&str], names: &str) {
     #[derive(clap::Parser)]
     struct Cli {
         #[command(flatten)]
         args: diver_planner::PlannerArgs,
     }
-    for bad in [
-        "--select-compliance=-1",
-        "--select-model=NaN",
-        "--select-collision=inf",
-    ] {
+    for bad in flags {
         let cli = <Cli as clap::Parser>::try_parse_from(["planner", bad]).unwrap();
         let err = diver_planner::planner_from_args(&cli.args)
             .err()
             .unwrap_or_else(|| panic!("{bad} accepted"));
-        assert!(err.to_string().contains("--select-"), "{bad}: {err}");
+        assert!(err.to_string().contains(names), "{bad}: {err}");
     }
+}
+
+/// Selection weights come from the command line: a negative or non-finite one is refused.
+#[test]
+fn bad_selection_weights_are_refused() {
+    assert_refused(
+        &[
+            "--select-compliance=-1",
+            "--select-model=NaN",
+            "--select-collision=inf",
+        ],
+        "--select-",
+    );
 }
 
 /// A braked copy follows its mode's path, never gets ahead of it, and stops.
@@ -211,24 +219,16 @@ fn braking_fallback_replaces_a_colliding_choice() {
 /// `--brake-fallback` takes `off` or one or two positive decelerations.
 #[test]
 fn bad_brake_fallback_is_refused() {
-    #[derive(clap::Parser)]
-    struct Cli {
-        #[command(flatten)]
-        args: diver_planner::PlannerArgs,
-    }
-    for bad in [
-        "--brake-fallback=-3",
-        "--brake-fallback=0",
-        "--brake-fallback=3,6,9",
-        "--brake-fallback=fast",
-        "--brake-fallback=NaN",
-    ] {
-        let cli = <Cli as clap::Parser>::try_parse_from(["planner", bad]).unwrap();
-        let err = diver_planner::planner_from_args(&cli.args)
-            .err()
-            .unwrap_or_else(|| panic!("{bad} accepted"));
-        assert!(err.to_string().contains("--brake-fallback"), "{bad}: {err}");
-    }
+    assert_refused(
+        &[
+            "--brake-fallback=-3",
+            "--brake-fallback=0",
+            "--brake-fallback=3,6,9",
+            "--brake-fallback=fast",
+            "--brake-fallback=NaN",
+        ],
+        "--brake-fallback",
+    );
 }
 
 /// A lead whose history shows it braking at 8 m/s² stops 21 m ahead: a mode at 8 m/s runs

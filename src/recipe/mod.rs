@@ -286,9 +286,9 @@ pub fn run(args: RecipeArgs) -> Result<()> {
             let cmd = cache_command(
                 &sizes,
                 &dagger_dir,
-                args.seed.wrapping_add((round - 1) * sizes.dagger_frames),
+                args.seed,
                 args.perturb,
-                Some(&latest),
+                Some((&latest, round)),
             );
             stages.push(stage(out, &format!("cache-dagger{suffix}"), &cmd)?);
             caches.push(dagger_dir);
@@ -376,14 +376,14 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     Ok(())
 }
 
-/// `diver train cache` of the recipe (DAgger: `dagger`'s weights drive `dagger_fraction` of the
-/// episodes).
+/// `diver train cache` of the recipe (DAgger round `r` of `dagger = (weights, r)`: the weights
+/// drive `dagger_fraction` of the episodes).
 fn cache_command(
     sizes: &Sizes,
     dir: &Path,
     seed: u64,
     perturb: f64,
-    dagger: Option<&Path>,
+    dagger: Option<(&Path, u64)>,
 ) -> Vec<String> {
     let frames = if dagger.is_some() {
         sizes.dagger_frames
@@ -402,19 +402,19 @@ fn cache_command(
         "--perturb".into(),
         perturb.to_string(),
         "--seed".into(),
-        // The DAgger cache's episodes are other than the expert cache's: its seed starts past
-        // them (a cache of N frames uses at most N episode seeds from its own).
-        // (Round r's caller passes seed + (r − 1)·dagger_frames, so rounds never share one.)
-        if dagger.is_some() {
-            seed.wrapping_add(sizes.cache_frames)
-        } else {
-            seed
+        // A cache of N frames uses at most N episode seeds from its own, so DAgger round r
+        // starts past the expert cache and the r − 1 rounds before it: no shared episodes.
+        match dagger {
+            Some((_, round)) => seed
+                .wrapping_add(sizes.cache_frames)
+                .wrapping_add(round.saturating_sub(1).wrapping_mul(sizes.dagger_frames)),
+            None => seed,
         }
         .to_string(),
         "--out".into(),
         dir.display().to_string(),
     ];
-    if let Some(w) = dagger {
+    if let Some((w, _)) = dagger {
         cmd.extend([
             "--dagger".into(),
             w.display().to_string(),
