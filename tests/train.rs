@@ -23,6 +23,7 @@ fn imitation_from_in_process_expert_worlds_writes_loadable_weights() {
                 "--batch",
                 "4",
                 "--kmeans-anchors",
+                "--per-command-anchors",
             ])
             .arg("--out")
             .arg(dir.join("il")),
@@ -38,6 +39,10 @@ fn imitation_from_in_process_expert_worlds_writes_loadable_weights() {
     assert_eq!(stored.as_ref(), Some(&anchors));
     let fan = diver_padg::Anchors::default_fan(anchors.modes(), anchors.horizon(), 0.5);
     assert_ne!(anchors, fan, "k-means, not the hand-made fan");
+    assert!(
+        anchors.per_command(),
+        "one set per navigation command: {anchors:?}"
+    );
 
     // The planner accepts them as its starting checkpoint.
     let plan = common::diver("train_il")

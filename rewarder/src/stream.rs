@@ -137,14 +137,15 @@ pub fn validation(cache: &SceneCache, n: usize) -> anyhow::Result<(Vec<Imitation
     Ok((val, used))
 }
 
-/// Expert GTs of a seeded sample of the training scenes (for k-means anchors): whole shards in
-/// a seeded order until `n` GTs are read, the validation frames left out.
+/// Expert GTs, with their navigation commands, of a seeded sample of the training scenes (for
+/// k-means anchors): whole shards in a seeded order until `n` GTs are read, the validation
+/// frames left out.
 pub fn anchor_sample(
     cache: &SceneCache,
     n: usize,
     val_frames: usize,
     rng: &mut ChaCha8Rng,
-) -> anyhow::Result<Vec<Vec<f32>>> {
+) -> anyhow::Result<Vec<(Vec<f32>, i32)>> {
     let mut order: Vec<usize> = (0..cache.shards.len()).collect();
     order.shuffle(rng);
     let last = cache.shards.len().saturating_sub(1);
@@ -156,11 +157,14 @@ pub fn anchor_sample(
                 break 'shards;
             }
             let f = f?;
-            let gt = f
-                .view(true)
-                .and_then(|v| Ok(v.f32(diver_bus::schema::scene::GT.name)?.data.to_vec()));
-            if let Ok(gt) = gt {
-                out.push(gt);
+            // A frame without a GT or a command is left out of the sample.
+            let sample = f.view(true).ok().and_then(|v| {
+                let gt = v.f32(diver_bus::schema::scene::GT.name).ok()?.data.to_vec();
+                let command = v.i32(diver_bus::schema::scene::COMMAND.name).ok()?;
+                Some((gt, *command.data.first()?))
+            });
+            if let Some(sample) = sample {
+                out.push(sample);
             }
         }
     }

@@ -76,6 +76,14 @@ pub struct TrainIlArgs {
     /// the weights' metadata. Ignored when `--anchors` names a file.
     #[arg(long)]
     pub kmeans_anchors: bool,
+    /// With `--kmeans-anchors`: one anchor set per navigation command (left, straight,
+    /// right), each clustered from the GTs of its command's scenes. The global set of the
+    /// shipped IL is six nearly straight lines at different speeds, so at junctions the model
+    /// has no turning anchor to denoise from; per-command sets did not help on `val` though
+    /// (issue #12: the recipe's IL + 2 DAgger rounds 0.578 against 0.601, give-way off-road
+    /// 0.74 against 0.72), so the recipe keeps the global set.
+    #[arg(long, requires = "kmeans_anchors")]
+    pub per_command_anchors: bool,
     #[command(flatten)]
     pub model: ModelArgs,
     /// Set by the binary: written into the weights files' metadata.
@@ -232,8 +240,12 @@ pub fn train_il_on(
     let val: Vec<ImitationScene> = scenes.drain(..n_val).collect();
     let n_train = scenes.len();
     // Taken only when k-means anchors are asked for (the held-out scenes are not used).
-    let trajectories: Vec<Vec<f32>> = if args.kmeans_anchors && args.model.anchors.is_none() {
-        scenes.iter().map(|(s, _)| s.gt.data.clone()).collect()
+    let trajectories: Vec<(Vec<f32>, i32)> = if args.kmeans_anchors && args.model.anchors.is_none()
+    {
+        scenes
+            .iter()
+            .map(|(s, _)| (s.gt.data.clone(), s.command))
+            .collect()
     } else {
         Vec::new()
     };
@@ -284,7 +296,7 @@ fn run_il(
     args: &TrainIlArgs,
     val: Vec<ImitationScene>,
     n_train: usize,
-    anchor_gts: impl FnOnce() -> anyhow::Result<Vec<Vec<f32>>>,
+    anchor_gts: impl FnOnce() -> anyhow::Result<Vec<(Vec<f32>, i32)>>,
     batches: &mut dyn crate::stream::Batches,
     rng: &mut ChaCha8Rng,
 ) -> anyhow::Result<TrainSummary> {
@@ -300,10 +312,10 @@ fn run_il(
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     if args.kmeans_anchors && args.model.anchors.is_none() {
-        let trajectories = anchor_gts()?;
+        let (trajectories, commands): (Vec<Vec<f32>>, Vec<i32>) = anchor_gts()?.into_iter().unzip();
         setup.anchors = diver_padg::train_anchors(
             &trajectories,
-            None,
+            args.per_command_anchors.then_some(commands.as_slice()),
             setup.padg.modes,
             setup.padg.horizon,
             args.model.seed,
