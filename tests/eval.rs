@@ -254,7 +254,18 @@ fn eval_json_is_byte_identical_for_one_and_two_workers() {
         assert!(ol["l2_m"][k].as_f64().unwrap() >= 0.0);
         assert!(ol["collision_pct"][k].as_f64().unwrap() >= 0.0);
     }
-    assert!((0.0..=1.0).contains(&ol["mode_feasibility"].as_f64().unwrap()));
+    let share = |k: &str| ol[k].as_f64().unwrap_or(f64::NAN);
+    let (feasible, on_road, free) = (
+        share("mode_feasibility"),
+        share("mode_on_road"),
+        share("mode_collision_free"),
+    );
+    for p in [feasible, on_road, free] {
+        assert!((0.0..=1.0).contains(&p), "{ol}");
+    }
+    // Feasible = on road and collision-free: at most either part, at least their overlap.
+    assert!(feasible <= on_road.min(free) + 1e-12, "{ol}");
+    assert!(feasible >= on_road + free - 1.0 - 1e-12, "{ol}");
 }
 
 /// A 2-lane straight road (lanelets without adjacency) with a car pseudo-ego, a car that

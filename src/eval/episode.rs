@@ -130,7 +130,10 @@ pub struct OpenResult {
     pub l2: [f64; 3],
     pub collision: [f64; 3],
     pub div: DivReport,
+    /// Modes on the drivable area and collision-free; on the drivable area; collision-free.
     pub feasible_modes: usize,
+    pub on_road_modes: usize,
+    pub collision_free_modes: usize,
     pub modes: usize,
 }
 
@@ -369,23 +372,27 @@ pub fn open_loop(setup: &Setup, driver: Driver, job: Job) -> anyhow::Result<Open
     let at = [1.0, 2.0, 3.0].map(|s| step_at(s, dt, t));
     let l2 = at.map(|i| l2_at(&chosen, &gt, i));
     let collision = at.map(|i| collision_rate_at(&per, i));
-    let feasible_modes = modes
+    // Both parts of feasibility per mode, so a report can say which one a checkpoint loses.
+    let parts: Vec<(bool, bool)> = modes
         .iter()
-        .filter(|m| {
+        .map(|m| {
             let free = !collisions_per_step(m, &agents).iter().any(|c| *c);
             let on_road = ego_boxes(m).iter().all(|b| {
                 let c = pose.to_world(b.center);
                 let wb = OrientedBox::new(c, pose.yaw + b.yaw, b.length, b.width);
                 !world.is_off_road(&wb)
             });
-            free && on_road
+            (on_road, free)
         })
-        .count();
+        .collect();
+    let count = |f: fn(&(bool, bool)) -> bool| parts.iter().filter(|p| f(p)).count();
     Ok(OpenResult {
         l2,
         collision,
         div: div_report(&modes, dt),
-        feasible_modes,
+        feasible_modes: count(|(on_road, free)| *on_road && *free),
+        on_road_modes: count(|(on_road, _)| *on_road),
+        collision_free_modes: count(|(_, free)| *free),
         modes: modes.len(),
     })
 }

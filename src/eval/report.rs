@@ -56,6 +56,10 @@ pub struct OpenLoopReport {
     /// Share of all modes (over all samples) on the drivable area and collision-free over the
     /// whole horizon.
     pub mode_feasibility: f64,
+    /// Its two parts: the share of modes whose ego boxes all stay on the drivable area, and the
+    /// share that hit no recorded agent.
+    pub mode_on_road: f64,
+    pub mode_collision_free: f64,
 }
 
 /// One row of the table: one checkpoint (or the expert) on one split.
@@ -137,17 +141,22 @@ pub fn open_loop(samples: &[OpenResult]) -> OpenLoopReport {
     };
     div.avg = Some(mean(&|s| s.div.mean));
     let modes: usize = samples.iter().map(|s| s.modes).sum();
-    let feasible: usize = samples.iter().map(|s| s.feasible_modes).sum();
+    let share = |f: fn(&OpenResult) -> usize| {
+        let k: usize = samples.iter().map(f).sum();
+        if modes == 0 {
+            0.0
+        } else {
+            k as f64 / modes as f64
+        }
+    };
     OpenLoopReport {
         samples: n,
         div,
         collision_pct: at(&|s, i| s.collision[i], 100.0),
         l2_m: at(&|s, i| s.l2[i], 1.0),
-        mode_feasibility: if modes == 0 {
-            0.0
-        } else {
-            feasible as f64 / modes as f64
-        },
+        mode_feasibility: share(|s| s.feasible_modes),
+        mode_on_road: share(|s| s.on_road_modes),
+        mode_collision_free: share(|s| s.collision_free_modes),
     }
 }
 
@@ -212,12 +221,12 @@ pub fn markdown(rows: &[Row]) -> String {
         s.push('\n');
     }
     s.push_str("\nOpen loop (recorded scenes at t0, the pseudo-ego's log as GT):\n\n");
-    s.push_str("| driver | samples | L2 1s/2s/3s (m) | collision 1s/2s/3s (%) | Div 1s/2s/3s | Div avg | mode feasibility |\n");
+    s.push_str("| driver | samples | L2 1s/2s/3s (m) | collision 1s/2s/3s (%) | Div 1s/2s/3s | Div avg | mode feasibility (on road / collision-free) |\n");
     s.push_str("|---|---|---|---|---|---|---|\n");
     for r in rows {
         let o = &r.open_loop;
         s.push_str(&format!(
-            "| {} | {} | {:.2} / {:.2} / {:.2} | {:.2} / {:.2} / {:.2} | {:.3} / {:.3} / {:.3} | {:.3} | {:.3} |\n",
+            "| {} | {} | {:.2} / {:.2} / {:.2} | {:.2} / {:.2} / {:.2} | {:.3} / {:.3} / {:.3} | {:.3} | {:.3} ({:.3} / {:.3}) |\n",
             name(r),
             o.samples,
             o.l2_m.s1,
@@ -230,7 +239,9 @@ pub fn markdown(rows: &[Row]) -> String {
             o.div.s2,
             o.div.s3,
             o.div.avg.unwrap_or(0.0),
-            o.mode_feasibility
+            o.mode_feasibility,
+            o.mode_on_road,
+            o.mode_collision_free
         ));
     }
     let failed: Vec<&String> = rows.iter().flat_map(|r| &r.failed).collect();

@@ -3,7 +3,16 @@
 //!
 //! Every term is on a unit scale before it is weighted (issue #12): r_div ∈ [0, 1] and
 //! r_TC ∈ [−1, 0] are the metre-valued terms normalised by trajectory magnitude as the paper's
-//! Div^(t) is (see `diversity`), r_safe ∈ [−1, 0], r_LK ∈ {0, 1}, r_PDMS ∈ [0, 1]. We normalise
+//! Div^(t) is (see `diversity`), r_safe ∈ [−1, 0], r_LK ∈ {0, 1}, r_PDMS ∈ [0, 1], and the
+//! optional drivable-area term r_DAC ∈ {0, 1} (PDMS's DAC alone: every ego box inside the road,
+//! which is what `diver eval`'s mode feasibility asks of a mode; r_LK only asks the waypoints to
+//! stay within τ_LK of a centerline, so a mode that changes lanes is punished like one that
+//! leaves the road, and PDMS multiplies DAC with progress, which pulls every mode to the
+//! fastest). Likewise the optional r_NC ∈ {0, 1} (PDMS's NC alone: no ego box overlaps an
+//! agent box, agents at constant velocity): r_safe measures from the waypoint, the ego's
+//! centre, so with d_thresh = 1 m a 4.5 m long ego box already overlaps the car it is scored
+//! safe against, and `diver eval`'s collision checks boxes. Neither is a column of the
+//! `rewards` tensor (the PDMS components are not either); they enter `total`. We normalise
 //! instead of standardising each term within its group: GRPO already standardises the total,
 //! and a per-term z-score would blow a near-constant term (one mode of six leaving its lane) up
 //! to the same weight as a term that really varies, so λ would stop meaning anything.
@@ -31,6 +40,10 @@ pub struct RewardConfig {
     pub lambda_tc: f32,
     pub lambda_lk: f32,
     pub lambda_pdms: f32,
+    /// Weight of r_DAC, the drivable-area compliance of the ego boxes (0: off, the paper's).
+    pub lambda_dac: f32,
+    /// Weight of r_NC, no ego-box collision with a (constant-velocity) agent box (0: off).
+    pub lambda_nc: f32,
     /// Safety margin `d_thresh` (m) of r_safe.
     pub d_thresh: f32,
     /// Lane-keeping distance threshold τ_LK (m).
@@ -53,6 +66,8 @@ impl Default for RewardConfig {
             lambda_tc: 0.1,
             lambda_lk: 0.1,
             lambda_pdms: 0.0,
+            lambda_dac: 0.0,
+            lambda_nc: 0.0,
             d_thresh: 1.0,
             tau_lk: 0.5,
             delta_lk: 4,
@@ -129,7 +144,9 @@ pub fn score_modes(
                 + cfg.lambda_safe * safe
                 + cfg.lambda_tc * tc
                 + cfg.lambda_lk * lk
-                + cfg.lambda_pdms * pdms;
+                + cfg.lambda_pdms * pdms
+                + cfg.lambda_dac * pdms_components.dac
+                + cfg.lambda_nc * pdms_components.nc;
             ModeReward {
                 div,
                 safe,
@@ -152,6 +169,8 @@ mod tests {
     fn total_is_the_weighted_sum() {
         let cfg = RewardConfig {
             lambda_pdms: 0.2,
+            lambda_dac: 0.4,
+            lambda_nc: 0.3,
             ..RewardConfig::default()
         };
         let scene = RewardScene {
@@ -168,10 +187,110 @@ mod tests {
             .map(|m| (1..=6).map(|k| [k as f32, m as f32]).collect())
             .collect();
         for r in score_modes(&cfg, &scene, &modes) {
-            let want = 0.5 * r.div + 0.3 * r.safe + 0.1 * r.tc + 0.1 * r.lk + 0.2 * r.pdms;
+            let want = 0.5 * r.div
+                + 0.3 * r.safe
+                + 0.1 * r.tc
+                + 0.1 * r.lk
+                + 0.2 * r.pdms
+                + 0.4 * r.pdms_components.dac
+                + 0.3 * r.pdms_components.nc;
             assert!((r.total - want).abs() < 1e-6);
             assert_eq!(r.row()[5], r.total);
         }
+    }
+
+    /// r_DAC tells a lane change (still on the road) from a drift across the road edge, which
+    /// r_LK does not: both leave their lane for more than δ_LK waypoints.
+    #[test]
+    fn drivable_area_term_separates_lane_change_from_leaving_the_road() {
+        let scene = RewardScene {
+            lanes: vec![
+                vec![[-10.0, 0.0], [80.0, 0.0]],
+                vec![[-10.0, 3.5], [80.0, 3.5]],
+            ],
+            edges: vec![
+                vec![[-10.0, -1.75], [80.0, -1.75]],
+                vec![[-10.0, 5.25], [80.0, 5.25]],
+            ],
+            ego_speed: 8.0,
+            ego_length: 4.5,
+            ego_width: 1.9,
+            target: [40.0, 0.0],
+            dt: 0.5,
+            ..RewardScene::default()
+        };
+        let path = |y_end: f32| -> Vec<Point> {
+            (1..=6)
+                .map(|k| [4.0 * k as f32, y_end * (k as f32 / 6.0).min(1.0)])
+                .collect()
+        };
+        let modes = vec![path(3.5), path(-3.5)];
+        let off = score_modes(&RewardConfig::default(), &scene, &modes);
+        let cfg = RewardConfig {
+            lambda_dac: 0.5,
+            ..RewardConfig::default()
+        };
+        let on = score_modes(&cfg, &scene, &modes);
+        let (change, drift) = (&on[0], &on[1]);
+        assert_eq!(
+            (change.pdms_components.dac, drift.pdms_components.dac),
+            (1.0, 0.0)
+        );
+        assert_eq!((change.lk, drift.lk), (0.0, 0.0), "r_LK punishes both");
+        assert!((change.total - off[0].total - 0.5).abs() < 1e-6);
+        assert!((drift.total - off[1].total).abs() < 1e-6);
+    }
+
+    /// r_NC sees the ego box reach a parked car that r_safe, measured from the ego's centre,
+    /// scores as safe.
+    #[test]
+    fn no_collision_term_checks_the_ego_box() {
+        use crate::geometry::OrientedBox;
+        let scene = RewardScene {
+            agents: vec![Agent {
+                pose: OrientedBox {
+                    center: [12.0, 0.0],
+                    yaw: 0.0,
+                    length: 4.5,
+                    width: 1.9,
+                },
+                velocity: [0.0, 0.0],
+            }],
+            lanes: vec![vec![[-10.0, 0.0], [80.0, 0.0]]],
+            edges: vec![
+                vec![[-10.0, -5.0], [80.0, -5.0]],
+                vec![[-10.0, 5.0], [80.0, 5.0]],
+            ],
+            ego_speed: 4.0,
+            ego_length: 4.5,
+            ego_width: 1.9,
+            dt: 0.5,
+            ..RewardScene::default()
+        };
+        // Stopping with the centre 1.15 m short of the car's rear (its front 1.1 m into it),
+        // and stopping well short.
+        let stop = |xs: [f32; 6]| xs.iter().map(|x| [*x, 0.0]).collect::<Vec<Point>>();
+        let modes = vec![
+            stop([2.0, 4.0, 6.0, 8.0, 8.6, 8.6]),
+            stop([1.5, 3.0, 4.0, 4.0, 4.0, 4.0]),
+        ];
+        let cfg = RewardConfig {
+            lambda_nc: 0.5,
+            ..RewardConfig::default()
+        };
+        let off = score_modes(&RewardConfig::default(), &scene, &modes);
+        let on = score_modes(&cfg, &scene, &modes);
+        assert_eq!(
+            (on[0].safe, on[1].safe),
+            (0.0, 0.0),
+            "r_safe sees no danger"
+        );
+        assert_eq!(
+            (on[0].pdms_components.nc, on[1].pdms_components.nc),
+            (0.0, 1.0)
+        );
+        assert!((on[0].total - off[0].total).abs() < 1e-6);
+        assert!((on[1].total - off[1].total - 0.5).abs() < 1e-6);
     }
 
     /// Every term of every mode lies in its unit range on constructed scenes: a wide fan of
