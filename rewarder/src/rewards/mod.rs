@@ -199,25 +199,40 @@ mod tests {
         }
     }
 
+    /// Straight lanes and edges along x (at the given y), a 4.5 × 1.9 m ego, waypoints 0.5 s apart.
+    fn straight_road(lane_ys: &[f32], edge_ys: &[f32], ego_speed: f32) -> RewardScene {
+        let line = |y: &f32| vec![[-10.0, *y], [80.0, *y]];
+        RewardScene {
+            lanes: lane_ys.iter().map(line).collect(),
+            edges: edge_ys.iter().map(line).collect(),
+            ego_speed,
+            ego_length: 4.5,
+            ego_width: 1.9,
+            dt: 0.5,
+            ..RewardScene::default()
+        }
+    }
+
+    /// A parked car, 4.5 × 1.9 m, centred 12 m ahead on the ego's line.
+    fn parked_at_12m() -> Agent {
+        Agent {
+            pose: crate::geometry::OrientedBox {
+                center: [12.0, 0.0],
+                yaw: 0.0,
+                length: 4.5,
+                width: 1.9,
+            },
+            velocity: [0.0, 0.0],
+        }
+    }
+
     /// r_DAC tells a lane change (still on the road) from a drift across the road edge, which
     /// r_LK does not: both leave their lane for more than δ_LK waypoints.
     #[test]
     fn drivable_area_term_separates_lane_change_from_leaving_the_road() {
         let scene = RewardScene {
-            lanes: vec![
-                vec![[-10.0, 0.0], [80.0, 0.0]],
-                vec![[-10.0, 3.5], [80.0, 3.5]],
-            ],
-            edges: vec![
-                vec![[-10.0, -1.75], [80.0, -1.75]],
-                vec![[-10.0, 5.25], [80.0, 5.25]],
-            ],
-            ego_speed: 8.0,
-            ego_length: 4.5,
-            ego_width: 1.9,
             target: [40.0, 0.0],
-            dt: 0.5,
-            ..RewardScene::default()
+            ..straight_road(&[0.0, 3.5], &[-1.75, 5.25], 8.0)
         };
         let path = |y_end: f32| -> Vec<Point> {
             (1..=6)
@@ -245,27 +260,9 @@ mod tests {
     /// scores as safe.
     #[test]
     fn no_collision_term_checks_the_ego_box() {
-        use crate::geometry::OrientedBox;
         let scene = RewardScene {
-            agents: vec![Agent {
-                pose: OrientedBox {
-                    center: [12.0, 0.0],
-                    yaw: 0.0,
-                    length: 4.5,
-                    width: 1.9,
-                },
-                velocity: [0.0, 0.0],
-            }],
-            lanes: vec![vec![[-10.0, 0.0], [80.0, 0.0]]],
-            edges: vec![
-                vec![[-10.0, -5.0], [80.0, -5.0]],
-                vec![[-10.0, 5.0], [80.0, 5.0]],
-            ],
-            ego_speed: 4.0,
-            ego_length: 4.5,
-            ego_width: 1.9,
-            dt: 0.5,
-            ..RewardScene::default()
+            agents: vec![parked_at_12m()],
+            ..straight_road(&[0.0], &[-5.0, 5.0], 4.0)
         };
         // Stopping with the centre 1.15 m short of the car's rear (its front 1.1 m into it),
         // and stopping well short.
@@ -298,16 +295,7 @@ mod tests {
     /// leave the lane, and a stopped ego.
     #[test]
     fn every_term_is_in_its_unit_range() {
-        use crate::geometry::OrientedBox;
-        let parked = Agent {
-            pose: OrientedBox {
-                center: [12.0, 0.0],
-                yaw: 0.0,
-                length: 4.5,
-                width: 1.9,
-            },
-            velocity: [0.0, 0.0],
-        };
+        let parked = parked_at_12m();
         let scene = |agents: Vec<Agent>, prev: Option<Vec<Point>>, speed: f32| RewardScene {
             agents,
             lanes: vec![vec![[-10.0, 0.0], [80.0, 0.0]]],
