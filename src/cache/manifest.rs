@@ -42,8 +42,16 @@ pub struct Params {
     pub worlds: usize,
     pub perturb: f64,
     pub dagger: Option<DaggerParams>,
+    /// Scenario families (perception's `--scenario`); caches written before the option existed
+    /// drew from all of them.
+    #[serde(default = "all_families")]
+    pub scenario: String,
     pub generator_version: u32,
     pub contract_version: u32,
+}
+
+fn all_families() -> String {
+    "all".into()
 }
 
 /// One finished shard.

@@ -52,6 +52,10 @@ pub struct CacheArgs {
     /// Fraction of episodes the `--dagger` planner drives.
     #[arg(long, default_value_t = 0.5, requires = "dagger")]
     pub dagger_fraction: f64,
+    /// Scenario families the worlds are drawn from (comma list or `all`), as perception's
+    /// `--scenario`: a DAgger round can revisit only the families where the planner fails.
+    #[arg(long, default_value = "all")]
+    pub scenario: String,
 }
 
 fn params(args: &CacheArgs) -> anyhow::Result<Params> {
@@ -65,6 +69,7 @@ fn params(args: &CacheArgs) -> anyhow::Result<Params> {
         args.perturb.is_finite() && args.perturb >= 0.0,
         "--perturb must be a finite number ≥ 0"
     );
+    diver_perception::process::families(&args.scenario).context("--scenario")?;
     let data = diver_perception::data_root(args.data.as_deref());
     let worlds =
         crate::provenance::for_worlds(&data, Some(&args.split), args.splits.as_deref(), args.seed)?;
@@ -87,6 +92,7 @@ fn params(args: &CacheArgs) -> anyhow::Result<Params> {
         worlds: args.worlds.max(1),
         perturb: args.perturb,
         dagger,
+        scenario: args.scenario.clone(),
         generator_version: GENERATOR_VERSION,
         contract_version: diver_bus::CONTRACT_VERSION,
     })
@@ -103,7 +109,7 @@ fn shard_source(
         "--worlds".into(),
         p.worlds.to_string(),
         "--scenario".into(),
-        "all".into(),
+        p.scenario.clone(),
         "--seed".into(),
         seed.to_string(),
         "--split".into(),
@@ -333,4 +339,53 @@ pub fn train_il(
         reader: &reader,
     };
     diver_rewarder::train_il_cached(&args, &cache)
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        cache: CacheArgs,
+    }
+
+    fn args(extra: &[&str]) -> CacheArgs {
+        let data = diver_perception::data_root(None);
+        let mut argv = vec!["cache", "--frames", "8", "--out", "/nonexistent", "--data"];
+        let data = data.display().to_string();
+        argv.push(&data);
+        argv.extend_from_slice(extra);
+        Cli::try_parse_from(argv).unwrap().cache
+    }
+
+    /// `--scenario` reaches the worlds of every shard and the manifest (a resume with other
+    /// families is another cache), and an unknown family is refused by name.
+    #[test]
+    fn scenario_restricts_the_families_of_the_worlds() {
+        let a = args(&["--scenario", "give_way,merging", "--worlds", "4"]);
+        let p = params(&a).unwrap();
+        assert_eq!(p.scenario, "give_way,merging");
+        assert_ne!(p, params(&args(&["--worlds", "4"])).unwrap());
+        for shard in 0..2 {
+            let src = shard_source(&a, &p, shard).unwrap();
+            let families: Vec<&str> = src.worlds().map(|w| w.family.name()).collect();
+            assert_eq!(families.len(), 4);
+            assert!(
+                families.iter().all(|f| ["give_way", "merging"].contains(f)),
+                "{families:?}"
+            );
+        }
+        let err = params(&args(&["--scenario", "roundabout"])).unwrap_err();
+        assert!(format!("{err:#}").contains("roundabout"), "{err:#}");
+        // A manifest written before the option existed reads as all families.
+        let mut json = serde_json::to_value(params(&args(&[])).unwrap()).unwrap();
+        json.as_object_mut().unwrap().remove("scenario");
+        let old: Params = serde_json::from_value(json).unwrap();
+        assert_eq!(old.scenario, "all");
+    }
 }

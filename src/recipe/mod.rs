@@ -18,7 +18,10 @@
 //!    inference (issue #12: a DAgger round without it made val worse, 0.41 → 0.36; with it, at
 //!    the learner's rate 5e-5, val off-road fell from 0.51 to 0.25 in one round and 0.16 in
 //!    two). The IL checkpoint is chosen on `val` among the first round and every DAgger round
-//!    (`val-il`).
+//!    (`val-il`). `--from-il WEIGHTS --dagger-first-round R` continues an earlier run instead:
+//!    no first imitation stage, rounds R, R + 1, … from those weights (their seeds past the
+//!    earlier rounds'), the weights themselves a `val-il` candidate; `--dagger-scenario`
+//!    draws the rounds' worlds from some families only.
 //! 4. **DIVER** — a closed-loop launch (perception on `train`, the stochastic planner and the
 //!    online GRPO learner, both starting from the chosen IL weights and their anchors) for a
 //!    fixed time; the learner's weights are snapshotted `--grpo-snapshots` times on the way
@@ -81,6 +84,21 @@ pub struct RecipeArgs {
     /// Imitation updates of each DAgger round (on the expert and all DAgger caches so far).
     #[arg(long, default_value_t = 2000)]
     pub dagger_steps: u64,
+    /// Scenario families the DAgger rounds' worlds are drawn from (comma list or `all`; the
+    /// expert cache always draws from all).
+    #[arg(long, default_value = "all")]
+    pub dagger_scenario: String,
+    /// Continue from these imitation weights (an earlier recipe's `padg-il`): the expert cache
+    /// is still made (every DAgger round trains on it), the first imitation stage is skipped,
+    /// and the DAgger rounds start from these weights and their anchors. The weights are a
+    /// candidate of `val-il` themselves.
+    #[arg(long)]
+    pub from_il: Option<PathBuf>,
+    /// Number of the first DAgger round (its cache seeds follow the rounds before it, so a run
+    /// `--from-il` an earlier recipe's IL with `--dagger-first-round 3` never reuses the
+    /// episodes of that recipe's rounds 1 and 2).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    pub dagger_first_round: u64,
     /// Seconds of closed-loop GRPO.
     #[arg(long, default_value_t = 1800)]
     pub grpo_seconds: u64,
@@ -135,6 +153,7 @@ pub(crate) struct Sizes {
     dagger_rounds: u64,
     dagger_fraction: f64,
     dagger_steps: u64,
+    dagger_scenario: String,
     il_batch: u64,
     grpo: Duration,
     val_episodes: u64,
@@ -154,6 +173,7 @@ impl Sizes {
                 dagger_rounds: 2,
                 dagger_fraction: a.dagger_fraction,
                 dagger_steps: 2,
+                dagger_scenario: a.dagger_scenario.clone(),
                 il_batch: 2,
                 grpo: Duration::from_secs(12),
                 val_episodes: 1,
@@ -170,6 +190,7 @@ impl Sizes {
                 dagger_rounds: a.dagger_rounds,
                 dagger_fraction: a.dagger_fraction,
                 dagger_steps: a.dagger_steps,
+                dagger_scenario: a.dagger_scenario.clone(),
                 il_batch: 8,
                 grpo: Duration::from_secs(a.grpo_seconds),
                 val_episodes: a.val_episodes,
@@ -256,14 +277,22 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     stages.push(stage(out, "cache", &cache_cmd)?);
     bar.inc(1);
 
-    // 2. Imitation streamed from the cache, k-means anchors.
-    bar.set_message("imitation (train il --cache)");
-    let il_dir = out.join("il");
-    let mut il_cmd = il_command(&sizes, sizes.il_steps, &[&cache_dir], &il_dir, &seed);
-    il_cmd.push("--kmeans-anchors".into());
-    il_cmd.extend(il_args.iter().cloned());
-    stages.push(stage(out, "il", &il_cmd)?);
-    let mut il_weights = il_dir.join("weights.safetensors");
+    // 2. Imitation streamed from the cache, k-means anchors (or the weights to continue from).
+    let mut il_weights = match &args.from_il {
+        Some(w) => {
+            check_from_il(w)?;
+            w.clone()
+        }
+        None => {
+            bar.set_message("imitation (train il --cache)");
+            let il_dir = out.join("il");
+            let mut il_cmd = il_command(&sizes, sizes.il_steps, &[&cache_dir], &il_dir, &seed);
+            il_cmd.push("--kmeans-anchors".into());
+            il_cmd.extend(il_args.iter().cloned());
+            stages.push(stage(out, "il", &il_cmd)?);
+            il_dir.join("weights.safetensors")
+        }
+    };
     bar.inc(1);
 
     // 3. DAgger rounds: the latest IL planner drives, the expert labels the states it reaches;
@@ -272,7 +301,8 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     if sizes.dagger_frames > 0 {
         let mut caches = vec![cache_dir.clone()];
         let mut candidates = vec![il_weights.clone()];
-        for round in 1..=sizes.dagger_rounds {
+        let first = args.dagger_first_round;
+        for round in first..first + sizes.dagger_rounds {
             let suffix = if round == 1 {
                 String::new()
             } else {
@@ -420,6 +450,8 @@ fn cache_command(
             w.display().to_string(),
             "--dagger-fraction".into(),
             sizes.dagger_fraction.to_string(),
+            "--scenario".into(),
+            sizes.dagger_scenario.clone(),
         ]);
     }
     cmd
@@ -553,6 +585,27 @@ pub(crate) fn latest_checkpoint(dir: &Path) -> Result<PathBuf> {
 
 /// Copies a weights file to its shipped name after checking it is safetensors with the
 /// provenance the evaluation relies on (split, anchors).
+/// `--from-il` weights must carry anchors and have been trained on `train` only: every later
+/// choice is made on `val`, and weights that saw it would make that choice meaningless.
+fn check_from_il(w: &Path) -> Result<()> {
+    let bytes = std::fs::read(w).with_context(|| format!("--from-il {}", w.display()))?;
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
+        .with_context(|| format!("--from-il {} is not a safetensors file", w.display()))?;
+    let meta = header.metadata().clone().unwrap_or_default();
+    anyhow::ensure!(
+        meta.contains_key("diver.anchors"),
+        "--from-il {} lacks `diver.anchors` in its metadata",
+        w.display()
+    );
+    match meta.get("diver.split").map(String::as_str) {
+        Some("train") => Ok(()),
+        other => bail!(
+            "--from-il {} was trained on split {other:?}, not `train`",
+            w.display()
+        ),
+    }
+}
+
 pub(crate) fn copy_weights(from: &Path, to: &Path) -> Result<FileInfo> {
     let bytes = std::fs::read(from).with_context(|| format!("reading {}", from.display()))?;
     let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
@@ -569,4 +622,83 @@ pub(crate) fn copy_weights(from: &Path, to: &Path) -> Result<FileInfo> {
         sha256: format!("{:x}", Sha256::digest(&bytes)),
         bytes: bytes.len() as u64,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        recipe: RecipeArgs,
+    }
+
+    fn args(extra: &[&str]) -> RecipeArgs {
+        let mut argv = vec!["recipe", "--out", "/nonexistent", "--cache-frames", "30000"];
+        argv.extend_from_slice(extra);
+        Cli::try_parse_from(argv).unwrap().recipe
+    }
+
+    fn flag<'a>(cmd: &'a [String], f: &str) -> &'a str {
+        let i = cmd
+            .iter()
+            .position(|a| a == f)
+            .unwrap_or_else(|| panic!("{f} in {cmd:?}"));
+        &cmd[i + 1]
+    }
+
+    /// Round r's episodes start past the expert cache and rounds 1 … r − 1, so a run continued
+    /// `--from-il` an earlier recipe's IL at `--dagger-first-round 3` draws episodes neither
+    /// recipe's rounds 1 and 2 drew; its worlds come from `--dagger-scenario`.
+    #[test]
+    fn dagger_rounds_draw_their_own_episodes_and_families() {
+        let a = args(&["--dagger-scenario", "give_way,merging"]);
+        let sizes = Sizes::of(&a);
+        let w = Path::new("w.safetensors");
+        let seeds: Vec<u64> = (1..=4)
+            .map(|r| {
+                let cmd = cache_command(&sizes, Path::new("d"), 7, 0.5, Some((w, r)));
+                assert_eq!(flag(&cmd, "--scenario"), "give_way,merging");
+                flag(&cmd, "--seed").parse().unwrap()
+            })
+            .collect();
+        assert_eq!(seeds, [30_007, 45_007, 60_007, 75_007]);
+        let expert = cache_command(&sizes, Path::new("c"), 7, 0.5, None);
+        assert_eq!(flag(&expert, "--seed"), "7");
+        assert!(!expert.contains(&"--scenario".to_string()), "{expert:?}");
+    }
+
+    /// Only `train`-split weights with anchors can be continued from.
+    #[test]
+    fn from_il_needs_train_split_weights_with_anchors() {
+        let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/models/padg-il.safetensors");
+        check_from_il(Path::new(shipped)).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let write = |name: &str, meta: &[(&str, &str)]| {
+            let meta: std::collections::HashMap<String, String> = meta
+                .iter()
+                .map(|(k, v)| ((*k).to_string(), (*v).to_string()))
+                .collect();
+            let no_tensors: Vec<(&str, safetensors::tensor::TensorView<'_>)> = Vec::new();
+            let bytes = safetensors::serialize(no_tensors, Some(meta)).unwrap();
+            let p = dir.path().join(name);
+            std::fs::write(&p, bytes).unwrap();
+            p
+        };
+        let val = write(
+            "val.safetensors",
+            &[("diver.split", "val"), ("diver.anchors", "[]")],
+        );
+        let err = format!("{:#}", check_from_il(&val).unwrap_err());
+        assert!(err.contains("\"val\"") && err.contains("train"), "{err}");
+        let bare = write("bare.safetensors", &[("diver.split", "train")]);
+        let err = format!("{:#}", check_from_il(&bare).unwrap_err());
+        assert!(err.contains("diver.anchors"), "{err}");
+        let err = format!("{:#}", check_from_il(&dir.path().join("none")).unwrap_err());
+        assert!(err.contains("--from-il"), "{err}");
+    }
 }
