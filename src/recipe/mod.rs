@@ -99,6 +99,16 @@ pub struct RecipeArgs {
     /// episodes of that recipe's rounds 1 and 2).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     pub dagger_first_round: u64,
+    /// More flags for GRPO's learner, as `diver rewarder` takes them (e.g. `--grpo-learner-args
+    /// "--kl-target 8 --lambda-match 0.3"`); checked against the learner's parser before any
+    /// stage runs.
+    #[arg(long, default_value = "", allow_hyphen_values = true)]
+    pub grpo_learner_args: String,
+    /// More of the learner configuration every imitation stage and GRPO read (`OUT/learner.json`),
+    /// as JSON merged into `{"ref_dropout": …}`: e.g. `'{"rewards":{"lambda_dac":0.3}}'`. A key
+    /// the learner does not know is refused.
+    #[arg(long, default_value = "{}")]
+    pub learner_json: String,
     /// Seconds of closed-loop GRPO.
     #[arg(long, default_value_t = 1800)]
     pub grpo_seconds: u64,
@@ -242,6 +252,8 @@ pub fn run(args: RecipeArgs) -> Result<()> {
             args.dagger_fraction
         );
     }
+    let grpo_extra = grpo_learner_args(&args.grpo_learner_args)?;
+    let learner_json = learner_config(args.ref_dropout, &args.learner_json)?;
     let out = &args.out;
     fresh_out_dir(out, "recipe")?;
     let sizes = Sizes::of(&args);
@@ -252,11 +264,8 @@ pub fn run(args: RecipeArgs) -> Result<()> {
 
     // The learner configuration every imitation stage and GRPO's L_match share.
     let learner_cfg = out.join("learner.json");
-    std::fs::write(
-        &learner_cfg,
-        serde_json::to_string_pretty(&serde_json::json!({ "ref_dropout": args.ref_dropout }))?,
-    )
-    .with_context(|| format!("writing {}", learner_cfg.display()))?;
+    std::fs::write(&learner_cfg, serde_json::to_string_pretty(&learner_json)?)
+        .with_context(|| format!("writing {}", learner_cfg.display()))?;
     let learner_args = vec![
         "--learner-config".to_string(),
         learner_cfg.display().to_string(),
@@ -350,7 +359,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
         &seed,
         &GrpoLaunch {
             by: "diver train recipe",
-            learner_args: &learner_args,
+            learner_args: &[learner_args.clone(), grpo_extra].concat(),
             learner_restart: "on-failure",
         },
     )?;
@@ -585,6 +594,62 @@ pub(crate) fn latest_checkpoint(dir: &Path) -> Result<PathBuf> {
 
 /// Copies a weights file to its shipped name after checking it is safetensors with the
 /// provenance the evaluation relies on (split, anchors).
+/// `--grpo-learner-args` split into words, refused unless `diver rewarder` would take them (a
+/// typo found after the imitation stages would cost their time).
+fn grpo_learner_args(extra: &str) -> Result<Vec<String>> {
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: diver_rewarder::RewarderArgs,
+    }
+    let words: Vec<String> = extra.split_whitespace().map(str::to_string).collect();
+    let argv = std::iter::once("rewarder".to_string()).chain(words.iter().cloned());
+    <Cli as clap::Parser>::try_parse_from(argv)
+        .map_err(|e| anyhow::anyhow!("--grpo-learner-args {extra:?}: {e}"))?;
+    Ok(words)
+}
+
+/// The recipe's learner configuration: `--ref-dropout` plus `--learner-json`, checked against
+/// the learner's own type (which fills every key it is not given with its default, so a
+/// misspelt key would otherwise be dropped without a word).
+fn learner_config(ref_dropout: f64, extra: &str) -> Result<serde_json::Value> {
+    let mut cfg: serde_json::Value = serde_json::from_str(extra)
+        .map_err(|e| anyhow::anyhow!("--learner-json {extra:?}: {e}"))?;
+    let obj = cfg
+        .as_object_mut()
+        .with_context(|| format!("--learner-json {extra:?} is not a JSON object"))?;
+    anyhow::ensure!(
+        !obj.contains_key("ref_dropout"),
+        "--learner-json sets ref_dropout: use --ref-dropout"
+    );
+    obj.insert("ref_dropout".into(), ref_dropout.into());
+    let typed: diver_rewarder::learner::LearnerConfig = serde_json::from_value(cfg.clone())
+        .map_err(|e| anyhow::anyhow!("--learner-json {extra:?}: {e}"))?;
+    let known = serde_json::to_value(typed)?;
+    if let Some(key) = unknown_key(&cfg, &known, "") {
+        bail!("--learner-json {extra:?}: the learner has no setting `{key}`");
+    }
+    Ok(cfg)
+}
+
+/// The first key of `given` (dotted path) that `known` lacks.
+fn unknown_key(given: &serde_json::Value, known: &serde_json::Value, at: &str) -> Option<String> {
+    let (Some(g), Some(k)) = (given.as_object(), known.as_object()) else {
+        return None;
+    };
+    g.iter().find_map(|(key, v)| {
+        let path = if at.is_empty() {
+            key.clone()
+        } else {
+            format!("{at}.{key}")
+        };
+        match k.get(key) {
+            None => Some(path),
+            Some(kv) => unknown_key(v, kv, &path),
+        }
+    })
+}
+
 /// `--from-il` weights must carry anchors and have been trained on `train` only: every later
 /// choice is made on `val`, and weights that saw it would make that choice meaningless.
 fn check_from_il(w: &Path) -> Result<()> {
@@ -670,6 +735,48 @@ mod tests {
         let expert = cache_command(&sizes, Path::new("c"), 7, 0.5, None);
         assert_eq!(flag(&expert, "--seed"), "7");
         assert!(!expert.contains(&"--scenario".to_string()), "{expert:?}");
+    }
+
+    /// GRPO's extra learner flags are the learner's own: taken word by word, a typo refused.
+    #[test]
+    fn grpo_learner_args_are_checked_by_the_learners_parser() {
+        assert!(grpo_learner_args("").unwrap().is_empty());
+        assert_eq!(
+            grpo_learner_args(" --kl-target 8  --lambda-match 0.3 ").unwrap(),
+            ["--kl-target", "8", "--lambda-match", "0.3"]
+        );
+        let err = format!("{:#}", grpo_learner_args("--kl-targt 8").unwrap_err());
+        assert!(
+            err.contains("--grpo-learner-args") && err.contains("kl-targt"),
+            "{err}"
+        );
+    }
+
+    /// `--learner-json` merges into the recipe's configuration; unknown or conflicting keys and
+    /// non-objects are refused.
+    #[test]
+    fn learner_json_is_merged_and_checked() {
+        let cfg = learner_config(
+            0.5,
+            r#"{"rewards":{"lambda_dac":0.3,"lambda_nc":0.5,"lambda_pdms":0.3},
+                "grpo":{"kl_target":8},"imitation_inference_score_weight":1}"#,
+        )
+        .unwrap();
+        assert_eq!(cfg["ref_dropout"], 0.5);
+        assert_eq!(cfg["rewards"]["lambda_dac"], 0.3);
+        assert_eq!(
+            learner_config(0.25, "{}").unwrap(),
+            serde_json::json!({"ref_dropout": 0.25})
+        );
+        for (bad, says) in [
+            (r#"{"rewards":{"lambda_dca":0.3}}"#, "rewards.lambda_dca"),
+            (r#"{"ref_dropout":0.1}"#, "--ref-dropout"),
+            ("[1]", "not a JSON object"),
+            ("{", "--learner-json"),
+        ] {
+            let err = format!("{:#}", learner_config(0.5, bad).unwrap_err());
+            assert!(err.contains(says), "{bad}: {err}");
+        }
     }
 
     /// Only `train`-split weights with anchors can be continued from.
