@@ -254,6 +254,9 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     }
     let grpo_extra = grpo_learner_args(&args.grpo_learner_args)?;
     let learner_json = learner_config(args.ref_dropout, &args.learner_json)?;
+    if let Some(w) = &args.from_il {
+        check_from_il(w)?;
+    }
     let out = &args.out;
     fresh_out_dir(out, "recipe")?;
     let sizes = Sizes::of(&args);
@@ -286,12 +289,10 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     stages.push(stage(out, "cache", &cache_cmd)?);
     bar.inc(1);
 
-    // 2. Imitation streamed from the cache, k-means anchors (or the weights to continue from).
+    // 2. Imitation streamed from the cache, k-means anchors (or the weights to continue from,
+    //    checked before anything ran).
     let mut il_weights = match &args.from_il {
-        Some(w) => {
-            check_from_il(w)?;
-            w.clone()
-        }
+        Some(w) => w.clone(),
         None => {
             bar.set_message("imitation (train il --cache)");
             let il_dir = out.join("il");
