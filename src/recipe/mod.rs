@@ -655,9 +655,7 @@ fn unknown_key(given: &serde_json::Value, known: &serde_json::Value, at: &str) -
 /// choice is made on `val`, and weights that saw it would make that choice meaningless.
 fn check_from_il(w: &Path) -> Result<()> {
     let bytes = std::fs::read(w).with_context(|| format!("--from-il {}", w.display()))?;
-    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
-        .with_context(|| format!("--from-il {} is not a safetensors file", w.display()))?;
-    let meta = header.metadata().clone().unwrap_or_default();
+    let meta = weights_metadata(&bytes, w).context("--from-il")?;
     anyhow::ensure!(
         meta.contains_key("diver.anchors"),
         "--from-il {} lacks `diver.anchors` in its metadata",
@@ -672,11 +670,19 @@ fn check_from_il(w: &Path) -> Result<()> {
     }
 }
 
+/// The safetensors metadata of a weights file's bytes (`path` names it in the error).
+fn weights_metadata(
+    bytes: &[u8],
+    path: &Path,
+) -> Result<std::collections::HashMap<String, String>> {
+    let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
+        .with_context(|| format!("{} is not a safetensors file", path.display()))?;
+    Ok(header.metadata().clone().unwrap_or_default())
+}
+
 pub(crate) fn copy_weights(from: &Path, to: &Path) -> Result<FileInfo> {
     let bytes = std::fs::read(from).with_context(|| format!("reading {}", from.display()))?;
-    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
-        .with_context(|| format!("{} is not a safetensors file", from.display()))?;
-    let meta = header.metadata().clone().unwrap_or_default();
+    let meta = weights_metadata(&bytes, from)?;
     for key in ["diver.split", "diver.anchors"] {
         if !meta.contains_key(key) {
             bail!("{} lacks `{key}` in its metadata", from.display());
