@@ -593,8 +593,6 @@ pub(crate) fn latest_checkpoint(dir: &Path) -> Result<PathBuf> {
     Ok(dir.join(name.trim()).join("weights.safetensors"))
 }
 
-/// Copies a weights file to its shipped name after checking it is safetensors with the
-/// provenance the evaluation relies on (split, anchors).
 /// `--grpo-learner-args` split into words, refused unless `diver rewarder` would take them (a
 /// typo found after the imitation stages would cost their time).
 fn grpo_learner_args(extra: &str) -> Result<Vec<String>> {
@@ -680,6 +678,8 @@ fn weights_metadata(
     Ok(header.metadata().clone().unwrap_or_default())
 }
 
+/// Copies a weights file to its shipped name after checking it is safetensors with the
+/// provenance the evaluation relies on (split, anchors).
 pub(crate) fn copy_weights(from: &Path, to: &Path) -> Result<FileInfo> {
     let bytes = std::fs::read(from).with_context(|| format!("reading {}", from.display()))?;
     let meta = weights_metadata(&bytes, from)?;
