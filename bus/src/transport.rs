@@ -5,7 +5,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use iceoryx2::node::NodeView;
+use iceoryx2::node::{NodeView, NodeWaitFailure};
 use iceoryx2::port::BackpressureAction;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -64,6 +64,23 @@ impl Default for BusOptions {
     }
 }
 
+/// Installs iceoryx2's SIGINT/SIGTERM handlers now. iceoryx2 installs them on the first look
+/// at its termination flag (the first wait), not when the node is made; until then a signal
+/// takes its default action and kills the process mid-file. A supervisor that sends SIGINT
+/// right after a node's `ready()` (the recorder tests do, and so may a user's Ctrl-C) must
+/// get a clean stop, so the flag is looked at here. Looking consumes it: a request that was
+/// already captured (handlers installed earlier in the process) is raised again, so the
+/// process's next wait still sees it.
+fn arm_signal_handlers(node: &Node<Ipc>) {
+    if let Err(NodeWaitFailure::TerminationRequest) = node.wait(Duration::ZERO) {
+        // SAFETY: raise() only delivers a signal to this thread; the handler it runs is
+        // iceoryx2's, which stores the signal number in an atomic.
+        unsafe {
+            libc::raise(libc::SIGTERM);
+        }
+    }
+}
+
 /// One process's connection to the bus: an iceoryx2 node plus diver's conventions.
 pub struct Bus {
     node: Node<Ipc>,
@@ -109,6 +126,9 @@ impl Bus {
             })
             .create::<Ipc>()
             .map_err(|e| BusError::ipc("node create", name, e))?;
+        if opts.handle_signals {
+            arm_signal_handlers(&node);
+        }
         let state = node.try_cleanup_dead_nodes();
         let stale_cleaned = state.cleanups as usize;
         if state.failed_cleanups > 0 {

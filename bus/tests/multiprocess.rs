@@ -358,6 +358,47 @@ fn killed_publisher_is_cleaned_on_next_start() {
         .expect("publisher slot freed by cleanup");
 }
 
+/// SIGINT sent the moment a node says it is ready, before its first wait: iceoryx2 would
+/// install its handlers only at that wait, so the default action killed the process (a
+/// recorder test caught it on a busy CI machine). The bus arms them when the node is made: the
+/// peer, still sleeping, sees the request at its first wait and ends with its stats line.
+#[test]
+fn sigint_right_after_ready_is_a_clean_stop() {
+    let _b = bus("early_int");
+    let mut peer = Peer::spawn(
+        "early_int",
+        &[
+            "sub",
+            "--topic",
+            "test_lossless",
+            "--delay-ms",
+            "300",
+            "--timeout-ms",
+            "20000",
+        ],
+    );
+    peer.wait_ready();
+    let started = Instant::now();
+    let st = Command::new("kill")
+        .args(["-INT", &peer.child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let mut stats_line = String::new();
+    peer.out.read_line(&mut stats_line).unwrap();
+    let status = peer.child.wait().unwrap();
+    assert!(
+        status.success(),
+        "peer ended by {status:?}, not by a clean stop"
+    );
+    let v: serde_json::Value = serde_json::from_str(stats_line.trim()).unwrap();
+    assert_eq!(v["stats"]["received"], 0, "{v}");
+    assert!(
+        started.elapsed() < Duration::from_secs(10),
+        "the stop waited for the receive timeout"
+    );
+}
+
 unsafe fn libc_kill(pid: i32) {
     unsafe extern "C" {
         fn kill(pid: i32, sig: i32) -> i32;

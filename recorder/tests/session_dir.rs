@@ -108,7 +108,11 @@ fn sigint(child: &mut Child) {
         .status()
         .unwrap();
     assert!(st.success());
-    assert!(wait_exit(child, Duration::from_secs(20)).success());
+    let status = wait_exit(child, Duration::from_secs(20));
+    assert!(
+        status.success(),
+        "recorder ended by {status:?} after SIGINT"
+    );
 }
 
 fn last_json_line(child: &mut Child) -> serde_json::Value {

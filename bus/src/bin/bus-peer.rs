@@ -91,7 +91,8 @@ fn run(args: &[String]) -> Result<(), BusError> {
                         });
                         let _ = writeln!(out, "{line}");
                     }
-                    Ok(None) => break,
+                    // Timed out or asked to stop: either way the stats line ends the run.
+                    Ok(None) | Err(BusError::TerminationRequested) => break,
                     Err(e) if e.is_frame_error() => {
                         seen += 1;
                         let _ = writeln!(out, "{}", serde_json::json!({"error": e.to_string()}));
