@@ -79,6 +79,16 @@ fn main() -> anyhow::Result<()> {
                 w.set_plan(&out.gt);
                 w.advance();
             }
+            if verbose {
+                // The route's heading (rad) every 0.5 m from 2 m behind the ego to 10 m ahead:
+                // a kink (one vertex) reads as one jump, a tight curve as a steady ramp.
+                let path = &w.route.path;
+                let s0 = path.project(w.ego.pose.position()).s;
+                let hs: Vec<String> = (-4..=20)
+                    .map(|i| format!("{:.2}", path.heading_at(s0 + 0.5 * i as f64)))
+                    .collect();
+                log.push(format!("route heading from -2 m by 0.5 m: {}", hs.join(" ")));
+            }
             let s = w.summary(0, "expert");
             *tally.entry(format!("{:?}", s.end)).or_default() += 1;
             if let Some(why) = s.impossible {
@@ -106,7 +116,8 @@ fn main() -> anyhow::Result<()> {
                 w.stats.route_length_m,
             );
             if verbose {
-                for l in log.iter().rev().take(8).rev() {
+                let keep: usize = std::env::var("DIAG_LAST").ok().and_then(|s| s.parse().ok()).unwrap_or(8);
+                for l in log.iter().rev().take(keep).rev() {
                     println!("      {l}");
                 }
             }

@@ -249,7 +249,7 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
                     // between consecutive samples: at walking pace those are millimetres apart
                     // and their direction is noise (a stopped ego then found every moving
                     // candidate over the curvature limit and waited until the time-out).
-                    let yaw = path.heading_at(s)
+                    let yaw = smooth_heading(&path, s)
                         + quintic_slope(pr.lateral, slope, offset, lateral_len, x).atan();
                     fine.push(Se2::new(p.x, p.y, yaw));
                 }
@@ -269,6 +269,27 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
                     v_des,
                     vp,
                 ));
+            }
+            if *frac > 0.0 {
+                let (fine, n_on_path) = track_lane(&path, pr.s, &ego, vp, a, v_target, n_fine, dt);
+                let waypoints = (1..=wc.horizon)
+                    .map(|j| pose.to_local(fine[j * per_wp - 1].position()))
+                    .collect();
+                let mut c = evaluate(
+                    world,
+                    cfg,
+                    Manoeuvre { lane, speed: si },
+                    0.0,
+                    fine,
+                    waypoints,
+                    &predictions,
+                    check_every,
+                    n_on_path,
+                    v_des,
+                    vp,
+                );
+                c.cost += TRACKING_COST;
+                candidates.push(c);
             }
         }
     }
@@ -302,8 +323,103 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
     }
 }
 
+/// Added to a tracking candidate's cost: where a Frenet candidate of the same manoeuvre is
+/// feasible it is the plan (it stays on the lane's centerline), the tracking one is there for
+/// when none is.
+const TRACKING_COST: f64 = 0.1;
+
+/// Lateral acceleration (m/s²) a tracking candidate's steering keeps under (the curvature
+/// check refuses 6).
+const TRACKING_LAT_ACCEL: f64 = 5.5;
+
+/// A candidate that drives the bicycle itself along `path`: pure pursuit with the world
+/// controller's look-ahead, steering clipped to the bicycle's angle and rate limits and to
+/// `TRACKING_LAT_ACCEL`, the speed profile of the Frenet candidates (`accel` towards
+/// `v_target`). A Frenet candidate follows the centerline exactly, so where the lane turns
+/// tighter than the car can (a 2.6 m radius at inD's Aachen junction, against the bicycle's
+/// 4.1 m) or the ego is askew after braking in a turn, every moving one failed the curvature
+/// check and the expert stopped for good, up to 3 m beside its route. This one goes wide as a
+/// driver would; it is feasible whenever the road and the traffic allow it. Returns the poses
+/// every `dt` and how many of them lie before the path's end.
+#[allow(clippy::too_many_arguments)]
+fn track_lane(
+    path: &Polyline,
+    s0: f64,
+    ego: &crate::world::VehicleState,
+    vp: &crate::world::BicycleParams,
+    accel: f64,
+    v_target: f64,
+    n: usize,
+    dt: f64,
+) -> (Vec<Se2>, usize) {
+    let cp = crate::world::ControllerParams::default();
+    let mut x = *ego;
+    let mut s = s0;
+    let mut n_on_path = 0;
+    let mut fine = Vec::with_capacity(n);
+    for _ in 0..n {
+        let v = x.speed;
+        let v_next = if accel >= 0.0 {
+            (v + accel * dt).min(v_target.max(v))
+        } else {
+            (v + accel * dt).max(v_target.min(v)).max(0.0)
+        };
+        let ld = (cp.lookahead_time * v).max(cp.min_lookahead);
+        let local = x.pose.to_local(path.point_at(s + ld));
+        let alpha = local.y.atan2(local.x.max(1e-3));
+        let dist = local.coords.norm().max(1e-3);
+        let mut steer = (2.0 * vp.wheelbase * alpha.sin() / dist).atan();
+        let v_mid = 0.5 * (v + v_next);
+        if v_mid > 0.1 {
+            let lat_limit = (vp.wheelbase * TRACKING_LAT_ACCEL / (v_mid * v_mid)).atan();
+            steer = steer.clamp(-lat_limit, lat_limit);
+        }
+        let before = x.pose.position();
+        x.step(
+            crate::world::Control {
+                accel: (v_next - v) / dt,
+                steer,
+            },
+            vp,
+            dt,
+        );
+        // Progress along the path: the step's length projected on the lane's direction.
+        let step = x.pose.position() - before;
+        let h = smooth_heading(path, s);
+        s += step.x * h.cos() + step.y * h.sin();
+        if s <= path.length() {
+            n_on_path += 1;
+        }
+        fine.push(x.pose);
+    }
+    (fine, n_on_path)
+}
+
 /// Arc length (m) over which the curvature limit is checked.
 const CURV_WINDOW: f64 = 1.5;
+
+/// Half length (m) of the chord whose direction is a candidate's heading along its lane.
+const HEADING_CHORD: f64 = 1.5;
+
+/// The lane's heading at `s` as the direction of the chord over ±`HEADING_CHORD`, not of the
+/// polyline segment. Lane centerlines from the maps zig-zag at some lanelet joins (on the
+/// roundabouts of INTERACTION and TUMDOT the heading steps by 0.3–0.7 rad and back within
+/// 2–3 m): segment headings then read as curvatures of 0.3–0.5 /m, over the bicycle's 0.24,
+/// every moving candidate failed the curvature check, and the expert stopped before the
+/// join until the time-out (11 of the 13 `test` merges it failed). A car rounds such a jog
+/// by centimetres; on a true arc the chord's direction is the tangent's, so real curves are
+/// checked as before.
+fn smooth_heading(path: &Polyline, s: f64) -> f64 {
+    // Past either end `point_at` extrapolates the end segment, so the chord keeps its heading.
+    let a = path.point_at(s - HEADING_CHORD);
+    let b = path.point_at(s + HEADING_CHORD);
+    let d = b - a;
+    if d.norm() < HEADING_CHORD {
+        path.heading_at(s)
+    } else {
+        d.y.atan2(d.x)
+    }
+}
 
 #[allow(clippy::too_many_arguments)]
 fn evaluate(
@@ -533,6 +649,102 @@ fn recorded_future(world: &World) -> Option<Vec<P2>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::world::{BicycleParams, VehicleState};
+
+    /// Largest windowed curvature of consecutive poses, as `evaluate` measures it.
+    fn max_windowed_curvature(start: Se2, poses: &[Se2]) -> f64 {
+        let (mut anchor, mut acc, mut worst) = (start.yaw, 0.0, 0.0f64);
+        let mut prev = start.position();
+        for p in poses {
+            acc += (p.position() - prev).norm();
+            prev = p.position();
+            if acc >= CURV_WINDOW {
+                worst = worst.max(diver_geom::wrap_angle(p.yaw - anchor).abs() / acc);
+                (anchor, acc) = (p.yaw, 0.0);
+            }
+        }
+        worst
+    }
+
+    #[test]
+    fn a_zig_zag_join_reads_smooth_and_a_true_arc_keeps_its_tangent() {
+        // A straight lane with a 0.6 rad jog out and back within 2.5 m (as at some lanelet
+        // joins of the roundabout maps).
+        let jog = Polyline::new([
+            P2::new(0.0, 0.0),
+            P2::new(10.0, 0.0),
+            P2::new(10.0 + 2.5 * 0.6f64.cos(), 2.5 * 0.6f64.sin()),
+            P2::new(25.0, 2.5 * 0.6f64.sin()),
+        ])
+        .unwrap();
+        let limit = 0.6f64.tan() / 2.8;
+        let seg_k = (0..60)
+            .map(|i| jog.curvature_at(5.0 + 0.25 * i as f64, 0.75).abs())
+            .fold(0.0, f64::max);
+        assert!(seg_k > limit, "the jog reads {seg_k} per segment");
+        let smooth_k = (0..60)
+            .map(|i| {
+                let s = 5.0 + 0.25 * i as f64;
+                diver_geom::wrap_angle(
+                    smooth_heading(&jog, s + CURV_WINDOW) - smooth_heading(&jog, s),
+                )
+                .abs()
+                    / CURV_WINDOW
+            })
+            .fold(0.0, f64::max);
+        assert!(smooth_k < limit, "smoothed {smooth_k} over the limit {limit}");
+        // On an arc of radius 20 m the chord's direction is the tangent's.
+        let arc = Polyline::new((0..=100).map(|i| {
+            let a = 1.5 * i as f64 / 100.0;
+            P2::new(20.0 * a.sin(), 20.0 * (1.0 - a.cos()))
+        }))
+        .unwrap();
+        for s in [5.0, 10.0, 20.0] {
+            let tangent = s / 20.0;
+            assert!((smooth_heading(&arc, s) - tangent).abs() < 0.01);
+        }
+    }
+
+    #[test]
+    fn tracking_goes_wide_round_a_corner_tighter_than_the_car() {
+        // A 90° left corner of radius 2.6 m (tighter than the bicycle's ≈ 4.3 m), entered at
+        // 4 m/s on the lane's centerline.
+        let r = 2.6;
+        let mut pts: Vec<P2> = (0..=20).map(|i| P2::new(i as f64 * 0.5 - 10.0, 0.0)).collect();
+        pts.extend((1..=20).map(|i| {
+            let a = std::f64::consts::FRAC_PI_2 * i as f64 / 20.0;
+            P2::new(r * a.sin(), r * (1.0 - a.cos()))
+        }));
+        pts.extend((1..=30).map(|i| P2::new(r, r + 0.5 * i as f64)));
+        let path = Polyline::new(pts).unwrap();
+        let vp = BicycleParams::default();
+        let ego = VehicleState {
+            pose: Se2::new(-6.0, 0.0, 0.0),
+            speed: 4.0,
+            ..VehicleState::default()
+        };
+        let (fine, n_on_path) = track_lane(&path, 4.0, &ego, &vp, -0.5, 3.0, 60, 0.1);
+        assert_eq!(fine.len(), 60);
+        let k = max_windowed_curvature(ego.pose, &fine);
+        assert!(k <= vp.max_steer.tan() / vp.wheelbase * 1.05, "curvature {k}");
+        // It made the turn: heading north and back near the lane after the corner.
+        let end = fine[59];
+        assert!((end.yaw - std::f64::consts::FRAC_PI_2).abs() < 0.2, "yaw {}", end.yaw);
+        assert!(path.project(end.position()).distance < 1.0);
+        assert!(n_on_path == 60);
+        // The Frenet-style heading of the centerline itself is over the limit there.
+        let lane_k = max_windowed_curvature(
+            Se2::new(-1.0, 0.0, 0.0),
+            &(1..40)
+                .map(|i| {
+                    let s = 9.0 + 0.25 * i as f64;
+                    let p = path.point_at(s);
+                    Se2::new(p.x, p.y, smooth_heading(&path, s))
+                })
+                .collect::<Vec<_>>(),
+        );
+        assert!(lane_k > vp.max_steer.tan() / vp.wheelbase * 1.05, "{lane_k}");
+    }
 
     #[test]
     fn quintic_meets_boundary_conditions() {
