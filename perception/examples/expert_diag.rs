@@ -87,7 +87,10 @@ fn main() -> anyhow::Result<()> {
                 let hs: Vec<String> = (-4..=20)
                     .map(|i| format!("{:.2}", path.heading_at(s0 + 0.5 * i as f64)))
                     .collect();
-                log.push(format!("route heading from -2 m by 0.5 m: {}", hs.join(" ")));
+                log.push(format!(
+                    "route heading from -2 m by 0.5 m: {}",
+                    hs.join(" ")
+                ));
             }
             let s = w.summary(0, "expert");
             *tally.entry(format!("{:?}", s.end)).or_default() += 1;
@@ -116,7 +119,10 @@ fn main() -> anyhow::Result<()> {
                 w.stats.route_length_m,
             );
             if verbose {
-                let keep: usize = std::env::var("DIAG_LAST").ok().and_then(|s| s.parse().ok()).unwrap_or(8);
+                let keep: usize = std::env::var("DIAG_LAST")
+                    .ok()
+                    .and_then(|s| s.parse().ok())
+                    .unwrap_or(8);
                 for l in log.iter().rev().take(keep).rev() {
                     println!("      {l}");
                 }

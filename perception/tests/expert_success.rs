@@ -13,12 +13,14 @@ use diver_perception::world::{EndReason, WorldConfig};
 
 /// Seeds per family, from the start of the `val` seed range.
 const SEEDS: u64 = 12;
-/// What the expert reached on this set: 62 of 72, 62 of the 69 possible, no collision, since
-/// reactive agents give way to an ego that reaches their path first (`world/give_way.rs`),
-/// merges no longer start abreast and no synthetic episode starts within 1.5 m of another car
-/// (before: 58 of 72 with 4 collisions; before issue 12: 1 of 12 merges and 3 of 12
-/// give-ways). Below it is a regression. These first seeds are harder than the split's average
-/// (0.93 over 50 seeds per family).
+/// What the expert reached on this set: 63 of 72, 63 of the 69 possible, one collision (a
+/// crossing car at sinD's T-junction). History: 1 of 12 merges and 3 of 12 give-ways before
+/// issue 12; 58 of 72 with 4 collisions after its first pass; 62 with none once reactive
+/// agents gave way to an ego that reaches their path first (`world/give_way.rs`), merges no
+/// longer started abreast and no synthetic episode started within 1.5 m of another car; 63
+/// since the lattice reads lane headings over a chord and has tracking candidates that go
+/// wide round corners tighter than the car. Below it is a regression. These first seeds are
+/// harder than the split's average (0.94 over 50 seeds per family).
 const MIN_SUCCESS: f64 = 0.85;
 const MIN_SUCCESS_POSSIBLE: f64 = 0.89;
 const MAX_COLLISION: f64 = 0.02;

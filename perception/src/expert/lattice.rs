@@ -692,7 +692,10 @@ mod tests {
                     / CURV_WINDOW
             })
             .fold(0.0, f64::max);
-        assert!(smooth_k < limit, "smoothed {smooth_k} over the limit {limit}");
+        assert!(
+            smooth_k < limit,
+            "smoothed {smooth_k} over the limit {limit}"
+        );
         // On an arc of radius 20 m the chord's direction is the tangent's.
         let arc = Polyline::new((0..=100).map(|i| {
             let a = 1.5 * i as f64 / 100.0;
@@ -710,7 +713,9 @@ mod tests {
         // A 90° left corner of radius 2.6 m (tighter than the bicycle's ≈ 4.3 m), entered at
         // 4 m/s on the lane's centerline.
         let r = 2.6;
-        let mut pts: Vec<P2> = (0..=20).map(|i| P2::new(i as f64 * 0.5 - 10.0, 0.0)).collect();
+        let mut pts: Vec<P2> = (0..=20)
+            .map(|i| P2::new(i as f64 * 0.5 - 10.0, 0.0))
+            .collect();
         pts.extend((1..=20).map(|i| {
             let a = std::f64::consts::FRAC_PI_2 * i as f64 / 20.0;
             P2::new(r * a.sin(), r * (1.0 - a.cos()))
@@ -726,10 +731,17 @@ mod tests {
         let (fine, n_on_path) = track_lane(&path, 4.0, &ego, &vp, -0.5, 3.0, 60, 0.1);
         assert_eq!(fine.len(), 60);
         let k = max_windowed_curvature(ego.pose, &fine);
-        assert!(k <= vp.max_steer.tan() / vp.wheelbase * 1.05, "curvature {k}");
+        assert!(
+            k <= vp.max_steer.tan() / vp.wheelbase * 1.05,
+            "curvature {k}"
+        );
         // It made the turn: heading north and back near the lane after the corner.
         let end = fine[59];
-        assert!((end.yaw - std::f64::consts::FRAC_PI_2).abs() < 0.2, "yaw {}", end.yaw);
+        assert!(
+            (end.yaw - std::f64::consts::FRAC_PI_2).abs() < 0.2,
+            "yaw {}",
+            end.yaw
+        );
         assert!(path.project(end.position()).distance < 1.0);
         assert!(n_on_path == 60);
         // The Frenet-style heading of the centerline itself is over the limit there.
@@ -743,7 +755,10 @@ mod tests {
                 })
                 .collect::<Vec<_>>(),
         );
-        assert!(lane_k > vp.max_steer.tan() / vp.wheelbase * 1.05, "{lane_k}");
+        assert!(
+            lane_k > vp.max_steer.tan() / vp.wheelbase * 1.05,
+            "{lane_k}"
+        );
     }
 
     #[test]
