@@ -4,6 +4,8 @@
 //! velocity and acceleration. Candidates are sampled every world step, checked every
 //! `check_dt` against the agents' predicted boxes, against the drivable area and against the
 //! bicycle's curvature limit, and ranked by a cost on speed, offset, lane, comfort and clearance.
+//! Beside them, one tracking candidate per lane and speed class drives the bicycle itself along
+//! the lane (pure pursuit), for corners tighter than the car can follow exactly.
 
 use diver_geom::{OrientedBox, P2, Polyline, Se2, metrics};
 
@@ -710,7 +712,7 @@ mod tests {
 
     #[test]
     fn tracking_goes_wide_round_a_corner_tighter_than_the_car() {
-        // A 90° left corner of radius 2.6 m (tighter than the bicycle's ≈ 4.3 m), entered at
+        // A 90° left corner of radius 2.6 m (tighter than the bicycle's 4.1 m), entered at
         // 4 m/s on the lane's centerline.
         let r = 2.6;
         let mut pts: Vec<P2> = (0..=20)
