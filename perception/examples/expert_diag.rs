@@ -4,6 +4,7 @@
 //! references the lattice found over the last frames.
 //!
 //! `cargo run -p diver-perception --example expert_diag -- [SPLIT] [EPISODES] [FAMILIES] [FIRST]`
+//! (`DIAG_VERBOSE=1` prints the last frames of each failed episode, `DIAG_LAST=N` how many).
 
 use diver_geom::{OrientedBox, P2};
 use diver_perception::expert::{ExpertConfig, plan};
@@ -34,6 +35,11 @@ fn main() -> anyhow::Result<()> {
     let cfg = WorldConfig::default();
     let ecfg = ExpertConfig::default();
     let verbose = std::env::var_os("DIAG_VERBOSE").is_some();
+    // With DIAG_VERBOSE: how many of a failed episode's last frames to print.
+    let keep: usize = std::env::var("DIAG_LAST")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(8);
     let started = std::time::Instant::now();
     let mut frames = 0u64;
     for family in fams {
@@ -119,10 +125,6 @@ fn main() -> anyhow::Result<()> {
                 w.stats.route_length_m,
             );
             if verbose {
-                let keep: usize = std::env::var("DIAG_LAST")
-                    .ok()
-                    .and_then(|s| s.parse().ok())
-                    .unwrap_or(8);
                 for l in log.iter().rev().take(keep).rev() {
                     println!("      {l}");
                 }

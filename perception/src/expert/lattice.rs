@@ -208,6 +208,26 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
                 .collect()
         })
         .collect();
+    // A candidate from its poses every `dt`: the plan's waypoints in the ego frame, then the
+    // checks and the cost.
+    let candidate = |manoeuvre: Manoeuvre, offset: f64, fine: Vec<Se2>, n_on_path: usize| {
+        let waypoints = (1..=wc.horizon)
+            .map(|j| pose.to_local(fine[j * per_wp - 1].position()))
+            .collect();
+        evaluate(
+            world,
+            cfg,
+            manoeuvre,
+            offset,
+            fine,
+            waypoints,
+            &predictions,
+            check_every,
+            n_on_path,
+            v_des,
+            vp,
+        )
+    };
     let mut candidates = Vec::new();
     for (lane, path) in target_paths(world) {
         let pr = path.project(pose.position());
@@ -234,11 +254,7 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
                 let mut n_on_path = 0;
                 let (mut s, mut v) = (pr.s, vs.max(0.0));
                 for _ in 0..n_fine {
-                    let v_next = if a >= 0.0 {
-                        (v + a * dt).min(v_target.max(v))
-                    } else {
-                        (v + a * dt).max(v_target.min(v)).max(0.0)
-                    };
+                    let v_next = next_speed(v, a, v_target, dt);
                     s += 0.5 * (v + v_next) * dt;
                     v = v_next;
                     if s <= path.length() {
@@ -255,41 +271,16 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
                         + quintic_slope(pr.lateral, slope, offset, lateral_len, x).atan();
                     fine.push(Se2::new(p.x, p.y, yaw));
                 }
-                let waypoints = (1..=wc.horizon)
-                    .map(|j| pose.to_local(fine[j * per_wp - 1].position()))
-                    .collect();
-                candidates.push(evaluate(
-                    world,
-                    cfg,
+                candidates.push(candidate(
                     Manoeuvre { lane, speed: si },
                     offset,
                     fine,
-                    waypoints,
-                    &predictions,
-                    check_every,
                     n_on_path,
-                    v_des,
-                    vp,
                 ));
             }
             if *frac > 0.0 {
                 let (fine, n_on_path) = track_lane(&path, pr.s, &ego, vp, a, v_target, n_fine, dt);
-                let waypoints = (1..=wc.horizon)
-                    .map(|j| pose.to_local(fine[j * per_wp - 1].position()))
-                    .collect();
-                let mut c = evaluate(
-                    world,
-                    cfg,
-                    Manoeuvre { lane, speed: si },
-                    0.0,
-                    fine,
-                    waypoints,
-                    &predictions,
-                    check_every,
-                    n_on_path,
-                    v_des,
-                    vp,
-                );
+                let mut c = candidate(Manoeuvre { lane, speed: si }, 0.0, fine, n_on_path);
                 c.cost += TRACKING_COST;
                 candidates.push(c);
             }
@@ -322,6 +313,16 @@ pub fn plan(world: &World, cfg: &ExpertConfig) -> ExpertOutput {
         gt_from_lattice,
         gt_feasible,
         candidates,
+    }
+}
+
+/// One step of a candidate's speed profile: constant `accel` from `v` towards `v_target`,
+/// never past it and never below zero.
+fn next_speed(v: f64, accel: f64, v_target: f64, dt: f64) -> f64 {
+    if accel >= 0.0 {
+        (v + accel * dt).min(v_target.max(v))
+    } else {
+        (v + accel * dt).max(v_target.min(v)).max(0.0)
     }
 }
 
@@ -361,16 +362,8 @@ fn track_lane(
     let mut fine = Vec::with_capacity(n);
     for _ in 0..n {
         let v = x.speed;
-        let v_next = if accel >= 0.0 {
-            (v + accel * dt).min(v_target.max(v))
-        } else {
-            (v + accel * dt).max(v_target.min(v)).max(0.0)
-        };
-        let ld = (cp.lookahead_time * v).max(cp.min_lookahead);
-        let local = x.pose.to_local(path.point_at(s + ld));
-        let alpha = local.y.atan2(local.x.max(1e-3));
-        let dist = local.coords.norm().max(1e-3);
-        let mut steer = (2.0 * vp.wheelbase * alpha.sin() / dist).atan();
+        let v_next = next_speed(v, accel, v_target, dt);
+        let mut steer = crate::world::pursuit_steer(&x, path, s, &cp, vp);
         let v_mid = 0.5 * (v + v_next);
         if v_mid > 0.1 {
             let lat_limit = (vp.wheelbase * TRACKING_LAT_ACCEL / (v_mid * v_mid)).atan();
@@ -745,7 +738,7 @@ mod tests {
             end.yaw
         );
         assert!(path.project(end.position()).distance < 1.0);
-        assert!(n_on_path == 60);
+        assert_eq!(n_on_path, 60);
         // The Frenet-style heading of the centerline itself is over the limit there.
         let lane_k = max_windowed_curvature(
             Se2::new(-1.0, 0.0, 0.0),

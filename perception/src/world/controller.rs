@@ -105,6 +105,24 @@ impl Reference {
     }
 }
 
+/// Pure-pursuit steering angle (before the bicycle's limits) for state `x` at arc length `s`
+/// of `path`: towards the look-ahead point `max(min_lookahead, lookahead_time · v)` ahead,
+/// extrapolated past the path's end along its last segment. The world's controller steers
+/// with it, and the expert's tracking candidates predict that steering with it.
+pub fn pursuit_steer(
+    x: &VehicleState,
+    path: &Polyline,
+    s: f64,
+    params: &ControllerParams,
+    vp: &BicycleParams,
+) -> f64 {
+    let ld = (params.lookahead_time * x.speed).max(params.min_lookahead);
+    let local = x.pose.to_local(path.point_at(s + ld));
+    let alpha = local.y.atan2(local.x.max(1e-3));
+    let dist = local.coords.norm().max(1e-3);
+    (2.0 * vp.wheelbase * alpha.sin() / dist).atan()
+}
+
 #[derive(Debug, Clone, Default)]
 pub struct Controller {
     pub params: ControllerParams,
@@ -150,14 +168,7 @@ impl Controller {
         if v_ref < 0.05 && s_err < 0.5 {
             accel = accel.min(-1.0);
         }
-        // Steering: pure pursuit towards the look-ahead point on the path (extrapolated past
-        // its end along the last segment).
-        let ld = (self.params.lookahead_time * x.speed).max(self.params.min_lookahead);
-        let target = path.point_at(here.s + ld);
-        let local = x.pose.to_local(target);
-        let alpha = local.y.atan2(local.x.max(1e-3));
-        let dist = local.coords.norm().max(1e-3);
-        let steer = (2.0 * vp.wheelbase * alpha.sin() / dist).atan();
+        let steer = pursuit_steer(x, path, here.s, &self.params, vp);
         Control { accel, steer }
     }
 }

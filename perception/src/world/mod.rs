@@ -18,7 +18,7 @@ use diver_geom::{OrientedBox, P2, Polyline, Se2};
 use crate::commonroad::DynamicObstacle;
 use crate::map::RoadMap;
 pub use agents::{Agent, Behaviour, Idm, Mobil, Obstacle};
-pub use controller::{Controller, ControllerParams, Reference};
+pub use controller::{Controller, ControllerParams, Reference, pursuit_steer};
 pub use episode::{EndReason, EpisodeStats, EpisodeSummary};
 pub use export::ExportedEpisode;
 pub use no_fault::Impossible;
