@@ -260,7 +260,15 @@ fn nodes_restart_after_the_binary_file_is_deleted() {
     let scratch = tmpdir("deleted_exe");
     let dir = scratch.path();
     let exe = dir.join("diver-copy");
-    std::fs::copy(env!("CARGO_BIN_EXE_diver"), &exe).unwrap();
+    // Copied by a `cp` child, not `std::fs::copy`: the copy's write descriptor must never be
+    // open in this test process, where another test thread's fork (before its exec) can inherit
+    // it and make our exec of the copy fail with ETXTBSY ("Text file busy"), as in CI at d132239.
+    let copied = std::process::Command::new("cp")
+        .arg(env!("CARGO_BIN_EXE_diver"))
+        .arg(&exe)
+        .status()
+        .unwrap();
+    assert!(copied.success(), "cp failed: {copied}");
     let path = write(
         dir,
         "l.toml",
