@@ -153,7 +153,8 @@ fn ablation_trains_four_rows_from_one_seed_and_evaluates_them_on_test() {
             .args(["eval", "ablation", "--toy", "--seed", "5", "--from-il"])
             .arg(&out)
             .arg("--out")
-            .arg(&out2),
+            .arg(&out2)
+            .args(["--grpo-learner-args", "--kl-target 2"]),
     );
     let json2: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out2.join("ablation.json")).unwrap())
@@ -173,6 +174,19 @@ fn ablation_trains_four_rows_from_one_seed_and_evaluates_them_on_test() {
         serde_json::from_str(&std::fs::read_to_string(out2.join("ablation-run.json")).unwrap())
             .unwrap();
     assert!(run2["rows"][0]["reused_from"].is_string(), "{run2}");
+    // `--grpo-learner-args` reached both GRPO rows' learner (its argv is the weights' command).
+    assert_eq!(
+        run2["grpo_learner_args"],
+        serde_json::json!(["--kl-target", "2"])
+    );
+    for row in ["grpo-div-safe", "diver"] {
+        let m = metadata(&out2.join("rows").join(row).join("weights.safetensors"));
+        assert!(
+            m["diver.command"].contains("--kl-target 2"),
+            "{row}: {}",
+            m["diver.command"]
+        );
+    }
     assert!(run2["rows"][2]["reused_from"].is_null(), "{run2}");
     assert_eq!(run2["rows"][0]["command"], runs[0]["command"]);
     let names: Vec<&str> = run2["stages"]

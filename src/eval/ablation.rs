@@ -66,6 +66,27 @@ pub struct AblationArgs {
     /// GRPO rows and every evaluation run anew.
     #[arg(long)]
     pub from_il: Option<PathBuf>,
+    /// Extra `diver rewarder` flags of both GRPO rows, e.g. the recipe's trust region
+    /// `--kl-target 8 --lambda-match 0.3` (the rows otherwise run at the learner's defaults).
+    /// Checked by the learner's own parser before any stage runs; `--reward-weights` and
+    /// `--max-updates` are the rows' own and are refused here.
+    #[arg(long, default_value = "", allow_hyphen_values = true)]
+    pub grpo_learner_args: String,
+}
+
+/// `--grpo-learner-args` as words, refused before any stage runs when the learner would not
+/// take them or when they set what each row sets itself (its λ and its update budget).
+fn extra_learner_args(extra: &str) -> Result<Vec<String>> {
+    let words = recipe::grpo_learner_args(extra)?;
+    for own in ["--reward-weights", "--max-updates"] {
+        if words
+            .iter()
+            .any(|w| w == own || w.starts_with(&format!("{own}=")))
+        {
+            bail!("--grpo-learner-args {extra:?} sets {own}, which each GRPO row sets itself");
+        }
+    }
+    Ok(words)
 }
 
 /// How a row is trained.
@@ -194,6 +215,8 @@ struct RunReport {
     toy: bool,
     grpo_update_budget: u64,
     grpo_cap_s: u64,
+    /// `--grpo-learner-args`, as passed to both GRPO rows' learner.
+    grpo_learner_args: Vec<String>,
     rows: Vec<RowRun>,
     stages: Vec<Stage>,
     figures: Vec<PathBuf>,
@@ -202,6 +225,7 @@ struct RunReport {
 
 pub fn run(args: AblationArgs) -> Result<()> {
     let out = &args.out;
+    let extra = extra_learner_args(&args.grpo_learner_args)?;
     recipe::fresh_out_dir(out, "ablation")?;
     let sizes = Sizes::of(&args);
     let started = Instant::now();
@@ -242,7 +266,7 @@ pub fn run(args: AblationArgs) -> Result<()> {
                 )?;
                 let session = row_dir.join("grpo");
                 let launch = row_dir.join("grpo-launch.toml");
-                write_grpo_launch(&launch, init, args.seed, lambda, sizes.grpo_updates)?;
+                write_grpo_launch(&launch, init, args.seed, lambda, sizes.grpo_updates, &extra)?;
                 let cmd: Vec<String> = vec![
                     "launch".into(),
                     launch.display().to_string(),
@@ -363,6 +387,7 @@ pub fn run(args: AblationArgs) -> Result<()> {
         toy: args.toy,
         grpo_update_budget: sizes.grpo_updates,
         grpo_cap_s: sizes.grpo_cap.as_secs(),
+        grpo_learner_args: extra,
         rows: runs,
         stages,
         figures,
@@ -498,28 +523,31 @@ fn lambda_flag(l: [f32; 4]) -> String {
     l.map(|v| v.to_string()).join(",")
 }
 
-/// The launch file of a GRPO row: the recipe's closed-loop GRPO with the row's λ and an update
-/// budget. The learner is `restart = "never"`: when it stops at its budget the launch ends
-/// cleanly, so both GRPO rows stop after the same number of updates.
+/// The launch file of a GRPO row: the recipe's closed-loop GRPO with the row's λ, an update
+/// budget and the run's extra learner flags. The learner is `restart = "never"`: when it stops
+/// at its budget the launch ends cleanly, so both GRPO rows stop after the same number of
+/// updates.
 fn write_grpo_launch(
     path: &Path,
     init: &Path,
     seed: u64,
     lambda: [f32; 4],
     updates: u64,
+    extra: &[String],
 ) -> Result<()> {
+    let own = [
+        "--reward-weights".into(),
+        lambda_flag(lambda),
+        "--max-updates".into(),
+        updates.to_string(),
+    ];
     recipe::write_grpo_launch(
         path,
         init,
         &seed.to_string(),
         &recipe::GrpoLaunch {
             by: "diver eval ablation",
-            learner_args: &[
-                "--reward-weights".into(),
-                lambda_flag(lambda),
-                "--max-updates".into(),
-                updates.to_string(),
-            ],
+            learner_args: &[&own[..], extra].concat(),
             learner_restart: "never",
         },
     )
@@ -582,7 +610,15 @@ fn markdown(args: &AblationArgs, rows: &[(&RowRun, Value)]) -> Result<String> {
     s.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
     for (r, v) in rows {
         let training = match r.reward_weights {
-            Some(l) => format!("GRPO λ = ({}), {} updates", lambda_flag(l), r.updates),
+            Some(l) if args.grpo_learner_args.trim().is_empty() => {
+                format!("GRPO λ = ({}), {} updates", lambda_flag(l), r.updates)
+            }
+            Some(l) => format!(
+                "GRPO λ = ({}), {} updates, `{}`",
+                lambda_flag(l),
+                r.updates,
+                args.grpo_learner_args.trim()
+            ),
             None => format!("IL `--loss {}`, {} steps", r.imitation_loss, r.updates),
         };
         let o = |k: &[&str]| num(v, &[&["open_loop"], k].concat());
@@ -643,6 +679,34 @@ mod tests {
             _ => panic!("rows 3 and 4 must be GRPO rows"),
         }
         assert_eq!(lambda_flag([0.5, 0.3, 0.0, 0.0]), "0.5,0.3,0,0");
+    }
+
+    /// Extra learner flags reach both GRPO rows' launch after the row's own λ and budget; flags
+    /// the learner does not know, and the rows' own, are refused before anything is trained.
+    #[test]
+    fn extra_learner_flags_are_checked_and_reach_the_launch() {
+        assert!(extra_learner_args("").unwrap().is_empty());
+        let extra = extra_learner_args("--kl-target 8 --lambda-match 0.3").unwrap();
+        assert_eq!(extra, ["--kl-target", "8", "--lambda-match", "0.3"]);
+        for bad in [
+            "--kl-targt 8",
+            "--reward-weights 1,1,1,1",
+            "--max-updates=5",
+        ] {
+            assert!(extra_learner_args(bad).is_err(), "{bad} was taken");
+        }
+        let dir = tempfile::TempDir::new().unwrap();
+        let launch = dir.path().join("l.toml");
+        let init = dir.path().join("init.safetensors");
+        std::fs::write(&init, b"").unwrap();
+        write_grpo_launch(&launch, &init, 3, [0.5, 0.3, 0.0, 0.0], 40, &extra).unwrap();
+        let text = std::fs::read_to_string(&launch).unwrap();
+        let at = |w: &str| {
+            text.find(w)
+                .unwrap_or_else(|| panic!("{w} missing:\n{text}"))
+        };
+        assert!(at("\"0.5,0.3,0,0\"") < at("\"--kl-target\""), "{text}");
+        assert!(at("\"--max-updates\"") < at("\"--lambda-match\""), "{text}");
     }
 
     #[test]

@@ -595,7 +595,7 @@ pub(crate) fn latest_checkpoint(dir: &Path) -> Result<PathBuf> {
 
 /// `--grpo-learner-args` split into words, refused unless `diver rewarder` would take them (a
 /// typo found after the imitation stages would cost their time).
-fn grpo_learner_args(extra: &str) -> Result<Vec<String>> {
+pub(crate) fn grpo_learner_args(extra: &str) -> Result<Vec<String>> {
     #[derive(clap::Parser)]
     struct Cli {
         #[command(flatten)]
