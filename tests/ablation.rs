@@ -144,6 +144,32 @@ fn ablation_trains_four_rows_from_one_seed_and_evaluates_them_on_test() {
     assert_png(&out.join("figures/training_curves.png"), 1000, 400);
     assert_png(&out.join("figures/bev_il_vs_diver.png"), 800, 600);
 
+    // `--replot` draws both again from the folder alone (nothing trained or evaluated).
+    std::fs::remove_dir_all(out.join("figures")).unwrap();
+    let replotted = common::stdout_of_success(
+        common::diver("ablation")
+            .env("DIVER_DATA", &data)
+            .args(["eval", "ablation", "--replot", "--out"])
+            .arg(&out),
+    );
+    assert!(replotted.contains("training_curves.png"), "{replotted}");
+    assert_png(&out.join("figures/training_curves.png"), 1000, 400);
+    assert_png(&out.join("figures/bev_il_vs_diver.png"), 800, 600);
+    let empty = scratch.path().join("not-an-ablation");
+    std::fs::create_dir_all(&empty).unwrap();
+    let refused = common::diver("ablation")
+        .env("DIVER_DATA", &data)
+        .args(["eval", "ablation", "--replot", "--out"])
+        .arg(&empty)
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    assert!(
+        String::from_utf8_lossy(&refused.stderr).contains("finished ablation folder"),
+        "{}",
+        String::from_utf8_lossy(&refused.stderr)
+    );
+
     // `--from-il`: the imitation rows of the first run (the same weights, evaluated again), the
     // GRPO rows trained anew from them; another seed is refused.
     let out2 = scratch.path().join("ablation-from-il");

@@ -72,6 +72,10 @@ pub struct AblationArgs {
     /// `--max-updates` are the rows' own and are refused here.
     #[arg(long, default_value = "", allow_hyphen_values = true)]
     pub grpo_learner_args: String,
+    /// Redraw the figures of the finished ablation in `--out` from its rows (curves, weights,
+    /// evaluations) and stop: nothing is trained or evaluated (a changed figure, a lost PNG).
+    #[arg(long, conflicts_with_all = ["from_il", "toy"])]
+    pub replot: bool,
 }
 
 /// `--grpo-learner-args` as words, refused before any stage runs when the learner would not
@@ -223,7 +227,117 @@ struct RunReport {
     total_s: f64,
 }
 
+/// What a figure needs of one row: its name and folder under `rows/`, its kind and its eval.
+struct FigureRow {
+    name: String,
+    slug: String,
+    imitation: bool,
+    eval: Value,
+}
+
+/// Both figures of an ablation folder from its rows (in the table's order): the training curves
+/// from each row's curves CSV, the BEV of `IL + matching` against DIVER from their weights.
+fn draw_figures(
+    out: &Path,
+    split: &str,
+    bev_frames: usize,
+    rows: &[FigureRow],
+) -> Result<Vec<PathBuf>> {
+    let figures_dir = out.join("figures");
+    std::fs::create_dir_all(&figures_dir)
+        .with_context(|| format!("creating {}", figures_dir.display()))?;
+    let row_dir = |r: &FigureRow| out.join("rows").join(&r.slug);
+    let curves: Vec<super::ablation_figures::RowCurves> = rows
+        .iter()
+        .map(|r| super::ablation_figures::RowCurves {
+            name: r.name.clone(),
+            csv: if r.imitation {
+                row_dir(r).join("train/il_curves.csv")
+            } else {
+                row_dir(r).join("grpo/learner/metrics.csv")
+            },
+            imitation: r.imitation,
+            driving_score: num(&r.eval, &["closed_loop", "driving_score"]).unwrap_or(f64::NAN),
+            div_avg: num(&r.eval, &["open_loop", "div", "avg"]).unwrap_or(f64::NAN),
+        })
+        .collect();
+    let mut figures = vec![super::ablation_figures::training_curves(
+        &curves,
+        &figures_dir.join("training_curves.png"),
+    )?];
+    let [_, il, _, diver] = rows else {
+        bail!("an ablation has four rows, {} found", rows.len());
+    };
+    let (il_w, diver_w) = (
+        row_dir(il).join("weights.safetensors"),
+        row_dir(diver).join("weights.safetensors"),
+    );
+    figures.push(super::ablation_figures::bev_comparison(
+        split,
+        [
+            (il.name.as_str(), il_w.as_path()),
+            (diver.name.as_str(), diver_w.as_path()),
+        ],
+        bev_frames,
+        &figures_dir.join("bev_il_vs_diver.png"),
+    )?);
+    Ok(figures)
+}
+
+/// `--replot`: the figures of a finished ablation folder again, from what it holds.
+fn replot(args: &AblationArgs) -> Result<()> {
+    let out = &args.out;
+    let read = |name: &str| -> Result<Value> {
+        let p = out.join(name);
+        let text = std::fs::read_to_string(&p).with_context(|| {
+            format!(
+                "reading {} (--replot needs a finished ablation folder)",
+                p.display()
+            )
+        })?;
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))
+    };
+    let (run, evals) = (read("ablation-run.json")?, read("ablation.json")?);
+    let split = run["split"]
+        .as_str()
+        .context("ablation-run.json has no `split`")?;
+    let rows = run["rows"]
+        .as_array()
+        .context("ablation-run.json has no `rows`")?
+        .iter()
+        .map(|r| {
+            let field = |k: &str| {
+                r[k].as_str()
+                    .map(str::to_string)
+                    .with_context(|| format!("a row of ablation-run.json has no `{k}`"))
+            };
+            let name = field("name")?;
+            Ok(FigureRow {
+                eval: evals
+                    .get(&name)
+                    .cloned()
+                    .with_context(|| format!("ablation.json has no row `{name}`"))?,
+                slug: field("slug")?,
+                imitation: field("kind")? == "imitation",
+                name,
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let bev_frames = if run["toy"].as_bool() == Some(true) {
+        args.bev_frames.min(2)
+    } else {
+        args.bev_frames
+    };
+    for f in draw_figures(out, split, bev_frames, &rows)? {
+        println!("{}", f.display());
+    }
+    Ok(())
+}
+
 pub fn run(args: AblationArgs) -> Result<()> {
+    if args.replot {
+        return replot(&args);
+    }
     let out = &args.out;
     let extra = extra_learner_args(&args.grpo_learner_args)?;
     recipe::fresh_out_dir(out, "ablation")?;
@@ -345,39 +459,16 @@ pub fn run(args: AblationArgs) -> Result<()> {
     )?;
 
     bar.set_message("figures");
-    let figures_dir = out.join("figures");
-    std::fs::create_dir_all(&figures_dir)
-        .with_context(|| format!("creating {}", figures_dir.display()))?;
-    let figure_rows: Vec<super::ablation_figures::RowCurves> = loaded
+    let figure_rows: Vec<FigureRow> = loaded
         .iter()
-        .map(|(r, v)| super::ablation_figures::RowCurves {
+        .map(|(r, v)| FigureRow {
             name: r.name.to_string(),
-            csv: match r.kind {
-                "imitation" => out.join("rows").join(r.slug).join("train/il_curves.csv"),
-                _ => out
-                    .join("rows")
-                    .join(r.slug)
-                    .join("grpo/learner/metrics.csv"),
-            },
+            slug: r.slug.to_string(),
             imitation: r.kind == "imitation",
-            driving_score: num(v, &["closed_loop", "driving_score"]).unwrap_or(f64::NAN),
-            div_avg: num(v, &["open_loop", "div", "avg"]).unwrap_or(f64::NAN),
+            eval: v.clone(),
         })
         .collect();
-    let mut figures = vec![super::ablation_figures::training_curves(
-        &figure_rows,
-        &figures_dir.join("training_curves.png"),
-    )?];
-    let (il, diver) = (&runs[1], &runs[3]);
-    figures.push(super::ablation_figures::bev_comparison(
-        &args.split,
-        [
-            (il.name, il.weights.path.as_path()),
-            (diver.name, diver.weights.path.as_path()),
-        ],
-        sizes.bev_frames,
-        &figures_dir.join("bev_il_vs_diver.png"),
-    )?);
+    let figures = draw_figures(out, &args.split, sizes.bev_frames, &figure_rows)?;
     bar.inc(1);
     bar.finish_with_message("done");
 

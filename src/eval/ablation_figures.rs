@@ -7,8 +7,9 @@
 //!   detection streams, deterministic planner): a panel is the open-loop sample of its seed.
 //! - `training_curves.png`: the imitation loss of both IL rows (each relative to its first step,
 //!   L1 and matching losses differ in scale) and r_div, r_safe and the mean
-//!   reward of both GRPO rows against the update step, each row's evaluated checkpoint marked
-//!   at the step it was taken with its evaluation (driving score, Div avg).
+//!   reward of both GRPO rows against the update step (raw and as a trailing mean), each row's
+//!   evaluated checkpoint marked at the step it was taken with its evaluation (driving score,
+//!   Div avg).
 
 use std::path::{Path, PathBuf};
 
@@ -76,8 +77,29 @@ fn padded(v: impl Iterator<Item = f64>) -> (f64, f64) {
 
 type Series = (String, Vec<(f64, f64)>, Option<String>);
 
-/// One panel of line series; a series with an eval label gets a marker and the label at its
-/// last point.
+/// Updates averaged per point of a curve's bold line: a GRPO group mean of one update is as
+/// noisy as the figure is tall, so the trend is drawn over a trailing window of a fiftieth of
+/// the run (the raw values stay, faint, behind it).
+const SMOOTH_FRACTION: usize = 50;
+
+/// The trailing mean of `pts` over `window` points (fewer at the start), at each point's x.
+fn trailing_mean(pts: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
+    let window = window.max(1);
+    let mut sum = 0.0;
+    pts.iter()
+        .enumerate()
+        .map(|(i, &(x, y))| {
+            sum += y;
+            if i >= window {
+                sum -= pts[i - window].1;
+            }
+            (x, sum / (i + 1).min(window) as f64)
+        })
+        .collect()
+}
+
+/// One panel of line series, each drawn raw (faint) and as its trailing mean (bold); a series
+/// with an eval label gets a marker and the label at the last point of its mean.
 fn line_panel(
     area: &DrawingArea<BitMapBackend, Shift>,
     title: &str,
@@ -107,8 +129,14 @@ fn line_panel(
         mesh.x_labels(0).y_labels(0);
     }
     mesh.draw()?;
+    let mut labelled = 0usize;
     for (i, (name, pts, eval)) in series.iter().enumerate() {
         let color = Palette99::pick(i).to_rgba();
+        chart.draw_series(LineSeries::new(
+            pts.iter().copied(),
+            color.mix(0.18).stroke_width(1),
+        ))?;
+        let pts = trailing_mean(pts, pts.len() / SMOOTH_FRACTION);
         let drawn =
             chart.draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))?;
         if text {
@@ -117,18 +145,25 @@ fn line_panel(
             });
         }
         if let (Some(label), Some(&last)) = (eval, pts.last()) {
+            labelled += 1;
             chart.draw_series(std::iter::once(Circle::new(last, 6, color.filled())))?;
             chart.draw_series(std::iter::once(Circle::new(last, 9, BLACK.stroke_width(1))))?;
             if text {
                 chart.draw_series(std::iter::once(
-                    // Left of and above the marker: the last point is at the right edge.
+                    // Left of the marker (the last point is at the right edge), above it for
+                    // the first labelled series and below for the second: two rows' curves
+                    // often end at the same height.
                     Text::new(
                         label.clone(),
                         last,
-                        (FAMILY, 13)
-                            .into_font()
-                            .color(&BLACK)
-                            .pos(Pos::new(HPos::Right, VPos::Bottom)),
+                        (FAMILY, 13).into_font().color(&BLACK).pos(Pos::new(
+                            HPos::Right,
+                            if labelled % 2 == 1 {
+                                VPos::Bottom
+                            } else {
+                                VPos::Top
+                            },
+                        )),
                     ),
                 ))?;
             }
@@ -406,4 +441,26 @@ pub fn bev_comparison(
     root.present()
         .with_context(|| format!("writing {}", png.display()))?;
     Ok(png.to_path_buf())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn trailing_mean_averages_the_last_window_points() {
+        let pts: Vec<(f64, f64)> = [4.0, 0.0, 2.0, 6.0, 1.0]
+            .iter()
+            .enumerate()
+            .map(|(i, &y)| (i as f64, y))
+            .collect();
+        let m = trailing_mean(&pts, 2);
+        assert_eq!(
+            m,
+            [(0.0, 4.0), (1.0, 2.0), (2.0, 1.0), (3.0, 4.0), (4.0, 3.5)]
+        );
+        // A window of 0 (a short run) is the raw series.
+        assert_eq!(trailing_mean(&pts, 0), pts);
+        assert!(trailing_mean(&[], 3).is_empty());
+    }
 }
