@@ -150,6 +150,44 @@ fn killed_node_is_restarted_and_sigint_stops_everything_cleanly() {
     assert!(gone(second) && gone(b), "children survived the stop");
 }
 
+/// Ctrl-C while a `--learner-paced` perception holds its worlds for the learner (no learner
+/// here: after four steps it waits for one until `--learner-quiet-s`). The gate's wait saw the
+/// SIGINT and iceoryx2 cleared it, so perception held on and the launcher had to SIGTERM it
+/// after its stop timeout; it now stops on the SIGINT.
+#[test]
+fn sigint_stops_a_perception_held_by_the_learner_gate() {
+    let scratch = tmpdir("paced_sigint");
+    let dir = scratch.path();
+    let path = write(
+        dir,
+        "l.toml",
+        "[[node]]\nname = 'perception'\ncmd = 'perception'\n\
+         args = ['--worlds', '2', '--driver', 'expert', '--scenario', 'car_following', '--seed', '5', \
+         '--learner-paced', '--learner-quiet-s', '60']\nstop_timeout_s = 5\n",
+    );
+    let mut run = launch("paced_sigint", &path, dir);
+    run.wait_for("perception running", Duration::from_secs(60));
+    // Its four free steps take well under a second; then it holds for the learner.
+    std::thread::sleep(Duration::from_secs(2));
+    let t0 = std::time::Instant::now();
+    kill(run.child.id() as i32, 2); // SIGINT
+    let status = run
+        .wait_exit(Duration::from_secs(30))
+        .expect("launcher did not stop");
+    assert!(status.success(), "{}", run.seen.join("\n"));
+    let seen = run.seen.join("\n");
+    assert!(
+        !seen.contains("sending SIGTERM"),
+        "perception ignored the SIGINT and was sent SIGTERM after {:?}:\n{seen}",
+        t0.elapsed()
+    );
+    assert!(
+        t0.elapsed() < Duration::from_secs(10),
+        "stop took {:?}",
+        t0.elapsed()
+    );
+}
+
 #[test]
 fn kill_9_of_the_launcher_leaves_no_child() {
     let scratch = tmpdir("orphans");

@@ -124,12 +124,14 @@ const INITIAL_WEIGHTS_WAIT: Duration = Duration::from_secs(1);
 /// When a learner publishes weights, waits (up to [`INITIAL_WEIGHTS_WAIT`]) for the newest
 /// version from the topic's history and applies it before the first scene: a restarted
 /// planner must not answer scenes with its start checkpoint while the learner is far ahead.
+/// Returns `false` on SIGINT/SIGTERM during the wait: iceoryx2 clears its termination flag
+/// when a wait reports it, so the serve loop's `should_stop()` would not see that request.
 fn initial_weights(
     planner: &mut Planner,
     weights: &mut diver_bus::Subscriber,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<bool> {
     if weights.publishers() == 0 {
-        return Ok(());
+        return Ok(true);
     }
     match weights.recv_timeout(INITIAL_WEIGHTS_WAIT) {
         Ok(Some(frame)) => {
@@ -142,11 +144,11 @@ fn initial_weights(
             INITIAL_WEIGHTS_WAIT,
             planner.origin()
         ),
-        Err(BusError::TerminationRequested) => {}
+        Err(BusError::TerminationRequested) => return Ok(false),
         Err(e) if e.is_frame_error() => warn!("bad weights frame: {e}"),
         Err(e) => return Err(e).context("receive weights"),
     }
-    Ok(())
+    Ok(true)
 }
 
 /// The planner loop until SIGINT/SIGTERM (or `max_frames` plans, if set).
@@ -169,13 +171,13 @@ pub fn serve(bus: &Bus, planner: &mut Planner, max_frames: Option<u64>) -> anyho
         },
         planner.origin()
     );
-    initial_weights(planner, &mut weights)?;
+    let started = initial_weights(planner, &mut weights)?;
     let mut planned = 0u64;
     let mut total = Duration::ZERO;
     // The last answer per world, by the (sequence, wall time) of the scene it answered.
     let mut answered: HashMap<u64, ((u64, i64), PlanOutput)> = HashMap::new();
     let mut duplicates = 0u64;
-    while !bus.should_stop() && max_frames.is_none_or(|n| planned < n) {
+    while started && !bus.should_stop() && max_frames.is_none_or(|n| planned < n) {
         // weights swap strictly between frames
         loop {
             match weights.try_recv() {
