@@ -2,7 +2,7 @@
 //! service so that subscribers sleep in a `WaitSet` until a sample arrives: nothing here polls.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use iceoryx2::node::{NodeView, NodeWaitFailure};
@@ -64,20 +64,33 @@ impl Default for BusOptions {
     }
 }
 
+/// A SIGINT/SIGTERM that any of this process's waits has reported. iceoryx2 clears its own
+/// (process-wide) termination flag when a wait reports it, so a request seen by one wait whose
+/// caller carried on (perception's learner gate did, and Ctrl-C was then lost until the
+/// launcher's SIGTERM) would be invisible to every later `should_stop()` and wait. Every wait
+/// of this crate latches it here and checks it first: once requested, always stopping.
+static TERMINATION: AtomicBool = AtomicBool::new(false);
+
+/// Latches a termination request reported by iceoryx2 and returns it as the bus error.
+fn terminated() -> BusError {
+    TERMINATION.store(true, Ordering::SeqCst);
+    BusError::TerminationRequested
+}
+
+/// Whether a termination request was latched.
+fn termination_latched() -> bool {
+    TERMINATION.load(Ordering::SeqCst)
+}
+
 /// Installs iceoryx2's SIGINT/SIGTERM handlers now. iceoryx2 installs them on the first look
 /// at its termination flag (the first wait), not when the node is made; until then a signal
 /// takes its default action and kills the process mid-file. A supervisor that sends SIGINT
 /// right after a node's `ready()` (the recorder tests do, and so may a user's Ctrl-C) must
-/// get a clean stop, so the flag is looked at here. Looking consumes it: a request that was
-/// already captured (handlers installed earlier in the process) is raised again, so the
-/// process's next wait still sees it.
+/// get a clean stop, so the flag is looked at here; a request it already holds (handlers
+/// installed earlier in the process) is latched, so the process's next wait still sees it.
 fn arm_signal_handlers(node: &Node<Ipc>) {
     if let Err(NodeWaitFailure::TerminationRequest) = node.wait(Duration::ZERO) {
-        // SAFETY: raise() only delivers a signal to this thread; the handler it runs is
-        // iceoryx2's, which stores the signal number in an atomic.
-        unsafe {
-            libc::raise(libc::SIGTERM);
-        }
+        let _ = terminated();
     }
 }
 
@@ -186,7 +199,14 @@ impl Bus {
 
     /// True once SIGINT/SIGTERM arrived: loops should finish their frame and return.
     pub fn should_stop(&self) -> bool {
-        self.node.wait(Duration::ZERO).is_err()
+        if termination_latched() {
+            return true;
+        }
+        let stop = self.node.wait(Duration::ZERO).is_err();
+        if stop {
+            let _ = terminated();
+        }
+        stop
     }
 
     fn service_name(&self, topic: &str) -> Result<ServiceName> {
@@ -402,6 +422,9 @@ impl Bus {
     /// Blocks until one of `subs` has a sample, the timeout passes, or termination is requested.
     /// Returns whether any subscriber has samples now; receive them with `try_recv`.
     pub fn wait_any(&self, subs: &[&Subscriber], timeout: Duration) -> Result<bool> {
+        if termination_latched() {
+            return Err(BusError::TerminationRequested);
+        }
         for s in subs {
             if s.has_samples()? {
                 return Ok(true);
@@ -424,7 +447,7 @@ impl Bus {
             .map_err(|e| BusError::ipc("wait", "wait_any", e))?;
         drop(guards);
         if res == WaitSetRunResult::TerminationRequest {
-            return Err(BusError::TerminationRequested);
+            return Err(terminated());
         }
         for s in subs {
             s.drain_events()?;
@@ -845,6 +868,9 @@ impl Subscriber {
             if left.is_zero() {
                 return Ok(None);
             }
+            if termination_latched() {
+                return Err(BusError::TerminationRequested);
+            }
             let guard = self
                 .waitset
                 .attach_notification(&self.listener)
@@ -855,7 +881,7 @@ impl Subscriber {
                 .map_err(|e| BusError::ipc("wait", self.spec.name, e))?;
             drop(guard);
             if res == WaitSetRunResult::TerminationRequest {
-                return Err(BusError::TerminationRequested);
+                return Err(terminated());
             }
             self.drain_events()?;
         }

@@ -56,11 +56,6 @@ pub struct LearnerPace {
     heard: Option<Heard>,
     stale_after: Duration,
     quiet_said: bool,
-    /// A SIGINT/SIGTERM seen by this gate's own wait. iceoryx2 clears its termination flag when
-    /// a wait reports it, so `bus.should_stop()` would not see that request again: it is kept
-    /// here (a Ctrl-C that came while perception held for the learner used to be lost, and the
-    /// launcher had to SIGTERM perception after its stop timeout).
-    stop_requested: bool,
     pub stats: PaceStats,
 }
 
@@ -79,7 +74,6 @@ impl LearnerPace {
             }),
             stale_after,
             quiet_said: false,
-            stop_requested: false,
             stats: PaceStats::default(),
         })
     }
@@ -119,7 +113,7 @@ impl LearnerPace {
             if backlog + worlds <= Self::room(&h.backlog, worlds) {
                 break;
             }
-            if self.stop_requested || bus.should_stop() {
+            if bus.should_stop() {
                 return Ok(false);
             }
             held = true;
@@ -135,7 +129,7 @@ impl LearnerPace {
             self.stats.holds += 1;
             self.stats.held += started.elapsed();
         }
-        Ok(!(self.stop_requested || bus.should_stop()))
+        Ok(!bus.should_stop())
     }
 
     fn recv(&mut self, timeout: Duration) -> anyhow::Result<Option<Frame>> {
@@ -146,10 +140,8 @@ impl LearnerPace {
         };
         match got {
             Ok(f) => Ok(f),
-            Err(BusError::TerminationRequested) => {
-                self.stop_requested = true;
-                Ok(None)
-            }
+            // Latched by the bus: the loop's next `bus.should_stop()` sees it.
+            Err(BusError::TerminationRequested) => Ok(None),
             Err(e) if e.is_frame_error() => {
                 tracing::warn!("learner-paced: rejected a metrics frame: {e}");
                 Ok(None)

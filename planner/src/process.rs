@@ -124,14 +124,12 @@ const INITIAL_WEIGHTS_WAIT: Duration = Duration::from_secs(1);
 /// When a learner publishes weights, waits (up to [`INITIAL_WEIGHTS_WAIT`]) for the newest
 /// version from the topic's history and applies it before the first scene: a restarted
 /// planner must not answer scenes with its start checkpoint while the learner is far ahead.
-/// Returns `false` on SIGINT/SIGTERM during the wait: iceoryx2 clears its termination flag
-/// when a wait reports it, so the serve loop's `should_stop()` would not see that request.
 fn initial_weights(
     planner: &mut Planner,
     weights: &mut diver_bus::Subscriber,
-) -> anyhow::Result<bool> {
+) -> anyhow::Result<()> {
     if weights.publishers() == 0 {
-        return Ok(true);
+        return Ok(());
     }
     match weights.recv_timeout(INITIAL_WEIGHTS_WAIT) {
         Ok(Some(frame)) => {
@@ -144,11 +142,12 @@ fn initial_weights(
             INITIAL_WEIGHTS_WAIT,
             planner.origin()
         ),
-        Err(BusError::TerminationRequested) => return Ok(false),
+        // Latched by the bus: the serve loop's `bus.should_stop()` sees it.
+        Err(BusError::TerminationRequested) => {}
         Err(e) if e.is_frame_error() => warn!("bad weights frame: {e}"),
         Err(e) => return Err(e).context("receive weights"),
     }
-    Ok(true)
+    Ok(())
 }
 
 /// The planner loop until SIGINT/SIGTERM (or `max_frames` plans, if set).
@@ -171,13 +170,13 @@ pub fn serve(bus: &Bus, planner: &mut Planner, max_frames: Option<u64>) -> anyho
         },
         planner.origin()
     );
-    let started = initial_weights(planner, &mut weights)?;
+    initial_weights(planner, &mut weights)?;
     let mut planned = 0u64;
     let mut total = Duration::ZERO;
     // The last answer per world, by the (sequence, wall time) of the scene it answered.
     let mut answered: HashMap<u64, ((u64, i64), PlanOutput)> = HashMap::new();
     let mut duplicates = 0u64;
-    while started && !bus.should_stop() && max_frames.is_none_or(|n| planned < n) {
+    while !bus.should_stop() && max_frames.is_none_or(|n| planned < n) {
         // weights swap strictly between frames
         loop {
             match weights.try_recv() {
