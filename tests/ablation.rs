@@ -140,6 +140,75 @@ fn ablation_trains_four_rows_from_one_seed_and_evaluates_them_on_test() {
         "same GRPO budget: {run}"
     );
 
+    // Each GRPO row is two runs at toy size (the default is three), both evaluated on test;
+    // one val evaluation chose among all their snapshots, and the row is the chosen run.
+    for (i, slug) in [(2, "grpo-div-safe"), (3, "diver")] {
+        let row = &runs[i];
+        let grpo_runs = row["runs"].as_array().unwrap();
+        assert_eq!(grpo_runs.len(), 2, "{row}");
+        assert_eq!(row["val_choice"], format!("val-{slug}"), "{row}");
+        let val: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out.join(format!("val-{slug}.json"))).unwrap(),
+        )
+        .unwrap();
+        let val_rows = val.as_array().unwrap();
+        let snapshots: Vec<&str> = grpo_runs
+            .iter()
+            .flat_map(|r| r["snapshots"].as_array().unwrap().iter())
+            .map(|p| p.as_str().unwrap())
+            .collect();
+        assert_eq!(
+            val_rows.len(),
+            snapshots.len(),
+            "every snapshot on val: {val}"
+        );
+        for v in val_rows {
+            assert_eq!(v["split"], "val", "{v}");
+            assert!(
+                snapshots.contains(&v["checkpoint"].as_str().unwrap()),
+                "{v}"
+            );
+        }
+        for (k, r) in grpo_runs.iter().enumerate() {
+            assert_eq!(r["run"], k + 1);
+            assert_eq!(r["seed"], 5 + k, "run seeds follow --seed: {r}");
+            let e: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(r["eval_json"].as_str().unwrap()).unwrap(),
+            )
+            .unwrap();
+            assert_eq!(e["split"], "test", "{e}");
+            assert_eq!(
+                e["checkpoint"], r["weights"],
+                "a run's test eval is its val choice"
+            );
+        }
+        let chosen = &grpo_runs[row["chosen_run"].as_u64().unwrap() as usize - 1];
+        let row_eval = &obj[ROWS[i]];
+        let chosen_eval: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(chosen["eval_json"].as_str().unwrap()).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(
+            row_eval["checkpoint_sha256"], chosen_eval["checkpoint_sha256"],
+            "the row is its chosen run's val choice"
+        );
+        assert!(
+            md.contains(&format!("| {} | {} (row) |", ROWS[i], chosen["run"])),
+            "{md}"
+        );
+    }
+    assert!(md.contains("## GRPO runs"), "{md}");
+    // The start of every run on the same val episodes, for reference (not a candidate).
+    assert!(run["val_start"]["driving_score"].is_number(), "{run}");
+    assert!(
+        run["val_start"]["checkpoint"]
+            .as_str()
+            .unwrap()
+            .ends_with("rows/il-matching/weights.safetensors"),
+        "{run}"
+    );
+    assert!(md.contains("every run starts from score"), "{md}");
+
     // The figures decode and are pictures.
     assert_png(&out.join("figures/training_curves.png"), 1000, 400);
     assert_png(&out.join("figures/bev_il_vs_diver.png"), 800, 600);
@@ -180,7 +249,8 @@ fn ablation_trains_four_rows_from_one_seed_and_evaluates_them_on_test() {
             .arg(&out)
             .arg("--out")
             .arg(&out2)
-            .args(["--grpo-learner-args", "--kl-target 2"]),
+            .args(["--grpo-learner-args", "--kl-target 2"])
+            .args(["--grpo-runs", "1", "--grpo-snapshots", "1"]),
     );
     let json2: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out2.join("ablation.json")).unwrap())
@@ -214,6 +284,14 @@ fn ablation_trains_four_rows_from_one_seed_and_evaluates_them_on_test() {
         );
     }
     assert!(run2["rows"][2]["reused_from"].is_null(), "{run2}");
+    // One run with one snapshot: its last weights, no val choice (and no val reference).
+    assert!(run2["val_start"].is_null(), "{run2}");
+    for i in [2, 3] {
+        let row = &run2["rows"][i];
+        assert_eq!(row["runs"].as_array().unwrap().len(), 1, "{row}");
+        assert!(row["val_choice"].is_null(), "{row}");
+        assert_eq!(row["chosen_step"], row["updates"], "{row}");
+    }
     assert_eq!(run2["rows"][0]["command"], runs[0]["command"]);
     let names: Vec<&str> = run2["stages"]
         .as_array()
@@ -222,7 +300,7 @@ fn ablation_trains_four_rows_from_one_seed_and_evaluates_them_on_test() {
         .map(|s| s["name"].as_str().unwrap())
         .collect();
     assert!(
-        !names.contains(&"il-l1") && names.contains(&"diver"),
+        !names.contains(&"il-l1") && names.contains(&"diver-run-1"),
         "{names:?}"
     );
     let other_seed = common::diver("ablation")

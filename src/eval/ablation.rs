@@ -10,7 +10,12 @@
 //! 4. `+ r_TC + r_LK (DIVER)` — the same launch with all four terms at the paper's λ.
 //!
 //! Both GRPO rows get the same budget: a number of learner updates (the learner stops there and
-//! the launch ends with it) under the same wall-clock cap. Each row is then evaluated by the very
+//! the launch ends with it) under the same wall-clock cap, in each of `--grpo-runs` runs. One
+//! run's closed loop is one sample of a wide distribution (its rollouts depend on process
+//! timing), so each run's weights are snapshotted on the way and reduced to the best snapshot on
+//! `val`, the row is the run whose choice scored best on `val` (the recipe's rule for DIVER), and
+//! every run is evaluated on the split so the table shows the spread next to the row's number.
+//! Each row is then evaluated by the very
 //! `diver eval` command a user runs (deterministic planner, the split's fixed seeds), so the
 //! table compares rows on exactly the numbers `diver eval` reports. Every stage is a `diver`
 //! child process run by the recipe's stage runner; its command line lands in `ablation-run.json`
@@ -23,6 +28,8 @@ use anyhow::{Context, Result, bail};
 use diver_rewarder::rewards::RewardConfig;
 use serde_json::Value;
 
+use crate::recipe::choice::{self, Scored, ValSizes};
+use crate::recipe::snapshots::{self, Snapshotter};
 use crate::recipe::{self, FileInfo, Stage};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -49,6 +56,19 @@ pub struct AblationArgs {
     /// Wall-clock cap of each GRPO row (s); a row stopped by it says so in ablation-run.json.
     #[arg(long, default_value_t = 1800)]
     pub grpo_seconds: u64,
+    /// Independent GRPO runs of each GRPO row (run r, from 1, launches with seed `--seed + r − 1`;
+    /// all from the same `IL + matching` weights). One run's closed loop is one sample of a wide
+    /// distribution (two runs of one configuration differed by 0.37 of driving score), so a row
+    /// is several runs, each reduced to its best snapshot on `val`.
+    #[arg(long, default_value_t = 3)]
+    pub grpo_runs: u64,
+    /// Weight snapshots of each GRPO run, evenly spaced by update (the last at its end), among
+    /// which `val` chooses, as the recipe chooses DIVER. 1 = the run's last weights, no choice.
+    #[arg(long, default_value_t = 4)]
+    pub grpo_snapshots: u64,
+    /// Closed-loop `val` episodes per scenario family of the GRPO rows' snapshot choice.
+    #[arg(long, default_value_t = 30)]
+    pub val_episodes: u64,
     /// Closed-loop episodes per scenario family of each row's evaluation.
     #[arg(long, default_value_t = 50)]
     pub episodes: u64,
@@ -152,6 +172,9 @@ struct Sizes {
     il_batch: u64,
     grpo_updates: u64,
     grpo_cap: Duration,
+    grpo_runs: u64,
+    grpo_snapshots: u64,
+    val: ValSizes,
     episodes: u64,
     open_loop: u64,
     episode_timeout: u64,
@@ -167,6 +190,13 @@ impl Sizes {
                 il_batch: 2,
                 grpo_updates: 2,
                 grpo_cap: Duration::from_secs(25),
+                grpo_runs: a.grpo_runs.clamp(1, 2),
+                grpo_snapshots: a.grpo_snapshots.clamp(1, 2),
+                val: ValSizes {
+                    episodes: 1,
+                    open_loop: 0,
+                    episode_timeout: 4,
+                },
                 episodes: 1,
                 open_loop: 4,
                 episode_timeout: 4,
@@ -179,6 +209,13 @@ impl Sizes {
                 il_batch: 8,
                 grpo_updates: a.grpo_updates,
                 grpo_cap: Duration::from_secs(a.grpo_seconds),
+                grpo_runs: a.grpo_runs.max(1),
+                grpo_snapshots: a.grpo_snapshots.max(1),
+                val: ValSizes {
+                    episodes: a.val_episodes,
+                    open_loop: 0,
+                    episode_timeout: 30,
+                },
                 episodes: a.episodes,
                 open_loop: a.open_loop,
                 episode_timeout: 30,
@@ -210,6 +247,160 @@ struct RowRun {
     /// The earlier ablation folder an imitation row was taken from (`--from-il`).
     reused_from: Option<PathBuf>,
     eval_json: PathBuf,
+    /// The curves the training figure draws (`il_curves.csv`, or the chosen GRPO run's
+    /// learner `metrics.csv`).
+    curves: PathBuf,
+    /// The learner step of the GRPO row's chosen snapshot, and its run (from 1).
+    chosen_step: Option<u64>,
+    chosen_run: Option<u64>,
+    /// The stage whose `val` evaluation chose among the GRPO row's snapshots (its JSON is
+    /// `OUT/<stage>.json`); none when there was one candidate.
+    val_choice: Option<String>,
+    /// Every GRPO run of the row, each with its snapshots, `val` numbers and split evaluation.
+    runs: Vec<GrpoRun>,
+}
+
+/// One GRPO run of a GRPO row (`rows/<row>/run-<r>/`).
+#[derive(Debug, serde::Serialize)]
+struct GrpoRun {
+    run: u64,
+    seed: u64,
+    command: Vec<String>,
+    updates: u64,
+    stopped_by_time_cap: bool,
+    /// The thinned snapshots `val` chose among, oldest first.
+    snapshots: Vec<PathBuf>,
+    /// This run's best snapshot on `val` (the row's choice is the best of these).
+    weights: PathBuf,
+    chosen_step: Option<u64>,
+    /// Its `val` numbers; none when the run had the row's only candidate.
+    val: Option<Scored>,
+    /// Its evaluation on the ablation's split (`--split`).
+    eval_json: PathBuf,
+    curves: PathBuf,
+}
+
+/// What a GRPO row's runs produced and which run `val` chose.
+struct GrpoRow {
+    runs: Vec<GrpoRun>,
+    chosen: usize,
+    choice: Option<choice::Choice>,
+}
+
+/// The runs of one GRPO row: each a launch from `init` snapshotted on the way and thinned to
+/// `--grpo-snapshots`; then one `val` evaluation of every run's snapshots (`val-<row>`), each
+/// run's best evaluated on the split, and the best on `val` of all is the row's checkpoint.
+/// Choosing on `val` and reporting every run on the split keeps the split out of the choice
+/// and shows the spread between runs next to the row's number.
+#[allow(clippy::too_many_arguments)]
+fn grpo_row(
+    out: &Path,
+    spec: &RowSpec,
+    sizes: &Sizes,
+    args: &AblationArgs,
+    init: &Path,
+    lambda: [f32; 4],
+    extra: &[String],
+    stages: &mut Vec<Stage>,
+) -> Result<GrpoRow> {
+    let row_dir = out.join("rows").join(spec.slug);
+    let mut runs = Vec::new();
+    let mut candidates: Vec<(usize, PathBuf)> = Vec::new();
+    for r in 1..=sizes.grpo_runs {
+        let run_dir = row_dir.join(format!("run-{r}"));
+        let session = run_dir.join("grpo");
+        let launch = run_dir.join("grpo-launch.toml");
+        std::fs::create_dir_all(&run_dir)
+            .with_context(|| format!("creating {}", run_dir.display()))?;
+        let seed = args.seed + r - 1;
+        write_grpo_launch(&launch, init, seed, lambda, sizes.grpo_updates, extra)?;
+        let cmd: Vec<String> = vec![
+            "launch".into(),
+            launch.display().to_string(),
+            "--for".into(),
+            format!("{}s", sizes.grpo_cap.as_secs()),
+            "--session-dir".into(),
+            session.display().to_string(),
+        ];
+        let learner = session.join("learner");
+        // Every checkpoint the learner writes (it keeps only its newest few), copied as it
+        // comes and thinned afterwards: the run's speed is not known beforehand.
+        let snapshotter = Snapshotter::start(
+            &learner.join("checkpoints"),
+            &run_dir.join("snapshots"),
+            Duration::from_secs(2),
+        )?;
+        let stage = recipe::stage(out, &format!("{}-run-{r}", spec.slug), &cmd);
+        let taken = snapshotter.finish();
+        let stage = stage?;
+        let command = stage.command.clone();
+        stages.push(stage);
+        let updates = learner_updates(&learner.join("metrics.csv"))?;
+        if taken.is_empty() {
+            // Names the folder and says why (no update made).
+            recipe::latest_checkpoint(&learner.join("checkpoints"))?;
+            bail!("GRPO run {r} of {} left no weights to snapshot", spec.name);
+        }
+        let kept = snapshots::thin(taken, sizes.grpo_snapshots as usize);
+        tracing::info!(row = spec.name, run = r, updates, kept = ?kept, "GRPO run snapshots");
+        candidates.extend(kept.iter().map(|p| (runs.len(), p.clone())));
+        runs.push(GrpoRun {
+            run: r,
+            seed,
+            command,
+            updates,
+            stopped_by_time_cap: updates < sizes.grpo_updates,
+            weights: kept.last().cloned().unwrap_or_default(),
+            chosen_step: kept.last().and_then(|p| snapshots::step_of(p)),
+            snapshots: kept,
+            val: None,
+            eval_json: run_dir.join("eval.json"),
+            curves: learner.join("metrics.csv"),
+        });
+    }
+
+    // One val evaluation of all candidates; each run's best, and the best of those.
+    let mut chosen = runs.len() - 1;
+    let mut choice = None;
+    if candidates.len() > 1 {
+        let paths: Vec<PathBuf> = candidates.iter().map(|(_, p)| p.clone()).collect();
+        let (st, c) =
+            choice::choose_on_val(out, &format!("val-{}", spec.slug), &sizes.val, &paths)?;
+        stages.push(st);
+        for (i, run) in runs.iter_mut().enumerate() {
+            let mine: Vec<Scored> = c
+                .candidates
+                .iter()
+                .zip(&candidates)
+                .filter(|(_, (j, _))| *j == i)
+                .map(|(s, _)| s.clone())
+                .collect();
+            if let Some(b) = choice::best(&mine) {
+                run.weights = b.checkpoint.clone();
+                run.chosen_step = snapshots::step_of(&b.checkpoint);
+                run.val = Some(b.clone());
+            }
+        }
+        chosen = runs
+            .iter()
+            .position(|r| r.weights == c.chosen)
+            .context("the val choice is none of the runs' snapshots")?;
+        choice = Some(c);
+    }
+    for run in &runs {
+        let dir = row_dir.join(format!("run-{}", run.run));
+        let cmd = eval_command(sizes, &args.split, &run.weights, &run.eval_json, &dir);
+        stages.push(recipe::stage(
+            out,
+            &format!("eval-{}-run-{}", spec.slug, run.run),
+            &cmd,
+        )?);
+    }
+    Ok(GrpoRow {
+        runs,
+        chosen,
+        choice,
+    })
 }
 
 #[derive(Debug, serde::Serialize)]
@@ -221,6 +412,8 @@ struct RunReport {
     grpo_cap_s: u64,
     /// `--grpo-learner-args`, as passed to both GRPO rows' learner.
     grpo_learner_args: Vec<String>,
+    /// `IL + matching` (where every GRPO run starts) on the GRPO choices' `val` episodes.
+    val_start: Option<Scored>,
     rows: Vec<RowRun>,
     stages: Vec<Stage>,
     figures: Vec<PathBuf>,
@@ -233,6 +426,9 @@ struct FigureRow {
     slug: String,
     imitation: bool,
     eval: Value,
+    /// The row's curves CSV and the step its evaluated weights are from (none: the last).
+    curves: PathBuf,
+    eval_step: Option<u64>,
 }
 
 /// Both figures of an ablation folder from its rows (in the table's order): the training curves
@@ -251,12 +447,9 @@ fn draw_figures(
         .iter()
         .map(|r| super::ablation_figures::RowCurves {
             name: r.name.clone(),
-            csv: if r.imitation {
-                row_dir(r).join("train/il_curves.csv")
-            } else {
-                row_dir(r).join("grpo/learner/metrics.csv")
-            },
+            csv: r.curves.clone(),
             imitation: r.imitation,
+            eval_step: r.eval_step,
             driving_score: num(&r.eval, &["closed_loop", "driving_score"]).unwrap_or(f64::NAN),
             div_avg: num(&r.eval, &["open_loop", "div", "avg"]).unwrap_or(f64::NAN),
         })
@@ -312,13 +505,26 @@ fn replot(args: &AblationArgs) -> Result<()> {
                     .with_context(|| format!("a row of ablation-run.json has no `{k}`"))
             };
             let name = field("name")?;
+            let (slug, imitation) = (field("slug")?, field("kind")? == "imitation");
+            // Folders of the layout before the GRPO runs (one run, `rows/<row>/grpo/`) have no
+            // `curves` field; their curves are where that layout put them.
+            let curves = match r["curves"].as_str() {
+                Some(c) => PathBuf::from(c),
+                None if imitation => out.join("rows").join(&slug).join("train/il_curves.csv"),
+                None => out
+                    .join("rows")
+                    .join(&slug)
+                    .join("grpo/learner/metrics.csv"),
+            };
             Ok(FigureRow {
+                curves,
+                eval_step: r["chosen_step"].as_u64(),
                 eval: evals
                     .get(&name)
                     .cloned()
                     .with_context(|| format!("ablation.json has no row `{name}`"))?,
-                slug: field("slug")?,
-                imitation: field("kind")? == "imitation",
+                slug,
+                imitation,
                 name,
             })
         })
@@ -348,11 +554,13 @@ pub fn run(args: AblationArgs) -> Result<()> {
     let mut stages = Vec::new();
     let mut runs = Vec::new();
     let mut matching_weights: Option<PathBuf> = None;
+    let mut val_start: Option<Scored> = None;
     for spec in &specs {
         bar.set_message(format!("training {}", spec.name));
         let row_dir = out.join("rows").join(spec.slug);
         std::fs::create_dir_all(&row_dir)
             .with_context(|| format!("creating {}", row_dir.display()))?;
+        let mut grpo: Option<GrpoRow> = None;
         let (command, stage, weights_src, imitation_loss, updates, capped) = match spec.training {
             Training::Imitation { loss } => match &args.from_il {
                 Some(earlier) => {
@@ -378,29 +586,18 @@ pub fn run(args: AblationArgs) -> Result<()> {
                 let init = matching_weights.as_deref().context(
                     "the GRPO rows start from the `IL + matching` row, which is missing",
                 )?;
-                let session = row_dir.join("grpo");
-                let launch = row_dir.join("grpo-launch.toml");
-                write_grpo_launch(&launch, init, args.seed, lambda, sizes.grpo_updates, &extra)?;
-                let cmd: Vec<String> = vec![
-                    "launch".into(),
-                    launch.display().to_string(),
-                    "--for".into(),
-                    format!("{}s", sizes.grpo_cap.as_secs()),
-                    "--session-dir".into(),
-                    session.display().to_string(),
-                ];
-                let stage = recipe::stage(out, spec.slug, &cmd)?;
-                let learner = session.join("learner");
-                let updates = learner_updates(&learner.join("metrics.csv"))?;
-                let src = recipe::latest_checkpoint(&learner.join("checkpoints"))?;
-                (
-                    stage.command.clone(),
-                    Some(stage),
-                    src,
+                let row = grpo_row(out, spec, &sizes, &args, init, lambda, &extra, &mut stages)?;
+                let chosen = &row.runs[row.chosen];
+                let fields = (
+                    chosen.command.clone(),
+                    None,
+                    chosen.weights.clone(),
                     "matching",
-                    updates,
-                    updates < sizes.grpo_updates,
-                )
+                    chosen.updates,
+                    row.runs.iter().any(|r| r.stopped_by_time_cap),
+                );
+                grpo = Some(row);
+                fields
             }
         };
         stages.extend(stage);
@@ -409,12 +606,49 @@ pub fn run(args: AblationArgs) -> Result<()> {
             matching_weights = Some(weights.path.clone());
         }
         bar.inc(1);
+        // The weights every GRPO run starts from, on the same `val` episodes as the snapshots:
+        // what a `val` choice has to beat for GRPO to have added anything there.
+        if let Training::Imitation { loss: "matching" } = spec.training
+            && sizes.grpo_runs * sizes.grpo_snapshots > 1
+        {
+            bar.set_message(format!("{} on val", spec.name));
+            let (st, scored) = choice::scored_on_val(
+                out,
+                "val-il-matching",
+                &sizes.val,
+                std::slice::from_ref(&weights.path),
+            )?;
+            stages.push(st);
+            val_start = scored.into_iter().next();
+        }
 
-        bar.set_message(format!("evaluating {} on {}", spec.name, args.split));
         let eval_json = row_dir.join("eval.json");
-        let cmd = eval_command(&sizes, &args.split, &weights.path, &eval_json, &row_dir);
-        stages.push(recipe::stage(out, spec.eval_stage, &cmd)?);
+        match &grpo {
+            // Each run's choice was evaluated on the split already; the row's is the chosen run's.
+            Some(row) => {
+                let from = &row.runs[row.chosen].eval_json;
+                for (f, t) in [
+                    (from.clone(), eval_json.clone()),
+                    (from.with_extension("md"), row_dir.join("eval.md")),
+                ] {
+                    std::fs::copy(&f, &t)
+                        .with_context(|| format!("copying {} to {}", f.display(), t.display()))?;
+                }
+            }
+            None => {
+                bar.set_message(format!("evaluating {} on {}", spec.name, args.split));
+                let cmd = eval_command(&sizes, &args.split, &weights.path, &eval_json, &row_dir);
+                stages.push(recipe::stage(out, spec.eval_stage, &cmd)?);
+            }
+        }
         bar.inc(1);
+        let curves = match spec.training {
+            Training::Imitation { .. } => row_dir.join("train/il_curves.csv"),
+            Training::Grpo { .. } => grpo
+                .as_ref()
+                .map(|g| g.runs[g.chosen].curves.clone())
+                .unwrap_or_default(),
+        };
         runs.push(RowRun {
             name: spec.name,
             slug: spec.slug,
@@ -437,6 +671,13 @@ pub fn run(args: AblationArgs) -> Result<()> {
                 Training::Grpo { .. } => None,
             },
             eval_json,
+            curves,
+            chosen_step: grpo.as_ref().and_then(|g| g.runs[g.chosen].chosen_step),
+            chosen_run: grpo.as_ref().map(|g| g.runs[g.chosen].run),
+            val_choice: grpo
+                .as_ref()
+                .and_then(|g| g.choice.as_ref().map(|c| c.stage.clone())),
+            runs: grpo.map(|g| g.runs).unwrap_or_default(),
         });
     }
 
@@ -451,7 +692,7 @@ pub fn run(args: AblationArgs) -> Result<()> {
         evals.insert(r.name.to_string(), v.clone());
         loaded.push((r, v));
     }
-    let md = markdown(&args, &loaded)?;
+    let md = markdown(&args, &loaded, val_start.as_ref())?;
     write(&out.join("ablation.md"), md.as_bytes())?;
     write(
         &out.join("ablation.json"),
@@ -466,6 +707,8 @@ pub fn run(args: AblationArgs) -> Result<()> {
             slug: r.slug.to_string(),
             imitation: r.kind == "imitation",
             eval: v.clone(),
+            curves: r.curves.clone(),
+            eval_step: r.chosen_step,
         })
         .collect();
     let figures = draw_figures(out, &args.split, sizes.bev_frames, &figure_rows)?;
@@ -479,6 +722,7 @@ pub fn run(args: AblationArgs) -> Result<()> {
         grpo_update_budget: sizes.grpo_updates,
         grpo_cap_s: sizes.grpo_cap.as_secs(),
         grpo_learner_args: extra,
+        val_start,
         rows: runs,
         stages,
         figures,
@@ -686,7 +930,11 @@ fn num(v: &Value, path: &[&str]) -> Result<f64> {
 }
 
 /// The ablation table (Markdown), from each row's eval JSON.
-fn markdown(args: &AblationArgs, rows: &[(&RowRun, Value)]) -> Result<String> {
+fn markdown(
+    args: &AblationArgs,
+    rows: &[(&RowRun, Value)],
+    val_start: Option<&Scored>,
+) -> Result<String> {
     let mut s = format!(
         "# Ablation of components (seed {}, `{}` split{})\n\n",
         args.seed,
@@ -701,15 +949,24 @@ fn markdown(args: &AblationArgs, rows: &[(&RowRun, Value)]) -> Result<String> {
     s.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
     for (r, v) in rows {
         let training = match r.reward_weights {
-            Some(l) if args.grpo_learner_args.trim().is_empty() => {
-                format!("GRPO λ = ({}), {} updates", lambda_flag(l), r.updates)
+            Some(l) => {
+                let mut t = format!("GRPO λ = ({}), {} updates", lambda_flag(l), r.updates);
+                if !args.grpo_learner_args.trim().is_empty() {
+                    t.push_str(&format!(", `{}`", args.grpo_learner_args.trim()));
+                }
+                if let (Some(run), Some(step)) = (r.chosen_run, r.chosen_step) {
+                    t.push_str(&format!(
+                        ", run {run} of {} at step {step}{}",
+                        r.runs.len(),
+                        if r.val_choice.is_some() {
+                            " (chosen on val)"
+                        } else {
+                            ""
+                        }
+                    ));
+                }
+                t
             }
-            Some(l) => format!(
-                "GRPO λ = ({}), {} updates, `{}`",
-                lambda_flag(l),
-                r.updates,
-                args.grpo_learner_args.trim()
-            ),
             None => format!("IL `--loss {}`, {} steps", r.imitation_loss, r.updates),
         };
         let o = |k: &[&str]| num(v, &[&["open_loop"], k].concat());
@@ -732,12 +989,86 @@ fn markdown(args: &AblationArgs, rows: &[(&RowRun, Value)]) -> Result<String> {
             c("success_rate")?,
         ));
     }
+    s.push_str(&runs_table(&args.split, rows, val_start)?);
     s.push_str(
         "\nDiv, mode feasibility and L2 are open loop (recorded scenes at t0); collision, off-road, \
          driving score and success are closed-loop rates over all episodes. Each row's full \
          `diver eval` report is `rows/<row>/eval.{json,md}`; `ablation-run.json` has every \
          stage's command line and time.\n",
     );
+    Ok(s)
+}
+
+/// The GRPO rows' runs: each run's `val` choice and its numbers on the split, and the spread
+/// of the driving score over a row's runs (what one run's number is a sample of).
+fn runs_table(
+    split: &str,
+    rows: &[(&RowRun, Value)],
+    val_start: Option<&Scored>,
+) -> Result<String> {
+    let start = val_start.map_or(String::new(), |v| {
+        format!(
+            " On the same `val` episodes the `IL + matching` weights every run starts from score \
+             {:.3} (success {:.3}, collision {:.3}, off-road {:.3}).",
+            v.driving_score, v.success_rate, v.collision_rate, v.offroad_rate
+        )
+    });
+    let mut s = format!(
+        "\n## GRPO runs\n\nEach run's best snapshot on `val` (closed-loop driving score), evaluated on \
+         `{split}`; the row above is the run whose choice scored best on `val`.{start}\n\n\
+         | row | run | seed | updates | step | val score | Div avg | mode feasibility | collision | off-road | driving score | success |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|\n"
+    );
+    let mut spreads = String::new();
+    for (r, _) in rows {
+        let mut scores = Vec::new();
+        for run in &r.runs {
+            let text = std::fs::read_to_string(&run.eval_json)
+                .with_context(|| format!("reading {}", run.eval_json.display()))?;
+            let v: Value = serde_json::from_str(&text)
+                .with_context(|| format!("parsing {}", run.eval_json.display()))?;
+            let c = |k: &str| num(&v, &["closed_loop", k]);
+            scores.push(c("driving_score")?);
+            s.push_str(&format!(
+                "| {} | {}{} | {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |\n",
+                r.name,
+                run.run,
+                if Some(run.run) == r.chosen_run { " (row)" } else { "" },
+                run.seed,
+                run.updates,
+                run.chosen_step.map_or("last".into(), |x| x.to_string()),
+                run.val
+                    .as_ref()
+                    .map_or("–".into(), |x| format!("{:.3}", x.driving_score)),
+                num(&v, &["open_loop", "div", "avg"])?,
+                num(&v, &["open_loop", "mode_feasibility"])?,
+                c("collision_rate")?,
+                c("offroad_rate")?,
+                c("driving_score")?,
+                c("success_rate")?,
+            ));
+        }
+        if scores.len() > 1 {
+            let n = scores.len() as f64;
+            let mean = scores.iter().sum::<f64>() / n;
+            let sd = (scores.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+            let (lo, hi) = scores
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| {
+                    (a.min(x), b.max(x))
+                });
+            spreads.push_str(&format!(
+                "- {}: driving score over {} runs {mean:.3} ± {sd:.3} (sd), {lo:.3} … {hi:.3}\n",
+                r.name,
+                scores.len()
+            ));
+        }
+    }
+    if spreads.is_empty() && !rows.iter().any(|(r, _)| !r.runs.is_empty()) {
+        return Ok(String::new());
+    }
+    s.push('\n');
+    s.push_str(&spreads);
     Ok(s)
 }
 

@@ -38,6 +38,9 @@ pub struct RowCurves {
     pub imitation: bool,
     pub driving_score: f64,
     pub div_avg: f64,
+    /// The update step of the evaluated weights (a GRPO row's snapshot chosen on `val`); none:
+    /// the last step.
+    pub eval_step: Option<u64>,
 }
 
 /// `(x, y)` of two columns of a curves CSV, rows where either is not a finite number left out.
@@ -75,7 +78,9 @@ fn padded(v: impl Iterator<Item = f64>) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
-type Series = (String, Vec<(f64, f64)>, Option<String>);
+/// A curve: its legend name, its points, and an eval mark (the label, and the step it is at;
+/// none: the curve's last point).
+type Series = (String, Vec<(f64, f64)>, Option<(String, Option<f64>)>);
 
 /// Updates averaged per point of a curve's bold line: a GRPO group mean of one update is as
 /// noisy as the figure is tall, so the trend is drawn over a trailing window of a fiftieth of
@@ -99,7 +104,7 @@ fn trailing_mean(pts: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
 }
 
 /// One panel of line series, each drawn raw (faint) and as its trailing mean (bold); a series
-/// with an eval label gets a marker and the label at the last point of its mean.
+/// with an eval label gets a marker and the label on its mean at the evaluated step.
 fn line_panel(
     area: &DrawingArea<BitMapBackend, Shift>,
     title: &str,
@@ -144,13 +149,20 @@ fn line_panel(
                 PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3))
             });
         }
-        if let (Some(label), Some(&last)) = (eval, pts.last()) {
+        let at = eval.as_ref().and_then(|(_, step)| match step {
+            Some(x) => pts
+                .iter()
+                .min_by(|a, b| (a.0 - x).abs().total_cmp(&(b.0 - x).abs()))
+                .copied(),
+            None => pts.last().copied(),
+        });
+        if let (Some((label, _)), Some(last)) = (eval, at) {
             labelled += 1;
             chart.draw_series(std::iter::once(Circle::new(last, 6, color.filled())))?;
             chart.draw_series(std::iter::once(Circle::new(last, 9, BLACK.stroke_width(1))))?;
             if text {
                 chart.draw_series(std::iter::once(
-                    // Left of the marker (the last point is at the right edge), above it for
+                    // Left of the marker (it is often at the right edge), above it for
                     // the first labelled series and below for the second: two rows' curves
                     // often end at the same height.
                     Text::new(
@@ -186,7 +198,14 @@ pub fn training_curves(rows: &[RowCurves], png: &Path) -> Result<PathBuf> {
     let mut il = Vec::new();
     let mut grpo = Vec::new();
     for r in rows {
-        let eval = format!("  eval: score {:.2}, Div {:.2}", r.driving_score, r.div_avg);
+        let label = match r.eval_step {
+            Some(step) => format!(
+                "  eval (step {step}): score {:.2}, Div {:.2}",
+                r.driving_score, r.div_avg
+            ),
+            None => format!("  eval: score {:.2}, Div {:.2}", r.driving_score, r.div_avg),
+        };
+        let eval = (label, r.eval_step.map(|s| s as f64));
         if r.imitation {
             // L1 (metres) and the matching loss differ by orders of magnitude: each curve is
             // shown relative to its first step so both shapes are readable on one axis.

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use serde_json::Value;
 
-use super::{Sizes, Stage, stage};
+use super::{Stage, stage};
 
 /// One candidate's val numbers, as the recipe's JSON records them.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -19,10 +19,20 @@ pub struct Scored {
     pub offroad_rate: f64,
 }
 
+/// The size of a `val` evaluation (the recipe's and the ablation's choices).
+#[derive(Debug, Clone, Copy)]
+pub struct ValSizes {
+    /// Closed-loop episodes per scenario family.
+    pub episodes: u64,
+    /// Open-loop samples (0: closed loop only, all a choice by driving score needs).
+    pub open_loop: u64,
+    pub episode_timeout: u64,
+}
+
 /// What a choice stage decided.
 #[derive(Debug, serde::Serialize)]
 pub struct Choice {
-    pub stage: &'static str,
+    pub stage: String,
     pub rule: &'static str,
     pub candidates: Vec<Scored>,
     pub chosen: PathBuf,
@@ -31,8 +41,8 @@ pub struct Choice {
 /// `diver eval --split val --checkpoint C1 --checkpoint C2 ...` into `OUT/<name>.{json,md}`.
 pub fn eval_val(
     out: &Path,
-    name: &'static str,
-    sizes: &Sizes,
+    name: &str,
+    sizes: &ValSizes,
     checkpoints: &[&Path],
 ) -> Result<(Stage, PathBuf)> {
     let json = out.join(format!("{name}.json"));
@@ -42,7 +52,7 @@ pub fn eval_val(
     }
     cmd.extend([
         "--episodes".into(),
-        sizes.val_episodes.to_string(),
+        sizes.episodes.to_string(),
         "--open-loop".into(),
         sizes.open_loop.to_string(),
         "--episode-timeout".into(),
@@ -55,23 +65,53 @@ pub fn eval_val(
     Ok((stage(out, name, &cmd)?, json))
 }
 
-/// Evaluates `candidates` on val and returns the stage and the choice: the highest driving
-/// score; a tie goes to the higher success rate, then to the later candidate (more training
-/// for the same val result).
-pub fn choose_on_val(
+/// Evaluates `checkpoints` on val (one `diver eval`) and returns the stage and each one's
+/// numbers, in the order given.
+pub fn scored_on_val(
     out: &Path,
-    name: &'static str,
-    sizes: &Sizes,
-    candidates: &[PathBuf],
-) -> Result<(Stage, Choice)> {
-    let refs: Vec<&Path> = candidates.iter().map(PathBuf::as_path).collect();
+    name: &str,
+    sizes: &ValSizes,
+    checkpoints: &[PathBuf],
+) -> Result<(Stage, Vec<Scored>)> {
+    let refs: Vec<&Path> = checkpoints.iter().map(PathBuf::as_path).collect();
     let (st, json) = eval_val(out, name, sizes, &refs)?;
     let text =
         std::fs::read_to_string(&json).with_context(|| format!("reading {}", json.display()))?;
     let v: Value =
         serde_json::from_str(&text).with_context(|| format!("parsing {}", json.display()))?;
-    let scored = scores(&v, candidates).with_context(|| format!("in {}", json.display()))?;
-    let best = scored
+    let scored = scores(&v, checkpoints).with_context(|| format!("in {}", json.display()))?;
+    Ok((st, scored))
+}
+
+/// Evaluates `candidates` on val and returns the stage and the choice: the highest driving
+/// score; a tie goes to the higher success rate, then to the later candidate (more training
+/// for the same val result).
+pub fn choose_on_val(
+    out: &Path,
+    name: &str,
+    sizes: &ValSizes,
+    candidates: &[PathBuf],
+) -> Result<(Stage, Choice)> {
+    let (st, scored) = scored_on_val(out, name, sizes, candidates)?;
+    let best = best(&scored)
+        .map(|s| s.checkpoint.clone())
+        .context("no candidate to choose from")?;
+    tracing::info!(stage = name, chosen = %best.display(), "chosen on val");
+    Ok((
+        st,
+        Choice {
+            stage: name.to_string(),
+            rule: "highest val closed-loop driving score (then success rate, then the later)",
+            candidates: scored,
+            chosen: best,
+        },
+    ))
+}
+
+/// The choice rule: the highest driving score; a tie goes to the higher success rate, then to
+/// the later candidate (more training for the same val result). `None` for no candidate.
+pub fn best(scored: &[Scored]) -> Option<&Scored> {
+    scored
         .iter()
         .enumerate()
         .max_by(|(i, a), (j, b)| {
@@ -80,18 +120,7 @@ pub fn choose_on_val(
                 .then(a.success_rate.total_cmp(&b.success_rate))
                 .then(i.cmp(j))
         })
-        .map(|(_, s)| s.checkpoint.clone())
-        .context("no candidate to choose from")?;
-    tracing::info!(stage = name, chosen = %best.display(), "chosen on val");
-    Ok((
-        st,
-        Choice {
-            stage: name,
-            rule: "highest val closed-loop driving score (then success rate, then the later)",
-            candidates: scored,
-            chosen: best,
-        },
-    ))
+        .map(|(_, s)| s)
 }
 
 /// Each candidate's row of an eval JSON (an array for several checkpoints, an object for one),

@@ -41,8 +41,8 @@ use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use sha2::{Digest, Sha256};
 
-mod choice;
-mod snapshots;
+pub(crate) mod choice;
+pub(crate) mod snapshots;
 
 /// Learning rate of the recipe's imitation stages.
 const IL_LR: f64 = 5e-5;
@@ -172,6 +172,14 @@ pub(crate) struct Sizes {
 }
 
 impl Sizes {
+    fn val(&self) -> choice::ValSizes {
+        choice::ValSizes {
+            episodes: self.val_episodes,
+            open_loop: self.open_loop,
+            episode_timeout: self.episode_timeout,
+        }
+    }
+
     fn of(a: &RecipeArgs) -> Sizes {
         if a.toy {
             Sizes {
@@ -341,7 +349,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
             candidates.push(il2_dir.join("weights.safetensors"));
         }
         bar.set_message("IL rounds on val (eval)");
-        let (st, chosen) = choice::choose_on_val(out, "val-il", &sizes, &candidates)?;
+        let (st, chosen) = choice::choose_on_val(out, "val-il", &sizes.val(), &candidates)?;
         stages.push(st);
         il_weights = chosen.chosen.clone();
         choices.push(chosen);
@@ -386,7 +394,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
         bail!("the GRPO stage left no weights to snapshot");
     }
     bar.set_message("GRPO snapshots on val (eval)");
-    let (st, chosen) = choice::choose_on_val(out, "val-grpo", &sizes, &taken)?;
+    let (st, chosen) = choice::choose_on_val(out, "val-grpo", &sizes.val(), &taken)?;
     stages.push(st);
     let diver = copy_weights(&chosen.chosen, &out.join("padg-diver.safetensors"))?;
     choices.push(chosen);
@@ -394,7 +402,8 @@ pub fn run(args: RecipeArgs) -> Result<()> {
 
     // 5. Both shipped checkpoints on val, deterministic planner (test is never touched here).
     bar.set_message("eval on val");
-    let (st, eval_json) = choice::eval_val(out, "eval-val", &sizes, &[&il.path, &diver.path])?;
+    let (st, eval_json) =
+        choice::eval_val(out, "eval-val", &sizes.val(), &[&il.path, &diver.path])?;
     stages.push(st);
     bar.inc(1);
     bar.finish_with_message("done");

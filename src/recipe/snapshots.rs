@@ -55,12 +55,63 @@ impl Snapshotter {
     }
 }
 
+/// The learner step of a snapshot (`…/step-00001234.safetensors` → 1234).
+pub fn step_of(snapshot: &Path) -> Option<u64> {
+    snapshot
+        .file_stem()?
+        .to_str()?
+        .strip_prefix("step-")?
+        .parse()
+        .ok()
+}
+
+/// Keeps `n` of `taken` (oldest first), evenly spaced by learner step, the last always among
+/// them, and deletes the others' files; returns the kept, oldest first. Each of the `n` targets
+/// `last · k / n` takes the snapshot nearest to it (the later on a tie), so a run snapshotted
+/// every few seconds is reduced to `n` points of its trajectory whatever its speed was. A file
+/// whose name carries no step is kept and counted as step 0.
+pub fn thin(taken: Vec<PathBuf>, n: usize) -> Vec<PathBuf> {
+    let steps: Vec<u64> = taken.iter().map(|p| step_of(p).unwrap_or(0)).collect();
+    let Some(&last) = steps.last() else {
+        return taken;
+    };
+    let n = n.max(1);
+    let mut keep = vec![false; taken.len()];
+    for k in 1..=n {
+        let target = last as f64 * k as f64 / n as f64;
+        let nearest = steps
+            .iter()
+            .enumerate()
+            .min_by(|(i, a), (j, b)| {
+                (**a as f64 - target)
+                    .abs()
+                    .total_cmp(&(**b as f64 - target).abs())
+                    .then(j.cmp(i))
+            })
+            .map(|(i, _)| i);
+        if let Some(i) = nearest {
+            keep[i] = true;
+        }
+    }
+    taken
+        .into_iter()
+        .zip(keep)
+        .filter_map(|(p, k)| {
+            if !k && let Err(e) = std::fs::remove_file(&p) {
+                tracing::warn!(snapshot = %p.display(), error = %e, "thinned snapshot not removed");
+            }
+            k.then_some(p)
+        })
+        .collect()
+}
+
 /// One snapshot of the newest checkpoint, unless it is the one taken last. A checkpoint that
 /// cannot be read now (none yet, or pruned between reading `latest` and copying) is skipped
 /// with a warning: the next tick takes a newer one.
 fn take(checkpoints: &Path, snapshots: &Path, taken: &mut Vec<PathBuf>) {
     let Ok(name) = std::fs::read_to_string(checkpoints.join("latest")) else {
-        tracing::warn!(dir = %checkpoints.display(), "no checkpoint to snapshot yet");
+        // The learner's first checkpoint comes some seconds after the launch: not a warning.
+        tracing::debug!(dir = %checkpoints.display(), "no checkpoint to snapshot yet");
         return;
     };
     let name = name.trim();
@@ -79,7 +130,7 @@ fn take(checkpoints: &Path, snapshots: &Path, taken: &mut Vec<PathBuf>) {
     let part = snapshots.join(format!("{name}.safetensors.part"));
     match std::fs::copy(&from, &part).and_then(|_| std::fs::rename(&part, &to)) {
         Ok(()) => {
-            tracing::info!(snapshot = %to.display(), "GRPO snapshot");
+            tracing::debug!(snapshot = %to.display(), "GRPO snapshot");
             taken.push(to);
         }
         Err(e) => {
@@ -92,6 +143,29 @@ fn take(checkpoints: &Path, snapshots: &Path, taken: &mut Vec<PathBuf>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn thinning_keeps_n_evenly_spaced_and_the_last() {
+        let root = tempfile::tempdir().unwrap();
+        let taken: Vec<PathBuf> = (1..=20)
+            .map(|i| {
+                let p = root.path().join(format!("step-{:08}.safetensors", i * 50));
+                std::fs::write(&p, b"w").unwrap();
+                p
+            })
+            .collect();
+        assert_eq!(step_of(&taken[3]), Some(200));
+        let kept = thin(taken.clone(), 4);
+        let steps: Vec<u64> = kept.iter().map(|p| step_of(p).unwrap()).collect();
+        assert_eq!(steps, [250, 500, 750, 1000]);
+        for p in &taken {
+            assert_eq!(p.exists(), kept.contains(p), "{}", p.display());
+        }
+        // Fewer snapshots than asked for: each kept once; none: nothing.
+        let two = vec![kept[0].clone(), kept[3].clone()];
+        assert_eq!(thin(two.clone(), 6), two);
+        assert!(thin(Vec::new(), 3).is_empty());
+    }
 
     fn checkpoint(dir: &Path, name: &str, bytes: &[u8]) {
         std::fs::create_dir_all(dir.join(name)).unwrap();
