@@ -26,7 +26,6 @@ use diver_perception::world::WorldConfig;
 use diver_rewarder::curves::{FAMILY, font_ready};
 use plotters::coord::Shift;
 use plotters::prelude::*;
-use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use super::episode::{Job, Setup, Streams, planner_frame, scene_inputs, start_world};
 
@@ -104,7 +103,8 @@ fn trailing_mean(pts: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
 }
 
 /// One panel of line series, each drawn raw (faint) and as its trailing mean (bold); a series
-/// with an eval label gets a marker and the label on its mean at the evaluated step.
+/// with an eval label gets a marker on its mean at the evaluated step and the label in its
+/// legend entry.
 fn line_panel(
     area: &DrawingArea<BitMapBackend, Shift>,
     title: &str,
@@ -134,7 +134,6 @@ fn line_panel(
         mesh.x_labels(0).y_labels(0);
     }
     mesh.draw()?;
-    let mut labelled = 0usize;
     for (i, (name, pts, eval)) in series.iter().enumerate() {
         let color = Palette99::pick(i).to_rgba();
         chart.draw_series(LineSeries::new(
@@ -145,7 +144,13 @@ fn line_panel(
         let drawn =
             chart.draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))?;
         if text {
-            drawn.label(name.clone()).legend(move |(x, y)| {
+            // The eval label goes into the legend entry: on the plot, two rows' marks are
+            // often at the same height and their labels would overlap.
+            let legend = match eval {
+                Some((label, _)) => format!("{name} · {label}"),
+                None => name.clone(),
+            };
+            drawn.label(legend).legend(move |(x, y)| {
                 PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3))
             });
         }
@@ -156,29 +161,9 @@ fn line_panel(
                 .copied(),
             None => pts.last().copied(),
         });
-        if let (Some((label, _)), Some(last)) = (eval, at) {
-            labelled += 1;
-            chart.draw_series(std::iter::once(Circle::new(last, 6, color.filled())))?;
-            chart.draw_series(std::iter::once(Circle::new(last, 9, BLACK.stroke_width(1))))?;
-            if text {
-                chart.draw_series(std::iter::once(
-                    // Left of the marker (it is often at the right edge), above it for
-                    // the first labelled series and below for the second: two rows' curves
-                    // often end at the same height.
-                    Text::new(
-                        label.clone(),
-                        last,
-                        (FAMILY, 13).into_font().color(&BLACK).pos(Pos::new(
-                            HPos::Right,
-                            if labelled % 2 == 1 {
-                                VPos::Bottom
-                            } else {
-                                VPos::Top
-                            },
-                        )),
-                    ),
-                ))?;
-            }
+        if let Some(mark) = at {
+            chart.draw_series(std::iter::once(Circle::new(mark, 6, color.filled())))?;
+            chart.draw_series(std::iter::once(Circle::new(mark, 9, BLACK.stroke_width(1))))?;
         }
     }
     if text {
@@ -200,10 +185,10 @@ pub fn training_curves(rows: &[RowCurves], png: &Path) -> Result<PathBuf> {
     for r in rows {
         let label = match r.eval_step {
             Some(step) => format!(
-                "  eval (step {step}): score {:.2}, Div {:.2}",
+                "eval (step {step}): score {:.2}, Div {:.2}",
                 r.driving_score, r.div_avg
             ),
-            None => format!("  eval: score {:.2}, Div {:.2}", r.driving_score, r.div_avg),
+            None => format!("eval: score {:.2}, Div {:.2}", r.driving_score, r.div_avg),
         };
         let eval = (label, r.eval_step.map(|s| s as f64));
         if r.imitation {
