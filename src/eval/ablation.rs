@@ -314,14 +314,7 @@ fn grpo_row(
             .with_context(|| format!("creating {}", run_dir.display()))?;
         let seed = args.seed + r - 1;
         write_grpo_launch(&launch, init, seed, lambda, sizes.grpo_updates, extra)?;
-        let cmd: Vec<String> = vec![
-            "launch".into(),
-            launch.display().to_string(),
-            "--for".into(),
-            format!("{}s", sizes.grpo_cap.as_secs()),
-            "--session-dir".into(),
-            session.display().to_string(),
-        ];
+        let cmd = recipe::launch_command(&launch, sizes.grpo_cap, &session);
         let learner = session.join("learner");
         // Every checkpoint the learner writes (it keeps only its newest few), copied as it
         // comes and thinned afterwards: the run's speed is not known beforehand.

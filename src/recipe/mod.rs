@@ -372,14 +372,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
             learner_restart: "on-failure",
         },
     )?;
-    let grpo_cmd: Vec<String> = vec![
-        "launch".into(),
-        launch.display().to_string(),
-        "--for".into(),
-        format!("{}s", sizes.grpo.as_secs()),
-        "--session-dir".into(),
-        grpo_dir.display().to_string(),
-    ];
+    let grpo_cmd = launch_command(&launch, sizes.grpo, &grpo_dir);
     let snapshotter = snapshots::Snapshotter::start(
         &grpo_dir.join("learner").join("checkpoints"),
         &out.join("grpo-snapshots"),
@@ -589,6 +582,18 @@ depends_on = ["planner", "rewarder"]
 "#
     );
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
+/// `diver launch LAUNCH --for Ns --session-dir SESSION`: a GRPO stage's command line.
+pub(crate) fn launch_command(launch: &Path, cap: Duration, session: &Path) -> Vec<String> {
+    vec![
+        "launch".into(),
+        launch.display().to_string(),
+        "--for".into(),
+        format!("{}s", cap.as_secs()),
+        "--session-dir".into(),
+        session.display().to_string(),
+    ]
 }
 
 /// `DIR/<latest>/weights.safetensors` of a learner's checkpoint folder.
