@@ -312,7 +312,10 @@ fn grpo_row(
         let launch = run_dir.join("grpo-launch.toml");
         std::fs::create_dir_all(&run_dir)
             .with_context(|| format!("creating {}", run_dir.display()))?;
-        let seed = args.seed + r - 1;
+        let seed = args
+            .seed
+            .checked_add(r - 1)
+            .with_context(|| format!("--seed {} leaves no seed for GRPO run {r}", args.seed))?;
         write_grpo_launch(&launch, init, seed, lambda, sizes.grpo_updates, extra)?;
         let cmd = recipe::launch_command(&launch, sizes.grpo_cap, &session);
         let learner = session.join("learner");
