@@ -20,7 +20,7 @@ use diver_bus::{
 use diver_geom::P2;
 
 use crate::scenarios::{Catalog, Family};
-use crate::scene::{Driver, SceneFrame, SceneSource, SourceConfig, TensorData};
+use crate::scene::{Driver, SceneConfig, SceneFrame, SceneSource, SourceConfig, TensorData};
 use crate::sensors::map_tokens::world_map;
 use crate::world::{EpisodeSummary, WorldConfig};
 
@@ -96,6 +96,11 @@ pub struct PerceptionArgs {
     /// the expert's labels include recoveries (imitation data; `diver train cache --perturb`).
     #[arg(long, default_value_t = 0.0)]
     pub perturb: f64,
+    /// Leave out `agent_future`, the world's forecast of its agents that only the rewarder
+    /// reads: it runs each world ahead over the plan horizon for every frame, which frames for
+    /// imitation (`diver train cache`) and evaluation do not need.
+    #[arg(long)]
+    pub no_agent_future: bool,
     /// Write PNG renders (cameras, depth, BEV of GT + references) of each episode's first frame here.
     #[arg(long)]
     pub render_dir: Option<PathBuf>,
@@ -169,6 +174,10 @@ pub fn source(args: &PerceptionArgs) -> anyhow::Result<SceneSource> {
         threads: args.threads.max(1),
         world,
         perturb: crate::scenarios::Perturbation::scaled(args.perturb),
+        scene: SceneConfig {
+            agent_future: !args.no_agent_future,
+            ..SceneConfig::default()
+        },
         ..SourceConfig::default()
     };
     Ok(SceneSource::new(cfg, catalog)?)

@@ -36,6 +36,7 @@ fn args(driver: Driver, max_frames: u64) -> PerceptionArgs {
         episode_timeout: 30.0,
         render_dir: None,
         perturb: 0.0,
+        no_agent_future: false,
     }
 }
 

@@ -36,6 +36,7 @@ fn args(max_frames: u64, give_up_s: f64) -> PerceptionArgs {
         episode_timeout: 30.0,
         render_dir: None,
         perturb: 0.0,
+        no_agent_future: false,
     }
 }
 

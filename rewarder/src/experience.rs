@@ -58,8 +58,11 @@ impl Experience {
                     .map_err(|_| RolloutError::Inconsistent(format!("negative timestep {t}")))
             })
             .collect::<Result<Vec<_>, _>>()?;
+        let mut reward_scene = scene::reward_scene(&scene, dt);
+        let t = scene.gt.shape.first().copied().unwrap_or(0);
+        scene::attach_world_forecast(&mut reward_scene, &sv, t).map_err(bad)?;
         Ok(Self {
-            reward_scene: scene::reward_scene(&scene, dt),
+            reward_scene,
             scene,
             n_ref_valid,
             modes: r.modes()?,

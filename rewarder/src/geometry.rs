@@ -2,7 +2,7 @@
 //! field `D_safe` of the safety reward (paper §"Safety Reward").
 //!
 //! Kept in this crate because the rewards need exact point-to-box and box-to-segment tests with
-//! constant-velocity agent prediction, which the shared geometry crate does not promise.
+//! time-indexed agent forecasts, which the shared geometry crate does not promise.
 
 /// A point or vector in the ego frame (x forward, y left, metres).
 pub type Point = [f32; 2];
@@ -129,16 +129,82 @@ impl OrientedBox {
     }
 }
 
-/// Another road user in the ego frame with a constant-velocity forecast.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Another road user in the ego frame: its detection, and the world's own forecast of it
+/// when the scene carries one (`agent_future`), else a constant-velocity extrapolation.
+#[derive(Debug, Clone, PartialEq)]
 pub struct Agent {
     pub pose: OrientedBox,
     pub velocity: Point,
+    pub future: Option<Forecast>,
+}
+
+/// Boxes of one agent at 0, `dt`, 2·`dt`, … (`None` while it is not in the world).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Forecast {
+    pub dt: f32,
+    pub boxes: Vec<Option<OrientedBox>>,
+}
+
+impl Forecast {
+    /// The box `t` seconds ahead: linear between samples (the nearer sample's heading; across
+    /// an appearance or a disappearance, the nearer sample decides), and past the last sample
+    /// extrapolated with the last two samples' velocity.
+    pub fn at(&self, t: f32) -> Option<OrientedBox> {
+        let last = self.boxes.len().checked_sub(1)?;
+        let s = (t / self.dt.max(1e-6)).max(0.0);
+        if s >= last as f32 {
+            let b = self.boxes[last]?;
+            let over = s - last as f32;
+            let prev = last.checked_sub(1).and_then(|k| self.boxes[k]);
+            return Some(match prev {
+                Some(a) => OrientedBox {
+                    center: [
+                        b.center[0] + (b.center[0] - a.center[0]) * over,
+                        b.center[1] + (b.center[1] - a.center[1]) * over,
+                    ],
+                    ..b
+                },
+                None => b,
+            });
+        }
+        let k0 = s.floor() as usize;
+        let frac = s - k0 as f32;
+        match (self.boxes[k0], self.boxes[k0 + 1]) {
+            (Some(a), Some(b)) => {
+                let lerp = |i: usize| a.center[i] + (b.center[i] - a.center[i]) * frac;
+                Some(OrientedBox {
+                    center: [lerp(0), lerp(1)],
+                    yaw: if frac < 0.5 { a.yaw } else { b.yaw },
+                    ..a
+                })
+            }
+            (Some(a), None) => (frac < 0.5).then_some(a),
+            (None, Some(b)) => (frac >= 0.5).then_some(b),
+            (None, None) => None,
+        }
+    }
 }
 
 impl Agent {
-    /// The agent's box `t` seconds ahead under constant velocity.
-    pub fn at(&self, t: f32) -> OrientedBox {
+    /// An agent forecast at constant velocity.
+    pub fn constant_velocity(pose: OrientedBox, velocity: Point) -> Self {
+        Agent {
+            pose,
+            velocity,
+            future: None,
+        }
+    }
+
+    /// The agent's box `t` seconds ahead (`None`: the forecast says it is not there then).
+    pub fn at(&self, t: f32) -> Option<OrientedBox> {
+        match &self.future {
+            Some(f) => f.at(t),
+            None => Some(self.at_constant_velocity(t)),
+        }
+    }
+
+    /// The box `t` seconds ahead under constant velocity.
+    pub fn at_constant_velocity(&self, t: f32) -> OrientedBox {
         OrientedBox {
             center: [
                 self.pose.center[0] + self.velocity[0] * t,
@@ -167,7 +233,8 @@ impl DistanceField<'_> {
         let agents = self
             .agents
             .iter()
-            .map(|a| a.at(t).distance_to_point(p))
+            .filter_map(|a| a.at(t))
+            .map(|b| b.distance_to_point(p))
             .fold(f32::INFINITY, f32::min);
         let edges = self
             .edges
@@ -251,6 +318,7 @@ mod tests {
                 width: 2.0,
             },
             velocity: [2.0, 0.0],
+            future: None,
         }];
         let edges = vec![vec![[-50.0, 5.0], [50.0, 5.0]]];
         let field = DistanceField {
@@ -267,5 +335,69 @@ mod tests {
             ..field
         };
         assert!((frozen.distance([16.0, 0.0], 1.0) - 4.0).abs() < 1e-6);
+    }
+
+    /// The world's forecast is followed sample by sample, interpolated between samples,
+    /// extrapolated past its end, and absent where the agent is not in the world.
+    #[test]
+    fn forecast_boxes_in_time() {
+        let b = |x: f32, y: f32| OrientedBox {
+            center: [x, y],
+            yaw: 0.0,
+            length: 4.0,
+            width: 2.0,
+        };
+        // Now at x = 10, then turning away: (12, 1), (13, 3); then gone.
+        let f = Forecast {
+            dt: 0.5,
+            boxes: vec![
+                Some(b(10.0, 0.0)),
+                Some(b(12.0, 1.0)),
+                Some(b(13.0, 3.0)),
+                None,
+            ],
+        };
+        let agent = Agent {
+            pose: b(10.0, 0.0),
+            velocity: [4.0, 0.0],
+            future: Some(f.clone()),
+        };
+        assert_eq!(agent.at(0.0).map(|a| a.center), Some([10.0, 0.0]));
+        assert_eq!(agent.at(0.5).map(|a| a.center), Some([12.0, 1.0]));
+        assert_eq!(agent.at(0.75).map(|a| a.center), Some([12.5, 2.0]));
+        assert_eq!(agent.at(1.4), None, "nearer to the sample where it is gone");
+        assert_eq!(agent.at(1.6), None);
+        // Constant velocity would have it straight ahead.
+        assert_eq!(agent.at_constant_velocity(1.0).center, [14.0, 0.0]);
+        // Past the last sample: the last two samples' velocity.
+        let open = Forecast {
+            boxes: f.boxes[..3].to_vec(),
+            ..f
+        };
+        let c = open.at(1.5).map(|a| a.center);
+        assert_eq!(c, Some([14.0, 5.0]));
+        // An agent that only appears later is not there now.
+        let late = Forecast {
+            dt: 0.5,
+            boxes: vec![None, Some(b(30.0, 0.0))],
+        };
+        assert_eq!(late.at(0.0), None);
+        assert_eq!(late.at(0.5).map(|a| a.center), Some([30.0, 0.0]));
+        assert_eq!(
+            Forecast {
+                dt: 0.5,
+                boxes: vec![]
+            }
+            .at(0.0),
+            None
+        );
+        // The distance field sees only the boxes that are there.
+        let field = DistanceField {
+            agents: std::slice::from_ref(&agent),
+            edges: &[],
+            predict_agents: true,
+        };
+        assert!(field.distance([14.0, 0.0], 1.0).is_finite());
+        assert_eq!(field.distance([14.0, 0.0], 1.5), f32::INFINITY);
     }
 }

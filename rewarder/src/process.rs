@@ -549,6 +549,7 @@ fn receive(
     plans.set_finite_check(true);
     let mut rewards_pub = bus.publisher(&topics::REWARDS)?;
     let _ = ready.send(());
+    let mut said_forecast = false;
     while !shared.stop.load(Ordering::SeqCst) {
         match bus.wait_any(&[&scenes, &plans], Duration::from_millis(200)) {
             Ok(_) => {}
@@ -565,6 +566,14 @@ fn receive(
                 let mut ingest = lock(shared)?;
                 match ingest.push_plan(frame) {
                     Ok(exp) => {
+                        if !said_forecast {
+                            said_forecast = true;
+                            tracing::info!(
+                                kind = ?cfg.agent_forecast,
+                                world_forecast_in_scene = exp.reward_scene.forecast.is_some(),
+                                "the rewards' agent forecast"
+                            );
+                        }
                         // Scored once: published here, reused by the update's advantages.
                         let rows = rewards::score_modes(cfg, &exp.reward_scene, &exp.modes);
                         exp.rewards = Some(rows.clone());

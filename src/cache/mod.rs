@@ -123,6 +123,9 @@ fn shard_source(
             "expert"
         }
         .into(),
+        // Imitation reads no `agent_future` (the rewarder's forecast): without it a shard is
+        // as small, and as fast to write, as before the forecast existed.
+        "--no-agent-future".into(),
     ];
     if let Some(f) = &args.splits {
         argv.extend(["--splits".into(), f.display().to_string()]);

@@ -19,7 +19,7 @@ use diver_geom::P2;
 use diver_geom::metrics::div_report;
 use diver_perception::expert::plan as expert_plan;
 use diver_perception::scenarios::Family;
-use diver_perception::scene::SceneFrame;
+use diver_perception::scene::{SceneConfig, SceneFrame};
 use diver_perception::sensors::{CameraRig, DetectionModel, RigConfig};
 use diver_perception::splits::SplitSet;
 use diver_perception::world::WorldConfig;
@@ -403,7 +403,11 @@ pub fn bev_comparison(
     let setup = Setup {
         catalog: &catalog,
         world: WorldConfig::default(),
-        scene: Default::default(),
+        // The planner reads no `agent_future`; building it would only cost eval time.
+        scene: SceneConfig {
+            agent_future: false,
+            ..SceneConfig::default()
+        },
         expert: Default::default(),
         rig: &rig,
         detector: DetectionModel::default(),

@@ -18,6 +18,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use diver_perception::scenarios::{Catalog, Family};
+use diver_perception::scene::SceneConfig;
 use diver_perception::sensors::{CameraRig, DetectionModel, RigConfig};
 use diver_perception::splits::SplitSet;
 use diver_perception::world::WorldConfig;
@@ -287,7 +288,11 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
     let setup = Setup {
         catalog: &catalog,
         world,
-        scene: Default::default(),
+        // The planner reads no `agent_future`; building it would only cost eval time.
+        scene: SceneConfig {
+            agent_future: false,
+            ..SceneConfig::default()
+        },
         expert: Default::default(),
         rig: &rig,
         detector: DetectionModel::default(),

@@ -43,6 +43,8 @@ pub enum Size {
     ImageW,
     /// Waypoints T of a trajectory.
     Waypoints,
+    /// T + 1: a trajectory with its start (now) included.
+    WaypointsPlusOne,
     /// Reference GTs K.
     Refs,
     /// Modes M.
@@ -68,6 +70,7 @@ impl Size {
             Size::ImageH => "HH",
             Size::ImageW => "WW",
             Size::Waypoints => "T",
+            Size::WaypointsPlusOne => "T+1",
             Size::Refs => "K",
             Size::Modes => "M",
             Size::Steps => "S",

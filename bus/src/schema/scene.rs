@@ -103,6 +103,18 @@ pub const PREV_PLAN: TensorDef = TensorDef::new(
     &[T, Dim::Fixed(2)],
     "the previously executed plan, time-aligned to now (ego frame)",
 );
+pub const AGENT_FUTURE: TensorDef = TensorDef::new(
+    "agent_future",
+    DType::F32,
+    &[
+        Dim::Of(Size::Agents),
+        Dim::Of(Size::WaypointsPlusOne),
+        Dim::Fixed(future::LEN),
+    ],
+    "the world's own forecast of the agents nearest over the horizon at plan_dt·k, k = 0..T: x, y, yaw, \
+     length, width, valid (ego frame; replayed agents from their log, reactive ones along their \
+     path at their speed). Ground truth for the rewards, never a model input",
+);
 pub const INFO: TensorDef = TensorDef::new(
     "info",
     DType::I32,
@@ -112,8 +124,22 @@ pub const INFO: TensorDef = TensorDef::new(
 
 /// Every tensor, in the order perception lays them out.
 pub const TENSORS: &[TensorDef] = &[
-    EGO, COMMAND, TARGET, AGENTS, AGENT_HIST, MAP_LANES, MAP_EDGES, CAMERAS, DEPTH, CAM_K, CAM_T,
-    GT, REF_GTS, PREV_PLAN, INFO,
+    EGO,
+    COMMAND,
+    TARGET,
+    AGENTS,
+    AGENT_HIST,
+    MAP_LANES,
+    MAP_EDGES,
+    CAMERAS,
+    DEPTH,
+    CAM_K,
+    CAM_T,
+    GT,
+    REF_GTS,
+    PREV_PLAN,
+    AGENT_FUTURE,
+    INFO,
 ];
 
 pub const SCHEMA: TopicSchema = TopicSchema {
@@ -176,6 +202,18 @@ pub mod agent {
     pub const LEN: usize = 10;
 }
 
+/// Columns of each `agent_future` sample.
+pub mod future {
+    pub const X: usize = 0;
+    pub const Y: usize = 1;
+    pub const YAW: usize = 2;
+    pub const LENGTH: usize = 3;
+    pub const WIDTH: usize = 4;
+    /// 1 where the agent is there at that time (a replayed agent whose log ends is not).
+    pub const VALID: usize = 5;
+    pub const LEN: usize = 6;
+}
+
 /// The sizes of one scene frame.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct SceneSizes {
@@ -203,6 +241,7 @@ impl Sizes for SceneSizes {
             Size::ImageH => self.image_h,
             Size::ImageW => self.image_w,
             Size::Waypoints => self.waypoints,
+            Size::WaypointsPlusOne => self.waypoints + 1,
             Size::Refs => self.refs,
             _ => return None,
         })
@@ -214,13 +253,25 @@ struct Waypoints(usize);
 
 impl Sizes for Waypoints {
     fn size(&self, s: Size) -> Option<usize> {
-        (s == Size::Waypoints).then_some(self.0)
+        match s {
+            Size::Waypoints => Some(self.0),
+            Size::WaypointsPlusOne => Some(self.0 + 1),
+            _ => None,
+        }
     }
 }
 
-/// The writer's layout of a scene frame.
+/// The layout of a scene frame written without a world (host inputs: tests, benchmarks,
+/// offline tools): every tensor but `agent_future`, which only a world can forecast and whose
+/// readers fall back to the detections when it is absent. Perception lays out the full
+/// `TENSORS` list.
 pub fn layout(sizes: &SceneSizes) -> Result<Vec<TensorSpec>> {
-    SCHEMA.layout(sizes)
+    SCHEMA
+        .tensors
+        .iter()
+        .filter(|t| t.name != AGENT_FUTURE.name)
+        .map(|t| t.spec(sizes))
+        .collect()
 }
 
 /// Checks the tensors the learner relies on (shapes, trajectories of `t` waypoints).
@@ -242,4 +293,17 @@ pub fn n_ref_valid(v: &FrameView<'_>) -> Result<usize> {
     Ok(usize::try_from(info.data[info::N_REF_VALID])
         .unwrap_or(0)
         .min(k))
+}
+
+/// The world's agent forecast of a scene frame, checked against `t` waypoints; `None` for a
+/// frame without one (recorded before the tensor existed): its readers fall back to a
+/// constant-velocity forecast.
+pub fn agent_future<'a>(
+    v: &FrameView<'a>,
+    t: usize,
+) -> Result<Option<crate::frame::TensorView<'a, f32>>> {
+    if !v.has(AGENT_FUTURE.name) {
+        return Ok(None);
+    }
+    AGENT_FUTURE.check::<f32>(v, &Waypoints(t)).map(Some)
 }

@@ -8,6 +8,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::expert::ExpertOutput;
 use crate::sensors::{CameraRig, DetectionModel, GroundCache, map_tokens, route_command};
 use crate::world::World;
+use crate::world::forecast::agent_forecast;
 
 /// Fixed tensor sizes of a scene frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -22,6 +23,9 @@ pub struct SceneConfig {
     /// Points per map polyline.
     pub p: usize,
     pub map_radius: f64,
+    /// Build `agent_future` (the world run ahead over the horizon: the frame's largest cost
+    /// after the cameras); only the rewarder reads it.
+    pub agent_future: bool,
 }
 
 impl Default for SceneConfig {
@@ -34,6 +38,7 @@ impl Default for SceneConfig {
             ne: 16,
             p: 20,
             map_radius: 60.0,
+            agent_future: true,
         }
     }
 }
@@ -146,7 +151,7 @@ impl SceneFrame {
         info[info::PREV_PLAN_VALID] = i32::from(prev_valid);
         info[info::EPISODE_DONE] = i32::from(done);
         info[info::N_REF_VALID] = expert.n_valid as i32;
-        let tensors = vec![
+        let mut tensors = vec![
             f(schema::EGO.name, vec![schema::ego::LEN], ego),
             Tensor {
                 name: schema::COMMAND.name,
@@ -177,18 +182,49 @@ impl SceneFrame {
             f(schema::GT.name, vec![t, 2], flat(&expert.gt)),
             f(schema::REF_GTS.name, vec![k, t, 2], refs),
             f(schema::PREV_PLAN.name, vec![t, 2], flat(&prev)),
-            Tensor {
-                name: schema::INFO.name,
-                shape: vec![info::LEN],
-                data: TensorData::I32(info),
-            },
         ];
+        if cfg.agent_future {
+            tensors.push(f(
+                schema::AGENT_FUTURE.name,
+                vec![cfg.na, t + 1, schema::future::LEN],
+                agent_future(world, cfg.na),
+            ));
+        }
+        tensors.push(Tensor {
+            name: schema::INFO.name,
+            shape: vec![info::LEN],
+            data: TensorData::I32(info),
+        });
         SceneFrame {
             world: world_idx,
             sim_time_ns: (world.t * 1e9).round() as i64,
             tensors,
         }
     }
+}
+
+/// `agent_future`: the world's forecast ([`crate::world::forecast`]) of the `na` agents
+/// nearest over the horizon, in the ego frame now; padded rows and absent times are 0.
+fn agent_future(world: &World, na: usize) -> Vec<f32> {
+    use schema::future as col;
+    let t = world.cfg.horizon;
+    let pose = world.ego.pose;
+    let n = t + 1;
+    let mut out = vec![0f32; na * n * col::LEN];
+    for (row, f) in agent_forecast(world, t, na).iter().enumerate() {
+        for (k, p) in f.poses.iter().enumerate() {
+            let Some(p) = p else { continue };
+            let c = pose.to_local(p.position());
+            let at = (row * n + k) * col::LEN;
+            out[at + col::X] = c.x as f32;
+            out[at + col::Y] = c.y as f32;
+            out[at + col::YAW] = pose.yaw_to_local(p.yaw) as f32;
+            out[at + col::LENGTH] = f.length as f32;
+            out[at + col::WIDTH] = f.width as f32;
+            out[at + col::VALID] = 1.0;
+        }
+    }
+    out
 }
 
 /// The previously executed plan, time-aligned to now (waypoint k of the old plan at

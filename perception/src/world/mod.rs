@@ -5,6 +5,7 @@ pub mod agents;
 pub mod controller;
 pub mod episode;
 pub mod export;
+pub mod forecast;
 pub mod give_way;
 pub mod no_fault;
 pub mod trace;
@@ -231,56 +232,91 @@ impl World {
             return Some(end);
         }
         self.planning_steps += 1;
-        let dt = self.cfg.dt;
         for _ in 0..self.cfg.substeps() {
-            self.ego_history.push_back(self.ego.pose);
-            while self.ego_history.len() > agents::HISTORY_STEPS {
-                self.ego_history.pop_front();
-            }
-            let u = match &self.reference {
-                Some(r) => self
-                    .controller
-                    .control(&self.ego, r, self.t, &self.cfg.vehicle, dt),
-                None => Control {
-                    accel: -self.cfg.vehicle.max_brake.min(4.0),
-                    steer: 0.0,
-                },
-            };
-            self.ego.step(u, &self.cfg.vehicle, dt);
-            let jerk = (self.ego.accel - self.prev_accel) / dt;
-            self.prev_accel = self.ego.accel;
-            let lat = self.ego.speed
-                * self.ego.speed
-                * (self.ego.steer.tan() / self.cfg.vehicle.wheelbase);
-            self.stats.record_comfort(self.ego.accel, jerk, lat);
-            self.step += 1;
-            let ego = give_way::Mover {
-                center: self.ego.pose.position(),
-                heading: self.ego.pose.yaw,
-                speed: self.ego.speed,
-                length: self.cfg.vehicle.length,
-                width: self.cfg.vehicle.width,
-            };
-            for i in 0..self.agents.len() {
-                self.agents[i].push_history();
-                let others = self.obstacles(Some(i));
-                let map = self.map.clone();
-                self.agents[i].step(&map, self.t, self.step, dt, &others, Some(&ego));
-            }
-            self.t += dt;
-            self.stats.progress_m = self.stats.progress_m.max(self.route_progress());
-            if self.trace.is_some() {
-                let snap = self.snapshot();
-                if let Some(tr) = &mut self.trace {
-                    tr.push(snap);
-                }
-            }
+            self.substep();
             if let Some(end) = self.check_end() {
                 self.stats.end = Some(end);
                 return Some(end);
             }
         }
         None
+    }
+
+    /// One simulation step: the ego tracks its plan (brakes without one), every agent moves.
+    /// No end check: [`World::advance`] makes it, a forecast ([`forecast`]) runs through.
+    fn substep(&mut self) {
+        let dt = self.cfg.dt;
+        self.ego_history.push_back(self.ego.pose);
+        while self.ego_history.len() > agents::HISTORY_STEPS {
+            self.ego_history.pop_front();
+        }
+        let u = match &self.reference {
+            Some(r) => self
+                .controller
+                .control(&self.ego, r, self.t, &self.cfg.vehicle, dt),
+            None => Control {
+                accel: -self.cfg.vehicle.max_brake.min(4.0),
+                steer: 0.0,
+            },
+        };
+        self.ego.step(u, &self.cfg.vehicle, dt);
+        let jerk = (self.ego.accel - self.prev_accel) / dt;
+        self.prev_accel = self.ego.accel;
+        let lat =
+            self.ego.speed * self.ego.speed * (self.ego.steer.tan() / self.cfg.vehicle.wheelbase);
+        self.stats.record_comfort(self.ego.accel, jerk, lat);
+        self.step += 1;
+        let ego = give_way::Mover {
+            center: self.ego.pose.position(),
+            heading: self.ego.pose.yaw,
+            speed: self.ego.speed,
+            length: self.cfg.vehicle.length,
+            width: self.cfg.vehicle.width,
+        };
+        for i in 0..self.agents.len() {
+            self.agents[i].push_history();
+            let others = self.obstacles(Some(i));
+            let map = self.map.clone();
+            self.agents[i].step(&map, self.t, self.step, dt, &others, Some(&ego));
+        }
+        self.t += dt;
+        self.stats.progress_m = self.stats.progress_m.max(self.route_progress());
+        if self.trace.is_some() {
+            let snap = self.snapshot();
+            if let Some(tr) = &mut self.trace {
+                tr.push(snap);
+            }
+        }
+    }
+
+    /// A copy of the world without its trace, for looking ahead (a traced episode's trace
+    /// grows with every step and a forecast needs none of it).
+    fn untraced_copy(&self) -> World {
+        World {
+            cfg: self.cfg,
+            map: self.map.clone(),
+            family: self.family,
+            scene_index: self.scene_index,
+            scene_name: self.scene_name.clone(),
+            seed: self.seed,
+            episode_id: self.episode_id,
+            ego: self.ego,
+            agents: self.agents.clone(),
+            route: self.route.clone(),
+            t: self.t,
+            step: self.step,
+            recorded_ego: self.recorded_ego.clone(),
+            stats: self.stats.clone(),
+            controller: self.controller.clone(),
+            reference: self.reference.clone(),
+            route_s0: self.route_s0,
+            ego_history: self.ego_history.clone(),
+            executed_plan: self.executed_plan.clone(),
+            prev_accel: self.prev_accel,
+            planning_steps: self.planning_steps,
+            trace: None,
+            undrivable_route: self.undrivable_route,
+        }
     }
 
     fn check_end(&mut self) -> Option<EndReason> {

@@ -50,8 +50,10 @@ pub struct RewardConfig {
     pub tau_lk: f32,
     /// Lane-keeping run-length threshold δ_LK (waypoints).
     pub delta_lk: usize,
-    /// Forecast agents with constant velocity to each waypoint's time in `D_safe`.
+    /// Move agents to each waypoint's time in `D_safe` (false freezes them where they are now).
     pub predict_agents: bool,
+    /// How r_safe, r_NC and PDMS's collision terms see the agents ahead.
+    pub agent_forecast: AgentForecastKind,
     /// ε (m per waypoint) of the r_div and r_TC normalisations: lengths below it count as
     /// noise, so a stopped ego's jitter is not full diversity.
     pub norm_eps_m: f32,
@@ -72,17 +74,35 @@ impl Default for RewardConfig {
             tau_lk: 0.5,
             delta_lk: 4,
             predict_agents: true,
+            agent_forecast: AgentForecastKind::default(),
             norm_eps_m: 1.0,
             pdms: PdmsConfig::default(),
         }
     }
 }
 
+/// Where the rewards' agents come from.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum AgentForecastKind {
+    /// The world's own forecast (`agent_future` of the scene frame): every agent near the
+    /// ego, replayed ones along their log, reactive ones by their own rules. Scenes without
+    /// it (recordings from before it existed, the learner's own sampling) fall back to
+    /// `constant_velocity`.
+    #[default]
+    World,
+    /// The detections, extrapolated at constant velocity (the paper's r_safe as first built).
+    ConstantVelocity,
+}
+
 /// What the rewards need to know about one scene, in the ego frame at planning time.
 #[derive(Debug, Clone, Default)]
 pub struct RewardScene {
-    /// Valid agents only.
+    /// Valid detections only, extrapolated at constant velocity.
     pub agents: Vec<Agent>,
+    /// The world's forecast of the agents, when the scene frame carries one
+    /// ([`AgentForecastKind::World`] scores against these instead of `agents`).
+    pub forecast: Option<Vec<Agent>>,
     /// Lane centerlines (valid points only).
     pub lanes: Vec<Vec<Point>>,
     /// Road boundaries (valid points only).
@@ -126,6 +146,18 @@ pub fn score_modes(
     scene: &RewardScene,
     modes: &[Vec<Point>],
 ) -> Vec<ModeReward> {
+    let with_forecast;
+    let scene = match (&scene.forecast, cfg.agent_forecast) {
+        (Some(agents), AgentForecastKind::World) => {
+            with_forecast = RewardScene {
+                agents: agents.clone(),
+                forecast: None,
+                ..scene.clone()
+            };
+            &with_forecast
+        }
+        _ => scene,
+    };
     let div = diversity::per_mode_normalised(modes, cfg.norm_eps_m);
     let progress_ref = pdms::max_progress(scene, modes);
     modes
@@ -223,6 +255,7 @@ mod tests {
                 width: 1.9,
             },
             velocity: [0.0, 0.0],
+            future: None,
         }
     }
 
@@ -290,6 +323,84 @@ mod tests {
         assert!((on[1].total - off[1].total - 0.5).abs() < 1e-6);
     }
 
+    /// With the world's forecast, r_NC and r_safe score against where the agents will be: a
+    /// car in the next lane that cuts in (straight on at constant velocity) and a stopped car
+    /// ahead that pulls away (a wall at constant velocity). `constant_velocity` ignores the
+    /// forecast.
+    #[test]
+    fn world_forecast_replaces_constant_velocity() {
+        use crate::geometry::{Forecast, OrientedBox};
+        let b = |x: f32, y: f32| OrientedBox {
+            center: [x, y],
+            yaw: 0.0,
+            length: 4.5,
+            width: 1.9,
+        };
+        let samples = |f: &dyn Fn(f32) -> [f32; 2]| -> Vec<Option<OrientedBox>> {
+            (0..=6)
+                .map(|k| {
+                    let [x, y] = f(k as f32 * 0.5);
+                    Some(b(x, y))
+                })
+                .collect()
+        };
+        // Ego straight on at 8 m/s along y = 0.
+        let mode: Vec<Point> = (1..=6).map(|k| [4.0 * k as f32, 0.0]).collect();
+        // Beside the ego at 8 m/s in the left lane, cutting in over 1.5 s.
+        let cut_in = Agent {
+            pose: b(2.0, 3.5),
+            velocity: [8.0, 0.0],
+            future: Some(Forecast {
+                dt: 0.5,
+                boxes: samples(&|t| [2.0 + 8.0 * t, 3.5 * (1.0 - t / 1.5).max(0.0)]),
+            }),
+        };
+        // Stopped 12 m ahead, then pulling away at 4 m/s².
+        let pull_away = Agent {
+            pose: b(12.0, 0.0),
+            velocity: [0.0, 0.0],
+            future: Some(Forecast {
+                dt: 0.5,
+                boxes: samples(&|t| [12.0 + 2.0 * t * t + 8.0 * t, 0.0]),
+            }),
+        };
+        let world = RewardConfig {
+            lambda_nc: 0.5,
+            ..RewardConfig::default()
+        };
+        let cv = RewardConfig {
+            agent_forecast: AgentForecastKind::ConstantVelocity,
+            ..world.clone()
+        };
+        for (agent, nc_world, nc_cv) in [(cut_in, 0.0, 1.0), (pull_away, 1.0, 0.0)] {
+            let detected = Agent {
+                future: None,
+                ..agent.clone()
+            };
+            let scene = RewardScene {
+                agents: vec![detected],
+                forecast: Some(vec![agent]),
+                ..straight_road(&[0.0, 3.5], &[-1.75, 5.25], 8.0)
+            };
+            let w = &score_modes(&world, &scene, std::slice::from_ref(&mode))[0];
+            let c = &score_modes(&cv, &scene, std::slice::from_ref(&mode))[0];
+            assert_eq!(
+                (w.pdms_components.nc, c.pdms_components.nc),
+                (nc_world, nc_cv)
+            );
+            // r_safe agrees in direction: closer than d_thresh somewhere only where it collides.
+            assert_eq!(w.safe < 0.0, nc_world == 0.0, "world r_safe {}", w.safe);
+            assert_eq!(c.safe < 0.0, nc_cv == 0.0, "cv r_safe {}", c.safe);
+            // Without a forecast in the scene, both kinds score the detections.
+            let bare = RewardScene {
+                forecast: None,
+                ..scene.clone()
+            };
+            let wb = &score_modes(&world, &bare, std::slice::from_ref(&mode))[0];
+            assert_eq!(wb.row(), c.row());
+        }
+    }
+
     /// Every term of every mode lies in its unit range on constructed scenes: a wide fan of
     /// modes (raw r_div ≈ 30 m), a parked car in the way, a previous plan far off, modes that
     /// leave the lane, and a stopped ego.
@@ -309,6 +420,7 @@ mod tests {
             ego_width: 1.9,
             target: [40.0, 0.0],
             dt: 0.5,
+            forecast: None,
         };
         let fan = |speed: f32, spread: f32| -> Vec<Vec<Point>> {
             (0..6)
@@ -336,7 +448,7 @@ mod tests {
         );
         let cases = [
             (
-                scene(vec![parked], Some(far_prev.clone()), 10.0),
+                scene(vec![parked.clone()], Some(far_prev.clone()), 10.0),
                 fan(10.0, 6.0),
             ),
             (scene(vec![], None, 10.0), fan(10.0, 0.0)),

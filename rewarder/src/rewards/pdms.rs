@@ -120,7 +120,12 @@ pub fn components(
     };
     let time = |k: usize| (k + 1) as f32 * scene.dt;
 
-    let collides = |b: &OrientedBox, t: f32| scene.agents.iter().any(|a| a.at(t).intersects(b));
+    let collides = |b: &OrientedBox, t: f32| {
+        scene
+            .agents
+            .iter()
+            .any(|a| a.at(t).is_some_and(|ab| ab.intersects(b)))
+    };
     let nc = !(0..traj.len()).any(|k| collides(&ego_at(k, traj[k]), time(k)));
 
     let mut path = vec![[0.0, 0.0]];
@@ -157,7 +162,9 @@ pub fn components(
             let ego = ego_at(k, c);
             let (s, co) = yaws[k].sin_cos();
             scene.agents.iter().any(|a| {
-                let agent = a.at(time(k) + h);
+                let Some(agent) = a.at(time(k) + h) else {
+                    return false;
+                };
                 let rel = [agent.center[0] - traj[k][0], agent.center[1] - traj[k][1]];
                 rel[0] * co + rel[1] * s > 0.0 && agent.intersects(&ego)
             })
@@ -261,6 +268,7 @@ mod tests {
                 width: 1.8,
             },
             velocity: [0.0, 0.0],
+            future: None,
         });
         let c = components(&cfg, &scene, &cruise(), 30.0);
         assert_eq!((c.nc, c.ttc), (0.0, 0.0));

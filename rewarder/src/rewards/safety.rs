@@ -40,6 +40,7 @@ mod tests {
                     width: 2.0,
                 },
                 velocity: [0.0, 0.0],
+                future: None,
             }],
             edges: vec![vec![[-5.0, -3.0], [30.0, -3.0]]],
             dt: 0.5,
@@ -72,6 +73,7 @@ mod tests {
                     width: 2.0,
                 },
                 velocity: [-10.0, 0.0],
+                future: None,
             }],
             dt: 0.5,
             ..RewardScene::default()
