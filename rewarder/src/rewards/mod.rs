@@ -366,6 +366,7 @@ mod tests {
         };
         let world = RewardConfig {
             lambda_nc: 0.5,
+            agent_forecast: AgentForecastKind::World,
             ..RewardConfig::default()
         };
         let cv = RewardConfig {
