@@ -112,8 +112,9 @@ pub const AGENT_FUTURE: TensorDef = TensorDef::new(
         Dim::Fixed(future::LEN),
     ],
     "the world's own forecast of the agents nearest over the horizon at plan_dt·k, k = 0..T: x, y, yaw, \
-     length, width, valid (ego frame; replayed agents from their log, reactive ones along their \
-     path at their speed). Ground truth for the rewards, never a model input",
+     length, width, valid (ego frame; a copy of the world run ahead while the ego keeps its last \
+     plan: replayed agents follow their log, reactive ones their own rules). Ground truth for \
+     the rewards, never a model input",
 );
 pub const INFO: TensorDef = TensorDef::new(
     "info",
