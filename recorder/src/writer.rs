@@ -495,6 +495,13 @@ fn os_error(e: &(dyn std::error::Error + 'static)) -> Option<i32> {
         {
             return Some(code);
         }
+        // A write that fails inside a record surfaces as `McapError::Parse(binrw::Error::Io)`
+        // ("Record parse failed"), whose source chain ends at the binrw error, not the io one.
+        if let Some(binrw::Error::Io(io)) = err.downcast_ref::<binrw::Error>()
+            && let Some(code) = io.raw_os_error()
+        {
+            return Some(code);
+        }
         cur = err.source();
     }
     None
