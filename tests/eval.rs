@@ -266,6 +266,34 @@ fn eval_json_is_byte_identical_for_one_and_two_workers() {
     // Feasible = on road and collision-free: at most either part, at least their overlap.
     assert!(feasible <= on_road.min(free) + 1e-12, "{ol}");
     assert!(feasible >= on_road + free - 1.0 - 1e-12, "{ol}");
+    // Counting only the contacts the ego causes can only keep more modes.
+    assert!(
+        share("mode_collision_free_at_fault") >= free - 1e-12,
+        "{ol}"
+    );
+    assert!(
+        share("mode_feasibility_at_fault") >= feasible - 1e-12,
+        "{ol}"
+    );
+    assert!(
+        share("mode_feasibility_at_fault") <= on_road + 1e-12,
+        "{ol}"
+    );
+    // Every mode that meets a vehicle has exactly one earliest contact.
+    let classes = ["stopped_ego", "stopped_agent", "rear", "front", "lateral"];
+    let first: f64 = classes
+        .iter()
+        .map(|k| ol["mode_first_contact"][k].as_f64().unwrap_or(f64::NAN))
+        .sum();
+    assert!((first - (1.0 - free)).abs() < 1e-9, "{ol}");
+    // The same in closed loop: every collision ending has one class, at most all at fault.
+    let ended: f64 = classes
+        .iter()
+        .map(|k| cl["collision_contacts"][k].as_f64().unwrap_or(f64::NAN))
+        .sum();
+    let collided = cl["collision_rate"].as_f64().unwrap_or(f64::NAN);
+    assert!((ended - collided).abs() < 1e-9, "{cl}");
+    assert!(cl["collision_rate_at_fault"].as_f64().unwrap_or(f64::NAN) <= collided + 1e-12);
 }
 
 /// A 2-lane straight road (lanelets without adjacency) with a car pseudo-ego, a car that

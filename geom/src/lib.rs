@@ -5,6 +5,7 @@
 //! tensors on the bus are `f32` and are converted at the edge.
 
 pub mod camera;
+pub mod contact;
 pub mod metrics;
 pub mod obb;
 pub mod polygon;

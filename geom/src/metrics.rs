@@ -82,16 +82,30 @@ pub fn mean_up_to(values: &[f64], t: usize) -> f64 {
     values[..n].iter().sum::<f64>() / n as f64
 }
 
-/// Headings along an ego-frame trajectory that starts at the origin facing +x: each from the
-/// previous waypoint; a waypoint that barely moves keeps the previous heading.
+/// The tightest curvature (1/m) a car's heading can follow: a 4 m turning radius, about the
+/// world's bicycle (tan(0.6 rad) / 2.8 m ≈ 0.244).
+pub const MAX_CURVATURE: f64 = 0.25;
+
+/// Headings along an ego-frame trajectory that starts at the origin facing +x, as a car would
+/// hold them: each waypoint's heading is the direction of travel from the previous one, taken
+/// modulo π (a car creeps backwards without turning about) and turned at most
+/// [`MAX_CURVATURE`] × the distance moved (it does not spin on the spot). A stopped plan's
+/// waypoint jitter of a few centimetres would otherwise swing the box round by up to 180°, into
+/// the car behind a queue.
 pub fn trajectory_yaws(traj: &[P2]) -> Vec<f64> {
     let mut prev = P2::origin();
-    let mut yaw = 0.0;
+    let mut yaw: f64 = 0.0;
     traj.iter()
         .map(|p| {
             let d = p - prev;
-            if d.norm() > 1e-3 {
-                yaw = d.y.atan2(d.x);
+            let dist = d.norm();
+            if dist > 1e-3 {
+                let mut turn = crate::wrap_angle(d.y.atan2(d.x) - yaw);
+                if turn.abs() > std::f64::consts::FRAC_PI_2 {
+                    turn = crate::wrap_angle(turn + std::f64::consts::PI);
+                }
+                let most = MAX_CURVATURE * dist;
+                yaw = crate::wrap_angle(yaw + turn.clamp(-most, most));
             }
             prev = *p;
             yaw
@@ -191,9 +205,37 @@ mod tests {
         let per = collisions_per_step(&traj, &agents);
         assert_eq!(per, vec![true, false, false, false, false, false]);
         assert!((collision_rate_at(&per, 1) - 0.5).abs() < 1e-12);
-        // Headings follow the trajectory.
-        let turn = [P2::new(1.0, 0.0), P2::new(1.0, 1.0)];
-        let y = trajectory_yaws(&turn);
-        assert!((y[1] - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+        // Headings follow the chords of a drivable turn (radius 10 m, 5 m steps).
+        let arc: Vec<P2> = (1..=4)
+            .map(|k| {
+                let a = 0.5 * k as f64;
+                P2::new(10.0 * a.sin(), 10.0 * (1.0 - a.cos()))
+            })
+            .collect();
+        let y = trajectory_yaws(&arc);
+        let mut prev = P2::origin();
+        for (p, yaw) in arc.iter().zip(&y) {
+            let d = p - prev;
+            assert!((yaw - d.y.atan2(d.x)).abs() < 1e-12, "{y:?}");
+            prev = *p;
+        }
+    }
+
+    #[test]
+    fn a_standing_plan_keeps_its_heading() {
+        // Jitter of a stopped plan: back 3 cm, sideways 2 cm, forward again.
+        let jitter = [
+            P2::new(-0.03, 0.0),
+            P2::new(-0.03, 0.02),
+            P2::new(0.01, 0.0),
+        ];
+        for yaw in trajectory_yaws(&jitter) {
+            assert!(yaw.abs() <= MAX_CURVATURE * 0.05 + 1e-12, "{yaw}");
+        }
+        // Creeping backwards 1 m per waypoint: still facing forwards, the box not swung round.
+        let reverse: Vec<P2> = (1..=3).map(|k| P2::new(-(k as f64), 0.0)).collect();
+        assert!(trajectory_yaws(&reverse).iter().all(|y| y.abs() < 1e-12));
+        let boxes = ego_boxes(&reverse);
+        assert!((boxes[0].center.x - (-1.0 + EVAL_EGO_FORWARD_OFFSET)).abs() < 1e-12);
     }
 }

@@ -65,6 +65,37 @@ impl OrientedBox {
         d.dot(&ax).abs() <= 0.5 * self.length && d.dot(&ay).abs() <= 0.5 * self.width
     }
 
+    /// Whether the segment `a`–`b` touches the box (Liang–Barsky clipping in the box frame).
+    pub fn intersects_segment(&self, a: P2, b: P2) -> bool {
+        let (ax, ay) = self.axes();
+        let (pa, pb) = (a - self.center, b - self.center);
+        let start = [pa.dot(&ax), pa.dot(&ay)];
+        let delta = [pb.dot(&ax) - start[0], pb.dot(&ay) - start[1]];
+        let half = [0.5 * self.length, 0.5 * self.width];
+        let (mut t0, mut t1) = (0.0_f64, 1.0_f64);
+        for i in 0..2 {
+            if delta[i].abs() < 1e-12 {
+                if start[i].abs() > half[i] {
+                    return false;
+                }
+                continue;
+            }
+            let (mut lo, mut hi) = (
+                (-half[i] - start[i]) / delta[i],
+                (half[i] - start[i]) / delta[i],
+            );
+            if lo > hi {
+                std::mem::swap(&mut lo, &mut hi);
+            }
+            t0 = t0.max(lo);
+            t1 = t1.min(hi);
+            if t0 > t1 {
+                return false;
+            }
+        }
+        true
+    }
+
     /// Euclidean distance from `p` to the box (0 inside).
     pub fn distance_to_point(&self, p: P2) -> f64 {
         let (ax, ay) = self.axes();
@@ -98,6 +129,22 @@ impl OrientedBox {
 mod tests {
     use super::*;
     use std::f64::consts::FRAC_PI_4;
+
+    #[test]
+    fn segments_touch_the_box_where_they_cross_it() {
+        let a = OrientedBox::new(P2::new(0.0, 0.0), FRAC_PI_4, 4.0, 2.0);
+        // Through the centre, across, and one wholly inside.
+        assert!(a.intersects_segment(P2::new(-5.0, 0.0), P2::new(5.0, 0.0)));
+        assert!(a.intersects_segment(P2::new(0.1, 0.1), P2::new(0.2, 0.3)));
+        // Beside the box's long axis but outside its width, and one that stops short of it.
+        let off = P2::origin() + V2::new(-(FRAC_PI_4.sin()), FRAC_PI_4.cos()) * 1.2;
+        let along = V2::new(FRAC_PI_4.cos(), FRAC_PI_4.sin());
+        assert!(!a.intersects_segment(off - along * 3.0, off + along * 3.0));
+        assert!(!a.intersects_segment(P2::new(5.0, 0.0), P2::new(3.0, -3.0)));
+        // Degenerate: a point on the edge touches.
+        let edge = P2::origin() + along * 2.0;
+        assert!(a.intersects_segment(edge, edge));
+    }
 
     #[test]
     fn sat_detects_overlap_and_separation() {

@@ -129,6 +129,15 @@ fn collision_and_off_road_are_detected() {
         }
     }
     assert_eq!(end, Some(diver_perception::world::EndReason::Collision));
+    // The moving ego ran into a standing car: the ego's fault, in nuPlan's classes.
+    let class = crash.summary(0, "test").collision;
+    assert_eq!(
+        class,
+        Some(diver_perception::world::CollisionClass {
+            contact: "stopped_agent",
+            at_fault: true
+        })
+    );
 }
 
 #[test]
@@ -219,4 +228,29 @@ fn camera_render_shows_a_vehicle_where_it_projects() {
     let bottom = n + (front.height - 1) * front.width + front.width / 2;
     assert_ne!(&rgb[3 * bottom..3 * bottom + 3], &VEHICLE);
     assert!(depth[bottom] < 20.0);
+}
+
+/// nuPlan's "ego in multiple lanes": a car across the marking between two lanes spans them, one
+/// across the joint of two lanelets of the same lane does not.
+#[test]
+fn a_box_across_a_lane_marking_spans_lanes() {
+    use diver_geom::OrientedBox;
+    let map = road();
+    // Lane 1 is centred at y = 3.5; its lanelets join at x = 100 (three 100 m segments).
+    let corners = |x: f64, y: f64| OrientedBox::new(P2::new(x, y), 0.0, 4.5, 1.9).corners();
+    assert!(!map.spans_lanes(&corners(50.0, 3.5)));
+    assert!(
+        !map.spans_lanes(&corners(100.0, 3.5)),
+        "lanelets end to end"
+    );
+    assert!(
+        map.spans_lanes(&corners(50.0, 5.25)),
+        "across the left marking"
+    );
+    assert!(
+        map.spans_lanes(&corners(100.0, 1.75)),
+        "across a marking at a joint"
+    );
+    // A box half off the road is the drivable-area test's business, not this one's.
+    assert!(!map.spans_lanes(&corners(50.0, 9.0)));
 }

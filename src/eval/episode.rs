@@ -6,10 +6,13 @@
 
 use anyhow::Context;
 use diver_bus::schema;
+use diver_geom::contact::Contact;
 use diver_geom::metrics::{
     DivReport, collision_rate_at, collisions_per_step, div_report, ego_boxes, l2_at, step_at,
 };
 use diver_geom::{OrientedBox, P2, Se2};
+
+use super::contacts::{ModeContacts, RecordedBox, mode_contacts};
 use diver_padg::{HostTensor, SceneInputs};
 use diver_perception::expert::{ExpertConfig, ExpertOutput, plan as expert_plan};
 use diver_perception::scenarios::{Catalog, Family, build, build_on_map, pseudo_ego_world};
@@ -134,6 +137,13 @@ pub struct OpenResult {
     pub feasible_modes: usize,
     pub on_road_modes: usize,
     pub collision_free_modes: usize,
+    /// The same with only the contacts the ego causes (nuPlan's at-fault rule, [`contacts`]).
+    pub feasible_at_fault_modes: usize,
+    pub at_fault_free_modes: usize,
+    /// Modes by the class of their earliest contact, in [`Contact::ALL`]'s order.
+    pub first_contacts: [usize; 5],
+    /// Each mode's earliest contact, in the planner's mode (anchor) order.
+    pub first_contact_by_mode: Vec<Option<Contact>>,
     pub modes: usize,
 }
 
@@ -318,25 +328,27 @@ pub fn closed_loop(
     Ok(ClosedResult { summary, export })
 }
 
-/// The recorded boxes of the other vehicles at waypoint k = 1..T (ego frame at t0); a vehicle
-/// not recorded at that time is absent.
-fn recorded_agent_boxes(world: &World, frame: &Se2, horizon: usize) -> Vec<Vec<OrientedBox>> {
+/// The recorded boxes of the other vehicles at waypoint k = 1..T (ego frame at t0), with their
+/// logged speeds; a vehicle not recorded at that time is absent.
+fn recorded_agent_boxes(world: &World, frame: &Se2, horizon: usize) -> Vec<Vec<RecordedBox>> {
     let every = world.cfg.substeps() as i64;
     (1..=horizon as i64)
         .map(|k| {
             world
                 .agents
                 .iter()
-                .filter_map(|a| match &a.behaviour {
+                .enumerate()
+                .filter_map(|(agent, a)| match &a.behaviour {
                     Behaviour::Replay { track } => {
-                        track.state_at(world.step + k * every).map(|s| {
-                            let p = frame.to_local(s.position);
-                            OrientedBox::new(
-                                p,
+                        track.state_at(world.step + k * every).map(|s| RecordedBox {
+                            agent,
+                            bbox: OrientedBox::new(
+                                frame.to_local(s.position),
                                 frame.yaw_to_local(s.orientation),
                                 a.length,
                                 a.width,
-                            )
+                            ),
+                            speed: s.velocity,
                         })
                     }
                     Behaviour::Reactive { .. } => None,
@@ -365,34 +377,49 @@ pub fn open_loop(setup: &Setup, driver: Driver, job: Job) -> anyhow::Result<Open
                 .context("pseudo-ego log shorter than the horizon")
         })
         .collect::<anyhow::Result<_>>()?;
-    let agents = recorded_agent_boxes(&world, &pose, t);
+    let recorded = recorded_agent_boxes(&world, &pose, t);
+    let agents: Vec<Vec<OrientedBox>> = recorded
+        .iter()
+        .map(|step| step.iter().map(|r| r.bbox).collect())
+        .collect();
     let mut streams = Streams::new(family, seed);
     let (_, chosen, modes) = decide(setup, driver, &world, &mut streams)?;
     let per = collisions_per_step(&chosen, &agents);
     let at = [1.0, 2.0, 3.0].map(|s| step_at(s, dt, t));
     let l2 = at.map(|i| l2_at(&chosen, &gt, i));
     let collision = at.map(|i| collision_rate_at(&per, i));
-    // Both parts of feasibility per mode, so a report can say which one a checkpoint loses.
-    let parts: Vec<(bool, bool)> = modes
+    // Both parts of feasibility per mode, so a report can say which one a checkpoint loses,
+    // and how each mode's contacts came about (at fault or run into).
+    let parts: Vec<(bool, ModeContacts)> = modes
         .iter()
         .map(|m| {
-            let free = !collisions_per_step(m, &agents).iter().any(|c| *c);
             let on_road = ego_boxes(m).iter().all(|b| {
                 let c = pose.to_world(b.center);
                 let wb = OrientedBox::new(c, pose.yaw + b.yaw, b.length, b.width);
                 !world.is_off_road(&wb)
             });
-            (on_road, free)
+            (on_road, mode_contacts(m, &recorded, dt, &pose, &world.map))
         })
         .collect();
-    let count = |f: fn(&(bool, bool)) -> bool| parts.iter().filter(|p| f(p)).count();
+    let count =
+        |f: &dyn Fn(bool, &ModeContacts) -> bool| parts.iter().filter(|(on, c)| f(*on, c)).count();
+    let mut first_contacts = [0usize; 5];
+    for (_, c) in &parts {
+        if let Some(kind) = c.first {
+            first_contacts[kind.index()] += 1;
+        }
+    }
     Ok(OpenResult {
         l2,
         collision,
         div: div_report(&modes, dt),
-        feasible_modes: count(|(on_road, free)| *on_road && *free),
-        on_road_modes: count(|(on_road, _)| *on_road),
-        collision_free_modes: count(|(_, free)| *free),
+        feasible_modes: count(&|on, c| on && c.first.is_none()),
+        on_road_modes: count(&|on, _| on),
+        collision_free_modes: count(&|_, c| c.first.is_none()),
+        feasible_at_fault_modes: count(&|on, c| on && !c.at_fault),
+        at_fault_free_modes: count(&|_, c| !c.at_fault),
+        first_contacts,
+        first_contact_by_mode: parts.iter().map(|(_, c)| c.first).collect(),
         modes: modes.len(),
     })
 }

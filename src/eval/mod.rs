@@ -7,6 +7,7 @@
 pub mod ablation;
 pub mod ablation_figures;
 pub mod checkpoint;
+pub mod contacts;
 pub mod episode;
 pub mod report;
 pub mod scenes;

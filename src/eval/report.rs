@@ -5,6 +5,7 @@
 
 use std::collections::BTreeMap;
 
+use diver_geom::contact::Contact;
 use diver_perception::world::{EndReason, EpisodeSummary};
 use serde::Serialize;
 
@@ -25,6 +26,47 @@ pub struct ClosedLoop {
     pub progress_m: f64,
     pub comfort: f64,
     pub mean_episode_s: f64,
+    /// Episodes that ended in a collision the ego caused (nuPlan's at-fault rule), and every
+    /// collision ending by how it came about (shares of all episodes).
+    pub collision_rate_at_fault: f64,
+    pub collision_contacts: ContactShares,
+}
+
+/// Shares by nuPlan's collision class ([`diver_geom::contact::Contact`]).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ContactShares {
+    pub stopped_ego: f64,
+    pub stopped_agent: f64,
+    pub rear: f64,
+    pub front: f64,
+    pub lateral: f64,
+}
+
+impl ContactShares {
+    /// From counts in [`Contact::ALL`]'s order over `total` items.
+    fn from_counts(counts: [usize; 5], total: usize) -> Self {
+        let f = |i: usize| {
+            if total == 0 {
+                0.0
+            } else {
+                counts[i] as f64 / total as f64
+            }
+        };
+        ContactShares {
+            stopped_ego: f(0),
+            stopped_agent: f(1),
+            rear: f(2),
+            front: f(3),
+            lateral: f(4),
+        }
+    }
+
+    fn cells(&self) -> String {
+        format!(
+            "{:.3} / {:.3} / {:.3} / {:.3} / {:.3}",
+            self.stopped_ego, self.stopped_agent, self.rear, self.front, self.lateral
+        )
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -60,6 +102,15 @@ pub struct OpenLoopReport {
     /// share that hit no recorded agent.
     pub mode_on_road: f64,
     pub mode_collision_free: f64,
+    /// Feasibility and the collision-free share with only the contacts the ego causes counted
+    /// (nuPlan's and NAVSIM's at-fault rule: not run into from behind, not while standing).
+    pub mode_feasibility_at_fault: f64,
+    pub mode_collision_free_at_fault: f64,
+    /// Modes by the class of their earliest contact (shares of all modes).
+    pub mode_first_contact: ContactShares,
+    /// The same per mode index (the planner's anchor order; shares of samples), so a report can
+    /// say which anchor's modes meet which vehicles.
+    pub mode_first_contact_by_mode: Vec<ContactShares>,
 }
 
 /// One row of the table: one checkpoint (or the expert) on one split.
@@ -106,6 +157,18 @@ fn closed(eps: &[&EpisodeSummary]) -> ClosedLoop {
         progress_m: mean(&|e| e.progress_m),
         comfort: mean(&|e| e.comfort),
         mean_episode_s: mean(&|e| e.duration_s),
+        collision_rate_at_fault: mean(&|e| {
+            f64::from(u8::from(e.collision.is_some_and(|c| c.at_fault)))
+        }),
+        collision_contacts: {
+            let mut counts = [0usize; 5];
+            for c in eps.iter().filter_map(|e| e.collision) {
+                if let Some(i) = Contact::ALL.iter().position(|k| k.name() == c.contact) {
+                    counts[i] += 1;
+                }
+            }
+            ContactShares::from_counts(counts, n)
+        },
     }
 }
 
@@ -157,6 +220,35 @@ pub fn open_loop(samples: &[OpenResult]) -> OpenLoopReport {
         mode_feasibility: share(|s| s.feasible_modes),
         mode_on_road: share(|s| s.on_road_modes),
         mode_collision_free: share(|s| s.collision_free_modes),
+        mode_feasibility_at_fault: share(|s| s.feasible_at_fault_modes),
+        mode_collision_free_at_fault: share(|s| s.at_fault_free_modes),
+        mode_first_contact: {
+            let mut counts = [0usize; 5];
+            for smp in samples {
+                for (c, k) in counts.iter_mut().zip(smp.first_contacts) {
+                    *c += k;
+                }
+            }
+            ContactShares::from_counts(counts, modes)
+        },
+        mode_first_contact_by_mode: {
+            let m = samples.iter().map(|s| s.first_contact_by_mode.len()).max();
+            (0..m.unwrap_or(0))
+                .map(|i| {
+                    let mut counts = [0usize; 5];
+                    let mut seen = 0;
+                    for smp in samples {
+                        if let Some(c) = smp.first_contact_by_mode.get(i) {
+                            seen += 1;
+                            if let Some(k) = c {
+                                counts[k.index()] += 1;
+                            }
+                        }
+                    }
+                    ContactShares::from_counts(counts, seen)
+                })
+                .collect()
+        },
     }
 }
 
@@ -242,6 +334,24 @@ pub fn markdown(rows: &[Row]) -> String {
             o.mode_feasibility,
             o.mode_on_road,
             o.mode_collision_free
+        ));
+    }
+    s.push_str("\nContacts in nuPlan's classes (stopped ego / stopped agent / rear / front / lateral; only stopped agent, front and lateral across lanes or off the road are the ego's fault). Closed loop: the collision an episode ended in, shares of episodes; open loop: each mode's earliest contact, shares of modes:\n\n");
+    s.push_str("| driver | collision (at fault) | closed-loop contacts | modes collision-free (at fault) | feasibility (at fault) | open-loop first contacts |\n");
+    s.push_str("|---|---|---|---|---|---|\n");
+    for r in rows {
+        let (c, o) = (&r.closed_loop.overall, &r.open_loop);
+        s.push_str(&format!(
+            "| {} | {:.3} ({:.3}) | {} | {:.3} ({:.3}) | {:.3} ({:.3}) | {} |\n",
+            name(r),
+            c.collision_rate,
+            c.collision_rate_at_fault,
+            c.collision_contacts.cells(),
+            o.mode_collision_free,
+            o.mode_collision_free_at_fault,
+            o.mode_feasibility,
+            o.mode_feasibility_at_fault,
+            o.mode_first_contact.cells()
         ));
     }
     let failed: Vec<&String> = rows.iter().flat_map(|r| &r.failed).collect();

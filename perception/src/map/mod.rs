@@ -118,6 +118,32 @@ impl RoadMap {
         })
     }
 
+    /// Whether a vehicle with these corners sits across two lanes (nuPlan's "ego in multiple
+    /// lanes", which makes a lateral contact the ego's fault): two corners in lanes that share
+    /// no lanelet and do not follow one another. Corners off every lane are left to the
+    /// drivable-area test; lanelets joined end to end are one lane for this purpose.
+    pub fn spans_lanes(&self, corners: &[P2]) -> bool {
+        let sets: Vec<Vec<usize>> = corners
+            .iter()
+            .map(|c| self.drivable.lanes_at(&self.lanes, *c).collect::<Vec<_>>())
+            .filter(|s| !s.is_empty())
+            .collect();
+        let linked = |a: usize, b: usize| {
+            a == b
+                || self.graph.successors.get(a).is_some_and(|v| v.contains(&b))
+                || self
+                    .graph
+                    .predecessors
+                    .get(a)
+                    .is_some_and(|v| v.contains(&b))
+        };
+        sets.iter().enumerate().any(|(i, si)| {
+            sets[i + 1..]
+                .iter()
+                .any(|sj| !si.iter().any(|&a| sj.iter().any(|&b| linked(a, b))))
+        })
+    }
+
     /// Centerline of a lane sequence joined into one polyline.
     pub fn path_centerline(&self, seq: &[usize]) -> Option<Polyline> {
         let mut it = seq.iter();

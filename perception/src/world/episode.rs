@@ -55,6 +55,9 @@ pub struct EpisodeSummary {
     pub success: bool,
     /// Set where no driver could have succeeded (see `no_fault`).
     pub impossible: Option<super::no_fault::Impossible>,
+    /// For an episode that ended in a collision: how it came about and whether the ego caused
+    /// it (nuPlan's at-fault rule).
+    pub collision: Option<super::no_fault::CollisionClass>,
 }
 
 impl EpisodeStats {

@@ -22,7 +22,7 @@ pub use agents::{Agent, Behaviour, Idm, Mobil, Obstacle};
 pub use controller::{Controller, ControllerParams, Reference, pursuit_steer};
 pub use episode::{EndReason, EpisodeStats, EpisodeSummary};
 pub use export::ExportedEpisode;
-pub use no_fault::Impossible;
+pub use no_fault::{CollisionClass, Impossible};
 pub use trace::{AgentState, TraceStep};
 pub use vehicle::{BicycleParams, Control, VehicleState};
 
@@ -368,6 +368,7 @@ impl World {
             driving_score: s.driving_score(),
             success: s.success(),
             impossible: no_fault::impossible(self),
+            collision: no_fault::collision_class(self),
         }
     }
 

@@ -4,6 +4,7 @@
 //! slower than the route's length allows in the time limit). Success rates are reported over
 //! all episodes and over the episodes where success was possible.
 
+use diver_geom::contact::{self, Contact, Mover};
 use serde::Serialize;
 
 use super::{EndReason, World};
@@ -53,4 +54,45 @@ pub fn impossible(w: &World) -> Option<Impossible> {
             .then_some(Impossible::HeldUp),
         _ => None,
     }
+}
+
+/// How the collision that ended an episode came about, in nuPlan's classes
+/// ([`diver_geom::contact`]), and whether the ego caused it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct CollisionClass {
+    /// `stopped_ego`, `stopped_agent`, `rear`, `front` or `lateral`.
+    pub contact: &'static str,
+    pub at_fault: bool,
+}
+
+/// The class of the collision an episode ended in (`None` for any other ending). Both
+/// vehicles are seen at the step the overlap was found, from their box centres.
+pub fn collision_class(w: &World) -> Option<CollisionClass> {
+    if w.stats.end? != EndReason::Collision {
+        return None;
+    }
+    let eb = w.ego_box();
+    let hit = w
+        .agents
+        .iter()
+        .find(|a| a.active && a.bbox().overlaps(&eb))?;
+    let ego = Mover {
+        bbox: eb,
+        reference: eb.center,
+        speed: w.ego.speed,
+    };
+    let ab = hit.bbox();
+    let agent = Mover {
+        bbox: ab,
+        reference: ab.center,
+        speed: hit.speed,
+    };
+    let kind: Contact = contact::classify(&ego, &agent);
+    let corners = eb.corners();
+    let lane_violation =
+        w.map.spans_lanes(&corners) || corners.iter().any(|c| !w.map.is_drivable(*c));
+    Some(CollisionClass {
+        contact: kind.name(),
+        at_fault: kind.at_fault(lane_violation),
+    })
 }
