@@ -134,7 +134,7 @@ fn collision_and_off_road_are_detected() {
     assert_eq!(
         class,
         Some(diver_perception::world::CollisionClass {
-            contact: "stopped_agent",
+            contact: diver_geom::contact::Contact::StoppedAgent,
             at_fault: true
         })
     );

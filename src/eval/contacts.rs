@@ -8,7 +8,6 @@
 //! from.
 
 use diver_geom::contact::{self, Contact, Mover};
-use diver_geom::metrics::ego_boxes;
 use diver_geom::{OrientedBox, P2, Se2};
 use diver_perception::map::RoadMap;
 
@@ -32,23 +31,23 @@ pub struct ModeContacts {
 }
 
 /// Classifies every vehicle's first contact with `mode` (T ego-frame waypoints at `dt`, 2`dt`,
-/// …); `agents[k]` are the recorded boxes at waypoint k; `pose` is the ego frame in the world,
+/// …, and their evaluation boxes, `metrics::ego_boxes(mode)`); `agents[k]` are the recorded boxes at waypoint k; `pose` is the ego frame in the world,
 /// for the lane tests on `map`.
 pub fn mode_contacts(
     mode: &[P2],
+    boxes: &[OrientedBox],
     agents: &[Vec<RecordedBox>],
     dt: f64,
     pose: &Se2,
     map: &RoadMap,
 ) -> ModeContacts {
-    let boxes = ego_boxes(mode);
     let mut met: Vec<usize> = Vec::new();
     let mut out = ModeContacts {
         first: None,
         at_fault: false,
     };
     let mut prev = P2::origin();
-    for ((p, eb), step) in mode.iter().zip(&boxes).zip(agents) {
+    for ((p, eb), step) in mode.iter().zip(boxes).zip(agents) {
         let speed = (p - prev).norm() / dt;
         prev = *p;
         let ego = Mover {
@@ -68,10 +67,8 @@ pub fn mode_contacts(
             };
             let kind = contact::classify(&ego, &other);
             let corners = eb.corners().map(|c| pose.to_world(c));
-            let lane_violation =
-                map.spans_lanes(&corners) || corners.iter().any(|c| !map.is_drivable(*c));
             out.first.get_or_insert(kind);
-            out.at_fault |= kind.at_fault(lane_violation);
+            out.at_fault |= kind.at_fault(map.lane_violation(&corners));
         }
     }
     out
@@ -80,7 +77,12 @@ pub fn mode_contacts(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use diver_geom::metrics::ego_boxes;
     use diver_perception::map::synthetic::straight_road;
+
+    fn contacts(m: &[P2], a: &[Vec<RecordedBox>], pose: &Se2, map: &RoadMap) -> ModeContacts {
+        mode_contacts(m, &ego_boxes(m), a, 0.5, pose, map)
+    }
 
     /// Ego at the origin of a 3-lane road's middle lane (y = 3.5 in the world), facing +x.
     fn setup() -> (RoadMap, Se2) {
@@ -120,15 +122,15 @@ mod tests {
         let leader = car(1, 14.0, 0.0, 10.0);
         let agents = steps(&[follower, leader]);
         // At the log's speed the mode meets neither.
-        let logged = mode_contacts(&mode(10.0, 0.0), &agents, 0.5, &pose, &map);
+        let logged = contacts(&mode(10.0, 0.0), &agents, &pose, &map);
         assert_eq!(logged.first, None);
         assert!(!logged.at_fault);
         // Far slower: the follower runs into it from behind, not the ego's fault.
-        let slow = mode_contacts(&mode(2.0, 0.0), &agents, 0.5, &pose, &map);
+        let slow = contacts(&mode(2.0, 0.0), &agents, &pose, &map);
         assert_eq!(slow.first, Some(Contact::Rear));
         assert!(!slow.at_fault);
         // Far faster: into the leader's back.
-        let fast = mode_contacts(&mode(18.0, 0.0), &agents, 0.5, &pose, &map);
+        let fast = contacts(&mode(18.0, 0.0), &agents, &pose, &map);
         assert_eq!(fast.first, Some(Contact::Front));
         assert!(fast.at_fault);
     }
@@ -141,11 +143,11 @@ mod tests {
         // the marking.
         let beside = steps(&[car(0, 0.0, 1.6, 10.0)]);
         let in_lane = Se2::new(50.0, 3.5 + 0.5, 0.0);
-        let c = mode_contacts(&mode(10.0, 0.0), &beside, 0.5, &in_lane, &map);
+        let c = contacts(&mode(10.0, 0.0), &beside, &in_lane, &map);
         assert_eq!(c.first, Some(Contact::Lateral));
         assert!(!c.at_fault);
         let across = Se2::new(50.0, 3.5 + 1.25, 0.0);
-        let c = mode_contacts(&mode(10.0, 0.0), &beside, 0.5, &across, &map);
+        let c = contacts(&mode(10.0, 0.0), &beside, &across, &map);
         assert_eq!(c.first, Some(Contact::Lateral));
         assert!(c.at_fault);
     }

@@ -11,8 +11,6 @@ use diver_geom::metrics::{
     DivReport, collision_rate_at, collisions_per_step, div_report, ego_boxes, l2_at, step_at,
 };
 use diver_geom::{OrientedBox, P2, Se2};
-
-use super::contacts::{ModeContacts, RecordedBox, mode_contacts};
 use diver_padg::{HostTensor, SceneInputs};
 use diver_perception::expert::{ExpertConfig, ExpertOutput, plan as expert_plan};
 use diver_perception::scenarios::{Catalog, Family, build, build_on_map, pseudo_ego_world};
@@ -25,6 +23,8 @@ use diver_planner::Planner;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
+
+use super::contacts::{ModeContacts, RecordedBox, mode_contacts};
 
 /// Who drives.
 #[derive(Clone, Copy)]
@@ -140,8 +140,6 @@ pub struct OpenResult {
     /// The same with only the contacts the ego causes (nuPlan's at-fault rule, [`contacts`]).
     pub feasible_at_fault_modes: usize,
     pub at_fault_free_modes: usize,
-    /// Modes by the class of their earliest contact, in [`Contact::ALL`]'s order.
-    pub first_contacts: [usize; 5],
     /// Each mode's earliest contact, in the planner's mode (anchor) order.
     pub first_contact_by_mode: Vec<Option<Contact>>,
     pub modes: usize,
@@ -393,22 +391,20 @@ pub fn open_loop(setup: &Setup, driver: Driver, job: Job) -> anyhow::Result<Open
     let parts: Vec<(bool, ModeContacts)> = modes
         .iter()
         .map(|m| {
-            let on_road = ego_boxes(m).iter().all(|b| {
+            let boxes = ego_boxes(m);
+            let on_road = boxes.iter().all(|b| {
                 let c = pose.to_world(b.center);
                 let wb = OrientedBox::new(c, pose.yaw + b.yaw, b.length, b.width);
                 !world.is_off_road(&wb)
             });
-            (on_road, mode_contacts(m, &recorded, dt, &pose, &world.map))
+            (
+                on_road,
+                mode_contacts(m, &boxes, &recorded, dt, &pose, &world.map),
+            )
         })
         .collect();
     let count =
         |f: &dyn Fn(bool, &ModeContacts) -> bool| parts.iter().filter(|(on, c)| f(*on, c)).count();
-    let mut first_contacts = [0usize; 5];
-    for (_, c) in &parts {
-        if let Some(kind) = c.first {
-            first_contacts[kind.index()] += 1;
-        }
-    }
     Ok(OpenResult {
         l2,
         collision,
@@ -418,7 +414,6 @@ pub fn open_loop(setup: &Setup, driver: Driver, job: Job) -> anyhow::Result<Open
         collision_free_modes: count(&|_, c| c.first.is_none()),
         feasible_at_fault_modes: count(&|on, c| on && !c.at_fault),
         at_fault_free_modes: count(&|_, c| !c.at_fault),
-        first_contacts,
         first_contact_by_mode: parts.iter().map(|(_, c)| c.first).collect(),
         modes: modes.len(),
     })

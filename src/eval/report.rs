@@ -5,7 +5,6 @@
 
 use std::collections::BTreeMap;
 
-use diver_geom::contact::Contact;
 use diver_perception::world::{EndReason, EpisodeSummary};
 use serde::Serialize;
 
@@ -43,7 +42,7 @@ pub struct ContactShares {
 }
 
 impl ContactShares {
-    /// From counts in [`Contact::ALL`]'s order over `total` items.
+    /// From counts in [`diver_geom::contact::Contact::ALL`]'s order over `total` items.
     fn from_counts(counts: [usize; 5], total: usize) -> Self {
         let f = |i: usize| {
             if total == 0 {
@@ -163,9 +162,7 @@ fn closed(eps: &[&EpisodeSummary]) -> ClosedLoop {
         collision_contacts: {
             let mut counts = [0usize; 5];
             for c in eps.iter().filter_map(|e| e.collision) {
-                if let Some(i) = Contact::ALL.iter().position(|k| k.name() == c.contact) {
-                    counts[i] += 1;
-                }
+                counts[c.contact.index()] += 1;
             }
             ContactShares::from_counts(counts, n)
         },
@@ -224,10 +221,11 @@ pub fn open_loop(samples: &[OpenResult]) -> OpenLoopReport {
         mode_collision_free_at_fault: share(|s| s.at_fault_free_modes),
         mode_first_contact: {
             let mut counts = [0usize; 5];
-            for smp in samples {
-                for (c, k) in counts.iter_mut().zip(smp.first_contacts) {
-                    *c += k;
-                }
+            for kind in samples
+                .iter()
+                .flat_map(|s| s.first_contact_by_mode.iter().flatten())
+            {
+                counts[kind.index()] += 1;
             }
             ContactShares::from_counts(counts, modes)
         },

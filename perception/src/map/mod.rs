@@ -144,6 +144,12 @@ impl RoadMap {
         })
     }
 
+    /// Whether a vehicle with these corners breaks the lane discipline that makes a lateral
+    /// contact its fault (nuPlan): across two lanes, or a corner off the drivable area.
+    pub fn lane_violation(&self, corners: &[P2]) -> bool {
+        self.spans_lanes(corners) || corners.iter().any(|c| !self.is_drivable(*c))
+    }
+
     /// Centerline of a lane sequence joined into one polyline.
     pub fn path_centerline(&self, seq: &[usize]) -> Option<Polyline> {
         let mut it = seq.iter();

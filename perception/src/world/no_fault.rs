@@ -60,9 +60,14 @@ pub fn impossible(w: &World) -> Option<Impossible> {
 /// ([`diver_geom::contact`]), and whether the ego caused it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct CollisionClass {
-    /// `stopped_ego`, `stopped_agent`, `rear`, `front` or `lateral`.
-    pub contact: &'static str,
+    /// Serialised as `stopped_ego`, `stopped_agent`, `rear`, `front` or `lateral`.
+    #[serde(serialize_with = "contact_name")]
+    pub contact: Contact,
     pub at_fault: bool,
+}
+
+fn contact_name<S: serde::Serializer>(c: &Contact, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_str(c.name())
 }
 
 /// The class of the collision an episode ended in (`None` for any other ending). Both
@@ -88,11 +93,8 @@ pub fn collision_class(w: &World) -> Option<CollisionClass> {
         speed: hit.speed,
     };
     let kind: Contact = contact::classify(&ego, &agent);
-    let corners = eb.corners();
-    let lane_violation =
-        w.map.spans_lanes(&corners) || corners.iter().any(|c| !w.map.is_drivable(*c));
     Some(CollisionClass {
-        contact: kind.name(),
-        at_fault: kind.at_fault(lane_violation),
+        contact: kind,
+        at_fault: kind.at_fault(w.map.lane_violation(&eb.corners())),
     })
 }
