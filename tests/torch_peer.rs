@@ -96,6 +96,7 @@ fn real_scenes_match_torch() {
                 weights: SelectionWeights::default(),
                 limits: SelectionLimits::default(),
                 seed: 3,
+                forward_only: false,
             },
             anchors,
             Some(&ckpt),

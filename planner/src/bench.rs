@@ -145,6 +145,7 @@ fn planner_for(modes: usize, steps: usize, eta: f64) -> anyhow::Result<Planner> 
         weights: SelectionWeights::default(),
         limits: SelectionLimits::default(),
         seed: 0,
+        forward_only: true,
     };
     Ok(Planner::new(cfg, anchors, None)?)
 }

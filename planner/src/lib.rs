@@ -5,6 +5,7 @@
 //! [`Planner::plan`] for `diver replay --verify planner`.
 
 pub mod bench;
+pub mod forward_only;
 pub mod planner;
 pub mod process;
 pub mod selection;
@@ -80,6 +81,14 @@ pub struct PlannerArgs {
     /// shipped DIVER (0.681 → 0.676), issue #12.
     #[arg(long, value_enum, default_value_t = AgentPrediction::ConstantVelocity)]
     pub agent_prediction: AgentPrediction,
+    /// Publish the decoded modes as they are, reversing waypoints included. By default every
+    /// mode is projected so that it never steps backwards (the worlds' bicycle cannot reverse;
+    /// see `forward_only`): a waypoint behind the direction of travel becomes the last one
+    /// kept. The chain and its log-probs stay as sampled either way. On `val` the projection
+    /// raised the shipped IL's mode feasibility 0.573 → 0.647 and DIVER's 0.456 → 0.470, and
+    /// both driving scores (0.631 → 0.636, 0.724 → 0.740; issue #12).
+    #[arg(long)]
+    pub allow_reversing: bool,
     /// Stop after this many plans (tests); default: until SIGINT/SIGTERM.
     #[arg(long)]
     pub max_frames: Option<u64>,
@@ -204,6 +213,7 @@ pub fn planner_from_args(args: &PlannerArgs) -> anyhow::Result<Planner> {
         weights,
         limits,
         seed: args.seed,
+        forward_only: !args.allow_reversing,
     };
     let planner = Planner::new(cfg, anchors, args.checkpoint.as_deref())?;
     match planner.origin() {

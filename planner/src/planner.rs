@@ -92,6 +92,9 @@ pub struct PlannerConfig {
     pub limits: SelectionLimits,
     /// base seed; frame seeds derive from it (see [`Planner::frame_seed`])
     pub seed: u64,
+    /// Project every decoded mode so that it never steps backwards
+    /// ([`crate::forward_only`]) before selection and publishing.
+    pub forward_only: bool,
 }
 
 pub struct Planner {
@@ -238,7 +241,12 @@ impl Planner {
         let timesteps: Vec<i32> = rollout.timesteps.iter().map(|&v| v as i32).collect();
         let mut out = Vec::with_capacity(b);
         for (bi, scene) in scenes.iter().enumerate() {
-            let scene_modes = modes[bi * m * per_mode..(bi + 1) * m * per_mode].to_vec();
+            let mut scene_modes = modes[bi * m * per_mode..(bi + 1) * m * per_mode].to_vec();
+            if self.cfg.forward_only {
+                scene_modes
+                    .chunks_exact_mut(per_mode)
+                    .for_each(crate::forward_only::project);
+            }
             let scene_scores = scores[bi * m..(bi + 1) * m].to_vec();
             let geometry = SelectionScene::new(scene, self.cfg.model.dt);
             let (chosen, selection, brake) = select_with_fallback(

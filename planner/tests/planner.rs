@@ -18,6 +18,7 @@ fn config(seed: u64, eta: f64) -> PlannerConfig {
         weights: SelectionWeights::default(),
         limits: SelectionLimits::default(),
         seed,
+        forward_only: false,
     }
 }
 
@@ -127,4 +128,64 @@ fn bad_weights_are_rejected_and_the_planner_keeps_planning() {
         Err(PlannerError::StaleWeights { .. })
     ));
     assert_eq!(p.plan(&s, 3).unwrap().modes, swapped.modes);
+}
+
+/// `--forward-only` (the default of `diver planner`): every published mode is its own
+/// no-reversing projection, the chain and log-probs are what the sampler drew, and the
+/// untrained weights' modes (which do step backwards) are changed only where they reverse.
+#[test]
+fn forward_only_publishes_modes_that_never_reverse_and_keeps_the_chain() {
+    let s = scene(8);
+    let raw_planner = planner(3, 1.0);
+    let seed = raw_planner.frame_seed(17);
+    let raw = raw_planner.plan(&s, seed).unwrap();
+    let cfg = PlannerConfig {
+        forward_only: true,
+        ..config(3, 1.0)
+    };
+    let anchors = Anchors::default_fan(cfg.model.modes, cfg.model.horizon, cfg.model.dt);
+    let fwd = Planner::new(cfg, anchors, None)
+        .unwrap()
+        .plan(&s, seed)
+        .unwrap();
+    assert_eq!(fwd.chain, raw.chain);
+    assert_eq!(fwd.log_probs, raw.log_probs);
+    let mut expected = raw.modes.clone();
+    expected
+        .chunks_exact_mut(12)
+        .for_each(diver_planner::forward_only::project);
+    assert_eq!(fwd.modes, expected);
+    assert_ne!(fwd.modes, raw.modes, "the untrained modes do reverse somewhere");
+    for mode in fwd.modes.chunks_exact(12) {
+        let mut again = mode.to_vec();
+        diver_planner::forward_only::project(&mut again);
+        assert_eq!(again, mode, "a projected mode is its own projection");
+    }
+    assert_eq!(
+        &fwd.trajectory[..],
+        &fwd.modes[fwd.chosen * 12..(fwd.chosen + 1) * 12]
+    );
+    // The defaults of `diver planner` project; `--allow-reversing` turns it off.
+    use clap::Parser;
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: diver_planner::PlannerArgs,
+    }
+    let default = Cli::try_parse_from(["planner"]).unwrap().args;
+    let off = Cli::try_parse_from(["planner", "--allow-reversing"])
+        .unwrap()
+        .args;
+    assert!(
+        diver_planner::planner_from_args(&default)
+            .unwrap()
+            .config()
+            .forward_only
+    );
+    assert!(
+        !diver_planner::planner_from_args(&off)
+            .unwrap()
+            .config()
+            .forward_only
+    );
 }

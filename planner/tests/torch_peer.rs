@@ -29,6 +29,7 @@ fn planner(checkpoint: Option<&Path>, modes: usize, eta: f64) -> Planner {
         weights: SelectionWeights::default(),
         limits: SelectionLimits::default(),
         seed: 11,
+        forward_only: false,
     };
     Planner::new(cfg, anchors, checkpoint).unwrap()
 }

@@ -11,7 +11,9 @@
 //! fastest). Likewise the optional r_NC ∈ {0, 1} (PDMS's NC alone: no ego box overlaps an
 //! agent box, agents at constant velocity): r_safe measures from the waypoint, the ego's
 //! centre, so with d_thresh = 1 m a 4.5 m long ego box already overlaps the car it is scored
-//! safe against, and `diver eval`'s collision checks boxes. Neither is a column of the
+//! safe against, and `diver eval`'s collision checks boxes. And r_TTC ∈ {0, 1} (PDMS's TTC
+//! alone): the time headway to the agent ahead along the mode, which r_NC does not see until
+//! the boxes touch. None is a column of the
 //! `rewards` tensor (the PDMS components are not either); they enter `total`. We normalise
 //! instead of standardising each term within its group: GRPO already standardises the total,
 //! and a per-term z-score would blow a near-constant term (one mode of six leaving its lane) up
@@ -44,6 +46,18 @@ pub struct RewardConfig {
     pub lambda_dac: f32,
     /// Weight of r_NC, no ego-box collision with a (constant-velocity) agent box (0: off).
     pub lambda_nc: f32,
+    /// Weight of r_TTC, PDMS's time-to-collision alone: at every waypoint the ego box, carried
+    /// on at the mode's own velocity for `pdms.ttc_horizon` (1 s), meets no agent ahead of it,
+    /// i.e. the mode keeps a time headway to the car in front (0: off). r_NC only sees boxes
+    /// that already overlap, so a mode that closes up to a bumper's length of the leader
+    /// scores like one that keeps its distance.
+    pub lambda_ttc: f32,
+    /// Count r_div only for a mode that passes PDMS's NC and DAC (no ego box on an agent's, all
+    /// inside the road): diversity bought with a mode that runs into the car ahead or leaves the
+    /// road earns nothing (issue #12's target is diverse modes that stay drivable). With
+    /// additive λ_NC / λ_DAC terms GRPO still trades a collision for spread whenever λ_div·r_div
+    /// outweighs them; the gate removes that trade. Off by default (the paper's r_div).
+    pub feasible_div: bool,
     /// Safety margin `d_thresh` (m) of r_safe.
     pub d_thresh: f32,
     /// Lane-keeping distance threshold τ_LK (m).
@@ -70,6 +84,8 @@ impl Default for RewardConfig {
             lambda_pdms: 0.0,
             lambda_dac: 0.0,
             lambda_nc: 0.0,
+            lambda_ttc: 0.0,
+            feasible_div: false,
             d_thresh: 1.0,
             tau_lk: 0.5,
             delta_lk: 4,
@@ -172,13 +188,19 @@ pub fn score_modes(
             let lk = lane_keeping::reward_from_run(lk_run, cfg.delta_lk, scene.lanes.is_empty());
             let pdms_components = pdms::components(&cfg.pdms, scene, mode, progress_ref);
             let pdms = pdms_components.score();
+            let div = if cfg.feasible_div {
+                div * pdms_components.nc * pdms_components.dac
+            } else {
+                div
+            };
             let total = cfg.lambda_div * div
                 + cfg.lambda_safe * safe
                 + cfg.lambda_tc * tc
                 + cfg.lambda_lk * lk
                 + cfg.lambda_pdms * pdms
                 + cfg.lambda_dac * pdms_components.dac
-                + cfg.lambda_nc * pdms_components.nc;
+                + cfg.lambda_nc * pdms_components.nc
+                + cfg.lambda_ttc * pdms_components.ttc;
             ModeReward {
                 div,
                 safe,
@@ -203,6 +225,7 @@ mod tests {
             lambda_pdms: 0.2,
             lambda_dac: 0.4,
             lambda_nc: 0.3,
+            lambda_ttc: 0.7,
             ..RewardConfig::default()
         };
         let scene = RewardScene {
@@ -225,7 +248,8 @@ mod tests {
                 + 0.1 * r.lk
                 + 0.2 * r.pdms
                 + 0.4 * r.pdms_components.dac
-                + 0.3 * r.pdms_components.nc;
+                + 0.3 * r.pdms_components.nc
+                + 0.7 * r.pdms_components.ttc;
             assert!((r.total - want).abs() < 1e-6);
             assert_eq!(r.row()[5], r.total);
         }
@@ -321,6 +345,72 @@ mod tests {
         );
         assert!((on[0].total - off[0].total).abs() < 1e-6);
         assert!((on[1].total - off[1].total - 0.5).abs() < 1e-6);
+    }
+
+    /// r_TTC tells a mode that closes up to the car ahead (boxes 0.5 m apart, never touching)
+    /// from one that stops a second's travel short: r_NC scores both collision-free.
+    #[test]
+    fn time_to_collision_term_sees_the_gap_to_the_leader() {
+        let scene = RewardScene {
+            agents: vec![parked_at_12m()],
+            ..straight_road(&[0.0], &[-5.0, 5.0], 8.0)
+        };
+        // The parked car's rear is at 9.75 m; a 4.5 m ego centred at x has its front at x + 2.25.
+        let stop = |xs: [f32; 6]| xs.iter().map(|x| [*x, 0.0]).collect::<Vec<Point>>();
+        // Braking from 8 m/s to a stop at 7 m (front 0.5 m short): at 5.5 m it still moves at
+        // 5 m/s, and carried on for 1 s at that velocity its box reaches the car.
+        let close = stop([3.0, 5.5, 6.5, 7.0, 7.0, 7.0]);
+        // Braking to a stop at 2 m (front 5.5 m short).
+        let short = stop([1.5, 2.0, 2.0, 2.0, 2.0, 2.0]);
+        let cfg = RewardConfig {
+            lambda_ttc: 0.5,
+            ..RewardConfig::default()
+        };
+        let off = score_modes(
+            &RewardConfig::default(),
+            &scene,
+            &[close.clone(), short.clone()],
+        );
+        let on = score_modes(&cfg, &scene, &[close, short]);
+        assert_eq!(
+            (on[0].pdms_components.nc, on[1].pdms_components.nc),
+            (1.0, 1.0),
+            "no box overlaps"
+        );
+        assert_eq!(
+            (on[0].pdms_components.ttc, on[1].pdms_components.ttc),
+            (0.0, 1.0)
+        );
+        assert!((on[0].total - off[0].total).abs() < 1e-6);
+        assert!((on[1].total - off[1].total - 0.5).abs() < 1e-6);
+    }
+
+    /// With `feasible_div`, a mode that spreads into the parked car ahead (or off the road)
+    /// earns no diversity; the feasible ones keep theirs.
+    #[test]
+    fn feasible_div_gives_no_diversity_to_an_infeasible_mode() {
+        let scene = RewardScene {
+            agents: vec![parked_at_12m()],
+            ..straight_road(&[0.0], &[-5.0, 5.0], 4.0)
+        };
+        let line = |v: f32| {
+            (1..=6)
+                .map(|k| [v * k as f32 * 0.5, 0.0])
+                .collect::<Vec<Point>>()
+        };
+        // Standing, creeping to 3 m, and driving into the car (12 m at 3 s).
+        let modes = vec![line(0.0), line(1.0), line(4.0)];
+        let plain = score_modes(&RewardConfig::default(), &scene, &modes);
+        let cfg = RewardConfig {
+            feasible_div: true,
+            ..RewardConfig::default()
+        };
+        let gated = score_modes(&cfg, &scene, &modes);
+        assert!(plain.iter().all(|r| r.div > 0.0));
+        assert_eq!(gated[2].pdms_components.nc, 0.0);
+        assert_eq!(gated[2].div, 0.0);
+        assert_eq!((gated[0].div, gated[1].div), (plain[0].div, plain[1].div));
+        assert!(gated[2].total < plain[2].total);
     }
 
     /// With the world's forecast, r_NC and r_safe score against where the agents will be: a
