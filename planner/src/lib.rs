@@ -81,17 +81,41 @@ pub struct PlannerArgs {
     /// shipped DIVER (0.681 → 0.676), issue #12.
     #[arg(long, value_enum, default_value_t = AgentPrediction::ConstantVelocity)]
     pub agent_prediction: AgentPrediction,
-    /// Publish the decoded modes as they are, reversing waypoints included. By default every
-    /// mode is projected so that it never steps backwards (the worlds' bicycle cannot reverse;
-    /// see `forward_only`): a waypoint behind the direction of travel becomes the last one
-    /// kept. The chain and its log-probs stay as sampled either way. On `val` the projection
-    /// raised the shipped IL's mode feasibility 0.573 → 0.647 and DIVER's 0.456 → 0.470, and
-    /// both driving scores (0.631 → 0.636, 0.724 → 0.740; issue #12).
-    #[arg(long)]
-    pub allow_reversing: bool,
+    /// Whether decoded modes are projected so that they never step backwards (the worlds'
+    /// bicycle cannot reverse; see `forward_only`): a waypoint behind the direction of travel
+    /// becomes the last one kept; the chain and its log-probs stay as sampled. `auto` (the
+    /// default) projects the deterministic planner's modes (evaluation, deployment) and leaves
+    /// a `--stochastic` planner's, GRPO's rollouts, as sampled: scored after the projection a
+    /// reversing sample reads as the standing plan it becomes and GRPO is rewarded for drawing
+    /// them (two runs trained so stalled, `val` success 0.32–0.64 against 0.50–0.70; issue
+    /// #12). On `val` the projection raised the shipped IL's mode feasibility 0.573 → 0.647.
+    #[arg(long, value_enum, default_value_t = Reversing::Auto)]
+    pub reversing: Reversing,
     /// Stop after this many plans (tests); default: until SIGINT/SIGTERM.
     #[arg(long)]
     pub max_frames: Option<u64>,
+}
+
+/// `--reversing`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Reversing {
+    /// Project unless `--stochastic`.
+    Auto,
+    /// Always project.
+    Project,
+    /// Never project: publish the modes as decoded.
+    Allow,
+}
+
+impl Reversing {
+    /// Whether a planner with this setting projects its modes.
+    pub fn projects(self, stochastic: bool) -> bool {
+        match self {
+            Reversing::Auto => !stochastic,
+            Reversing::Project => true,
+            Reversing::Allow => false,
+        }
+    }
 }
 
 /// `--agent-prediction`.
@@ -213,7 +237,7 @@ pub fn planner_from_args(args: &PlannerArgs) -> anyhow::Result<Planner> {
         weights,
         limits,
         seed: args.seed,
-        forward_only: !args.allow_reversing,
+        forward_only: args.reversing.projects(args.stochastic),
     };
     let planner = Planner::new(cfg, anchors, args.checkpoint.as_deref())?;
     match planner.origin() {

@@ -130,7 +130,7 @@ fn bad_weights_are_rejected_and_the_planner_keeps_planning() {
     assert_eq!(p.plan(&s, 3).unwrap().modes, swapped.modes);
 }
 
-/// `--forward-only` (the default of `diver planner`): every published mode is its own
+/// The no-reversing projection (`--reversing`, on for the deterministic planner): every published mode is its own
 /// no-reversing projection, the chain and log-probs are what the sampler drew, and the
 /// untrained weights' modes (which do step backwards) are changed only where they reverse.
 #[test]
@@ -155,7 +155,10 @@ fn forward_only_publishes_modes_that_never_reverse_and_keeps_the_chain() {
         .chunks_exact_mut(12)
         .for_each(diver_planner::forward_only::project);
     assert_eq!(fwd.modes, expected);
-    assert_ne!(fwd.modes, raw.modes, "the untrained modes do reverse somewhere");
+    assert_ne!(
+        fwd.modes, raw.modes,
+        "the untrained modes do reverse somewhere"
+    );
     for mode in fwd.modes.chunks_exact(12) {
         let mut again = mode.to_vec();
         diver_planner::forward_only::project(&mut again);
@@ -165,27 +168,25 @@ fn forward_only_publishes_modes_that_never_reverse_and_keeps_the_chain() {
         &fwd.trajectory[..],
         &fwd.modes[fwd.chosen * 12..(fwd.chosen + 1) * 12]
     );
-    // The defaults of `diver planner` project; `--allow-reversing` turns it off.
+    // `diver planner` projects by default, a `--stochastic` one (GRPO's rollouts) does not;
+    // `--reversing` overrides either.
     use clap::Parser;
     #[derive(clap::Parser)]
     struct Cli {
         #[command(flatten)]
         args: diver_planner::PlannerArgs,
     }
-    let default = Cli::try_parse_from(["planner"]).unwrap().args;
-    let off = Cli::try_parse_from(["planner", "--allow-reversing"])
-        .unwrap()
-        .args;
-    assert!(
-        diver_planner::planner_from_args(&default)
-            .unwrap()
-            .config()
-            .forward_only
-    );
-    assert!(
-        !diver_planner::planner_from_args(&off)
-            .unwrap()
-            .config()
-            .forward_only
-    );
+    for (argv, projects) in [
+        (&["planner"][..], true),
+        (&["planner", "--stochastic"][..], false),
+        (
+            &["planner", "--stochastic", "--reversing", "project"][..],
+            true,
+        ),
+        (&["planner", "--reversing", "allow"][..], false),
+    ] {
+        let args = Cli::try_parse_from(argv).unwrap().args;
+        let p = diver_planner::planner_from_args(&args).unwrap();
+        assert_eq!(p.config().forward_only, projects, "{argv:?}");
+    }
 }

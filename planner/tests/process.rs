@@ -101,7 +101,7 @@ fn bad_weights_are_rejected_while_planning_continues() {
             select_comfort: SelectionWeights::default().comfort,
             brake_fallback: "8".into(),
             agent_prediction: diver_planner::AgentPrediction::ConstantVelocity,
-            allow_reversing: false,
+            reversing: diver_planner::Reversing::Auto,
             max_frames: Some(3),
         };
         let mut p = planner_from_args(&args).unwrap();
