@@ -1,4 +1,4 @@
-//! The no-reversing projection of a decoded mode (`--forward-only`).
+//! The no-reversing projection of a decoded mode (`diver planner --reversing`).
 //!
 //! The worlds' bicycle cannot reverse (its speed is clipped at 0), so a mode whose waypoints
 //! step backwards is a plan the vehicle cannot drive: the controller brakes and stands instead.
@@ -12,8 +12,10 @@
 //! centimetre jitter of a standing mode cannot turn "forward" round.
 //!
 //! It runs on the decoded modes only: the denoising chain and its log-probs stay what the
-//! sampler drew (the learner's ratio uses the chain), and the rewards score the projected modes
-//! the planner publishes, which is a function of the sample like any reward.
+//! sampler drew (the learner's ratio uses the chain). By default (`--reversing auto`) only the
+//! deterministic planner projects: GRPO's rewards score the modes a stochastic planner
+//! publishes, and scored after the projection a reversing sample reads as the standing plan it
+//! becomes, so GRPO learnt to draw them and to stand (issue #12).
 
 use diver_geom::metrics::MAX_CURVATURE;
 use diver_geom::wrap_angle;

@@ -130,9 +130,9 @@ fn bad_weights_are_rejected_and_the_planner_keeps_planning() {
     assert_eq!(p.plan(&s, 3).unwrap().modes, swapped.modes);
 }
 
-/// The no-reversing projection (`--reversing`, on for the deterministic planner): every published mode is its own
-/// no-reversing projection, the chain and log-probs are what the sampler drew, and the
-/// untrained weights' modes (which do step backwards) are changed only where they reverse.
+/// The no-reversing projection (`--reversing`, on for the deterministic planner): every
+/// published mode is its own projection, the chain and log-probs are what the sampler drew, and
+/// the untrained weights' modes (which do step backwards) are changed only where they reverse.
 #[test]
 fn forward_only_publishes_modes_that_never_reverse_and_keeps_the_chain() {
     let s = scene(8);

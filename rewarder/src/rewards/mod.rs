@@ -56,7 +56,8 @@ pub struct RewardConfig {
     /// inside the road): diversity bought with a mode that runs into the car ahead or leaves the
     /// road earns nothing (issue #12's target is diverse modes that stay drivable). With
     /// additive λ_NC / λ_DAC terms GRPO still trades a collision for spread whenever λ_div·r_div
-    /// outweighs them; the gate removes that trade. Off by default (the paper's r_div).
+    /// outweighs them; the gate removes that trade. Off by default (the paper's r_div). The
+    /// r_div column of the published `rewards` tensor is then the gated value.
     pub feasible_div: bool,
     /// Safety margin `d_thresh` (m) of r_safe.
     pub d_thresh: f32,
