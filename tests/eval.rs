@@ -396,4 +396,18 @@ fn a_scene_with_pedestrians_and_static_obstacles_evaluates() {
         assert_eq!(r["episodes"], 1, "{r}");
         assert_eq!(r["open_loop"]["samples"], 1, "{r}");
     }
+    // The expert row is paired with the planner's on the one episode both drove.
+    assert!(rows[0].get("paired").is_none(), "{}", rows[0]);
+    let p = &rows[1]["paired"];
+    assert_eq!(p["episodes"], 1, "{p}");
+    assert_eq!(p["against"], shipped().display().to_string(), "{p}");
+    let (a, b) = (
+        rows[0]["closed_loop"]["driving_score"].as_f64().unwrap(),
+        rows[1]["closed_loop"]["driving_score"].as_f64().unwrap(),
+    );
+    assert!(
+        (p["driving_score_diff"].as_f64().unwrap() - (b - a)).abs() < 1e-12,
+        "{p}"
+    );
+    assert!(stdout.contains("Paired against the first row"), "{stdout}");
 }

@@ -22,7 +22,7 @@ use diver_perception::scenarios::{Catalog, Family};
 use diver_perception::scene::SceneConfig;
 use diver_perception::sensors::{CameraRig, DetectionModel, RigConfig};
 use diver_perception::splits::SplitSet;
-use diver_perception::world::WorldConfig;
+use diver_perception::world::{EpisodeSummary, WorldConfig};
 use serde::Serialize;
 
 use checkpoint::Checkpoint;
@@ -306,7 +306,9 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
         pb.set_style(style);
     }
     pb.set_prefix("eval");
-    let mut rows = Vec::new();
+    let mut rows: Vec<Row> = Vec::new();
+    // Per row, each job's closed-loop summary (None: open loop, or it failed), for the pairing.
+    let mut by_job: Vec<Vec<Option<EpisodeSummary>>> = Vec::new();
     let mut index = Vec::new();
     if let Some(dir) = &args.export {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -324,6 +326,7 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
         let mut summaries = Vec::new();
         let mut open = Vec::new();
         let mut failed = Vec::new();
+        let mut row_jobs = vec![None; jobs.len()];
         for (i, (job, r)) in jobs.iter().zip(results).enumerate() {
             match r {
                 Ok(JobResult::Closed(c)) => {
@@ -344,6 +347,7 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
                             offroad_step: verdict.offroad_step,
                         });
                     }
+                    row_jobs[i] = Some(c.summary.clone());
                     summaries.push(c.summary);
                 }
                 Ok(JobResult::Open(o)) => open.push(o),
@@ -367,8 +371,21 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
             episodes: summaries.len(),
             closed_loop: report::closed_loop(&summaries),
             open_loop: report::open_loop(&open),
+            paired: None,
             failed,
         });
+        by_job.push(row_jobs);
+    }
+    if let (Some(first), Some(base)) = (rows.first(), by_job.first()) {
+        let against = first
+            .checkpoint
+            .clone()
+            .unwrap_or_else(|| first.driver.clone());
+        let base: Vec<Option<&EpisodeSummary>> = base.iter().map(Option::as_ref).collect();
+        for (row, jobs) in rows.iter_mut().zip(&by_job).skip(1) {
+            let jobs: Vec<Option<&EpisodeSummary>> = jobs.iter().map(Option::as_ref).collect();
+            row.paired = report::paired(against.clone(), &base, &jobs);
+        }
     }
     pb.finish_and_clear();
     if let Some(dir) = &args.export {

@@ -14,6 +14,9 @@ use super::episode::OpenResult;
 pub struct ClosedLoop {
     pub episodes: usize,
     pub driving_score: f64,
+    /// Standard error of `driving_score` (sample standard deviation over the episodes / √n):
+    /// how far the mean would move on another draw of as many episodes.
+    pub driving_score_se: f64,
     pub success_rate: f64,
     /// Episodes labelled impossible (rear-ended, held up by traffic at the time-out) and the
     /// success rate over the others.
@@ -125,8 +128,78 @@ pub struct Row {
     pub episodes: usize,
     pub closed_loop: ClosedLoopReport,
     pub open_loop: OpenLoopReport,
+    /// This row against the table's first row on the closed-loop episodes both finished.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub paired: Option<Paired>,
     /// Jobs that could not run (one line each: what and why).
     pub failed: Vec<String>,
+}
+
+/// A row against another on the same episodes (same family, scene and seed: every row runs
+/// the same jobs). Two checkpoints' driving scores on 350 episodes each carry standard errors
+/// of ≈ 0.02, but most of an episode's score is the scene (a give-way the expert also fails),
+/// so the per-episode differences vary far less than the scores: their mean and its standard
+/// error say whether one checkpoint drives better than another on these scenes, which the
+/// two means side by side cannot.
+#[derive(Debug, Clone, Serialize)]
+pub struct Paired {
+    /// The first row's name (its checkpoint path, or `expert`).
+    pub against: String,
+    /// Episodes both rows finished.
+    pub episodes: usize,
+    /// Mean of this row's driving score − the first row's, and its standard error.
+    pub driving_score_diff: f64,
+    pub driving_score_diff_se: f64,
+    /// The same for success (1 / 0 per episode).
+    pub success_diff: f64,
+    pub success_diff_se: f64,
+}
+
+/// Mean and standard error of the mean (sample standard deviation / √n; 0 below two values).
+pub fn mean_se(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len();
+    if n == 0 {
+        return (0.0, 0.0);
+    }
+    let mean = xs.iter().sum::<f64>() / n as f64;
+    if n < 2 {
+        return (mean, 0.0);
+    }
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+    (mean, (var / n as f64).sqrt())
+}
+
+/// `row` against `base`, both indexed by job (`None`: that job did not finish in that row);
+/// `None` when no episode finished in both.
+pub fn paired(
+    against: String,
+    base: &[Option<&EpisodeSummary>],
+    row: &[Option<&EpisodeSummary>],
+) -> Option<Paired> {
+    let both: Vec<(&EpisodeSummary, &EpisodeSummary)> = base
+        .iter()
+        .zip(row)
+        .filter_map(|(b, r)| Some(((*b)?, (*r)?)))
+        .collect();
+    if both.is_empty() {
+        return None;
+    }
+    let success = |e: &EpisodeSummary| f64::from(u8::from(e.success));
+    let score: Vec<f64> = both
+        .iter()
+        .map(|(b, r)| r.driving_score - b.driving_score)
+        .collect();
+    let succ: Vec<f64> = both.iter().map(|(b, r)| success(r) - success(b)).collect();
+    let (driving_score_diff, driving_score_diff_se) = mean_se(&score);
+    let (success_diff, success_diff_se) = mean_se(&succ);
+    Some(Paired {
+        against,
+        episodes: both.len(),
+        driving_score_diff,
+        driving_score_diff_se,
+        success_diff,
+        success_diff_se,
+    })
 }
 
 fn closed(eps: &[&EpisodeSummary]) -> ClosedLoop {
@@ -137,9 +210,11 @@ fn closed(eps: &[&EpisodeSummary]) -> ClosedLoop {
     let mean =
         |f: &dyn Fn(&EpisodeSummary) -> f64| eps.iter().map(|e| f(e)).sum::<f64>() / n as f64;
     let rate = |end: EndReason| mean(&|e| f64::from(u8::from(e.end == end)));
+    let scores: Vec<f64> = eps.iter().map(|e| e.driving_score).collect();
     ClosedLoop {
         episodes: n,
         driving_score: mean(&|e| e.driving_score),
+        driving_score_se: mean_se(&scores).1,
         success_rate: mean(&|e| f64::from(u8::from(e.success))),
         impossible: eps.iter().filter(|e| e.impossible.is_some()).count(),
         success_rate_possible: {
@@ -352,6 +427,28 @@ pub fn markdown(rows: &[Row]) -> String {
             o.mode_first_contact.cells()
         ));
     }
+    let paired: Vec<(&Row, &Paired)> = rows
+        .iter()
+        .filter_map(|r| r.paired.as_ref().map(|p| (r, p)))
+        .collect();
+    if let Some((_, first)) = paired.first() {
+        s.push_str(&format!(
+            "\nPaired against the first row ({}) on the episodes both finished: mean per-episode difference ± its standard error (a difference inside ±2 SE is within these episodes' noise):\n\n",
+            first.against
+        ));
+        s.push_str("| driver | episodes | Δ driving score | Δ success |\n|---|---|---|---|\n");
+        for (r, p) in paired {
+            s.push_str(&format!(
+                "| {} | {} | {:+.3} ± {:.3} | {:+.3} ± {:.3} |\n",
+                name(r),
+                p.episodes,
+                p.driving_score_diff,
+                p.driving_score_diff_se,
+                p.success_diff,
+                p.success_diff_se
+            ));
+        }
+    }
     let failed: Vec<&String> = rows.iter().flat_map(|r| &r.failed).collect();
     if !failed.is_empty() {
         s.push_str("\nNot evaluated:\n\n");
@@ -360,4 +457,104 @@ pub fn markdown(rows: &[Row]) -> String {
         }
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn episode(seed: u64, driving_score: f64, success: bool) -> EpisodeSummary {
+        EpisodeSummary {
+            episode_id: seed,
+            world: 0,
+            family: "car_following".into(),
+            scene: "DEU_Test-1".into(),
+            seed,
+            driver: "planner".into(),
+            end: if success {
+                EndReason::GoalReached
+            } else {
+                EndReason::Timeout
+            },
+            duration_s: 10.0,
+            route_completion: driving_score,
+            progress_m: 50.0,
+            collisions: 0,
+            offroad: 0,
+            comfort: 1.0,
+            driving_score,
+            success,
+            impossible: None,
+            collision: None,
+        }
+    }
+
+    #[test]
+    fn mean_se_is_the_sample_standard_error() {
+        assert_eq!(mean_se(&[]), (0.0, 0.0));
+        assert_eq!(mean_se(&[0.4]), (0.4, 0.0));
+        // 1, 2, 3, 4: mean 2.5, sample variance 5/3, SE √(5/12).
+        let (m, se) = mean_se(&[1.0, 2.0, 3.0, 4.0]);
+        assert!((m - 2.5).abs() < 1e-12);
+        assert!((se - (5.0f64 / 12.0).sqrt()).abs() < 1e-12);
+    }
+
+    /// Scores that swing with the scene but move together: the paired difference is exact and
+    /// its SE far below either row's; a job one row did not finish is left out of both.
+    #[test]
+    fn paired_difference_follows_the_episodes_not_the_means() {
+        let scene_scores = [0.1, 0.9, 0.3, 1.0, 0.5];
+        let base: Vec<EpisodeSummary> = scene_scores
+            .iter()
+            .enumerate()
+            .map(|(i, s)| episode(i as u64, *s, *s > 0.4))
+            .collect();
+        let better: Vec<EpisodeSummary> = scene_scores
+            .iter()
+            .enumerate()
+            .map(|(i, s)| episode(i as u64, s + 0.05 + 0.01 * (i % 2) as f64, *s > 0.2))
+            .collect();
+        let b: Vec<Option<&EpisodeSummary>> = base.iter().map(Some).collect();
+        let mut r: Vec<Option<&EpisodeSummary>> = better.iter().map(Some).collect();
+        r[4] = None;
+        let p = paired("models/a.safetensors".into(), &b, &r).unwrap();
+        assert_eq!(p.episodes, 4);
+        // Differences 0.05, 0.06, 0.05, 0.06.
+        assert!((p.driving_score_diff - 0.055).abs() < 1e-12);
+        let row_se = closed(&base.iter().collect::<Vec<_>>()).driving_score_se;
+        assert!(
+            p.driving_score_diff_se < 0.01 && row_se > 0.1,
+            "{p:?} {row_se}"
+        );
+        // Success: seed 2 (0.3) succeeds only in `better`.
+        assert!((p.success_diff - 0.25).abs() < 1e-12);
+        assert!(paired("a".into(), &b, &[None; 5]).is_none());
+        let md = markdown(&[
+            Row {
+                driver: "planner".into(),
+                checkpoint: Some("models/a.safetensors".into()),
+                checkpoint_sha256: Some("0123456789abcdef".into()),
+                planner_args: None,
+                split: "val".into(),
+                episodes: 5,
+                closed_loop: closed_loop(&base),
+                open_loop: OpenLoopReport::default(),
+                paired: None,
+                failed: vec![],
+            },
+            Row {
+                driver: "planner".into(),
+                checkpoint: Some("models/b.safetensors".into()),
+                checkpoint_sha256: Some("fedcba9876543210".into()),
+                planner_args: None,
+                split: "val".into(),
+                episodes: 4,
+                closed_loop: closed_loop(&better[..4]),
+                open_loop: OpenLoopReport::default(),
+                paired: Some(p),
+                failed: vec![],
+            },
+        ]);
+        assert!(md.contains("| +0.055 ± 0.003 | +0.250 ± 0.250 |"), "{md}");
+    }
 }

@@ -1,8 +1,8 @@
 //! A PDM-style score (NAVSIM / Hydra-MDP, used by the paper's PDMS-guided ablation) of one mode:
 //! PDMS = NC · DAC · (5·TTC + 2·C + 5·EP) / 12, each sub-metric in [0, 1].
 //!
-//! The ego box (length × width from the scene) sits on each waypoint with the heading of the
-//! path; agents move with constant velocity. Sub-metrics:
+//! The ego box (length × width from the scene) sits on each waypoint (or `ego_forward_offset`
+//! ahead of it) with the heading of the path; agents move with constant velocity. Sub-metrics:
 //! - NC: no ego box overlaps an agent box at the same time;
 //! - DAC: the path and every ego box stay inside the road (no road-edge crossing, every waypoint
 //!   within `drivable_radius` of a lane centerline);
@@ -26,6 +26,12 @@ pub struct PdmsConfig {
     pub ttc_step: f32,
     /// Progress (m) below which every mode scores EP = 1 (NAVSIM: 5 m).
     pub min_progress: f32,
+    /// How far (m) ahead of the waypoint, along the heading, the ego box's centre sits. 0 (the
+    /// default) centres the scene's box (the world's car, 4.6 m) on the waypoint; 0.5 puts it
+    /// where `diver eval`'s open-loop box sits (SparseDrive's convention, 0.5 m forward), whose
+    /// front reaches 0.24 m beyond the centred 4.6 m box's: with 0 a mode that stops with its
+    /// bumper 0.2 m into the leader by the eval's box scores NC = 1 here.
+    pub ego_forward_offset: f32,
     /// Comfort bounds (NAVSIM): m/s², m/s³, rad/s.
     pub max_lon_accel: f32,
     pub min_lon_accel: f32,
@@ -41,6 +47,7 @@ impl Default for PdmsConfig {
             ttc_horizon: 1.0,
             ttc_step: 0.25,
             min_progress: 5.0,
+            ego_forward_offset: 0.0,
             max_lon_accel: 4.89,
             min_lon_accel: -4.05,
             max_lat_accel: 4.89,
@@ -112,11 +119,15 @@ pub fn components(
     progress_ref: f32,
 ) -> PdmsComponents {
     let yaws = headings(traj);
-    let ego_at = |k: usize, center: Point| OrientedBox {
-        center,
-        yaw: yaws[k],
-        length: scene.ego_length,
-        width: scene.ego_width,
+    let ego_at = |k: usize, at: Point| {
+        let (s, c) = yaws[k].sin_cos();
+        let f = cfg.ego_forward_offset;
+        OrientedBox {
+            center: [at[0] + f * c, at[1] + f * s],
+            yaw: yaws[k],
+            length: scene.ego_length,
+            width: scene.ego_width,
+        }
     };
     let time = |k: usize| (k + 1) as f32 * scene.dt;
 
@@ -291,5 +302,36 @@ mod tests {
             .collect();
         assert_eq!(components(&cfg, &road(), &brake, 30.0).comfort, 0.0);
         assert_eq!(components(&cfg, &road(), &cruise(), 30.0).comfort, 1.0);
+    }
+
+    /// With the box pushed 0.5 m forward (the eval's convention) a stop whose centred box ends
+    /// 0.3 m short of the parked car's rear touches it; centred it does not.
+    #[test]
+    fn forward_offset_moves_the_box_onto_the_leader() {
+        let mut scene = road();
+        // 4 m ego: a stop at x = 27.5 puts its front at 29.5; the car's rear at 29.8.
+        scene.agents.push(Agent {
+            pose: OrientedBox {
+                center: [31.8, 0.0],
+                yaw: 0.0,
+                length: 4.0,
+                width: 1.8,
+            },
+            velocity: [0.0, 0.0],
+            future: None,
+        });
+        let stop: Vec<Point> = [5.0, 10.0, 15.0, 20.0, 25.0, 27.5]
+            .iter()
+            .map(|x| [*x, 0.0])
+            .collect();
+        let centred = PdmsConfig::default();
+        assert_eq!(components(&centred, &scene, &stop, 30.0).nc, 1.0);
+        let forward = PdmsConfig {
+            ego_forward_offset: 0.5,
+            ..PdmsConfig::default()
+        };
+        assert_eq!(components(&forward, &scene, &stop, 30.0).nc, 0.0);
+        // Nothing near: the offset changes nothing.
+        assert_eq!(components(&forward, &road(), &cruise(), 30.0).score(), 1.0);
     }
 }
