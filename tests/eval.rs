@@ -399,7 +399,11 @@ fn a_scene_with_pedestrians_and_static_obstacles_evaluates() {
     // The expert row is paired with the planner's on the one episode both drove.
     assert!(rows[0].get("paired").is_none(), "{}", rows[0]);
     let p = &rows[1]["paired"];
-    assert_eq!(p["episodes"], 1, "{p}");
+    assert_eq!(
+        (&p["episodes"], &p["samples"]),
+        (&1.into(), &1.into()),
+        "{p}"
+    );
     assert_eq!(p["against"], shipped().display().to_string(), "{p}");
     let (a, b) = (
         rows[0]["closed_loop"]["driving_score"].as_f64().unwrap(),

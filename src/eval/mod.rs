@@ -26,7 +26,7 @@ use diver_perception::world::{EpisodeSummary, WorldConfig};
 use serde::Serialize;
 
 use checkpoint::Checkpoint;
-use episode::{Driver, Job, JobResult, Setup};
+use episode::{Driver, Job, JobResult, OpenResult, Setup};
 use report::Row;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -307,8 +307,9 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
     }
     pb.set_prefix("eval");
     let mut rows: Vec<Row> = Vec::new();
-    // Per row, each job's closed-loop summary (None: open loop, or it failed), for the pairing.
-    let mut by_job: Vec<Vec<Option<EpisodeSummary>>> = Vec::new();
+    // Per row, each job's result (None: the other kind, or it failed), for the pairing.
+    let mut closed_by_job: Vec<Vec<Option<EpisodeSummary>>> = Vec::new();
+    let mut open_by_job: Vec<Vec<Option<OpenResult>>> = Vec::new();
     let mut index = Vec::new();
     if let Some(dir) = &args.export {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -326,7 +327,8 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
         let mut summaries = Vec::new();
         let mut open = Vec::new();
         let mut failed = Vec::new();
-        let mut row_jobs = vec![None; jobs.len()];
+        let mut row_closed = vec![None; jobs.len()];
+        let mut row_open = vec![None; jobs.len()];
         for (i, (job, r)) in jobs.iter().zip(results).enumerate() {
             match r {
                 Ok(JobResult::Closed(c)) => {
@@ -347,10 +349,13 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
                             offroad_step: verdict.offroad_step,
                         });
                     }
-                    row_jobs[i] = Some(c.summary.clone());
+                    row_closed[i] = Some(c.summary.clone());
                     summaries.push(c.summary);
                 }
-                Ok(JobResult::Open(o)) => open.push(o),
+                Ok(JobResult::Open(o)) => {
+                    row_open[i] = Some(o.clone());
+                    open.push(o);
+                }
                 Err(e) => {
                     let line = format!("{}: {e:#}", job_name(job, &catalog));
                     pb.suspend(|| tracing::warn!("not evaluated: {line}"));
@@ -374,17 +379,24 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
             paired: None,
             failed,
         });
-        by_job.push(row_jobs);
+        closed_by_job.push(row_closed);
+        open_by_job.push(row_open);
     }
-    if let (Some(first), Some(base)) = (rows.first(), by_job.first()) {
+    let views: Vec<report::ByJob> = closed_by_job
+        .iter()
+        .zip(&open_by_job)
+        .map(|(c, o)| report::ByJob {
+            closed: c.iter().map(Option::as_ref).collect(),
+            open: o.iter().map(Option::as_ref).collect(),
+        })
+        .collect();
+    if let (Some(first), Some(base)) = (rows.first(), views.first()) {
         let against = first
             .checkpoint
             .clone()
             .unwrap_or_else(|| first.driver.clone());
-        let base: Vec<Option<&EpisodeSummary>> = base.iter().map(Option::as_ref).collect();
-        for (row, jobs) in rows.iter_mut().zip(&by_job).skip(1) {
-            let jobs: Vec<Option<&EpisodeSummary>> = jobs.iter().map(Option::as_ref).collect();
-            row.paired = report::paired(against.clone(), &base, &jobs);
+        for (row, jobs) in rows.iter_mut().zip(&views).skip(1) {
+            row.paired = report::paired(against.clone(), base, jobs);
         }
     }
     pb.finish_and_clear();

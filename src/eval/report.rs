@@ -97,9 +97,14 @@ pub struct OpenLoopReport {
     pub div: AtTimes,
     pub collision_pct: AtTimes,
     pub l2_m: AtTimes,
+    /// Standard error of `div.avg` over the samples.
+    pub div_avg_se: f64,
     /// Share of all modes (over all samples) on the drivable area and collision-free over the
     /// whole horizon.
     pub mode_feasibility: f64,
+    /// Its standard error, from the per-sample shares (a sample's modes are not independent
+    /// draws: they fail together where the scene is hard).
+    pub mode_feasibility_se: f64,
     /// Its two parts: the share of modes whose ego boxes all stay on the drivable area, and the
     /// share that hit no recorded agent.
     pub mode_on_road: f64,
@@ -135,17 +140,18 @@ pub struct Row {
     pub failed: Vec<String>,
 }
 
-/// A row against another on the same episodes (same family, scene and seed: every row runs
-/// the same jobs). Two checkpoints' driving scores on 350 episodes each carry standard errors
-/// of ≈ 0.02, but most of an episode's score is the scene (a give-way the expert also fails),
-/// so the per-episode differences vary far less than the scores: their mean and its standard
-/// error say whether one checkpoint drives better than another on these scenes, which the
-/// two means side by side cannot.
+/// A row against another on the same jobs (every row runs the same jobs: closed-loop episodes
+/// of the same family, scene and seed, open-loop samples of the same recorded frame). Two
+/// checkpoints' driving scores on 350 episodes each carry standard errors of ≈ 0.02; the
+/// per-episode differences would vary less than the scores if most of an episode's outcome
+/// were the scene (a give-way the expert also fails), and their mean and its standard error say
+/// whether one checkpoint drives better than another on these scenes, which two means side by
+/// side cannot. The same for the open loop's Div and mode feasibility, per sample.
 #[derive(Debug, Clone, Serialize)]
 pub struct Paired {
     /// The first row's name (its checkpoint path, or `expert`).
     pub against: String,
-    /// Episodes both rows finished.
+    /// Closed-loop episodes both rows finished.
     pub episodes: usize,
     /// Mean of this row's driving score − the first row's, and its standard error.
     pub driving_score_diff: f64,
@@ -153,6 +159,72 @@ pub struct Paired {
     /// The same for success (1 / 0 per episode).
     pub success_diff: f64,
     pub success_diff_se: f64,
+    /// Open-loop samples both rows finished (with at least one mode each).
+    pub samples: usize,
+    /// Mean per-sample difference of Div avg and of the share of feasible modes.
+    pub div_avg_diff: f64,
+    pub div_avg_diff_se: f64,
+    pub mode_feasibility_diff: f64,
+    pub mode_feasibility_diff_se: f64,
+}
+
+/// One row's results by job (`None`: the job is of the other kind, or it failed).
+#[derive(Debug, Clone, Default)]
+pub struct ByJob<'a> {
+    pub closed: Vec<Option<&'a EpisodeSummary>>,
+    pub open: Vec<Option<&'a OpenResult>>,
+}
+
+/// Share of a sample's modes that are feasible (`None` without modes).
+fn feasible_share(o: &OpenResult) -> Option<f64> {
+    (o.modes > 0).then(|| o.feasible_modes as f64 / o.modes as f64)
+}
+
+/// `row` against `base`; `None` when no job finished in both.
+pub fn paired(against: String, base: &ByJob, row: &ByJob) -> Option<Paired> {
+    let closed: Vec<(&EpisodeSummary, &EpisodeSummary)> = base
+        .closed
+        .iter()
+        .zip(&row.closed)
+        .filter_map(|(b, r)| Some(((*b)?, (*r)?)))
+        .collect();
+    let open: Vec<(&OpenResult, &OpenResult)> = base
+        .open
+        .iter()
+        .zip(&row.open)
+        .filter_map(|(b, r)| Some(((*b)?, (*r)?)))
+        .filter(|(b, r)| b.modes > 0 && r.modes > 0)
+        .collect();
+    if closed.is_empty() && open.is_empty() {
+        return None;
+    }
+    let diff =
+        |pairs: &[(f64, f64)]| mean_se(&pairs.iter().map(|(b, r)| r - b).collect::<Vec<_>>());
+    let success = |e: &EpisodeSummary| f64::from(u8::from(e.success));
+    let of_closed = |f: &dyn Fn(&EpisodeSummary) -> f64| {
+        diff(&closed.iter().map(|(b, r)| (f(b), f(r))).collect::<Vec<_>>())
+    };
+    let of_open = |f: &dyn Fn(&OpenResult) -> f64| {
+        diff(&open.iter().map(|(b, r)| (f(b), f(r))).collect::<Vec<_>>())
+    };
+    let (driving_score_diff, driving_score_diff_se) = of_closed(&|e| e.driving_score);
+    let (success_diff, success_diff_se) = of_closed(&success);
+    let (div_avg_diff, div_avg_diff_se) = of_open(&|o| o.div.mean);
+    let (mode_feasibility_diff, mode_feasibility_diff_se) =
+        of_open(&|o| feasible_share(o).unwrap_or(0.0));
+    Some(Paired {
+        against,
+        episodes: closed.len(),
+        driving_score_diff,
+        driving_score_diff_se,
+        success_diff,
+        success_diff_se,
+        samples: open.len(),
+        div_avg_diff,
+        div_avg_diff_se,
+        mode_feasibility_diff,
+        mode_feasibility_diff_se,
+    })
 }
 
 /// Mean and standard error of the mean (sample standard deviation / √n; 0 below two values).
@@ -167,39 +239,6 @@ pub fn mean_se(xs: &[f64]) -> (f64, f64) {
     }
     let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
     (mean, (var / n as f64).sqrt())
-}
-
-/// `row` against `base`, both indexed by job (`None`: that job did not finish in that row);
-/// `None` when no episode finished in both.
-pub fn paired(
-    against: String,
-    base: &[Option<&EpisodeSummary>],
-    row: &[Option<&EpisodeSummary>],
-) -> Option<Paired> {
-    let both: Vec<(&EpisodeSummary, &EpisodeSummary)> = base
-        .iter()
-        .zip(row)
-        .filter_map(|(b, r)| Some(((*b)?, (*r)?)))
-        .collect();
-    if both.is_empty() {
-        return None;
-    }
-    let success = |e: &EpisodeSummary| f64::from(u8::from(e.success));
-    let score: Vec<f64> = both
-        .iter()
-        .map(|(b, r)| r.driving_score - b.driving_score)
-        .collect();
-    let succ: Vec<f64> = both.iter().map(|(b, r)| success(r) - success(b)).collect();
-    let (driving_score_diff, driving_score_diff_se) = mean_se(&score);
-    let (success_diff, success_diff_se) = mean_se(&succ);
-    Some(Paired {
-        against,
-        episodes: both.len(),
-        driving_score_diff,
-        driving_score_diff_se,
-        success_diff,
-        success_diff_se,
-    })
 }
 
 fn closed(eps: &[&EpisodeSummary]) -> ClosedLoop {
@@ -284,9 +323,14 @@ pub fn open_loop(samples: &[OpenResult]) -> OpenLoopReport {
             k as f64 / modes as f64
         }
     };
+    let per_sample = |f: &dyn Fn(&OpenResult) -> Option<f64>| {
+        mean_se(&samples.iter().filter_map(f).collect::<Vec<_>>()).1
+    };
     OpenLoopReport {
         samples: n,
         div,
+        div_avg_se: per_sample(&|s| Some(s.div.mean)),
+        mode_feasibility_se: per_sample(&feasible_share),
         collision_pct: at(&|s, i| s.collision[i], 100.0),
         l2_m: at(&|s, i| s.l2[i], 1.0),
         mode_feasibility: share(|s| s.feasible_modes),
@@ -433,19 +477,24 @@ pub fn markdown(rows: &[Row]) -> String {
         .collect();
     if let Some((_, first)) = paired.first() {
         s.push_str(&format!(
-            "\nPaired against the first row ({}) on the episodes both finished: mean per-episode difference ± its standard error (a difference inside ±2 SE is within these episodes' noise):\n\n",
+            "\nPaired against the first row ({}) on the jobs both finished: mean per-episode (closed loop) and per-sample (open loop) difference ± its standard error (a difference inside ±2 SE is within the noise of these jobs):\n\n",
             first.against
         ));
-        s.push_str("| driver | episodes | Δ driving score | Δ success |\n|---|---|---|---|\n");
+        s.push_str("| driver | episodes | Δ driving score | Δ success | samples | Δ Div avg | Δ mode feasibility |\n|---|---|---|---|---|---|---|\n");
         for (r, p) in paired {
             s.push_str(&format!(
-                "| {} | {} | {:+.3} ± {:.3} | {:+.3} ± {:.3} |\n",
+                "| {} | {} | {:+.3} ± {:.3} | {:+.3} ± {:.3} | {} | {:+.3} ± {:.3} | {:+.3} ± {:.3} |\n",
                 name(r),
                 p.episodes,
                 p.driving_score_diff,
                 p.driving_score_diff_se,
                 p.success_diff,
-                p.success_diff_se
+                p.success_diff_se,
+                p.samples,
+                p.div_avg_diff,
+                p.div_avg_diff_se,
+                p.mode_feasibility_diff,
+                p.mode_feasibility_diff_se
             ));
         }
     }
@@ -499,10 +548,31 @@ mod tests {
         assert!((se - (5.0f64 / 12.0).sqrt()).abs() < 1e-12);
     }
 
+    fn sample(div: f64, feasible_modes: usize) -> OpenResult {
+        OpenResult {
+            l2: [0.0; 3],
+            collision: [0.0; 3],
+            div: diver_geom::metrics::DivReport {
+                at_1s: div,
+                at_2s: div,
+                at_3s: div,
+                mean: div,
+            },
+            feasible_modes,
+            on_road_modes: feasible_modes,
+            collision_free_modes: feasible_modes,
+            feasible_at_fault_modes: feasible_modes,
+            at_fault_free_modes: feasible_modes,
+            first_contact_by_mode: vec![None; 6],
+            modes: 6,
+        }
+    }
+
     /// Scores that swing with the scene but move together: the paired difference is exact and
-    /// its SE far below either row's; a job one row did not finish is left out of both.
+    /// its SE far below either row's; a job one row did not finish is left out of both; open-loop
+    /// samples pair the same way.
     #[test]
-    fn paired_difference_follows_the_episodes_not_the_means() {
+    fn paired_difference_follows_the_jobs_not_the_means() {
         let scene_scores = [0.1, 0.9, 0.3, 1.0, 0.5];
         let base: Vec<EpisodeSummary> = scene_scores
             .iter()
@@ -514,11 +584,26 @@ mod tests {
             .enumerate()
             .map(|(i, s)| episode(i as u64, s + 0.05 + 0.01 * (i % 2) as f64, *s > 0.2))
             .collect();
-        let b: Vec<Option<&EpisodeSummary>> = base.iter().map(Some).collect();
-        let mut r: Vec<Option<&EpisodeSummary>> = better.iter().map(Some).collect();
-        r[4] = None;
+        // Jobs 0–4 closed loop, 5–7 open loop: Div +0.1 on each, feasibility 6→3, 3→3, 0→6.
+        let (ob, or) = (
+            [sample(0.2, 6), sample(0.5, 3), sample(0.1, 0)],
+            [sample(0.3, 3), sample(0.6, 3), sample(0.2, 6)],
+        );
+        fn view<'a>(c: &[Option<&'a EpisodeSummary>], o: &[Option<&'a OpenResult>]) -> ByJob<'a> {
+            ByJob {
+                closed: c.iter().copied().chain([None; 3]).collect(),
+                open: [None; 5].into_iter().chain(o.iter().copied()).collect(),
+            }
+        }
+        let b = view(
+            &base.iter().map(Some).collect::<Vec<_>>(),
+            &ob.iter().map(Some).collect::<Vec<_>>(),
+        );
+        let mut rc: Vec<Option<&EpisodeSummary>> = better.iter().map(Some).collect();
+        rc[4] = None;
+        let r = view(&rc, &or.iter().map(Some).collect::<Vec<_>>());
         let p = paired("models/a.safetensors".into(), &b, &r).unwrap();
-        assert_eq!(p.episodes, 4);
+        assert_eq!((p.episodes, p.samples), (4, 3));
         // Differences 0.05, 0.06, 0.05, 0.06.
         assert!((p.driving_score_diff - 0.055).abs() < 1e-12);
         let row_se = closed(&base.iter().collect::<Vec<_>>()).driving_score_se;
@@ -528,7 +613,23 @@ mod tests {
         );
         // Success: seed 2 (0.3) succeeds only in `better`.
         assert!((p.success_diff - 0.25).abs() < 1e-12);
-        assert!(paired("a".into(), &b, &[None; 5]).is_none());
+        assert!(
+            (p.div_avg_diff - 0.1).abs() < 1e-12 && p.div_avg_diff_se < 1e-9,
+            "{p:?}"
+        );
+        // Feasible shares −0.5, 0, +1: mean 1/6.
+        assert!((p.mode_feasibility_diff - 1.0 / 6.0).abs() < 1e-12, "{p:?}");
+        let none = ByJob {
+            closed: vec![None; 8],
+            open: vec![None; 8],
+        };
+        assert!(paired("a".into(), &b, &none).is_none());
+        let report = open_loop(&ob);
+        assert!((report.mode_feasibility - 0.5).abs() < 1e-12);
+        assert!(
+            (report.mode_feasibility_se - 0.5 / 3f64.sqrt()).abs() < 1e-12,
+            "{report:?}"
+        );
         let md = markdown(&[
             Row {
                 driver: "planner".into(),
@@ -555,6 +656,11 @@ mod tests {
                 failed: vec![],
             },
         ]);
-        assert!(md.contains("| +0.055 ± 0.003 | +0.250 ± 0.250 |"), "{md}");
+        assert!(
+            md.contains(
+                "| 4 | +0.055 ± 0.003 | +0.250 ± 0.250 | 3 | +0.100 ± 0.000 | +0.167 ± 0.441 |"
+            ),
+            "{md}"
+        );
     }
 }
