@@ -133,7 +133,7 @@ pub struct Row {
     pub episodes: usize,
     pub closed_loop: ClosedLoopReport,
     pub open_loop: OpenLoopReport,
-    /// This row against the table's first row on the closed-loop episodes both finished.
+    /// This row against the table's first row on the jobs both finished (none on the first row).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub paired: Option<Paired>,
     /// Jobs that could not run (one line each: what and why).
@@ -141,12 +141,14 @@ pub struct Row {
 }
 
 /// A row against another on the same jobs (every row runs the same jobs: closed-loop episodes
-/// of the same family, scene and seed, open-loop samples of the same recorded frame). Two
-/// checkpoints' driving scores on 350 episodes each carry standard errors of ≈ 0.02; the
-/// per-episode differences would vary less than the scores if most of an episode's outcome
-/// were the scene (a give-way the expert also fails), and their mean and its standard error say
-/// whether one checkpoint drives better than another on these scenes, which two means side by
-/// side cannot. The same for the open loop's Div and mode feasibility, per sample.
+/// of the same family, scene and seed, open-loop samples of the same recorded frame): the mean
+/// per-job difference and its standard error, which say whether one checkpoint beats another
+/// on these jobs; two means with their own errors side by side say it only roughly. How much
+/// the pairing buys depends on how much of a job's outcome is the job itself. Measured on
+/// `val`: in the closed loop little (row SE 0.020, paired 0.020–0.022: two checkpoints fail in
+/// different episodes), in the open loop much for Div (row 0.016–0.020, paired 0.004–0.012) and
+/// some for mode feasibility (row 0.017–0.019, paired 0.013–0.015), where a frame that is hard
+/// is hard for both.
 #[derive(Debug, Clone, Serialize)]
 pub struct Paired {
     /// The first row's name (its checkpoint path, or `expert`).

@@ -27,10 +27,11 @@ pub struct PdmsConfig {
     /// Progress (m) below which every mode scores EP = 1 (NAVSIM: 5 m).
     pub min_progress: f32,
     /// How far (m) ahead of the waypoint, along the heading, the ego box's centre sits. 0 (the
-    /// default) centres the scene's box (the world's car, 4.6 m) on the waypoint; 0.5 puts it
-    /// where `diver eval`'s open-loop box sits (SparseDrive's convention, 0.5 m forward), whose
-    /// front reaches 0.24 m beyond the centred 4.6 m box's: with 0 a mode that stops with its
-    /// bumper 0.2 m into the leader by the eval's box scores NC = 1 here.
+    /// default) centres the scene's box (the world's car, 4.6 m) on the waypoint; its front is
+    /// then 2.30 m ahead, while `diver eval`'s open-loop box (4.084 m, centred 0.5 m forward,
+    /// SparseDrive's convention) reaches 2.54 m: a mode that stops 0.2 m into the leader by the
+    /// eval's box scores NC = 1 here. 0.5 centres it where the eval's box is centred, and the
+    /// eval's box then lies inside it (front 2.80 m ahead).
     pub ego_forward_offset: f32,
     /// Comfort bounds (NAVSIM): m/s², m/s³, rad/s.
     pub max_lon_accel: f32,
