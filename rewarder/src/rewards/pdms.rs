@@ -241,6 +241,20 @@ mod tests {
         }
     }
 
+    /// A 4 × 1.8 m car standing in the ego's lane with its centre at `x`.
+    fn parked_car(x: f32) -> Agent {
+        Agent {
+            pose: OrientedBox {
+                center: [x, 0.0],
+                yaw: 0.0,
+                length: 4.0,
+                width: 1.8,
+            },
+            velocity: [0.0, 0.0],
+            future: None,
+        }
+    }
+
     /// Constant 10 m/s straight ahead: 5 m per waypoint.
     fn cruise() -> Vec<Point> {
         (1..=6).map(|k| [5.0 * k as f32, 0.0]).collect()
@@ -272,16 +286,7 @@ mod tests {
         let cfg = PdmsConfig::default();
         let mut scene = road();
         // A stopped car at x = 20: ego boxes at x = 20 overlap it → NC = 0 (and TTC = 0).
-        scene.agents.push(Agent {
-            pose: OrientedBox {
-                center: [20.0, 0.0],
-                yaw: 0.0,
-                length: 4.0,
-                width: 1.8,
-            },
-            velocity: [0.0, 0.0],
-            future: None,
-        });
+        scene.agents.push(parked_car(20.0));
         let c = components(&cfg, &scene, &cruise(), 30.0);
         assert_eq!((c.nc, c.ttc), (0.0, 0.0));
         assert_eq!(c.score(), 0.0);
@@ -311,16 +316,7 @@ mod tests {
     fn forward_offset_moves_the_box_onto_the_leader() {
         let mut scene = road();
         // 4 m ego: a stop at x = 27.5 puts its front at 29.5; the car's rear at 29.8.
-        scene.agents.push(Agent {
-            pose: OrientedBox {
-                center: [31.8, 0.0],
-                yaw: 0.0,
-                length: 4.0,
-                width: 1.8,
-            },
-            velocity: [0.0, 0.0],
-            future: None,
-        });
+        scene.agents.push(parked_car(31.8));
         let stop: Vec<Point> = [5.0, 10.0, 15.0, 20.0, 25.0, 27.5]
             .iter()
             .map(|x| [*x, 0.0])
