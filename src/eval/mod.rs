@@ -307,7 +307,7 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
     }
     pb.set_prefix("eval");
     let mut rows: Vec<Row> = Vec::new();
-    // Per row, each job's result (None: the other kind, or it failed), for the pairing.
+    // Per row, each job's result (see `row_closed` below), for the pairing.
     let mut closed_by_job: Vec<Vec<Option<EpisodeSummary>>> = Vec::new();
     let mut open_by_job: Vec<Vec<Option<OpenResult>>> = Vec::new();
     let mut index = Vec::new();
@@ -324,11 +324,11 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
             None => "expert".to_string(),
         };
         let results = run_jobs(&setup, driver, &jobs, args.workers, &pb);
-        let mut summaries = Vec::new();
-        let mut open = Vec::new();
         let mut failed = Vec::new();
-        let mut row_closed = vec![None; jobs.len()];
-        let mut row_open = vec![None; jobs.len()];
+        // Each job's result by job index (None: the other kind, or it failed): the row's
+        // reports and the pairing with the first row both read these.
+        let mut row_closed: Vec<Option<EpisodeSummary>> = vec![None; jobs.len()];
+        let mut row_open: Vec<Option<OpenResult>> = vec![None; jobs.len()];
         for (i, (job, r)) in jobs.iter().zip(results).enumerate() {
             match r {
                 Ok(JobResult::Closed(c)) => {
@@ -349,13 +349,9 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
                             offroad_step: verdict.offroad_step,
                         });
                     }
-                    row_closed[i] = Some(c.summary.clone());
-                    summaries.push(c.summary);
+                    row_closed[i] = Some(c.summary);
                 }
-                Ok(JobResult::Open(o)) => {
-                    row_open[i] = Some(o.clone());
-                    open.push(o);
-                }
+                Ok(JobResult::Open(o)) => row_open[i] = Some(o),
                 Err(e) => {
                     let line = format!("{}: {e:#}", job_name(job, &catalog));
                     pb.suspend(|| tracing::warn!("not evaluated: {line}"));
@@ -363,6 +359,8 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
                 }
             }
         }
+        let summaries: Vec<&EpisodeSummary> = row_closed.iter().flatten().collect();
+        let open: Vec<&OpenResult> = row_open.iter().flatten().collect();
         rows.push(Row {
             driver: driver.name().to_string(),
             checkpoint: ck.map(|c| c.path.display().to_string()),

@@ -195,7 +195,7 @@ pub fn paired(against: String, base: &ByJob, row: &ByJob) -> Option<Paired> {
         .iter()
         .zip(&row.open)
         .filter_map(|(b, r)| Some(((*b)?, (*r)?)))
-        .filter(|(b, r)| b.modes > 0 && r.modes > 0)
+        .filter(|(b, r)| feasible_share(b).is_some() && feasible_share(r).is_some())
         .collect();
     if closed.is_empty() && open.is_empty() {
         return None;
@@ -285,24 +285,24 @@ fn closed(eps: &[&EpisodeSummary]) -> ClosedLoop {
     }
 }
 
-pub fn closed_loop(eps: &[EpisodeSummary]) -> ClosedLoopReport {
-    let all: Vec<&EpisodeSummary> = eps.iter().collect();
+pub fn closed_loop(eps: &[&EpisodeSummary]) -> ClosedLoopReport {
     let mut fams: BTreeMap<String, Vec<&EpisodeSummary>> = BTreeMap::new();
     for e in eps {
         fams.entry(e.family.clone()).or_default().push(e);
     }
     ClosedLoopReport {
-        overall: closed(&all),
+        overall: closed(eps),
         per_family: fams.into_iter().map(|(k, v)| (k, closed(&v))).collect(),
     }
 }
 
-pub fn open_loop(samples: &[OpenResult]) -> OpenLoopReport {
+pub fn open_loop(samples: &[&OpenResult]) -> OpenLoopReport {
     let n = samples.len();
     if n == 0 {
         return OpenLoopReport::default();
     }
-    let mean = |f: &dyn Fn(&OpenResult) -> f64| samples.iter().map(f).sum::<f64>() / n as f64;
+    let mean =
+        |f: &dyn Fn(&OpenResult) -> f64| samples.iter().map(|s| f(s)).sum::<f64>() / n as f64;
     let at = |f: &dyn Fn(&OpenResult, usize) -> f64, scale: f64| AtTimes {
         s1: scale * mean(&|s| f(s, 0)),
         s2: scale * mean(&|s| f(s, 1)),
@@ -318,7 +318,7 @@ pub fn open_loop(samples: &[OpenResult]) -> OpenLoopReport {
     div.avg = Some(mean(&|s| s.div.mean));
     let modes: usize = samples.iter().map(|s| s.modes).sum();
     let share = |f: fn(&OpenResult) -> usize| {
-        let k: usize = samples.iter().map(f).sum();
+        let k: usize = samples.iter().map(|s| f(s)).sum();
         if modes == 0 {
             0.0
         } else {
@@ -326,7 +326,7 @@ pub fn open_loop(samples: &[OpenResult]) -> OpenLoopReport {
         }
     };
     let per_sample = |f: &dyn Fn(&OpenResult) -> Option<f64>| {
-        mean_se(&samples.iter().filter_map(f).collect::<Vec<_>>()).1
+        mean_se(&samples.iter().filter_map(|s| f(s)).collect::<Vec<_>>()).1
     };
     OpenLoopReport {
         samples: n,
@@ -626,38 +626,25 @@ mod tests {
             open: vec![None; 8],
         };
         assert!(paired("a".into(), &b, &none).is_none());
-        let report = open_loop(&ob);
+        let report = open_loop(&ob.iter().collect::<Vec<_>>());
         assert!((report.mode_feasibility - 0.5).abs() < 1e-12);
         assert!(
             (report.mode_feasibility_se - 0.5 / 3f64.sqrt()).abs() < 1e-12,
             "{report:?}"
         );
-        let md = markdown(&[
-            Row {
-                driver: "planner".into(),
-                checkpoint: Some("models/a.safetensors".into()),
-                checkpoint_sha256: Some("0123456789abcdef".into()),
-                planner_args: None,
-                split: "val".into(),
-                episodes: 5,
-                closed_loop: closed_loop(&base),
-                open_loop: OpenLoopReport::default(),
-                paired: None,
-                failed: vec![],
-            },
-            Row {
-                driver: "planner".into(),
-                checkpoint: Some("models/b.safetensors".into()),
-                checkpoint_sha256: Some("fedcba9876543210".into()),
-                planner_args: None,
-                split: "val".into(),
-                episodes: 4,
-                closed_loop: closed_loop(&better[..4]),
-                open_loop: OpenLoopReport::default(),
-                paired: Some(p),
-                failed: vec![],
-            },
-        ]);
+        let row = |ck: &str, eps: &[EpisodeSummary], paired: Option<Paired>| Row {
+            driver: "planner".into(),
+            checkpoint: Some(format!("models/{ck}.safetensors")),
+            checkpoint_sha256: Some(format!("{ck}0123456789abcdef")),
+            planner_args: None,
+            split: "val".into(),
+            episodes: eps.len(),
+            closed_loop: closed_loop(&eps.iter().collect::<Vec<_>>()),
+            open_loop: OpenLoopReport::default(),
+            paired,
+            failed: vec![],
+        };
+        let md = markdown(&[row("a", &base, None), row("b", &better[..4], Some(p))]);
         assert!(
             md.contains(
                 "| 4 | +0.055 ± 0.003 | +0.250 ± 0.250 | 3 | +0.100 ± 0.000 | +0.167 ± 0.441 |"
