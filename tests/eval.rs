@@ -414,4 +414,17 @@ fn a_scene_with_pedestrians_and_static_obstacles_evaluates() {
         "{p}"
     );
     assert!(stdout.contains("Paired against the first row"), "{stdout}");
+    // The expert has no DIVER targets; the planner row gets its share of the expert's score.
+    assert!(rows[1].get("targets").is_none(), "{}", rows[1]);
+    assert!(rows[1].get("of_expert").is_none(), "{}", rows[1]);
+    assert!(b > 0.0, "the expert scored 0: {}", rows[1]);
+    assert!(
+        (rows[0]["of_expert"].as_f64().unwrap() - a / b).abs() < 1e-12,
+        "{}",
+        rows[0]
+    );
+    assert!(
+        stdout.contains("Driving score over the expert's"),
+        "{stdout}"
+    );
 }

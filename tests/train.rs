@@ -254,6 +254,24 @@ fn recipe_runs_imitation_grpo_and_val_eval_at_toy_size() {
     );
     let snapshots = choices[1]["candidates"].as_array().unwrap();
     assert!(!snapshots.is_empty(), "{report}");
+    // GRPO snapshots are chosen by the DIVER targets against the IL, evaluated first in
+    // the same run (toy size measures the open loop too: all six are judged).
+    let val_grpo: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("val-grpo.json")).unwrap()).unwrap();
+    let rows = val_grpo.as_array().unwrap();
+    assert_eq!(rows.len(), snapshots.len() + 1, "{val_grpo}");
+    assert!(
+        rows[0]["checkpoint"]
+            .as_str()
+            .unwrap()
+            .ends_with("padg-il.safetensors")
+    );
+    assert!(rows[0].get("targets").is_none());
+    for (row, c) in rows[1..].iter().zip(snapshots) {
+        assert_eq!(row["targets"]["judged"], 6, "{row}");
+        assert_eq!(row["targets"]["met"], c["targets_met"], "{c}");
+    }
+    assert!(choices[1]["rule"].as_str().unwrap().contains("targets"));
     for c in choices {
         let chosen = c["chosen"].as_str().unwrap();
         assert!(

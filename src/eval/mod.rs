@@ -11,6 +11,7 @@ pub mod contacts;
 pub mod episode;
 pub mod report;
 pub mod scenes;
+pub mod targets;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -375,6 +376,8 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
             closed_loop: report::closed_loop(&summaries),
             open_loop: report::open_loop(&open),
             paired: None,
+            targets: None,
+            of_expert: None,
             failed,
         });
         closed_by_job.push(row_closed);
@@ -396,6 +399,15 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
         for (row, jobs) in rows.iter_mut().zip(&views).skip(1) {
             row.paired = report::paired(against.clone(), base, jobs);
         }
+    }
+    if let Some(first) = rows.first().cloned() {
+        for row in rows.iter_mut().skip(1) {
+            row.targets = targets::diver(&first, row);
+        }
+    }
+    let of_expert: Vec<Option<f64>> = rows.iter().map(|r| targets::of_expert(&rows, r)).collect();
+    for (row, x) in rows.iter_mut().zip(of_expert) {
+        row.of_expert = x;
     }
     pb.finish_and_clear();
     if let Some(dir) = &args.export {

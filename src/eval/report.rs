@@ -136,6 +136,13 @@ pub struct Row {
     /// This row against the table's first row on the jobs both finished (none on the first row).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub paired: Option<Paired>,
+    /// The learning issue's DIVER targets against the table's first row, when both are planner
+    /// rows ([`super::targets`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub targets: Option<super::targets::DiverTargets>,
+    /// A planner row's driving score over the expert row's, when the table has one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub of_expert: Option<f64>,
     /// Jobs that could not run (one line each: what and why).
     pub failed: Vec<String>,
 }
@@ -500,6 +507,7 @@ pub fn markdown(rows: &[Row]) -> String {
             ));
         }
     }
+    s.push_str(&super::targets::markdown(rows, &name));
     let failed: Vec<&String> = rows.iter().flat_map(|r| &r.failed).collect();
     if !failed.is_empty() {
         s.push_str("\nNot evaluated:\n\n");
@@ -642,6 +650,8 @@ mod tests {
             closed_loop: closed_loop(&eps.iter().collect::<Vec<_>>()),
             open_loop: OpenLoopReport::default(),
             paired,
+            targets: None,
+            of_expert: None,
             failed: vec![],
         };
         let md = markdown(&[row("a", &base, None), row("b", &better[..4], Some(p))]);

@@ -1,6 +1,8 @@
 //! Choosing a checkpoint on `val`: one `diver eval --split val` of every candidate
-//! (deterministic planner, the same episodes for each), the highest closed-loop driving score
-//! wins. `test` is never looked at.
+//! (deterministic planner, the same episodes for each). Among imitation rounds the highest
+//! closed-loop driving score wins; among GRPO snapshots the most of the learning issue's DIVER
+//! targets met against their IL (`eval::targets`), then the driving score. `test` is never
+//! looked at.
 
 use std::path::{Path, PathBuf};
 
@@ -17,6 +19,9 @@ pub struct Scored {
     pub success_rate: f64,
     pub collision_rate: f64,
     pub offroad_rate: f64,
+    /// DIVER targets met against the IL evaluated first in the same run (a choice by targets).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub targets_met: Option<usize>,
 }
 
 /// The size of a `val` evaluation (the recipe's and the ablation's choices).
@@ -108,6 +113,52 @@ pub fn choose_on_val(
     ))
 }
 
+/// Evaluates `il` and then `candidates` on val in one run and returns the stage and the choice
+/// among the candidates: the most DIVER targets met against `il` (Div avg ≥ 1.6×, mode
+/// feasibility, collision, off-road, driving score and success no worse), then as [`best`].
+/// The IL's row is in the stage's eval JSON, not among the returned candidates.
+pub fn choose_on_val_by_targets(
+    out: &Path,
+    name: &str,
+    sizes: &ValSizes,
+    il: &Path,
+    candidates: &[PathBuf],
+) -> Result<(Stage, Choice)> {
+    let all: Vec<PathBuf> = std::iter::once(il.to_path_buf())
+        .chain(candidates.iter().cloned())
+        .collect();
+    let (st, mut scored) = scored_on_val(out, name, sizes, &all)?;
+    scored.remove(0);
+    let best = best_by_targets(&scored)
+        .map(|s| s.checkpoint.clone())
+        .context("no candidate to choose from")?;
+    tracing::info!(stage = name, chosen = %best.display(), "chosen on val by the targets");
+    Ok((
+        st,
+        Choice {
+            stage: name.to_string(),
+            rule: "most DIVER targets met against the IL on val (Div avg ≥ 1.6×, mode feasibility ≥, collision ≤, off-road ≤, driving score ≥, success ≥), then the highest driving score (then success rate, then the later)",
+            candidates: scored,
+            chosen: best,
+        },
+    ))
+}
+
+/// The targets rule: the most targets met, then [`best`]'s order.
+pub fn best_by_targets(scored: &[Scored]) -> Option<&Scored> {
+    scored
+        .iter()
+        .enumerate()
+        .max_by(|(i, a), (j, b)| {
+            a.targets_met
+                .cmp(&b.targets_met)
+                .then(a.driving_score.total_cmp(&b.driving_score))
+                .then(a.success_rate.total_cmp(&b.success_rate))
+                .then(i.cmp(j))
+        })
+        .map(|(_, s)| s)
+}
+
 /// The choice rule: the highest driving score; a tie goes to the higher success rate, then to
 /// the later candidate (more training for the same val result). `None` for no candidate.
 pub fn best(scored: &[Scored]) -> Option<&Scored> {
@@ -152,6 +203,9 @@ fn scores(v: &Value, candidates: &[PathBuf]) -> Result<Vec<Scored>> {
                 success_rate: num("success_rate")?,
                 collision_rate: num("collision_rate")?,
                 offroad_rate: num("offroad_rate")?,
+                targets_met: row["targets"]["met"]
+                    .as_u64()
+                    .and_then(|m| usize::try_from(m).ok()),
             })
         })
         .collect()
@@ -174,5 +228,28 @@ mod tests {
         assert_eq!(s[1].success_rate, 0.4);
         let err = scores(&v, &["c".into()]).unwrap_err();
         assert!(err.to_string().contains("no row for c"), "{err}");
+        assert_eq!(s[0].targets_met, None);
+    }
+
+    /// More targets met beats a higher driving score; equal counts fall back to the score.
+    #[test]
+    fn targets_come_before_the_driving_score() {
+        let v = serde_json::json!([
+            {"checkpoint": "il", "closed_loop": {"episodes": 7, "driving_score": 0.5,
+             "success_rate": 0.4, "collision_rate": 0.2, "offroad_rate": 0.2}},
+            {"checkpoint": "a", "closed_loop": {"episodes": 7, "driving_score": 0.7,
+             "success_rate": 0.6, "collision_rate": 0.1, "offroad_rate": 0.1},
+             "targets": {"met": 4}},
+            {"checkpoint": "b", "closed_loop": {"episodes": 7, "driving_score": 0.6,
+             "success_rate": 0.5, "collision_rate": 0.1, "offroad_rate": 0.1},
+             "targets": {"met": 5}},
+            {"checkpoint": "c", "closed_loop": {"episodes": 7, "driving_score": 0.65,
+             "success_rate": 0.5, "collision_rate": 0.1, "offroad_rate": 0.1},
+             "targets": {"met": 5}},
+        ]);
+        let s = scores(&v, &["a".into(), "b".into(), "c".into()]).unwrap();
+        assert_eq!(s[1].targets_met, Some(5));
+        assert_eq!(best(&s).unwrap().checkpoint, PathBuf::from("a"));
+        assert_eq!(best_by_targets(&s).unwrap().checkpoint, PathBuf::from("c"));
     }
 }

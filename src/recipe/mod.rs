@@ -358,7 +358,8 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     let il = copy_weights(&il_weights, &out.join("padg-il.safetensors"))?;
 
     // 4. Closed-loop GRPO from the IL weights (and their anchors), snapshotted on the way;
-    //    DIVER is the snapshot with the best val driving score.
+    //    DIVER is the snapshot that meets the most DIVER targets against the IL on val, then
+    //    drives best.
     bar.set_message("closed-loop GRPO (launch)");
     let grpo_dir = out.join("grpo");
     let launch = out.join("grpo-launch.toml");
@@ -387,7 +388,8 @@ pub fn run(args: RecipeArgs) -> Result<()> {
         bail!("the GRPO stage left no weights to snapshot");
     }
     bar.set_message("GRPO snapshots on val (eval)");
-    let (st, chosen) = choice::choose_on_val(out, "val-grpo", &sizes.val(), &taken)?;
+    let (st, chosen) =
+        choice::choose_on_val_by_targets(out, "val-grpo", &sizes.val(), &il.path, &taken)?;
     stages.push(st);
     let diver = copy_weights(&chosen.chosen, &out.join("padg-diver.safetensors"))?;
     choices.push(chosen);
