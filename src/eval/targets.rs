@@ -199,27 +199,45 @@ mod tests {
         }
     }
 
-    /// The shipped pair's `test` numbers (README, Results): four of six met, Div ×1.10 and
-    /// feasibility 0.503 < 0.621 missed; a tie counts as met; without open-loop samples only the
-    /// four closed-loop targets are judged.
-    #[test]
-    fn counts_the_issues_targets_against_the_first_row() {
-        let il = row(
+    /// The shipped pair and the expert on `test` (README, Results).
+    fn shipped_il() -> Row {
+        row(
             "planner",
             "il",
             [0.546, 0.483, 0.237, 0.263],
             0.290,
             0.621,
             300,
-        );
-        let diver_row = row(
+        )
+    }
+    fn shipped_diver() -> Row {
+        row(
             "planner",
             "diver",
             [0.634, 0.586, 0.197, 0.211],
             0.318,
             0.503,
             300,
-        );
+        )
+    }
+    fn expert() -> Row {
+        row(
+            "expert",
+            "",
+            [0.928, 0.951, 0.014, 0.009],
+            0.206,
+            0.999,
+            300,
+        )
+    }
+
+    /// The shipped pair's `test` numbers (README, Results): four of six met, Div ×1.10 and
+    /// feasibility 0.503 < 0.621 missed; a tie counts as met; without open-loop samples only the
+    /// four closed-loop targets are judged.
+    #[test]
+    fn counts_the_issues_targets_against_the_first_row() {
+        let il = shipped_il();
+        let diver_row = shipped_diver();
         let t = diver(&il, &diver_row).unwrap();
         assert_eq!(t.against, "models/il.safetensors");
         assert!((t.div_ratio.unwrap() - 0.318 / 0.290).abs() < 1e-12);
@@ -259,14 +277,7 @@ mod tests {
         assert_eq!((t.div_ratio, t.div, t.mode_feasibility), (None, None, None));
         assert_eq!((t.met, t.judged), (4, 4));
 
-        let expert = row(
-            "expert",
-            "",
-            [0.928, 0.951, 0.014, 0.009],
-            0.206,
-            0.999,
-            300,
-        );
+        let expert = expert();
         assert!(
             diver(&expert, &diver_row).is_none(),
             "first row not a planner"
@@ -280,22 +291,8 @@ mod tests {
     /// The IL target reads the expert row wherever it is; the expert itself gets no ratio.
     #[test]
     fn of_expert_divides_by_the_expert_row() {
-        let il = row(
-            "planner",
-            "il",
-            [0.546, 0.483, 0.237, 0.263],
-            0.290,
-            0.621,
-            300,
-        );
-        let expert = row(
-            "expert",
-            "",
-            [0.928, 0.951, 0.014, 0.009],
-            0.206,
-            0.999,
-            300,
-        );
+        let il = shipped_il();
+        let expert = expert();
         let rows = vec![il.clone(), expert.clone()];
         assert!((of_expert(&rows, &il).unwrap() - 0.546 / 0.928).abs() < 1e-12);
         assert!(of_expert(&rows, &expert).is_none());
@@ -304,14 +301,7 @@ mod tests {
             "no expert row"
         );
 
-        let mut diver_row = row(
-            "planner",
-            "diver",
-            [0.634, 0.586, 0.197, 0.211],
-            0.318,
-            0.503,
-            300,
-        );
+        let mut diver_row = shipped_diver();
         diver_row.targets = diver(&il, &diver_row);
         let mut il = il;
         il.of_expert = of_expert(&rows, &il);

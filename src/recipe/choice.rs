@@ -98,19 +98,32 @@ pub fn choose_on_val(
     candidates: &[PathBuf],
 ) -> Result<(Stage, Choice)> {
     let (st, scored) = scored_on_val(out, name, sizes, candidates)?;
-    let best = best(&scored)
+    let chosen = decide(
+        name,
+        "highest val closed-loop driving score (then success rate, then the later)",
+        scored,
+        best,
+    )?;
+    Ok((st, chosen))
+}
+
+/// The [`Choice`] of `rule` (`pick`) among `scored`.
+fn decide(
+    name: &str,
+    rule: &'static str,
+    scored: Vec<Scored>,
+    pick: fn(&[Scored]) -> Option<&Scored>,
+) -> Result<Choice> {
+    let chosen = pick(&scored)
         .map(|s| s.checkpoint.clone())
         .context("no candidate to choose from")?;
-    tracing::info!(stage = name, chosen = %best.display(), "chosen on val");
-    Ok((
-        st,
-        Choice {
-            stage: name.to_string(),
-            rule: "highest val closed-loop driving score (then success rate, then the later)",
-            candidates: scored,
-            chosen: best,
-        },
-    ))
+    tracing::info!(stage = name, rule, chosen = %chosen.display(), "chosen on val");
+    Ok(Choice {
+        stage: name.to_string(),
+        rule,
+        candidates: scored,
+        chosen,
+    })
 }
 
 /// Evaluates `il` and then `candidates` on val in one run and returns the stage and the choice
@@ -129,19 +142,13 @@ pub fn choose_on_val_by_targets(
         .collect();
     let (st, mut scored) = scored_on_val(out, name, sizes, &all)?;
     scored.remove(0);
-    let best = best_by_targets(&scored)
-        .map(|s| s.checkpoint.clone())
-        .context("no candidate to choose from")?;
-    tracing::info!(stage = name, chosen = %best.display(), "chosen on val by the targets");
-    Ok((
-        st,
-        Choice {
-            stage: name.to_string(),
-            rule: "most DIVER targets met against the IL on val (Div avg ≥ 1.6×, mode feasibility ≥, collision ≤, off-road ≤, driving score ≥, success ≥), then the highest driving score (then success rate, then the later)",
-            candidates: scored,
-            chosen: best,
-        },
-    ))
+    let chosen = decide(
+        name,
+        "most DIVER targets met against the IL on val (Div avg ≥ 1.6×, mode feasibility ≥, collision ≤, off-road ≤, driving score ≥, success ≥), then the highest driving score (then success rate, then the later)",
+        scored,
+        best_by_targets,
+    )?;
+    Ok((st, chosen))
 }
 
 /// The targets rule: the most targets met, then [`best`]'s order.
