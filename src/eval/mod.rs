@@ -400,15 +400,7 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
             row.paired = report::paired(against.clone(), base, jobs);
         }
     }
-    if let Some(first) = rows.first().cloned() {
-        for row in rows.iter_mut().skip(1) {
-            row.targets = targets::diver(&first, row);
-        }
-    }
-    let of_expert: Vec<Option<f64>> = rows.iter().map(|r| targets::of_expert(&rows, r)).collect();
-    for (row, x) in rows.iter_mut().zip(of_expert) {
-        row.of_expert = x;
-    }
+    targets::annotate(&mut rows);
     pb.finish_and_clear();
     if let Some(dir) = &args.export {
         let p = dir.join("index.json");

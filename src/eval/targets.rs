@@ -63,21 +63,21 @@ pub fn diver(il: &Row, row: &Row) -> Option<DiverTargets> {
     }
     let (bc, rc) = (&il.closed_loop.overall, &row.closed_loop.overall);
     let (bo, ro) = (&il.open_loop, &row.open_loop);
-    let closed = (bc.episodes > 0 && rc.episodes > 0).then_some(());
-    let open = (bo.samples > 0 && ro.samples > 0).then_some(());
-    let div_ratio = open.and_then(|()| {
-        let (b, r) = (bo.div.avg?, ro.div.avg?);
-        (b > 0.0).then(|| r / b)
-    });
+    let closed = bc.episodes > 0 && rc.episodes > 0;
+    let open = bo.samples > 0 && ro.samples > 0;
+    let div_ratio = match (open, bo.div.avg, ro.div.avg) {
+        (true, Some(b), Some(r)) if b > 0.0 => Some(r / b),
+        _ => None,
+    };
     let mut t = DiverTargets {
         against: il.checkpoint.clone().unwrap_or_else(|| il.driver.clone()),
         div_ratio,
         div: div_ratio.map(|x| x >= DIV_RATIO),
-        mode_feasibility: open.map(|()| ro.mode_feasibility >= bo.mode_feasibility),
-        collision: closed.map(|()| rc.collision_rate <= bc.collision_rate),
-        offroad: closed.map(|()| rc.offroad_rate <= bc.offroad_rate),
-        driving_score: closed.map(|()| rc.driving_score >= bc.driving_score),
-        success: closed.map(|()| rc.success_rate >= bc.success_rate),
+        mode_feasibility: open.then_some(ro.mode_feasibility >= bo.mode_feasibility),
+        collision: closed.then_some(rc.collision_rate <= bc.collision_rate),
+        offroad: closed.then_some(rc.offroad_rate <= bc.offroad_rate),
+        driving_score: closed.then_some(rc.driving_score >= bc.driving_score),
+        success: closed.then_some(rc.success_rate >= bc.success_rate),
         met: 0,
         judged: 0,
     };
@@ -87,13 +87,31 @@ pub fn diver(il: &Row, row: &Row) -> Option<DiverTargets> {
     Some(t)
 }
 
-/// A planner row's driving score over the expert row's (the IL target), when the table has an
-/// expert row with episodes.
-pub fn of_expert(rows: &[Row], row: &Row) -> Option<f64> {
-    let expert = rows
-        .iter()
-        .find(|r| r.driver == "expert" && r.closed_loop.overall.episodes > 0)?;
-    let e = expert.closed_loop.overall.driving_score;
+/// Fills every row's `targets` (against the first row) and `of_expert` (against the expert
+/// row, found once).
+pub fn annotate(rows: &mut [Row]) {
+    let expert = expert_score(rows);
+    let (first, rest) = match rows.split_first_mut() {
+        Some(split) => split,
+        None => return,
+    };
+    first.of_expert = ratio(expert, first);
+    for row in rest {
+        row.targets = diver(first, row);
+        row.of_expert = ratio(expert, row);
+    }
+}
+
+/// The driving score of the table's expert row with episodes, if any.
+fn expert_score(rows: &[Row]) -> Option<f64> {
+    rows.iter()
+        .find(|r| r.driver == "expert" && r.closed_loop.overall.episodes > 0)
+        .map(|r| r.closed_loop.overall.driving_score)
+}
+
+/// A planner row's driving score over `expert`'s.
+fn ratio(expert: Option<f64>, row: &Row) -> Option<f64> {
+    let e = expert?;
     (row.driver == "planner" && row.closed_loop.overall.episodes > 0 && e > 0.0)
         .then(|| row.closed_loop.overall.driving_score / e)
 }
@@ -288,24 +306,23 @@ mod tests {
         );
     }
 
-    /// The IL target reads the expert row wherever it is; the expert itself gets no ratio.
+    /// The IL target reads the expert row wherever it is; the expert itself gets no ratio, and
+    /// `annotate` fills the targets of every planner row after the first.
     #[test]
-    fn of_expert_divides_by_the_expert_row() {
-        let il = shipped_il();
-        let expert = expert();
-        let rows = vec![il.clone(), expert.clone()];
-        assert!((of_expert(&rows, &il).unwrap() - 0.546 / 0.928).abs() < 1e-12);
-        assert!(of_expert(&rows, &expert).is_none());
-        assert!(
-            of_expert(std::slice::from_ref(&il), &il).is_none(),
-            "no expert row"
-        );
+    fn annotate_divides_by_the_expert_row() {
+        let mut rows = vec![shipped_il(), shipped_diver(), expert()];
+        annotate(&mut rows);
+        assert!((rows[0].of_expert.unwrap() - 0.546 / 0.928).abs() < 1e-12);
+        assert!((rows[1].of_expert.unwrap() - 0.634 / 0.928).abs() < 1e-12);
+        assert!(rows[2].of_expert.is_none());
+        assert!(rows[0].targets.is_none() && rows[2].targets.is_none());
+        assert_eq!(rows[1].targets, diver(&shipped_il(), &shipped_diver()));
+        let mut alone = vec![shipped_il()];
+        annotate(&mut alone);
+        assert!(alone[0].of_expert.is_none(), "no expert row");
+        annotate(&mut []);
 
-        let mut diver_row = shipped_diver();
-        diver_row.targets = diver(&il, &diver_row);
-        let mut il = il;
-        il.of_expert = of_expert(&rows, &il);
-        let md = markdown(&[il, diver_row, expert], &|r: &Row| {
+        let md = markdown(&rows, &|r: &Row| {
             r.checkpoint.clone().unwrap_or_else(|| r.driver.clone())
         });
         assert!(
