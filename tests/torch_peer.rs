@@ -48,6 +48,7 @@ fn inputs(frame: &SceneFrame) -> SceneInputs {
         agents: f32s(frame, scene::AGENTS.name),
         agent_hist: f32s(frame, scene::AGENT_HIST.name),
         map_lanes: f32s(frame, scene::MAP_LANES.name),
+        route: f32s(frame, scene::ROUTE.name),
         map_edges: f32s(frame, scene::MAP_EDGES.name),
         cameras: HostTensor::new(rgb.clone(), &cams.shape),
         cam_k: f32s(frame, scene::CAM_K.name),

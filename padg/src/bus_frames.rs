@@ -21,14 +21,20 @@ pub fn scene_inputs_from_frame(v: &FrameView<'_>) -> Result<SceneInputs, BusErro
     let cameras = v.u8(scene::CAMERAS.name)?;
     let mut e = [0.0f32; scene::ego::LEN];
     e.copy_from_slice(ego.data);
+    let map_lanes = f32_tensor(v, scene::MAP_LANES)?;
+    let route = match scene::route(v)? {
+        Some(r) => HostTensor::new(r.data.to_vec(), r.shape()),
+        None => SceneInputs::no_route(map_lanes.shape.get(1).copied().unwrap_or(0)),
+    };
     Ok(SceneInputs {
         ego: e,
         command: command.data[0],
         target: [target.data[0], target.data[1]],
         agents: f32_tensor(v, scene::AGENTS)?,
         agent_hist: f32_tensor(v, scene::AGENT_HIST)?,
-        map_lanes: f32_tensor(v, scene::MAP_LANES)?,
+        map_lanes,
         map_edges: f32_tensor(v, scene::MAP_EDGES)?,
+        route,
         cameras: HostTensor::new(cameras.data.to_vec(), cameras.shape()),
         cam_k: f32_tensor(v, scene::CAM_K)?,
         cam_t: f32_tensor(v, scene::CAM_T)?,
@@ -108,6 +114,7 @@ pub fn fill_scene(
         (scene::AGENT_HIST, &s.agent_hist),
         (scene::MAP_LANES, &s.map_lanes),
         (scene::MAP_EDGES, &s.map_edges),
+        (scene::ROUTE, &s.route),
         (scene::CAM_K, &s.cam_k),
         (scene::CAM_T, &s.cam_t),
         (scene::GT, &s.gt),

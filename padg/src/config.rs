@@ -72,6 +72,11 @@ pub struct PadgConfig {
     pub agent_hist: usize,
     /// Points per lane / road-edge polyline.
     pub map_points: usize,
+    /// The scene's `route` (the route centreline near the ego) is one more map token, of a
+    /// third kind. Weights trained before it existed have no such field in their config and
+    /// load with `false` (their map encoder is two kinds wide); new models have it.
+    #[serde(default = "PadgConfig::no_route_token")]
+    pub route_token: bool,
     /// Channels of the three stride-2 conv stages of the image encoder; stages 2 and 3
     /// (strides 4 and 8) are the multi-scale features the TrajPooler samples.
     pub image_channels: [usize; 3],
@@ -96,6 +101,7 @@ impl Default for PadgConfig {
             pe_freqs: 8,
             agent_hist: 5,
             map_points: 20,
+            route_token: true,
             image_channels: [16, 32, 48],
             pooler_heights: vec![0.0, 1.0],
             norm: TrajNorm::default(),
@@ -122,9 +128,19 @@ impl PadgConfig {
         9 + self.agent_hist * 4
     }
 
-    /// Per-polyline input width: (x, y, valid) per point + one-hot kind (lane, edge).
+    /// Per-polyline input width: (x, y, valid) per point + one-hot kind (lane, edge, and route
+    /// when [`Self::route_token`]).
     pub fn map_input_dim(&self) -> usize {
-        self.map_points * 3 + 2
+        self.map_points * 3 + self.map_kinds()
+    }
+
+    /// Kinds of map token: lane, edge (, route).
+    pub fn map_kinds(&self) -> usize {
+        if self.route_token { 3 } else { 2 }
+    }
+
+    fn no_route_token() -> bool {
+        false
     }
 
     /// Width of the sinusoidal encoding of one waypoint.

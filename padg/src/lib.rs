@@ -48,8 +48,8 @@ pub use scene::{HostTensor, SceneBatch, SceneInputs};
 pub use schedule::DdimSchedule;
 pub use training::MatchingOutputs;
 pub use weights::{
-    apply_weights, load_checkpoint, load_weights_from_safetensors, save_checkpoint,
-    weights_to_safetensors, weights_to_safetensors_with,
+    apply_weights, config_for_weights, load_checkpoint, load_weights_from_safetensors,
+    read_checkpoint, save_checkpoint, weights_to_safetensors, weights_to_safetensors_with,
 };
 
 /// Builds a PADG over a fresh VarMap and initialises it from `seed`.

@@ -67,6 +67,9 @@ pub struct SceneInputs {
     pub map_lanes: HostTensor<f32>,
     /// `[NE, P, 3]`: x, y, valid
     pub map_edges: HostTensor<f32>,
+    /// `[P, 3]`: x, y, valid of the route centreline near the ego (all invalid in a scene
+    /// recorded before the route existed; see [`SceneInputs::no_route`])
+    pub route: HostTensor<f32>,
     /// `[NC, H, W, 3]` RGB
     pub cameras: HostTensor<u8>,
     /// `[NC, 3, 3]`
@@ -83,6 +86,12 @@ pub struct SceneInputs {
 }
 
 impl SceneInputs {
+    /// A route of `points` invalid points: what a scene without one (recorded before the
+    /// tensor existed) reads as.
+    pub fn no_route(points: usize) -> HostTensor<f32> {
+        HostTensor::new(vec![0.0; points * 3], &[points, 3])
+    }
+
     /// Validates every shape against the config (T, H, P fixed; counts free).
     pub fn validate(&self, cfg: &PadgConfig) -> Result<()> {
         let t = Some(cfg.horizon);
@@ -98,6 +107,7 @@ impl SceneInputs {
             .check(schema::scene::MAP_LANES.name, &[None, p, Some(3)])?;
         self.map_edges
             .check(schema::scene::MAP_EDGES.name, &[None, p, Some(3)])?;
+        self.route.check(schema::scene::ROUTE.name, &[p, Some(3)])?;
         self.cameras
             .check(schema::scene::CAMERAS.name, &[None, None, None, Some(3)])?;
         let nc = Some(self.cameras.shape[0]);
@@ -141,7 +151,8 @@ pub struct SceneBatch {
     /// `[B, NA, agent_input_dim]` and validity `[B, NA]`
     pub agents: Tensor,
     pub agent_valid: Tensor,
-    /// `[B, NL+NE, map_input_dim]` and validity `[B, NL+NE]`
+    /// `[B, NL+NE(+1), map_input_dim]` and validity `[B, NL+NE(+1)]` (the route last, when
+    /// the config has a route token)
     pub map: Tensor,
     pub map_valid: Tensor,
     /// `[B·NC, 3, H, W]` in [0, 1]
@@ -167,7 +178,7 @@ impl SceneBatch {
         let b = scenes.len();
         let na = first.agents.shape[0];
         let ad = cfg.agent_input_dim();
-        let np = first.map_lanes.shape[0] + first.map_edges.shape[0];
+        let np = first.map_lanes.shape[0] + first.map_edges.shape[0] + usize::from(cfg.route_token);
         let md = cfg.map_input_dim();
         let (nc, ih, iw) = (
             first.cameras.shape[0],
@@ -311,8 +322,9 @@ fn agent_features(cfg: &PadgConfig, scenes: &[SceneInputs], na: usize) -> (Vec<f
     (agents, agent_valid)
 }
 
-/// `[B, NL + NE, map_input_dim]` polyline features (valid points, then a lane/edge one-hot)
-/// and `[B, NL + NE]` validity.
+/// `[B, NL + NE (+ 1), map_input_dim]` polyline features (valid points, then a one-hot of the
+/// kind: lane, edge, route) and their validity; the route is the last token, when the config
+/// has one.
 fn map_features(
     cfg: &PadgConfig,
     scenes: &[SceneInputs],
@@ -320,15 +332,21 @@ fn map_features(
 ) -> (Vec<f32>, Vec<f32>) {
     let pos = 1.0 / cfg.norm.x_scale;
     let (nl, ne) = (first.map_lanes.shape[0], first.map_edges.shape[0]);
-    let np = nl + ne;
+    let nr = usize::from(cfg.route_token);
+    let np = nl + ne + nr;
     let md = cfg.map_input_dim();
     let pts = cfg.map_points;
     let mut map = vec![0.0f32; scenes.len() * np * md];
     let mut map_valid = vec![0.0f32; scenes.len() * np];
     for (si, s) in scenes.iter().enumerate() {
-        for (kind, src, count) in [(0, &s.map_lanes, nl), (1, &s.map_edges, ne)] {
+        // (kind, polylines, count, first token)
+        for (kind, src, count, first) in [
+            (0, &s.map_lanes, nl, 0),
+            (1, &s.map_edges, ne, nl),
+            (2, &s.route, nr, nl + ne),
+        ] {
             for l in 0..count {
-                let idx = si * np + kind * nl + l;
+                let idx = si * np + first + l;
                 let out = &mut map[idx * md..(idx + 1) * md];
                 let mut any = false;
                 for p in 0..pts {

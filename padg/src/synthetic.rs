@@ -87,6 +87,10 @@ pub fn synthetic_scene(cfg: &PadgConfig, sizes: &SyntheticSizes, seed: u64) -> S
     for (l, y) in [-3.5f32, 0.0, 3.5].iter().enumerate().take(sizes.lanes) {
         lanes[l * p * 3..(l + 1) * p * 3].copy_from_slice(&polyline(*y));
     }
+    // The ego's own lane, 5 m behind to 45 m ahead (as perception's route).
+    let route: Vec<f32> = (0..p)
+        .flat_map(|i| [-5.0 + 50.0 * i as f32 / (p - 1).max(1) as f32, 0.0, 1.0])
+        .collect();
     let mut edges = vec![0.0f32; sizes.edges * p * 3];
     for (l, y) in [-5.25f32, 5.25].iter().enumerate().take(sizes.edges) {
         edges[l * p * 3..(l + 1) * p * 3].copy_from_slice(&polyline(*y));
@@ -128,6 +132,7 @@ pub fn synthetic_scene(cfg: &PadgConfig, sizes: &SyntheticSizes, seed: u64) -> S
         agent_hist: HostTensor::new(hist, &[sizes.agents, h, 3]),
         map_lanes: HostTensor::new(lanes, &[sizes.lanes, p, 3]),
         map_edges: HostTensor::new(edges, &[sizes.edges, p, 3]),
+        route: HostTensor::new(route, &[p, 3]),
         cameras: HostTensor::new(cameras, &[nc, ih, iw, 3]),
         cam_k: HostTensor::new(cam_k, &[nc, 3, 3]),
         cam_t: HostTensor::new(cam_t, &[nc, 4, 4]),

@@ -13,6 +13,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
+use crate::config::PadgConfig;
 use crate::error::{PadgError, Result};
 use crate::model::Padg;
 
@@ -126,6 +127,33 @@ pub fn load_weights_from_safetensors(
     Ok(loaded)
 }
 
+/// The map encoder's first layer: its input width says how many kinds of map token the
+/// weights were trained with (see [`PadgConfig::route_token`]).
+const MAP_INPUT_WEIGHT: &str = "map_encoder.mlp.fc1.weight";
+
+/// `cfg` with the architecture switches that checkpoints do not record set the way `bytes`
+/// were trained: weights from before the scene's `route` existed have a map encoder two kinds
+/// wide and load as `route_token = false`, so every shipped and recorded checkpoint keeps
+/// working. Bytes that are not safetensors, or whose width matches neither, leave `cfg` as it
+/// is (loading them then fails with the shape that differs).
+pub fn config_for_weights(cfg: &PadgConfig, bytes: &[u8]) -> PadgConfig {
+    let mut out = cfg.clone();
+    let width = safetensors::SafeTensors::deserialize(bytes)
+        .ok()
+        .and_then(|st| st.tensor(MAP_INPUT_WEIGHT).ok().map(|t| t.shape().to_vec()))
+        .and_then(|shape| shape.get(1).copied());
+    for route_token in [false, true] {
+        let c = PadgConfig {
+            route_token,
+            ..cfg.clone()
+        };
+        if width == Some(c.map_input_dim()) {
+            out.route_token = route_token;
+        }
+    }
+    out
+}
+
 /// Overwrites the live variables with validated weights (from [`load_weights_from_safetensors`]).
 pub fn apply_weights(varmap: &VarMap, weights: &HashMap<String, Tensor>) -> Result<()> {
     for (name, var) in sorted_vars(varmap) {
@@ -145,12 +173,17 @@ pub fn save_checkpoint(varmap: &VarMap, path: &Path) -> Result<()> {
     })
 }
 
-/// Validates and applies a checkpoint file.
-pub fn load_checkpoint(varmap: &VarMap, path: &Path) -> Result<()> {
-    let bytes = std::fs::read(path).map_err(|source| PadgError::Io {
+/// The bytes of a checkpoint file (an error that names it).
+pub fn read_checkpoint(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|source| PadgError::Io {
         path: crate::error::describe_path("reading checkpoint", path),
         source,
-    })?;
+    })
+}
+
+/// Validates and applies a checkpoint file.
+pub fn load_checkpoint(varmap: &VarMap, path: &Path) -> Result<()> {
+    let bytes = read_checkpoint(path)?;
     let weights = load_weights_from_safetensors(&bytes, varmap)?;
     apply_weights(varmap, &weights)
 }

@@ -64,6 +64,12 @@ fn every_parameter_gets_a_nonzero_gradient() {
     assert!(names.len() > 50, "only {} variables", names.len());
     let mut missing = Vec::new();
     for name in &names {
+        // The score logits enter only through a softmax over the modes, which a shift common
+        // to every mode leaves unchanged: the output bias's gradient is zero analytically
+        // (Σ_m (onehot_m − softmax_m) = 0), and only rounding made it non-zero.
+        if name == "heads.score_head.fc2.bias" {
+            continue;
+        }
         let var = &data[name];
         match grads.get(var.as_tensor()) {
             Some(g) => {

@@ -65,5 +65,12 @@ fn scene_frames_follow_the_bus_schema() {
         }
         let info = f.i32(scene::INFO.name).unwrap();
         assert_eq!(info[scene::info::WORLD] as usize, f.world);
+        // The route starts under the ego (5 m behind its foot point, within a lane of it) and
+        // runs ahead of it, every point valid at the start of an episode.
+        let route = f.f32(scene::ROUTE.name).unwrap();
+        assert!(route.chunks_exact(3).all(|q| q[2] == 1.0), "{route:?}");
+        assert!(route[0].hypot(route[1]) < 8.0, "{route:?}");
+        let last = &route[route.len() - 3..];
+        assert!(last[0] > 10.0, "the route runs ahead: {route:?}");
     }
 }

@@ -8,7 +8,7 @@ use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use diver_padg::{
     Anchors, Padg, PadgConfig, SamplerConfig, SceneBatch, SceneInputs, apply_weights, build_seeded,
-    load_checkpoint, load_weights_from_safetensors,
+    config_for_weights, load_weights_from_safetensors, read_checkpoint,
 };
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -134,13 +134,23 @@ impl Planner {
             )));
         }
         let device = Device::Cpu;
+        let mut cfg = cfg;
+        let bytes = match checkpoint {
+            Some(path) => Some(read_checkpoint(path)?),
+            None => None,
+        };
+        if let Some(bytes) = &bytes {
+            // A checkpoint from before the scene's route existed has no route token.
+            cfg.model = config_for_weights(&cfg.model, bytes);
+        }
         let (varmap, model) = build_seeded(&cfg.model, cfg.seed, &device)?;
-        let origin = match checkpoint {
-            Some(path) => {
-                load_checkpoint(&varmap, path)?;
+        let origin = match (checkpoint, &bytes) {
+            (Some(path), Some(bytes)) => {
+                let weights = load_weights_from_safetensors(bytes, &varmap)?;
+                apply_weights(&varmap, &weights)?;
                 WeightsOrigin::Checkpoint(path.display().to_string())
             }
-            None => WeightsOrigin::SeededInit(cfg.seed),
+            _ => WeightsOrigin::SeededInit(cfg.seed),
         };
         Ok(Self {
             cfg,

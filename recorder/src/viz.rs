@@ -379,7 +379,7 @@ pub fn camera_transforms(view: &FrameView<'_>, log_time_ns: u64) -> Vec<VizMessa
         .collect()
 }
 
-/// The scene's lane centerlines and road edges (ego frame, not frame-locked, so they stay put
+/// The scene's lane centerlines, road edges and route (ego frame, not frame-locked, so they stay put
 /// in the world once drawn) on their own topic, `/viz/w<k>/lanes`.
 pub fn scene_lanes(view: &FrameView<'_>, log_time_ns: u64) -> Option<VizMessage> {
     let world = view.header().frame_id;
@@ -392,6 +392,12 @@ pub fn scene_lanes(view: &FrameView<'_>, log_time_ns: u64) -> Option<VizMessage>
     if let Ok(e) = view.f32(schema::scene::MAP_EDGES.name) {
         ent.lines
             .extend(polylines(e.data, e.shape(), 0.12, rgba(1.0, 1.0, 1.0, 0.8)));
+    }
+    // The route near the ego (`[P, 3]`; absent in sessions recorded before it existed).
+    if let Ok(r) = view.f32(schema::scene::ROUTE.name) {
+        let shape = [1, r.shape().first().copied().unwrap_or(0), 3];
+        ent.lines
+            .extend(polylines(r.data, &shape, 0.25, rgba(0.2, 0.6, 1.0, 0.5)));
     }
     if ent.lines.is_empty() {
         return None;

@@ -120,6 +120,11 @@ impl ModelArgs {
             .as_ref()
             .map(|p| std::fs::read(p).with_context(|| format!("reading {}", p.display())))
             .transpose()?;
+        // Weights from before the scene's route existed have no route token.
+        let padg = match &init_weights {
+            Some(bytes) => diver_padg::config_for_weights(&padg, bytes),
+            None => padg,
+        };
         // An anchors file wins; else the anchors the initial weights were trained with; else
         // the fan.
         let stored = match (&self.anchors, &init_weights) {

@@ -95,9 +95,13 @@ fn rollouts_with_another_sampler_are_refused() {
 
 /// Issue #12's GRPO test: after imitation (π_ref), 100 online updates with the default
 /// hybrid objective (normalised L_match, adaptive β, score head) and the paper's reward
-/// weights raise the mean r_div of fresh rollouts by ≥ 10 % while the mean r_safe falls by
-/// at most 0.01. It can fail: at a 3× higher rate or after 40 updates r_div still rises but
-/// r_safe falls by 0.02–0.04 (measured), the trade-off the issue is about.
+/// weights raise the mean r_div of fresh rollouts in every one of four learner seeds, by
+/// ≥ 10 % on average, while the mean r_safe falls by at most 0.01 on average. One seed's
+/// measurement (4 scenes × 8 rollouts) is noisy: across seeds 1–6 r_div rose ×1.07–1.40 in
+/// every run while r_safe moved by −0.010 to +0.022 (measured with the route token; ±0.02
+/// without), so a single seed's r_safe says little, and the test used to pass at seed 5 only
+/// by its draw. At a 3× higher rate or after 40 updates r_div still rises but r_safe falls
+/// by 0.02–0.04 (measured before), the trade-off the issue is about.
 #[test]
 fn grpo_raises_diversity_without_losing_safety() {
     let cfg = common::tiny_config();
@@ -115,52 +119,56 @@ fn grpo_raises_diversity_without_losing_safety() {
         .collect();
     let centres = diver_padg::kmeans(&refs, cfg.modes, 20, 1).unwrap();
     let anchors = diver_padg::Anchors::new(cfg.modes, cfg.horizon, vec![centres]).unwrap();
-    let mut lc = LearnerConfig::default();
-    lc.schedule.base_lr = 1e-3;
-    lc.schedule.warmup_steps = 2;
-    lc.grpo.samplings = 2;
-    let mut l = Learner::new(cfg, anchors, lc, 5).unwrap();
-
-    for _ in 0..40 {
-        l.imitation_update(&scenes, ImitationKind::Matching)
-            .unwrap();
-    }
-    l.reset_reference().unwrap();
     let measure = |l: &mut Learner| {
-        let rollouts = l.sample_rollouts(&scenes, 4).unwrap();
+        let rollouts = l.sample_rollouts(&scenes, 8).unwrap();
         let rows: Vec<_> = rollouts.iter().map(|e| l.rewards(e)).collect();
         RewardMeans::of(&rows)
     };
-    let before = measure(&mut l);
-    let mut betas = Vec::new();
-    for _ in 0..100 {
-        let batch = l.sample_rollouts(&scenes, 2).unwrap();
-        let r = l.grpo_update(&batch).unwrap();
-        assert!(r.loss_total.is_finite() && r.grpo.kl.is_finite());
-        assert!(r.loss_match.is_finite() && r.loss_match > 0.0);
-        betas.push(r.beta);
+    let (mut ratios, mut safe_changes) = (Vec::new(), Vec::new());
+    for seed in 1..=4u64 {
+        let mut lc = LearnerConfig::default();
+        lc.schedule.base_lr = 1e-3;
+        lc.schedule.warmup_steps = 2;
+        lc.grpo.samplings = 2;
+        let mut l = Learner::new(cfg.clone(), anchors.clone(), lc, seed).unwrap();
+        for _ in 0..40 {
+            l.imitation_update(&scenes, ImitationKind::Matching)
+                .unwrap();
+        }
+        l.reset_reference().unwrap();
+        let before = measure(&mut l);
+        let mut betas = Vec::new();
+        for _ in 0..100 {
+            let batch = l.sample_rollouts(&scenes, 2).unwrap();
+            let r = l.grpo_update(&batch).unwrap();
+            assert!(r.loss_total.is_finite() && r.grpo.kl.is_finite());
+            assert!(r.loss_match.is_finite() && r.loss_match > 0.0);
+            betas.push(r.beta);
+        }
+        let after = measure(&mut l);
+        eprintln!(
+            "seed {seed}: r_div {:.3} → {:.3}, r_safe {:.3} → {:.3}, β {:?} → {:?}",
+            before.div,
+            after.div,
+            before.safe,
+            after.safe,
+            betas.first(),
+            betas.last()
+        );
+        assert!((0.0..=1.0).contains(&before.div) && (0.0..=1.0).contains(&after.div));
+        assert!(
+            after.div > before.div,
+            "seed {seed}: r_div {:.3} → {:.3}",
+            before.div,
+            after.div
+        );
+        ratios.push(after.div / before.div);
+        safe_changes.push(after.safe - before.safe);
     }
-    let after = measure(&mut l);
-    eprintln!(
-        "r_div {:.3} → {:.3}, r_safe {:.3} → {:.3}, β {:?} → {:?}",
-        before.div,
-        after.div,
-        before.safe,
-        after.safe,
-        betas.first(),
-        betas.last()
-    );
-    assert!((0.0..=1.0).contains(&before.div) && (0.0..=1.0).contains(&after.div));
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
+    assert!(mean(&ratios) >= 1.1, "r_div ×{ratios:?}");
     assert!(
-        after.div > before.div * 1.1,
-        "r_div {:.3} → {:.3}",
-        before.div,
-        after.div
-    );
-    assert!(
-        after.safe >= before.safe - 0.01,
-        "r_safe fell: {:.3} → {:.3}",
-        before.safe,
-        after.safe
+        mean(&safe_changes) >= -0.01,
+        "r_safe fell on average: {safe_changes:?}"
     );
 }

@@ -122,46 +122,56 @@ fn checkpoint_resumes_bit_identically() {
 /// The point of the learner: GRPO on the diversity reward spreads the modes that imitation
 /// pulled onto the references. As in the pipeline, imitation comes first and becomes π_ref;
 /// fresh rollouts of the same scenes are scored before and after on-policy GRPO updates
-/// (λ_div only, so the signal is the one the paper adds to imitation), and the mean
-/// (normalised) r_div must rise clearly.
+/// (λ_div only and no matching term, so the signal is the one the paper adds to imitation),
+/// and the mean (normalised) r_div over four learner seeds must rise clearly. With the
+/// default λ_match = 1 the matching term pulls the modes back onto the references and 60
+/// updates move r_div by −0.05 to +0.04 (seeds 1–6, measured), so it is left out here; the
+/// hybrid objective has its own test (`grpo_online.rs`).
 #[test]
 fn grpo_updates_raise_the_diversity_reward() {
     let cfg = common::tiny_config();
     let anchors = diver_padg::Anchors::default_fan(cfg.modes, cfg.horizon, cfg.dt);
-    let mut lc = diver_rewarder::learner::LearnerConfig::default();
-    lc.schedule.base_lr = 1e-3;
-    lc.schedule.warmup_steps = 2;
-    lc.rewards.lambda_div = 1.0;
-    lc.rewards.lambda_safe = 0.0;
-    lc.rewards.lambda_tc = 0.0;
-    lc.rewards.lambda_lk = 0.0;
-    lc.grpo.samplings = 2;
-    let mut l = diver_rewarder::learner::Learner::new(cfg, anchors, lc, 5).unwrap();
     let scenes = common::scenes(2, 40);
-    for _ in 0..40 {
-        l.imitation_update(&scenes, ImitationKind::Matching)
-            .unwrap();
-    }
-    l.reset_reference().unwrap();
     let mean_div = |l: &mut diver_rewarder::learner::Learner| {
-        let rollouts = l.sample_rollouts(&scenes, 4).unwrap();
+        let rollouts = l.sample_rollouts(&scenes, 8).unwrap();
         let rows: Vec<_> = rollouts.iter().map(|e| l.rewards(e)).collect();
         diver_rewarder::learner::RewardMeans::of(&rows).div
     };
-    let before = mean_div(&mut l);
-    for _ in 0..60 {
-        let batch = l.sample_rollouts(&scenes, 2).unwrap();
-        let r = l.grpo_update(&batch).unwrap();
-        assert!(r.loss_total.is_finite() && r.grpo.kl.is_finite());
+    let mut rises = Vec::new();
+    for seed in 1..=4u64 {
+        let mut lc = diver_rewarder::learner::LearnerConfig::default();
+        lc.schedule.base_lr = 1e-3;
+        lc.schedule.warmup_steps = 2;
+        lc.rewards.lambda_div = 1.0;
+        lc.rewards.lambda_safe = 0.0;
+        lc.rewards.lambda_tc = 0.0;
+        lc.rewards.lambda_lk = 0.0;
+        lc.grpo.samplings = 2;
+        lc.grpo.lambda_match = 0.0;
+        let mut l =
+            diver_rewarder::learner::Learner::new(cfg.clone(), anchors.clone(), lc, seed).unwrap();
+        for _ in 0..40 {
+            l.imitation_update(&scenes, ImitationKind::Matching)
+                .unwrap();
+        }
+        l.reset_reference().unwrap();
+        let before = mean_div(&mut l);
+        for _ in 0..60 {
+            let batch = l.sample_rollouts(&scenes, 2).unwrap();
+            let r = l.grpo_update(&batch).unwrap();
+            assert!(r.loss_total.is_finite() && r.grpo.kl.is_finite());
+        }
+        let after = mean_div(&mut l);
+        eprintln!("seed {seed}: mean r_div {before:.3} → {after:.3}");
+        rises.push(after - before);
     }
-    let after = mean_div(&mut l);
-    eprintln!("mean r_div {before:.3} → {after:.3}");
-    // r_div is normalised (∈ [0, 1], issue #12) and starts near 0.77 with the hand-made fan,
-    // so the rise is asked for in absolute terms (measured: 0.774 → 0.873; raw metres
-    // 20.4 → 22.2, where the un-normalised reward used to rise > 1.2×).
+    // r_div is normalised (∈ [0, 1], issue #12) and starts near 0.8 with the hand-made fan,
+    // so the rise is asked for in absolute terms (measured over seeds 1–4: +0.12 on average,
+    // −0.02 to +0.25 per seed).
+    let mean = rises.iter().sum::<f32>() / rises.len() as f32;
     assert!(
-        after > before + 0.05,
-        "mean r_div {before:.3} → {after:.3} after 60 GRPO updates"
+        mean > 0.05,
+        "mean r_div rise {mean:.3} after 60 GRPO updates ({rises:?})"
     );
 }
 

@@ -219,14 +219,19 @@ pub fn scene_inputs(frame: &SceneFrame) -> anyhow::Result<SceneInputs> {
     let TensorData::U8(rgb) = &cams.data else {
         anyhow::bail!("scene tensor cameras is not u8");
     };
+    let map_lanes = host_f32(frame, schema::scene::MAP_LANES.name)?;
     Ok(SceneInputs {
         ego,
         command,
         target: [target[0], target[1]],
         agents: host_f32(frame, schema::scene::AGENTS.name)?,
         agent_hist: host_f32(frame, schema::scene::AGENT_HIST.name)?,
-        map_lanes: host_f32(frame, schema::scene::MAP_LANES.name)?,
         map_edges: host_f32(frame, schema::scene::MAP_EDGES.name)?,
+        route: match frame.tensor(schema::scene::ROUTE.name) {
+            Some(_) => host_f32(frame, schema::scene::ROUTE.name)?,
+            None => SceneInputs::no_route(map_lanes.shape.get(1).copied().unwrap_or(0)),
+        },
+        map_lanes,
         cameras: HostTensor::new(rgb.clone(), &cams.shape),
         cam_k: host_f32(frame, schema::scene::CAM_K.name)?,
         cam_t: host_f32(frame, schema::scene::CAM_T.name)?,

@@ -52,6 +52,14 @@ pub const MAP_EDGES: TensorDef = TensorDef::new(
     &[Dim::Of(Size::Edges), Dim::Of(Size::Points), Dim::Fixed(3)],
     "road edge polylines x, y, valid (ego frame)",
 );
+pub const ROUTE: TensorDef = TensorDef::new(
+    "route",
+    DType::F32,
+    &[Dim::Of(Size::Points), Dim::Fixed(3)],
+    "the ego's route centreline near it (from 5 m behind to 45 m ahead of its foot point, \
+     evenly resampled), x, y, valid (ego frame): where the route turns, which the command and the \
+     one target point 30 m ahead do not say at a slow junction turn",
+);
 pub const CAMERAS: TensorDef = TensorDef::new(
     "cameras",
     DType::U8,
@@ -132,6 +140,7 @@ pub const TENSORS: &[TensorDef] = &[
     AGENT_HIST,
     MAP_LANES,
     MAP_EDGES,
+    ROUTE,
     CAMERAS,
     DEPTH,
     CAM_K,
@@ -294,6 +303,15 @@ pub fn n_ref_valid(v: &FrameView<'_>) -> Result<usize> {
     Ok(usize::try_from(info.data[info::N_REF_VALID])
         .unwrap_or(0)
         .min(k))
+}
+
+/// The route of a scene frame (`[P, 3]`, `P` the map polylines' points); `None` for a frame
+/// recorded before the tensor existed: its readers treat the route as absent (no valid point).
+pub fn route<'a>(v: &FrameView<'a>) -> Result<Option<crate::frame::TensorView<'a, f32>>> {
+    if !v.has(ROUTE.name) {
+        return Ok(None);
+    }
+    ROUTE.check::<f32>(v, &super::AnySize).map(Some)
 }
 
 /// The world's agent forecast of a scene frame, checked against `t` waypoints; `None` for a

@@ -6,7 +6,9 @@ use diver_geom::P2;
 use rand_chacha::ChaCha8Rng;
 
 use crate::expert::ExpertOutput;
-use crate::sensors::{CameraRig, DetectionModel, GroundCache, map_tokens, route_command};
+use crate::sensors::{
+    CameraRig, DetectionModel, GroundCache, map_tokens, route_command, route_tokens,
+};
 use crate::world::World;
 use crate::world::forecast::agent_forecast;
 
@@ -171,6 +173,11 @@ impl SceneFrame {
             f(schema::AGENT_HIST.name, vec![cfg.na, cfg.h, 3], det.hist),
             f(schema::MAP_LANES.name, vec![cfg.nl, cfg.p, 3], mt.lanes),
             f(schema::MAP_EDGES.name, vec![cfg.ne, cfg.p, 3], mt.edges),
+            f(
+                schema::ROUTE.name,
+                vec![cfg.p, 3],
+                route_tokens(world, cfg.p),
+            ),
             Tensor {
                 name: schema::CAMERAS.name,
                 shape: vec![nc, hh, ww, 3],
