@@ -142,6 +142,9 @@ impl Planner {
         if let Some(bytes) = &bytes {
             // A checkpoint from before the scene's route existed has no route token.
             cfg.model = config_for_weights(&cfg.model, bytes);
+            if !cfg.model.route_token {
+                tracing::info!("the checkpoint predates the scene's route: planning without it");
+            }
         }
         let (varmap, model) = build_seeded(&cfg.model, cfg.seed, &device)?;
         let origin = match (checkpoint, &bytes) {

@@ -122,7 +122,13 @@ impl ModelArgs {
             .transpose()?;
         // Weights from before the scene's route existed have no route token.
         let padg = match &init_weights {
-            Some(bytes) => diver_padg::config_for_weights(&padg, bytes),
+            Some(bytes) => {
+                let padg = diver_padg::config_for_weights(&padg, bytes);
+                if !padg.route_token {
+                    tracing::info!("the initial weights predate the scene's route: no route token");
+                }
+                padg
+            }
             None => padg,
         };
         // An anchors file wins; else the anchors the initial weights were trained with; else
