@@ -25,7 +25,9 @@
 //! 4. **DIVER** — a closed-loop launch (perception on `train`, the stochastic planner and the
 //!    online GRPO learner, both starting from the chosen IL weights and their anchors) for a
 //!    fixed time; the learner's weights are snapshotted `--grpo-snapshots` times on the way
-//!    ([`snapshots`]) and the one with the best `val` driving score is DIVER (`val-grpo`).
+//!    ([`snapshots`]); `val-grpo` evaluates the IL and then every snapshot in one run, and
+//!    the snapshot that meets the most of the DIVER targets against the IL (then the
+//!    best driving score) is DIVER ([`choice::choose_on_val_by_targets`]).
 //! 5. **Report on val** — `diver eval --split val` of both shipped checkpoints (deterministic
 //!    planner); `test` is never looked at here.
 //!

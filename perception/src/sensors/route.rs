@@ -15,7 +15,7 @@ pub const ROUTE_BEHIND: f64 = 5.0;
 pub const ROUTE_AHEAD: f64 = 45.0;
 
 /// `[P, 3]` x, y, valid (ego frame) of the route around the ego; all zeros (valid 0) when the
-/// route left is shorter than a point spacing.
+/// window of route around the ego is shorter than 0.5 m (nothing to follow).
 pub fn route_tokens(world: &World, p: usize) -> Vec<f32> {
     route_window(&world.route.path, &world.ego.pose, p)
 }
