@@ -22,10 +22,10 @@ pub fn scene_inputs_from_frame(v: &FrameView<'_>) -> Result<SceneInputs, BusErro
     let mut e = [0.0f32; scene::ego::LEN];
     e.copy_from_slice(ego.data);
     let map_lanes = f32_tensor(v, scene::MAP_LANES)?;
-    let route = match scene::route(v)? {
-        Some(r) => HostTensor::new(r.data.to_vec(), r.shape()),
-        None => SceneInputs::no_route(map_lanes.shape.get(1).copied().unwrap_or(0)),
-    };
+    let route = SceneInputs::route_or_absent(
+        scene::route(v)?.map(|r| HostTensor::new(r.data.to_vec(), r.shape())),
+        &map_lanes,
+    );
     Ok(SceneInputs {
         ego: e,
         command: command.data[0],

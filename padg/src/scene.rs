@@ -92,6 +92,15 @@ impl SceneInputs {
         HostTensor::new(vec![0.0; points * 3], &[points, 3])
     }
 
+    /// A frame's route, or for a frame without one [`Self::no_route`] as long as its lanes'
+    /// polylines (what both frame readers, bus and in-process, do).
+    pub fn route_or_absent(
+        route: Option<HostTensor<f32>>,
+        map_lanes: &HostTensor<f32>,
+    ) -> HostTensor<f32> {
+        route.unwrap_or_else(|| Self::no_route(map_lanes.shape.get(1).copied().unwrap_or(0)))
+    }
+
     /// Validates every shape against the config (T, H, P fixed; counts free).
     pub fn validate(&self, cfg: &PadgConfig) -> Result<()> {
         let t = Some(cfg.horizon);

@@ -227,10 +227,13 @@ pub fn scene_inputs(frame: &SceneFrame) -> anyhow::Result<SceneInputs> {
         agents: host_f32(frame, schema::scene::AGENTS.name)?,
         agent_hist: host_f32(frame, schema::scene::AGENT_HIST.name)?,
         map_edges: host_f32(frame, schema::scene::MAP_EDGES.name)?,
-        route: match frame.tensor(schema::scene::ROUTE.name) {
-            Some(_) => host_f32(frame, schema::scene::ROUTE.name)?,
-            None => SceneInputs::no_route(map_lanes.shape.get(1).copied().unwrap_or(0)),
-        },
+        route: SceneInputs::route_or_absent(
+            frame
+                .tensor(schema::scene::ROUTE.name)
+                .map(|_| host_f32(frame, schema::scene::ROUTE.name))
+                .transpose()?,
+            &map_lanes,
+        ),
         map_lanes,
         cameras: HostTensor::new(rgb.clone(), &cams.shape),
         cam_k: host_f32(frame, schema::scene::CAM_K.name)?,

@@ -131,7 +131,8 @@ impl SceneFrame {
             vp.length as f32,
             vp.width as f32,
         ];
-        let (cmd, target) = route_command(world);
+        let route_s = world.route_s();
+        let (cmd, target) = route_command(world, route_s);
         let det = detector.detect(world, rng, cfg.na, cfg.h, cfg.hist_every);
         let mt = map_tokens(&world.map, &e.pose, cfg.nl, cfg.ne, cfg.p, cfg.map_radius);
         let nc = rig.len();
@@ -176,7 +177,7 @@ impl SceneFrame {
             f(
                 schema::ROUTE.name,
                 vec![cfg.p, 3],
-                route_tokens(world, cfg.p),
+                route_tokens(world, route_s, cfg.p),
             ),
             Tensor {
                 name: schema::CAMERAS.name,

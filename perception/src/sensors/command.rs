@@ -17,11 +17,11 @@ pub const TARGET_AHEAD: f64 = 30.0;
 const TURN_ANGLE: f64 = 0.35;
 const CHANGE_OFFSET: f64 = 2.0;
 
-/// Command and target point (ego frame) from the route 30 m ahead.
-pub fn route_command(world: &World) -> (Command, P2) {
+/// Command and target point (ego frame) from the route 30 m ahead of `s`, the ego's arc
+/// length on the route ([`World::route_s`], computed once per frame).
+pub fn route_command(world: &World, s: f64) -> (Command, P2) {
     let path = &world.route.path;
     let pose = world.ego.pose;
-    let s = path.project(pose.position()).s;
     let s_t = (s + TARGET_AHEAD).min(path.length());
     let target = pose.to_local(path.point_at(s_t));
     let turn = diver_geom::wrap_angle(path.heading_at(s_t) - pose.yaw);

@@ -14,15 +14,15 @@ pub const ROUTE_BEHIND: f64 = 5.0;
 /// Route kept ahead (m): the 3 s horizon at up to 15 m/s.
 pub const ROUTE_AHEAD: f64 = 45.0;
 
-/// `[P, 3]` x, y, valid (ego frame) of the route around the ego; all zeros (valid 0) when the
-/// window of route around the ego is shorter than 0.5 m (nothing to follow).
-pub fn route_tokens(world: &World, p: usize) -> Vec<f32> {
-    route_window(&world.route.path, &world.ego.pose, p)
+/// `[P, 3]` x, y, valid (ego frame) of the route around `s`, the ego's arc length on it
+/// ([`World::route_s`]); all zeros (valid 0) when the window of route around the ego is shorter
+/// than 0.5 m (nothing to follow).
+pub fn route_tokens(world: &World, s: f64, p: usize) -> Vec<f32> {
+    route_window(&world.route.path, &world.ego.pose, s, p)
 }
 
-fn route_window(path: &diver_geom::Polyline, pose: &Se2, p: usize) -> Vec<f32> {
+fn route_window(path: &diver_geom::Polyline, pose: &Se2, s: f64, p: usize) -> Vec<f32> {
     let mut out = vec![0.0f32; p * 3];
-    let s = path.project(pose.position()).s;
     let Some(window) = path.slice(s - ROUTE_BEHIND, s + ROUTE_AHEAD) else {
         return out;
     };
@@ -52,7 +52,7 @@ mod tests {
         ])
         .unwrap();
         let pose = Se2::new(10.0, 0.0, 0.0);
-        let r = route_window(&path, &pose, 11);
+        let r = route_window(&path, &pose, path.project(pose.position()).s, 11);
         // First point 5 m behind, last 45 m along the route: 20 m east, then 25 m north.
         assert!((r[0] + 5.0).abs() < 1e-4 && r[1].abs() < 1e-4 && r[2] == 1.0);
         let last = &r[30..33];
@@ -67,7 +67,7 @@ mod tests {
     fn the_route_window_in_a_rotated_ego_frame() {
         let path = Polyline::new(vec![P2::new(0.0, 0.0), P2::new(0.0, 100.0)]).unwrap();
         let pose = Se2::new(0.0, 50.0, std::f64::consts::FRAC_PI_2);
-        let r = route_window(&path, &pose, 6);
+        let r = route_window(&path, &pose, path.project(pose.position()).s, 6);
         for k in 0..6 {
             assert!(
                 r[k * 3 + 1].abs() < 1e-4,
@@ -81,11 +81,11 @@ mod tests {
     fn a_route_at_its_end_has_no_valid_point() {
         let path = Polyline::new(vec![P2::new(0.0, 0.0), P2::new(10.0, 0.0)]).unwrap();
         // Past the end by far: the window [s − 5, s + 45] clamps to [5, 10], still valid.
-        let r = route_window(&path, &Se2::new(10.0, 0.0, 0.0), 4);
+        let r = route_window(&path, &Se2::new(10.0, 0.0, 0.0), 10.0, 4);
         assert_eq!(r[2], 1.0);
         // A degenerate one-point window is left invalid.
         let short = Polyline::new(vec![P2::new(0.0, 0.0), P2::new(0.2, 0.0)]).unwrap();
-        let r = route_window(&short, &Se2::new(0.2, 0.0, 0.0), 4);
+        let r = route_window(&short, &Se2::new(0.2, 0.0, 0.0), 0.2, 4);
         assert!(r.iter().all(|v| *v == 0.0), "{r:?}");
     }
 }

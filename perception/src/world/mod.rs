@@ -221,9 +221,14 @@ impl World {
             .fold(f64::INFINITY, f64::min)
     }
 
+    /// Arc length along the route of the ego's foot point (one projection of the pose).
+    pub fn route_s(&self) -> f64 {
+        self.route.path.project(self.ego.pose.position()).s
+    }
+
     /// Route progress (m) of the current pose.
     pub fn route_progress(&self) -> f64 {
-        self.route.path.project(self.ego.pose.position()).s - self.route_s0
+        self.route_s() - self.route_s0
     }
 
     /// Advances one planning period (`plan_dt`); returns why the episode ended, if it did.
