@@ -8,7 +8,7 @@ use anyhow::{Context, Result, bail};
 use clap::Parser;
 use diver_bus::{FrameLayout, OwnedFrame};
 use diver_planner::process::{plan_layout, stamp_plan_header, write_plan};
-use diver_planner::{PlannerArgs, planner_from_args};
+use diver_planner::{AnchorNoise, PlannerArgs, planner_from_args};
 use diver_recorder::{RecordedScene, ReplayArgs};
 
 #[derive(Parser)]
@@ -70,6 +70,12 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
         if planner.is_none() || stale {
             let mut pa = recorded_planner_args(scene)?;
             pa.stochastic = scene.plan_info[diver_bus::schema::plan::info::STOCHASTIC] != 0;
+            // As the recorded plan says; a plan from before the flag was always noised.
+            pa.anchor_noise = if scene.anchor_noise.unwrap_or(true) {
+                AnchorNoise::On
+            } else {
+                AnchorNoise::Off
+            };
             // A relative --checkpoint was relative to the launch's working directory; when it
             // is not here, the recorded weights version replaces it anyway.
             if let Some(ck) = pa.checkpoint.as_ref()

@@ -169,6 +169,15 @@ pub struct SamplerConfig {
     /// mean and the learner leaves it out of the ratio), and exploration comes from the
     /// earlier steps. Needs `steps ≥ 2` for a stochastic rollout to have an action at all.
     pub final_mean: bool,
+    /// Whether the anchors are noised to `trunc_step` before denoising (DiffusionDrive's
+    /// truncated diffusion). Without it the rollout starts from the scaled anchors
+    /// `√ᾱ·a`, the centre of the noise ball training draws from, and a deterministic planner
+    /// plans the same modes for the same scene. At `trunc_step = 8` the noise is ≈ 0.03
+    /// normalised, ≈ 0.8 m per waypoint sideways and ≈ 1 m along: two denoising steps leave
+    /// part of it in the plan, a fresh draw every frame, and the ego weaves within its lane
+    /// (issue #12). Only the starting state changes: no step's density depends on it, so the
+    /// learner's ratios are the same either way.
+    pub anchor_noise: bool,
 }
 
 impl Default for SamplerConfig {
@@ -179,6 +188,7 @@ impl Default for SamplerConfig {
             eta: 0.0,
             std_floor: 0.04,
             final_mean: true,
+            anchor_noise: true,
         }
     }
 }

@@ -123,8 +123,13 @@ impl Padg {
         let guidance = self.encode_guidance(ctx, anchors, None)?;
         let shape = anchors.dims().to_vec();
         let a0 = schedule.alpha_cumprod(Some(timesteps[0]));
+        // ε is drawn either way, so the steps' draws (and a peer's noise inputs) line up
+        // with and without anchor noise.
         let eps = noise(&shape)?;
-        let mut x = ((anchors * a0.sqrt())? + (eps * (1.0 - a0).sqrt())?)?;
+        let mut x = (anchors * a0.sqrt())?;
+        if sampler.anchor_noise {
+            x = (x + (eps * (1.0 - a0).sqrt())?)?;
+        }
         let mut chain = vec![x.clone()];
         let mut log_probs = Vec::with_capacity(sampler.steps);
         let mut scores = None;

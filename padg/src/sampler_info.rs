@@ -53,6 +53,8 @@ pub fn decode(row: &[f32]) -> Option<SamplerConfig> {
         final_mean: final_mean != 0.0,
         trunc_step: count(trunc)?,
         steps: count(steps)?,
+        // Not in the row: no step's density depends on the starting state's noise.
+        ..SamplerConfig::default()
     })
 }
 

@@ -36,6 +36,7 @@ fn stochastic_log_prob_is_the_gaussian_density() {
         eta: 1.0,
         std_floor: 0.04,
         final_mean: false,
+        anchor_noise: true,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(99);
     let r = fx.model.sample(&ctx, &sampler, &mut rng).unwrap();
@@ -109,6 +110,72 @@ fn deterministic_sampling_is_bit_identical_across_runs() {
         deterministic_bits(42),
         deterministic_bits(43),
         "the seed must matter"
+    );
+}
+
+/// Without anchor noise the rollout starts at √ᾱ·anchors, and a deterministic planner's modes
+/// no longer depend on the seed; a stochastic one's steps still draw, the same draws as with
+/// anchor noise (ε of x_T is drawn and dropped, so the streams line up).
+#[test]
+fn without_anchor_noise_the_rollout_starts_at_the_anchors() {
+    let fx = common::fixture(6, 2, 7);
+    let ctx = fx.context();
+    let quiet = SamplerConfig {
+        anchor_noise: false,
+        ..SamplerConfig::default()
+    };
+    let run = |s: &SamplerConfig, seed: u64| {
+        fx.model
+            .sample(&ctx, s, &mut ChaCha8Rng::seed_from_u64(seed))
+            .unwrap()
+    };
+    let a = run(&quiet, 42);
+    let scale = alpha_bar(quiet.trunc_step).sqrt() as f32;
+    let want: Vec<f32> = to_vec(&ctx.anchors).iter().map(|v| v * scale).collect();
+    let start = to_vec(&a.chain.get(0).unwrap());
+    assert_eq!(start.len(), want.len());
+    for (g, w) in start.iter().zip(&want) {
+        assert!((g - w).abs() < 1e-6, "x_T {g} vs √ᾱ·anchor {w}");
+    }
+    assert_eq!(
+        to_vec(&a.chain),
+        to_vec(&run(&quiet, 43).chain),
+        "seed mattered"
+    );
+    assert_ne!(
+        to_vec(&run(&SamplerConfig::default(), 42).chain),
+        to_vec(&a.chain),
+        "anchor noise changed nothing"
+    );
+    // Stochastic: the steps' noise is the same draw with and without anchor noise. A step's
+    // log-prob is the Gaussian density of its draw ξ (−½|ξ|² − n ln σ − …), so the same ξ gives
+    // the same log-prob whatever x_T was, and another seed's ξ another one.
+    let noisy = SamplerConfig {
+        eta: 1.0,
+        ..SamplerConfig::default()
+    };
+    let drawn = SamplerConfig {
+        anchor_noise: false,
+        ..noisy
+    };
+    let (p, q, r) = (run(&drawn, 5), run(&drawn, 6), run(&noisy, 5));
+    assert_ne!(
+        to_vec(&r.chain.get(0).unwrap()),
+        to_vec(&p.chain.get(0).unwrap())
+    );
+    let first = |r: &diver_padg::sampler::Rollout| to_vec(&r.log_probs.get(0).unwrap());
+    for (a, b) in first(&r).iter().zip(first(&p)) {
+        assert!(
+            (a - b).abs() < 1e-3 * a.abs().max(1.0),
+            "step 0 drew {a} vs {b}"
+        );
+    }
+    assert!(
+        first(&p)
+            .iter()
+            .zip(first(&q))
+            .any(|(a, b)| (a - b).abs() > 1e-2),
+        "another seed drew the same noise"
     );
 }
 

@@ -52,6 +52,8 @@ class Cfg:
         self.std_floor = float(meta["std_floor"])
         # The last step takes its mean even when stochastic (diver's SamplerConfig::final_mean).
         self.final_mean = meta.get("final_mean", "false") == "true"
+        # The anchors are noised to the truncation step (diver's SamplerConfig::anchor_noise).
+        self.anchor_noise = meta.get("anchor_noise", "true") == "true"
 
 
 def linear(w, p, x):
@@ -271,7 +273,9 @@ class Padg:
         ts = [round(t0 * (s - i) / s) for i in range(s + 1)]
         kv, query = self.guidance(ctx, anchors)
         a0 = self.alpha(ts[0])
-        x = anchors * math.sqrt(a0) + case["noise0"] * math.sqrt(1 - a0)
+        x = anchors * math.sqrt(a0)
+        if cfg.anchor_noise:
+            x = x + case["noise0"] * math.sqrt(1 - a0)
         chain, lps, scores = [x], [], None
         for i in range(s):
             prev = ts[i + 1] if i + 1 < s else None

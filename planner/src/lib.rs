@@ -91,9 +91,39 @@ pub struct PlannerArgs {
     /// #12). On `val` the projection raised the shipped IL's mode feasibility 0.573 → 0.647.
     #[arg(long, value_enum, default_value_t = Reversing::Auto)]
     pub reversing: Reversing,
+    /// Whether the anchors are noised to `--trunc-step` before denoising (see
+    /// `SamplerConfig::anchor_noise`). `auto` (the default) noises a `--stochastic` planner's,
+    /// GRPO's rollouts (DiffusionDrive's truncated diffusion, part of their exploration) and
+    /// starts the deterministic planner (evaluation, deployment) from the anchors themselves,
+    /// so that it plans the same modes for the same scene instead of a fresh ≈ 0.8 m draw
+    /// every frame (issue #12).
+    #[arg(long, value_enum, default_value_t = AnchorNoise::Auto)]
+    pub anchor_noise: AnchorNoise,
     /// Stop after this many plans (tests); default: until SIGINT/SIGTERM.
     #[arg(long)]
     pub max_frames: Option<u64>,
+}
+
+/// `--anchor-noise`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum AnchorNoise {
+    /// Noise the anchors only when `--stochastic`.
+    Auto,
+    /// Always noise the anchors.
+    On,
+    /// Never: start from the anchors.
+    Off,
+}
+
+impl AnchorNoise {
+    /// Whether a planner with this setting noises its anchors.
+    pub fn noises(self, stochastic: bool) -> bool {
+        match self {
+            AnchorNoise::Auto => stochastic,
+            AnchorNoise::On => true,
+            AnchorNoise::Off => false,
+        }
+    }
 }
 
 /// `--reversing`.
@@ -207,6 +237,7 @@ pub fn planner_from_args(args: &PlannerArgs) -> anyhow::Result<Planner> {
         },
         std_floor: args.std_floor,
         final_mean: !args.final_noise,
+        anchor_noise: args.anchor_noise.noises(args.stochastic),
     };
     let weights = SelectionWeights {
         model: args.select_model,

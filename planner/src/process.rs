@@ -56,6 +56,7 @@ pub fn write_plan(
     // What the learner compares with its own sampler before training (issue #12).
     t.f32_mut(plan::SAMPLER.name)?
         .copy_from_slice(&sampler_info::encode(&plan.sampler));
+    t.i32_mut(plan::ANCHOR_NOISE.name)?[0] = i32::from(plan.sampler.anchor_noise);
     Ok(())
 }
 

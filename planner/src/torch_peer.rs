@@ -132,6 +132,7 @@ impl Planner {
             ("eta", s.eta.to_string()),
             ("std_floor", s.std_floor.to_string()),
             ("final_mean", s.final_mean.to_string()),
+            ("anchor_noise", s.anchor_noise.to_string()),
         ]
         .into_iter()
         .map(|(k, v)| (k.to_string(), v))

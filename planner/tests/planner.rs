@@ -190,3 +190,39 @@ fn forward_only_publishes_modes_that_never_reverse_and_keeps_the_chain() {
         assert_eq!(p.config().forward_only, projects, "{argv:?}");
     }
 }
+
+/// `--anchor-noise auto` (the default) starts the deterministic planner from the anchors, so
+/// one scene plans the same modes whatever the frame's seed; a `--stochastic` planner, or
+/// `--anchor-noise on`, noises them as DiffusionDrive does.
+#[test]
+fn the_deterministic_planner_plans_without_anchor_noise_by_default() {
+    use clap::Parser;
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        planner: diver_planner::PlannerArgs,
+    }
+    let build = |args: &[&str]| {
+        let cli =
+            Cli::try_parse_from(std::iter::once("planner").chain(args.iter().copied())).unwrap();
+        diver_planner::planner_from_args(&cli.planner).unwrap()
+    };
+    let noise = |p: &Planner| p.config().sampler.anchor_noise;
+    let quiet = build(&[]);
+    assert!(!noise(&quiet));
+    assert!(noise(&build(&["--stochastic"])));
+    assert!(noise(&build(&["--anchor-noise", "on"])));
+    assert!(!noise(&build(&["--stochastic", "--anchor-noise", "off"])));
+    let s = scene(8);
+    let a = quiet.plan(&s, quiet.frame_seed(1)).unwrap();
+    let b = quiet.plan(&s, quiet.frame_seed(2)).unwrap();
+    assert_eq!(
+        a.modes, b.modes,
+        "the frame's seed moved a deterministic plan"
+    );
+    let noisy = build(&["--anchor-noise", "on"]);
+    let c = noisy.plan(&s, noisy.frame_seed(1)).unwrap();
+    let d = noisy.plan(&s, noisy.frame_seed(2)).unwrap();
+    assert_ne!(c.modes, d.modes, "anchor noise did not reach the plan");
+    assert!(Cli::try_parse_from(["planner", "--anchor-noise", "sometimes"]).is_err());
+}

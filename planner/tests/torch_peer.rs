@@ -14,7 +14,7 @@ use diver_planner::{Planner, PlannerConfig, SelectionLimits, SelectionWeights};
 
 const TOLERANCE: f32 = 1e-4;
 
-fn planner(checkpoint: Option<&Path>, modes: usize, eta: f64) -> Planner {
+fn planner(checkpoint: Option<&Path>, modes: usize, eta: f64, anchor_noise: bool) -> Planner {
     let model = PadgConfig {
         modes,
         ..PadgConfig::default()
@@ -24,6 +24,7 @@ fn planner(checkpoint: Option<&Path>, modes: usize, eta: f64) -> Planner {
         model,
         sampler: SamplerConfig {
             eta,
+            anchor_noise,
             ..SamplerConfig::default()
         },
         weights: SelectionWeights::default(),
@@ -76,18 +77,21 @@ fn il_checkpoint() -> std::path::PathBuf {
 #[test]
 fn il_checkpoint_matches_torch_deterministic_and_stochastic() {
     let ckpt = il_checkpoint();
-    for eta in [0.0, 1.0] {
-        let p = planner(Some(&ckpt), PadgConfig::default().modes, eta);
+    // (η, anchor noise): the deployed deterministic planner (no anchor noise), the same with
+    // DiffusionDrive's noised anchors, and GRPO's stochastic rollouts.
+    for (eta, noise) in [(0.0, false), (0.0, true), (1.0, true)] {
+        let p = planner(Some(&ckpt), PadgConfig::default().modes, eta, noise);
         let cfg = p.config().model.clone();
-        check(&p, &scenes(&cfg, 1), &format!("IL, batch 1, eta {eta}"));
-        check(&p, &scenes(&cfg, 3), &format!("IL, batch 3, eta {eta}"));
+        let label = format!("IL, eta {eta}, anchor noise {noise}");
+        check(&p, &scenes(&cfg, 1), &format!("{label}, batch 1"));
+        check(&p, &scenes(&cfg, 3), &format!("{label}, batch 3"));
     }
 }
 
 #[test]
 fn seeded_init_with_twenty_modes_matches_torch() {
     // the bench's configuration: M = 20, seeded weights
-    let p = planner(None, 20, 0.0);
+    let p = planner(None, 20, 0.0, true);
     let cfg = p.config().model.clone();
     check(&p, &scenes(&cfg, 2), "seeded, M = 20, batch 2");
 }

@@ -23,6 +23,9 @@ pub struct RecordedScene<'a> {
     pub weights: Option<&'a [u8]>,
     /// `plan_info` of the recorded plan: seed, stochastic (0/1), weights version, scene sequence.
     pub plan_info: [i64; schema::plan::info::LEN],
+    /// Whether the recorded plan started from noised anchors (`plan_anchor_noise`); `None` for
+    /// a plan recorded before the tensor existed, whose planner always noised them.
+    pub anchor_noise: Option<bool>,
     /// Every metadata record of the session (launch file, seeds, model config, ...).
     pub metadata: &'a BTreeMap<String, BTreeMap<String, String>>,
 }
@@ -154,6 +157,13 @@ pub fn verify(path: &Path, oracle: &mut impl PlanOracle) -> Result<VerifyReport>
             weights_version: version,
             weights: weights.get(&version).map(Vec::as_slice),
             plan_info,
+            anchor_noise: schema::plan::anchor_noise(&rec_view).map_err(|source| {
+                RecorderError::BadFrame {
+                    topic: topics::PLAN.name.into(),
+                    log_time: f.log_time,
+                    source,
+                }
+            })?,
             metadata: &metadata,
         };
         let fresh = oracle.plan(&scene).map_err(|e| {
@@ -177,7 +187,12 @@ pub fn verify(path: &Path, oracle: &mut impl PlanOracle) -> Result<VerifyReport>
     Ok(report)
 }
 
-/// Compares two plan frames tensor by tensor, bit for bit; `None` when identical.
+/// Plan tensors that recordings made before them lack; their readers say what absence means
+/// (`schema::plan::anchor_noise`: noised anchors, the only rollout there was).
+const ADDED_LATER: &[&str] = &[schema::plan::ANCHOR_NOISE.name];
+
+/// Compares two plan frames tensor by tensor, bit for bit; `None` when identical. A tensor of
+/// [`ADDED_LATER`] that only the fresh plan has is no difference.
 pub fn compare(recorded: &OwnedFrame, fresh: &OwnedFrame) -> Option<String> {
     if recorded.header().weights_version != fresh.header().weights_version {
         return Some(format!(
@@ -209,8 +224,45 @@ pub fn compare(recorded: &OwnedFrame, fresh: &OwnedFrame) -> Option<String> {
             ));
         }
     }
-    if let Some(extra) = b.tensors().find(|t| !a.has(t.name)) {
+    // A tensor the schema gained after the recording was made is not a difference in the
+    // plan itself (the recorded value it stands for is the one from before it existed).
+    if let Some(extra) = b
+        .tensors()
+        .find(|t| !a.has(t.name) && !ADDED_LATER.contains(&t.name))
+    {
         return Some(format!("fresh plan has an extra tensor '{}'", extra.name));
     }
     None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use diver_bus::{FrameLayout, TensorsMut};
+
+    fn plan(without: &[&str]) -> OwnedFrame {
+        let sizes = schema::plan::PlanSizes {
+            modes: 2,
+            waypoints: 3,
+            steps: 1,
+        };
+        let mut specs = schema::plan::layout(&sizes).unwrap();
+        specs.retain(|s| !without.contains(&s.name.as_str()));
+        let mut f = OwnedFrame::with_layout(&FrameLayout::new(&specs).unwrap());
+        if !without.contains(&schema::plan::ANCHOR_NOISE.name) {
+            f.i32_mut(schema::plan::ANCHOR_NOISE.name).unwrap()[0] = 1;
+        }
+        f
+    }
+
+    #[test]
+    fn a_tensor_added_later_is_no_difference_but_any_other_is() {
+        let noise = schema::plan::ANCHOR_NOISE.name;
+        assert_eq!(compare(&plan(&[noise]), &plan(&[])), None);
+        assert_eq!(compare(&plan(&[]), &plan(&[])), None);
+        let missing = compare(&plan(&[]), &plan(&[noise])).unwrap();
+        assert!(missing.contains("missing"), "{missing}");
+        let extra = compare(&plan(&[schema::plan::SELECTION.name]), &plan(&[])).unwrap();
+        assert!(extra.contains("extra tensor 'selection'"), "{extra}");
+    }
 }

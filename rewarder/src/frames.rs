@@ -44,7 +44,7 @@ pub fn plan_frame(
     };
     let mut specs = plan::layout(&sizes)?;
     if p.sampler.is_none() {
-        specs.retain(|s| s.name != plan::SAMPLER.name);
+        specs.retain(|s| s.name != plan::SAMPLER.name && s.name != plan::ANCHOR_NOISE.name);
     }
     let mut f = OwnedFrame::with_layout(&FrameLayout::new(&specs)?);
     let h = f.header_mut();
@@ -84,6 +84,7 @@ pub fn plan_frame(
     if let Some(sampler) = &p.sampler {
         f.f32_mut(plan::SAMPLER.name)?
             .copy_from_slice(&sampler_info::encode(sampler));
+        f.i32_mut(plan::ANCHOR_NOISE.name)?[0] = i32::from(sampler.anchor_noise);
     }
     Ok(f)
 }

@@ -68,6 +68,9 @@ pub struct LearnerConfig {
     /// Probability that a scene's reference branch in the matching loss is the anchors (the
     /// inference path) instead of its noised reference GTs: see `diver_padg::training`.
     pub ref_dropout: f32,
+    /// How many times a waypoint's squared lateral error counts in L_match (1: the paper's
+    /// loss; see `matching::matching_loss_weighted`).
+    pub matching_lateral_weight: f32,
     /// The planner's stochastic sampler (must match it: σ of every step comes from here).
     pub sampler: SamplerConfig,
 }
@@ -84,6 +87,7 @@ impl Default for LearnerConfig {
             imitation_score_weight: 0.1,
             imitation_inference_score_weight: 0.0,
             ref_dropout: 0.0,
+            matching_lateral_weight: 1.0,
             sampler: SamplerConfig {
                 eta: 1.0,
                 ..SamplerConfig::default()
@@ -864,7 +868,13 @@ impl Learner {
             f64::from(self.cfg.ref_dropout),
             &mut self.rng,
         )?;
-        let l_match = matching::matching_loss(&out.x0, &padded, &n_valid)?.loss;
+        let l_match = matching::matching_loss_weighted(
+            &out.x0,
+            &padded,
+            &n_valid,
+            self.cfg.matching_lateral_weight,
+        )?
+        .loss;
         let nearest = matching::nearest_mode(&out.x0, &gt)?;
         Ok((l_match, matching::score_loss(&out.scores, &nearest)?))
     }
@@ -912,8 +922,8 @@ impl Learner {
         Ok((l1.loss, matching::score_loss(&scores, &best)?))
     }
 
-    /// Score cross-entropy on the inference path: the deterministic sampler from the anchors
-    /// (what the planner runs), the target its mode nearest the GT.
+    /// Score cross-entropy on the inference path: the deterministic sampler from the anchors,
+    /// un-noised (what the planner runs by default), the target its mode nearest the GT.
     fn inference_score_loss(
         &mut self,
         ctx: &SceneContext,
@@ -921,6 +931,7 @@ impl Learner {
     ) -> Result<Tensor> {
         let sampler = SamplerConfig {
             eta: 0.0,
+            anchor_noise: false,
             ..self.cfg.sampler
         };
         let r = self.model.sample(ctx, &sampler, &mut self.rng)?;
@@ -936,6 +947,7 @@ impl Learner {
     pub fn inference_metrics(&self, scenes: &[ImitationScene]) -> Result<InferenceMetrics> {
         let sampler = SamplerConfig {
             eta: 0.0,
+            anchor_noise: false,
             ..self.cfg.sampler
         };
         let mut rng = ChaCha8Rng::seed_from_u64(0x7661_6c69_6461_7465);

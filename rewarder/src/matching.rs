@@ -36,6 +36,25 @@ fn reference_columns(n_valid: usize, modes: usize) -> Vec<usize> {
 /// Hungarian matching loss. `pred` [B, M, T, 2], `refs` [B, K, T, 2] with the first
 /// `n_valid[b]` references of scene b valid (≥ 1).
 pub fn matching_loss(pred: &Tensor, refs: &Tensor, n_valid: &[usize]) -> Result<ImitationLoss> {
+    matching_loss_weighted(pred, refs, n_valid, 1.0)
+}
+
+/// [`matching_loss`] with each waypoint's squared lateral (y, ego frame) error counted
+/// `lateral_weight` times; the assignment stays on plain ℓ₂ in metres. In metres² the
+/// longitudinal error of a 3 s plan (1–2 m, speed is uncertain) outweighs a lateral one
+/// (0.1–0.5 m, the lane is not) by 10–100×, so the plain loss barely asks for the lateral
+/// precision a 2.2 m lane leaves room for (issue #12).
+pub fn matching_loss_weighted(
+    pred: &Tensor,
+    refs: &Tensor,
+    n_valid: &[usize],
+    lateral_weight: f32,
+) -> Result<ImitationLoss> {
+    if !(lateral_weight.is_finite() && lateral_weight > 0.0) {
+        return Err(Error::Shape(format!(
+            "matching: lateral weight {lateral_weight} is not a positive number"
+        )));
+    }
     let (b, m, t, _) = dims4(pred)?;
     let (rb, k, rt, _) = dims4(refs)?;
     if rb != b || rt != t || n_valid.len() != b {
@@ -78,7 +97,16 @@ pub fn matching_loss(pred: &Tensor, refs: &Tensor, n_valid: &[usize]) -> Result<
         .index_select(&idx, 0)?
         .detach();
     let diff = pred.reshape((b * m, stride))?.sub(&target)?;
-    let loss = diff.sqr()?.sum(D::Minus1)?.mean_all()?;
+    let sq = diff.sqr()?;
+    let sq = if lateral_weight == 1.0 {
+        sq
+    } else {
+        let w: Vec<f32> = (0..stride)
+            .map(|i| if i % 2 == 1 { lateral_weight } else { 1.0 })
+            .collect();
+        sq.broadcast_mul(&Tensor::from_vec(w, stride, pred.device())?)?
+    };
+    let loss = sq.sum(D::Minus1)?.mean_all()?;
     Ok(ImitationLoss { loss, targets })
 }
 
@@ -179,6 +207,40 @@ mod tests {
         assert!((l - 0.04).abs() < 1e-5, "{l}");
         let grads = out.loss.backward().unwrap();
         assert!(grads.get(pred.as_tensor()).is_some());
+    }
+
+    #[test]
+    fn lateral_weight_scales_only_the_lateral_error() {
+        let dev = Device::Cpu;
+        // One mode 0.5 m to the side of its reference and 2 m short of it at both waypoints.
+        let refs = Tensor::from_vec(traj(0.0, 2), (1, 1, 2, 2), &dev).unwrap();
+        let pred: Vec<f32> = traj(0.5, 2)
+            .chunks(2)
+            .flat_map(|p| [p[0] - 2.0, p[1]])
+            .collect();
+        let pred = Tensor::from_vec(pred, (1, 1, 2, 2), &dev).unwrap();
+        let at = |w: f32| {
+            matching_loss_weighted(&pred, &refs, &[1], w)
+                .unwrap()
+                .loss
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        // Per waypoint 2² along + 0.5² across: 2·(4 + 0.25) = 8.5 at w = 1.
+        let plain = matching_loss(&pred, &refs, &[1]).unwrap().loss;
+        assert!((plain.to_scalar::<f32>().unwrap() - 8.5).abs() < 1e-5);
+        assert!((at(1.0) - 8.5).abs() < 1e-5);
+        assert!(
+            (at(4.0) - 2.0 * (4.0 + 4.0 * 0.25)).abs() < 1e-5,
+            "{}",
+            at(4.0)
+        );
+        for bad in [0.0, -1.0, f32::NAN, f32::INFINITY] {
+            assert!(
+                matching_loss_weighted(&pred, &refs, &[1], bad).is_err(),
+                "{bad}"
+            );
+        }
     }
 
     #[test]

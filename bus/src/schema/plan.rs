@@ -72,6 +72,14 @@ pub const SAMPLER: TensorDef = TensorDef::new(
      the learner refuses a rollout whose sampler differs from its own",
 );
 
+pub const ANCHOR_NOISE: TensorDef = TensorDef::new(
+    "plan_anchor_noise",
+    DType::I32,
+    &[Dim::Fixed(1)],
+    "1 when the rollout started from the anchors noised to the truncation step, 0 when from \
+     the anchors themselves; absent from plans recorded before it existed, all of them noised",
+);
+
 /// Columns of `selection`.
 pub const SELECTION_COLUMNS: usize = 5;
 /// Columns of `plan_sampler` (encoded by `diver_padg::sampler_info`).
@@ -79,7 +87,17 @@ pub const SAMPLER_COLUMNS: usize = 5;
 
 /// Every tensor, in the order writers lay them out.
 pub const TENSORS: &[TensorDef] = &[
-    MODES, SCORES, CHOSEN, TRAJECTORY, SELECTION, CHAIN, LOG_PROBS, TIMESTEPS, PLAN_INFO, SAMPLER,
+    MODES,
+    SCORES,
+    CHOSEN,
+    TRAJECTORY,
+    SELECTION,
+    CHAIN,
+    LOG_PROBS,
+    TIMESTEPS,
+    PLAN_INFO,
+    SAMPLER,
+    ANCHOR_NOISE,
 ];
 
 pub const SCHEMA: TopicSchema = TopicSchema {
@@ -145,6 +163,25 @@ pub fn plan_info(
     v
 }
 
+/// Whether a plan's rollout started from noised anchors; `None` for a plan recorded before the
+/// tensor existed (its planner always noised them). Not in `plan_sampler`: no step's density
+/// depends on the starting state, so the learner has nothing to refuse on it; `diver replay
+/// --verify planner` needs it to re-plan a recorded deterministic planner as it ran.
+pub fn anchor_noise(v: &FrameView<'_>) -> Result<Option<bool>> {
+    if !v.has(ANCHOR_NOISE.name) {
+        return Ok(None);
+    }
+    let t = ANCHOR_NOISE.check::<i32>(v, &super::AnySize)?;
+    match t.data {
+        [0] => Ok(Some(false)),
+        [1] => Ok(Some(true)),
+        other => Err(BusError::InvalidFrame(format!(
+            "{} is {other:?}, not 0 or 1",
+            ANCHOR_NOISE.name
+        ))),
+    }
+}
+
 /// Checks what the learner relies on (modes, chain, log-probs and timesteps agree on M, T and
 /// S ≥ 1) and returns the sizes.
 pub fn check(v: &FrameView<'_>) -> Result<PlanSizes> {
@@ -164,4 +201,37 @@ pub fn check(v: &FrameView<'_>) -> Result<PlanSizes> {
     LOG_PROBS.check::<f32>(v, &sizes)?;
     TIMESTEPS.check::<i32>(v, &sizes)?;
     Ok(sizes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frame::{FrameLayout, OwnedFrame, TensorsMut};
+
+    fn frame(with_flag: bool, value: i32) -> OwnedFrame {
+        let sizes = PlanSizes {
+            modes: 2,
+            waypoints: 3,
+            steps: 1,
+        };
+        let mut specs = layout(&sizes).unwrap();
+        if !with_flag {
+            specs.retain(|s| s.name != ANCHOR_NOISE.name);
+        }
+        let mut f = OwnedFrame::with_layout(&FrameLayout::new(&specs).unwrap());
+        if with_flag {
+            f.i32_mut(ANCHOR_NOISE.name).unwrap()[0] = value;
+        }
+        f
+    }
+
+    #[test]
+    fn anchor_noise_reads_old_plans_as_unknown_and_refuses_other_values() {
+        let read = |f: &OwnedFrame| anchor_noise(&f.view(false).unwrap());
+        assert_eq!(read(&frame(false, 0)).unwrap(), None);
+        assert_eq!(read(&frame(true, 0)).unwrap(), Some(false));
+        assert_eq!(read(&frame(true, 1)).unwrap(), Some(true));
+        let err = read(&frame(true, 2)).unwrap_err().to_string();
+        assert!(err.contains("plan_anchor_noise"), "{err}");
+    }
 }
