@@ -199,6 +199,16 @@ impl SamplerConfig {
         self.eta > 0.0
     }
 
+    /// The deterministic planner's sampler with these truncation and step settings: η = 0 and
+    /// no anchor noise (`diver planner`'s default without `--stochastic`).
+    pub fn deterministic(&self) -> Self {
+        Self {
+            eta: 0.0,
+            anchor_noise: false,
+            ..*self
+        }
+    }
+
     /// Whether denoising step `i` of `steps` draws noise (is an action of the policy).
     pub fn draws_at(&self, i: usize, steps: usize) -> bool {
         self.stochastic() && !(self.final_mean && i + 1 == steps)

@@ -28,6 +28,20 @@ fn planner(seed: u64, eta: f64) -> Planner {
     Planner::new(cfg, anchors, None).unwrap()
 }
 
+/// `diver planner`'s flags, as the binary parses them.
+#[derive(clap::Parser)]
+struct Cli {
+    #[command(flatten)]
+    args: diver_planner::PlannerArgs,
+}
+
+/// The planner `diver planner FLAGS…` builds.
+fn from_flags(flags: &[&str]) -> Planner {
+    use clap::Parser;
+    let cli = Cli::try_parse_from(std::iter::once("planner").chain(flags.iter().copied())).unwrap();
+    diver_planner::planner_from_args(&cli.args).unwrap()
+}
+
 fn scene(seed: u64) -> diver_padg::SceneInputs {
     synthetic_scene(&PadgConfig::default(), &SyntheticSizes::default(), seed)
 }
@@ -170,12 +184,6 @@ fn forward_only_publishes_modes_that_never_reverse_and_keeps_the_chain() {
     );
     // `diver planner` projects by default, a `--stochastic` one (GRPO's rollouts) does not;
     // `--reversing` overrides either.
-    use clap::Parser;
-    #[derive(clap::Parser)]
-    struct Cli {
-        #[command(flatten)]
-        args: diver_planner::PlannerArgs,
-    }
     for (argv, projects) in [
         (&["planner"][..], true),
         (&["planner", "--stochastic"][..], false),
@@ -185,8 +193,7 @@ fn forward_only_publishes_modes_that_never_reverse_and_keeps_the_chain() {
         ),
         (&["planner", "--reversing", "allow"][..], false),
     ] {
-        let args = Cli::try_parse_from(argv).unwrap().args;
-        let p = diver_planner::planner_from_args(&args).unwrap();
+        let p = from_flags(&argv[1..]);
         assert_eq!(p.config().forward_only, projects, "{argv:?}");
     }
 }
@@ -196,17 +203,7 @@ fn forward_only_publishes_modes_that_never_reverse_and_keeps_the_chain() {
 /// `--anchor-noise on`, noises them as DiffusionDrive does.
 #[test]
 fn the_deterministic_planner_plans_without_anchor_noise_by_default() {
-    use clap::Parser;
-    #[derive(Parser)]
-    struct Cli {
-        #[command(flatten)]
-        planner: diver_planner::PlannerArgs,
-    }
-    let build = |args: &[&str]| {
-        let cli =
-            Cli::try_parse_from(std::iter::once("planner").chain(args.iter().copied())).unwrap();
-        diver_planner::planner_from_args(&cli.planner).unwrap()
-    };
+    let build = from_flags;
     let noise = |p: &Planner| p.config().sampler.anchor_noise;
     let quiet = build(&[]);
     assert!(!noise(&quiet));
@@ -224,5 +221,6 @@ fn the_deterministic_planner_plans_without_anchor_noise_by_default() {
     let c = noisy.plan(&s, noisy.frame_seed(1)).unwrap();
     let d = noisy.plan(&s, noisy.frame_seed(2)).unwrap();
     assert_ne!(c.modes, d.modes, "anchor noise did not reach the plan");
+    use clap::Parser;
     assert!(Cli::try_parse_from(["planner", "--anchor-noise", "sometimes"]).is_err());
 }

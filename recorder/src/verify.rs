@@ -187,12 +187,8 @@ pub fn verify(path: &Path, oracle: &mut impl PlanOracle) -> Result<VerifyReport>
     Ok(report)
 }
 
-/// Plan tensors that recordings made before them lack; their readers say what absence means
-/// (`schema::plan::anchor_noise`: noised anchors, the only rollout there was).
-const ADDED_LATER: &[&str] = &[schema::plan::ANCHOR_NOISE.name];
-
 /// Compares two plan frames tensor by tensor, bit for bit; `None` when identical. A tensor of
-/// [`ADDED_LATER`] that only the fresh plan has is no difference.
+/// `schema::plan::ADDED_LATER` that only the fresh plan has is no difference.
 pub fn compare(recorded: &OwnedFrame, fresh: &OwnedFrame) -> Option<String> {
     if recorded.header().weights_version != fresh.header().weights_version {
         return Some(format!(
@@ -228,7 +224,7 @@ pub fn compare(recorded: &OwnedFrame, fresh: &OwnedFrame) -> Option<String> {
     // plan itself (the recorded value it stands for is the one from before it existed).
     if let Some(extra) = b
         .tensors()
-        .find(|t| !a.has(t.name) && !ADDED_LATER.contains(&t.name))
+        .find(|t| !a.has(t.name) && !schema::plan::ADDED_LATER.contains(&t.name))
     {
         return Some(format!("fresh plan has an extra tensor '{}'", extra.name));
     }

@@ -929,11 +929,7 @@ impl Learner {
         ctx: &SceneContext,
         scenes: &[ImitationScene],
     ) -> Result<Tensor> {
-        let sampler = SamplerConfig {
-            eta: 0.0,
-            anchor_noise: false,
-            ..self.cfg.sampler
-        };
+        let sampler = self.cfg.sampler.deterministic();
         let r = self.model.sample(ctx, &sampler, &mut self.rng)?;
         let t = self.model_cfg.horizon;
         let gt: Vec<f32> = scenes.iter().flat_map(|(s, _)| s.gt.data.clone()).collect();
@@ -945,11 +941,7 @@ impl Learner {
     /// [`InferenceMetrics`] of `scenes` (in chunks of 16), from a fixed seed so that two
     /// calls on the same weights agree.
     pub fn inference_metrics(&self, scenes: &[ImitationScene]) -> Result<InferenceMetrics> {
-        let sampler = SamplerConfig {
-            eta: 0.0,
-            anchor_noise: false,
-            ..self.cfg.sampler
-        };
+        let sampler = self.cfg.sampler.deterministic();
         let mut rng = ChaCha8Rng::seed_from_u64(0x7661_6c69_6461_7465);
         let (m, t) = (self.model_cfg.modes, self.model_cfg.horizon);
         let mut out = InferenceMetrics::default();

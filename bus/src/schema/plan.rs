@@ -80,6 +80,10 @@ pub const ANCHOR_NOISE: TensorDef = TensorDef::new(
      the anchors themselves; absent from plans recorded before it existed, all of them noised",
 );
 
+/// Tensors of [`TENSORS`] that plans recorded before them lack; each one's reader says what
+/// its absence means ([`anchor_noise`]: noised anchors, the only rollout there was).
+pub const ADDED_LATER: &[&str] = &[ANCHOR_NOISE.name];
+
 /// Columns of `selection`.
 pub const SELECTION_COLUMNS: usize = 5;
 /// Columns of `plan_sampler` (encoded by `diver_padg::sampler_info`).
