@@ -5,10 +5,11 @@
 //! weights version that produced the recorded plan and replans with the recorded seed.
 
 use anyhow::{Context, Result, bail};
-use clap::Parser;
+use clap::parser::ValueSource;
+use clap::{CommandFactory, FromArgMatches, Parser};
 use diver_bus::{FrameLayout, OwnedFrame};
 use diver_planner::process::{plan_layout, stamp_plan_header, write_plan};
-use diver_planner::{AnchorNoise, PlannerArgs, planner_from_args};
+use diver_planner::{AgentPrediction, AnchorNoise, PlannerArgs, planner_from_args};
 use diver_recorder::{RecordedScene, ReplayArgs};
 
 #[derive(Parser)]
@@ -17,8 +18,9 @@ struct PlannerCli {
     args: PlannerArgs,
 }
 
-/// The planner flags of the recorded launch file, or the defaults.
-fn recorded_planner_args(scene: &RecordedScene<'_>) -> Result<PlannerArgs> {
+/// The planner flags of the recorded launch file, or the defaults, and whether they name
+/// `--agent-prediction` (its default changed; a plan recorded before it says so itself).
+fn recorded_planner_args(scene: &RecordedScene<'_>) -> Result<(PlannerArgs, bool)> {
     let argv: Vec<String> = match scene
         .metadata
         .get("diver.launch")
@@ -39,9 +41,13 @@ fn recorded_planner_args(scene: &RecordedScene<'_>) -> Result<PlannerArgs> {
         }
         None => Vec::new(),
     };
-    let cli = PlannerCli::try_parse_from(std::iter::once("planner".to_string()).chain(argv))
+    let matches = PlannerCli::command()
+        .try_get_matches_from(std::iter::once("planner".to_string()).chain(argv))
         .context("planner flags of the recorded launch file")?;
-    Ok(cli.args)
+    let named = matches.value_source("agent_prediction") == Some(ValueSource::CommandLine);
+    let cli = PlannerCli::from_arg_matches(&matches)
+        .context("planner flags of the recorded launch file")?;
+    Ok((cli.args, named))
 }
 
 fn plan_frame(
@@ -68,7 +74,7 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
             .as_ref()
             .is_some_and(|(_, p)| scene.weights_version < p.weights_version());
         if planner.is_none() || stale {
-            let mut pa = recorded_planner_args(scene)?;
+            let (mut pa, prediction_named) = recorded_planner_args(scene)?;
             pa.stochastic = scene.plan_info[diver_bus::schema::plan::info::STOCHASTIC] != 0;
             // As the recorded plan says; a plan from before the flag was always noised.
             pa.anchor_noise = if scene.anchor_noise.unwrap_or(true) {
@@ -76,6 +82,24 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
             } else {
                 AnchorNoise::Off
             };
+            // As the recorded plan checked; a plan from before it was recorded checked at the
+            // waypoints and predicted constant velocity unless its flags said otherwise.
+            match scene.selection_check {
+                Some(c) => {
+                    pa.collision_check_dt = c.collision_check_dt;
+                    pa.agent_prediction = if c.predict_braking {
+                        AgentPrediction::Braking
+                    } else {
+                        AgentPrediction::ConstantVelocity
+                    };
+                }
+                None => {
+                    pa.collision_check_dt = 0.0;
+                    if !prediction_named {
+                        pa.agent_prediction = AgentPrediction::ConstantVelocity;
+                    }
+                }
+            }
             // A relative --checkpoint was relative to the launch's working directory; when it
             // is not here, the recorded weights version replaces it anyway.
             if let Some(ck) = pa.checkpoint.as_ref()

@@ -158,7 +158,11 @@ fn without_anchor_noise_the_rollout_starts_at_the_anchors() {
         anchor_noise: false,
         ..noisy
     };
-    assert_eq!(noisy.deterministic(), quiet, "the deterministic planner's sampler");
+    assert_eq!(
+        noisy.deterministic(),
+        quiet,
+        "the deterministic planner's sampler"
+    );
     let (p, q, r) = (run(&drawn, 5), run(&drawn, 6), run(&noisy, 5));
     assert_ne!(
         to_vec(&r.chain.get(0).unwrap()),

@@ -76,11 +76,17 @@ pub struct PlannerArgs {
     #[arg(long, default_value = "8")]
     pub brake_fallback: String,
     /// How selection predicts the agents over the horizon: at constant velocity, or braking as
-    /// their `agent_hist` shows (see `SelectionLimits::predict_braking`). Constant velocity
-    /// stays the default: on `val` braking helped the shipped IL (0.601 → 0.619) but not the
-    /// shipped DIVER (0.681 → 0.676), issue #12.
-    #[arg(long, value_enum, default_value_t = AgentPrediction::ConstantVelocity)]
+    /// their `agent_hist` shows (see `SelectionLimits::predict_braking`). Braking is the
+    /// default since the world's controller follows braking plans (issue #12): on `val` it
+    /// raised the shipped IL 0.657 → 0.670 and DIVER 0.822 → 0.843 (before that fix it helped
+    /// the IL, 0.601 → 0.619, but not DIVER, 0.681 → 0.676).
+    #[arg(long, value_enum, default_value_t = AgentPrediction::Braking)]
     pub agent_prediction: AgentPrediction,
+    /// Largest time step (s) of selection's collision check between waypoints (see
+    /// `SelectionScene::collision`); 0 checks at the waypoints only, as before issue #12's
+    /// finding that a mode could jump over a stopped car between two waypoints.
+    #[arg(long, default_value_t = SelectionLimits::default().collision_check_dt)]
+    pub collision_check_dt: f32,
     /// Whether decoded modes are projected so that they never step backwards (the worlds'
     /// bicycle cannot reverse; see `forward_only`): a waypoint behind the direction of travel
     /// becomes the last one kept; the chain and its log-probs stay as sampled. `auto` (the
@@ -257,9 +263,16 @@ pub fn planner_from_args(args: &PlannerArgs) -> anyhow::Result<Planner> {
              finite and ≥ 0, got {w:?}"
         );
     }
+    if !args.collision_check_dt.is_finite() || args.collision_check_dt < 0.0 {
+        anyhow::bail!(
+            "--collision-check-dt must be finite and ≥ 0 s, got {}",
+            args.collision_check_dt
+        );
+    }
     let limits = SelectionLimits {
         brake_decels: brake_decels(&args.brake_fallback)?,
         predict_braking: args.agent_prediction == AgentPrediction::Braking,
+        collision_check_dt: args.collision_check_dt,
         ..SelectionLimits::default()
     };
     let cfg = PlannerConfig {

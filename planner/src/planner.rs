@@ -67,6 +67,9 @@ pub struct PlanOutput {
     pub weights_version: u64,
     /// The sampler the chain was drawn with (published so the learner can refuse a mismatch).
     pub sampler: SamplerConfig,
+    /// The geometric checks selection ran with (their collision-check part is published, so
+    /// a replay re-plans a recording with the checks it ran with).
+    pub limits: SelectionLimits,
 }
 
 impl PlanOutput {
@@ -296,6 +299,7 @@ impl Planner {
                 stochastic: sampler.stochastic(),
                 weights_version: self.weights_version,
                 sampler: *sampler,
+                limits: self.cfg.limits,
             });
         }
         Ok(out)

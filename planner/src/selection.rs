@@ -49,9 +49,13 @@ pub struct SelectionLimits {
     pub brake_decels: [f32; 2],
     /// Predict each agent's along-track motion with the deceleration its `agent_hist` shows
     /// (down to a stop), not only at constant velocity: a lead that brakes hard is seen braking.
+    /// On by default (`diver planner --agent-prediction`, chosen on `val`, issue #12).
     pub predict_braking: bool,
     /// Seconds between `agent_hist` samples (perception's world step, 0.1 s).
     pub agent_hist_dt: f32,
+    /// Largest time step (s) of the collision check between waypoints (see
+    /// [`SelectionScene::collision`]); 0 checks at the waypoints only.
+    pub collision_check_dt: f32,
 }
 
 impl Default for SelectionLimits {
@@ -63,8 +67,9 @@ impl Default for SelectionLimits {
             max_lat_accel: 4.0,
             max_jerk: 8.0,
             brake_decels: [8.0, 0.0],
-            predict_braking: false,
+            predict_braking: true,
             agent_hist_dt: 0.1,
+            collision_check_dt: 0.1,
         }
     }
 }
@@ -181,30 +186,50 @@ impl SelectionScene {
             .collect()
     }
 
-    /// 1 if the ego box meets a predicted agent box at any waypoint, else 0.
+    /// 1 if the ego box meets a predicted agent box anywhere along the trajectory, else 0.
+    /// The boxes are checked at every waypoint and at points linearly between waypoints (and
+    /// between the origin and the first one), at most `limits.collision_check_dt` apart: at
+    /// 12 m/s waypoints 0.5 s apart are 6 m apart, further than an ego box and a stopped car's
+    /// box reach along the lane together, so a check at waypoints only let a mode jump
+    /// over a stopped car and selection drove into it (issue #12).
     pub fn collision(&self, traj: &[[f64; 2]], limits: &SelectionLimits) -> f32 {
         let headings = Self::headings(traj);
+        let check_dt = f64::from(limits.collision_check_dt);
+        let sub = if check_dt > 0.0 && check_dt.is_finite() {
+            ((self.dt / check_dt).ceil() as usize).clamp(1, 50)
+        } else {
+            1
+        };
+        let off = f64::from(limits.ego_box_offset);
+        let mut prev = [0.0, 0.0];
         for (k, (p, &yaw)) in traj.iter().zip(&headings).enumerate() {
-            let t = (k + 1) as f64 * self.dt;
-            let off = f64::from(limits.ego_box_offset);
-            let ego = OrientedBox::new(
-                P2::new(p[0] + off * yaw.cos(), p[1] + off * yaw.sin()),
-                yaw,
-                self.ego_length,
-                self.ego_width,
-            );
-            for (b, v, dv) in &self.agents {
-                let f = along_track_factor(*v, *dv, t, limits);
-                let moved = OrientedBox::new(
-                    P2::new(b.center.x + v[0] * f, b.center.y + v[1] * f),
-                    b.yaw,
-                    b.length,
-                    b.width,
+            for j in 1..=sub {
+                let f = j as f64 / sub as f64;
+                let q = [
+                    prev[0] + f * (p[0] - prev[0]),
+                    prev[1] + f * (p[1] - prev[1]),
+                ];
+                let t = (k as f64 + f) * self.dt;
+                let ego = OrientedBox::new(
+                    P2::new(q[0] + off * yaw.cos(), q[1] + off * yaw.sin()),
+                    yaw,
+                    self.ego_length,
+                    self.ego_width,
                 );
-                if ego.overlaps(&moved) {
-                    return 1.0;
+                for (b, v, dv) in &self.agents {
+                    let fa = along_track_factor(*v, *dv, t, limits);
+                    let moved = OrientedBox::new(
+                        P2::new(b.center.x + v[0] * fa, b.center.y + v[1] * fa),
+                        b.yaw,
+                        b.length,
+                        b.width,
+                    );
+                    if ego.overlaps(&moved) {
+                        return 1.0;
+                    }
                 }
             }
+            prev = *p;
         }
         0.0
     }

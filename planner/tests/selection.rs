@@ -251,15 +251,45 @@ fn braking_prediction_sees_a_lead_that_brakes() {
     }
     let geometry = SelectionScene::new(&scene, 0.5);
     let mode: Vec<[f64; 2]> = (1..=6).map(|k| [4.0 * k as f64, 0.0]).collect();
-    let cv = SelectionLimits::default();
-    assert!(!cv.predict_braking, "constant velocity is the default");
-    assert_eq!(geometry.collision(&mode, &cv), 0.0);
-    let braking = SelectionLimits {
-        predict_braking: true,
-        ..cv
+    let braking = SelectionLimits::default();
+    assert!(braking.predict_braking, "braking prediction is the default");
+    let cv = SelectionLimits {
+        predict_braking: false,
+        ..braking
     };
+    assert_eq!(geometry.collision(&mode, &cv), 0.0);
     assert_eq!(geometry.collision(&mode, &braking), 1.0);
     // Creeping at 1 m/s stays clear of the stopped lead either way.
     let creep: Vec<[f64; 2]> = (1..=6).map(|k| [0.5 * k as f64, 0.0]).collect();
     assert_eq!(geometry.collision(&creep, &braking), 0.0);
+}
+
+/// A fast mode whose waypoints fall either side of a stopped car (10 m apart at 20 m/s, more
+/// than the two boxes' lengths) is a collision: the check runs between the waypoints too.
+#[test]
+fn a_mode_cannot_jump_over_a_stopped_car_between_waypoints() {
+    let cfg = PadgConfig::default();
+    let mut scene = synthetic_scene(&cfg, &SyntheticSizes::default(), 3);
+    scene.agents.data.fill(0.0);
+    scene.agent_hist.data.fill(0.0);
+    scene.ego[3] = 20.0;
+    scene.ego[6] = 4.6;
+    scene.ego[7] = 1.9;
+    // a stopped car centred 15.5 m ahead: the ego boxes at the waypoints (centres 10.5 m and
+    // 20.5 m with the 0.5 m offset) are 5 m from it, further than 2.3 m + 2.25 m
+    scene.agents.data[..10].copy_from_slice(&[15.5, 0.0, 0.0, 0.0, 0.0, 4.5, 1.9, 1.0, 1.0, 7.0]);
+    let geometry = SelectionScene::new(&scene, 0.5);
+    let mode: Vec<[f64; 2]> = (1..=6).map(|k| [10.0 * k as f64, 0.0]).collect();
+    let waypoints_only = SelectionLimits {
+        collision_check_dt: 0.0,
+        ..SelectionLimits::default()
+    };
+    assert_eq!(geometry.collision(&mode, &waypoints_only), 0.0);
+    assert_eq!(geometry.collision(&mode, &SelectionLimits::default()), 1.0);
+    // beside the car, a lane over, it stays free at any step
+    let beside: Vec<[f64; 2]> = mode.iter().map(|p| [p[0], 3.5]).collect();
+    assert_eq!(
+        geometry.collision(&beside, &SelectionLimits::default()),
+        0.0
+    );
 }

@@ -26,6 +26,9 @@ pub struct RecordedScene<'a> {
     /// Whether the recorded plan started from noised anchors (`plan_anchor_noise`); `None` for
     /// a plan recorded before the tensor existed, whose planner always noised them.
     pub anchor_noise: Option<bool>,
+    /// How the recorded plan's selection checked for collisions (`plan_selection_check`);
+    /// `None` for a plan recorded before the tensor existed (checked at the waypoints only).
+    pub selection_check: Option<schema::plan::SelectionCheck>,
     /// Every metadata record of the session (launch file, seeds, model config, ...).
     pub metadata: &'a BTreeMap<String, BTreeMap<String, String>>,
 }
@@ -158,6 +161,13 @@ pub fn verify(path: &Path, oracle: &mut impl PlanOracle) -> Result<VerifyReport>
             weights: weights.get(&version).map(Vec::as_slice),
             plan_info,
             anchor_noise: schema::plan::anchor_noise(&rec_view).map_err(|source| {
+                RecorderError::BadFrame {
+                    topic: topics::PLAN.name.into(),
+                    log_time: f.log_time,
+                    source,
+                }
+            })?,
+            selection_check: schema::plan::selection_check(&rec_view).map_err(|source| {
                 RecorderError::BadFrame {
                     topic: topics::PLAN.name.into(),
                     log_time: f.log_time,

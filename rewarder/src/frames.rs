@@ -43,6 +43,8 @@ pub fn plan_frame(
         steps: p.timesteps.len().saturating_sub(1),
     };
     let mut specs = plan::layout(&sizes)?;
+    // No selection ran on these plans.
+    specs.retain(|s| s.name != plan::SELECTION_CHECK.name);
     if p.sampler.is_none() {
         specs.retain(|s| s.name != plan::SAMPLER.name && s.name != plan::ANCHOR_NOISE.name);
     }

@@ -80,9 +80,20 @@ pub const ANCHOR_NOISE: TensorDef = TensorDef::new(
      the anchors themselves; absent from plans recorded before it existed, all of them noised",
 );
 
+pub const SELECTION_CHECK: TensorDef = TensorDef::new(
+    "plan_selection_check",
+    DType::F32,
+    &[Dim::Fixed(2)],
+    "how selection checked the modes for collisions: the largest time step (s) between \
+     checked points (0 = at the waypoints only), and the agents' prediction (0 = constant \
+     velocity, 1 = braking as their history shows); absent from plans recorded before it \
+     existed, all of them checked at the waypoints",
+);
+
 /// Tensors of [`TENSORS`] that plans recorded before them lack; each one's reader says what
-/// its absence means ([`anchor_noise`]: noised anchors, the only rollout there was).
-pub const ADDED_LATER: &[&str] = &[ANCHOR_NOISE.name];
+/// its absence means ([`anchor_noise`]: noised anchors, the only rollout there was;
+/// [`selection_check`]: checked at the waypoints only).
+pub const ADDED_LATER: &[&str] = &[ANCHOR_NOISE.name, SELECTION_CHECK.name];
 
 /// Columns of `selection`.
 pub const SELECTION_COLUMNS: usize = 5;
@@ -102,6 +113,7 @@ pub const TENSORS: &[TensorDef] = &[
     PLAN_INFO,
     SAMPLER,
     ANCHOR_NOISE,
+    SELECTION_CHECK,
 ];
 
 pub const SCHEMA: TopicSchema = TopicSchema {
@@ -186,6 +198,47 @@ pub fn anchor_noise(v: &FrameView<'_>) -> Result<Option<bool>> {
     }
 }
 
+/// How a plan's selection checked its modes for collisions (`plan_selection_check`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SelectionCheck {
+    /// Largest time step (s) between checked points; 0 = at the waypoints only.
+    pub collision_check_dt: f32,
+    /// Agents predicted braking as their history shows, not at constant velocity.
+    pub predict_braking: bool,
+}
+
+impl SelectionCheck {
+    pub fn row(&self) -> [f32; 2] {
+        [
+            self.collision_check_dt,
+            f32::from(u8::from(self.predict_braking)),
+        ]
+    }
+}
+
+/// The recorded [`SelectionCheck`]; `None` for a plan recorded before the tensor existed (its
+/// selection checked at the waypoints only, and predicted the agents as its flags said).
+/// `diver replay --verify planner` needs it to re-plan a recording as it ran after a default
+/// changed.
+pub fn selection_check(v: &FrameView<'_>) -> Result<Option<SelectionCheck>> {
+    if !v.has(SELECTION_CHECK.name) {
+        return Ok(None);
+    }
+    let t = SELECTION_CHECK.check::<f32>(v, &super::AnySize)?;
+    match t.data {
+        [dt, p] if dt.is_finite() && *dt >= 0.0 && (*p == 0.0 || *p == 1.0) => {
+            Ok(Some(SelectionCheck {
+                collision_check_dt: *dt,
+                predict_braking: *p == 1.0,
+            }))
+        }
+        other => Err(BusError::InvalidFrame(format!(
+            "{} is {other:?}, not (a step ≥ 0 s, 0 or 1)",
+            SELECTION_CHECK.name
+        ))),
+    }
+}
+
 /// Checks what the learner relies on (modes, chain, log-probs and timesteps agree on M, T and
 /// S ≥ 1) and returns the sizes.
 pub fn check(v: &FrameView<'_>) -> Result<PlanSizes> {
@@ -227,6 +280,41 @@ mod tests {
             f.i32_mut(ANCHOR_NOISE.name).unwrap()[0] = value;
         }
         f
+    }
+
+    #[test]
+    fn selection_check_reads_old_plans_as_unknown_and_refuses_bad_values() {
+        let with = |row: Option<[f32; 2]>| {
+            let mut f = frame(true, 1);
+            match row {
+                Some(r) => f.f32_mut(SELECTION_CHECK.name).unwrap().copy_from_slice(&r),
+                None => {
+                    let sizes = PlanSizes {
+                        modes: 2,
+                        waypoints: 3,
+                        steps: 1,
+                    };
+                    let mut specs = layout(&sizes).unwrap();
+                    specs.retain(|s| s.name != SELECTION_CHECK.name);
+                    f = OwnedFrame::with_layout(&FrameLayout::new(&specs).unwrap());
+                }
+            }
+            selection_check(&f.view(false).unwrap())
+        };
+        assert_eq!(with(None).unwrap(), None);
+        let c = SelectionCheck {
+            collision_check_dt: 0.1,
+            predict_braking: true,
+        };
+        assert_eq!(with(Some(c.row())).unwrap(), Some(c));
+        assert_eq!(
+            with(Some([0.0, 0.0])).unwrap().map(|c| c.predict_braking),
+            Some(false)
+        );
+        for bad in [[0.1, 0.5], [-1.0, 0.0], [f32::NAN, 1.0]] {
+            let err = with(Some(bad)).unwrap_err().to_string();
+            assert!(err.contains("plan_selection_check"), "{bad:?}: {err}");
+        }
     }
 
     #[test]

@@ -1,5 +1,6 @@
-//! Tracks a timed reference trajectory: pure pursuit for steering, a PI speed loop with a
-//! position feed-forward for acceleration.
+//! Tracks a timed reference trajectory: pure pursuit for steering; for acceleration the
+//! reference's own acceleration (feed-forward) plus a PI loop on its speed and a gain on the
+//! along-track position error.
 
 use diver_geom::{P2, Polyline};
 
@@ -158,13 +159,19 @@ impl Controller {
             };
         };
         let here = path.project(x.pose.position());
-        // Speed: PI on the reference speed plus the along-track position error.
+        // Speed: the reference's acceleration, plus PI on its speed and the along-track
+        // position error. Without the feed-forward the loop alone answered a plan braking at
+        // 8 m/s² from 15 m/s with ~2.5 m/s² (the plan is replaced every 0.5 s, always asking
+        // for 2 m/s less than now in its first segment), so the car stopped in 45 m instead of
+        // 14 m and a planner that braked in time still ran into a stopped car (issue #12).
         let v_ref = r.v_at(t);
         let s_err = r.s_at(t) - here.s;
         let e = v_ref - x.speed;
         self.integral = (self.integral + e * dt).clamp(-3.0, 3.0);
-        let mut accel =
-            self.params.kp * e + self.params.ki * self.integral + self.params.ks * s_err;
+        let mut accel = r.a_at(t)
+            + self.params.kp * e
+            + self.params.ki * self.integral
+            + self.params.ks * s_err;
         if v_ref < 0.05 && s_err < 0.5 {
             accel = accel.min(-1.0);
         }
@@ -238,6 +245,43 @@ mod tests {
             ],
         );
         assert!((b.v_at(0.25) - 8.0).abs() < 1e-12 && (b.a_at(0.3) + 12.0).abs() < 1e-12);
+    }
+
+    /// A braking plan replaced every 0.5 s from the current speed, as the world replans: the
+    /// car stops within 10 % of the distance the plan asks for.
+    #[test]
+    fn follows_a_braking_plan_to_a_stop() {
+        let vp = BicycleParams::default();
+        let (dt, plan_dt, decel) = (0.1, 0.5, 8.0);
+        let mut c = Controller::default();
+        let mut x = VehicleState {
+            speed: 15.0,
+            ..Default::default()
+        };
+        let mut t = 0.0;
+        while x.speed > 1e-3 && t < 20.0 {
+            let (x0, v0) = (x.pose.x, x.speed);
+            let stop = v0 / decel;
+            let pts = (0..=6)
+                .map(|k| {
+                    let tk = (k as f64 * plan_dt).min(stop);
+                    P2::new(x0 + v0 * tk - 0.5 * decel * tk * tk, 0.0)
+                })
+                .collect();
+            let r = Reference::new(t, plan_dt, pts);
+            for _ in 0..5 {
+                let u = c.control(&x, &r, t, &vp, dt);
+                x.step(u, &vp, dt);
+                t += dt;
+            }
+        }
+        let ideal = 15.0 * 15.0 / (2.0 * decel);
+        assert!(x.speed <= 1e-3, "still at {} m/s after {t} s", x.speed);
+        assert!(
+            x.pose.x < 1.1 * ideal,
+            "stopped after {} m, the plan asks for {ideal} m",
+            x.pose.x
+        );
     }
 
     #[test]
