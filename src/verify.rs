@@ -87,6 +87,7 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
             match scene.selection_check {
                 Some(c) => {
                     pa.collision_check_dt = c.collision_check_dt;
+                    pa.collision_margin = c.collision_margin;
                     pa.agent_prediction = if c.predict_braking {
                         AgentPrediction::Braking
                     } else {
@@ -95,6 +96,7 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
                 }
                 None => {
                     pa.collision_check_dt = 0.0;
+                    pa.collision_margin = 0.0;
                     if !prediction_named {
                         pa.agent_prediction = AgentPrediction::ConstantVelocity;
                     }

@@ -87,6 +87,10 @@ pub struct PlannerArgs {
     /// finding that a mode could jump over a stopped car between two waypoints.
     #[arg(long, default_value_t = SelectionLimits::default().collision_check_dt)]
     pub collision_check_dt: f32,
+    /// Clearance (m) selection's collision check keeps from every agent (see
+    /// `SelectionLimits::collision_margin`).
+    #[arg(long, default_value_t = SelectionLimits::default().collision_margin)]
+    pub collision_margin: f32,
     /// Whether decoded modes are projected so that they never step backwards (the worlds'
     /// bicycle cannot reverse; see `forward_only`): a waypoint behind the direction of travel
     /// becomes the last one kept; the chain and its log-probs stay as sampled. `auto` (the
@@ -269,10 +273,17 @@ pub fn planner_from_args(args: &PlannerArgs) -> anyhow::Result<Planner> {
             args.collision_check_dt
         );
     }
+    if !args.collision_margin.is_finite() || args.collision_margin < 0.0 {
+        anyhow::bail!(
+            "--collision-margin must be finite and ≥ 0 m, got {}",
+            args.collision_margin
+        );
+    }
     let limits = SelectionLimits {
         brake_decels: brake_decels(&args.brake_fallback)?,
         predict_braking: args.agent_prediction == AgentPrediction::Braking,
         collision_check_dt: args.collision_check_dt,
+        collision_margin: args.collision_margin,
         ..SelectionLimits::default()
     };
     let cfg = PlannerConfig {

@@ -61,6 +61,7 @@ pub fn write_plan(
         &plan::SelectionCheck {
             collision_check_dt: plan.limits.collision_check_dt,
             predict_braking: plan.limits.predict_braking,
+            collision_margin: plan.limits.collision_margin,
         }
         .row(),
     );

@@ -56,6 +56,9 @@ pub struct SelectionLimits {
     /// Largest time step (s) of the collision check between waypoints (see
     /// [`SelectionScene::collision`]); 0 checks at the waypoints only.
     pub collision_check_dt: f32,
+    /// Clearance (m) the check keeps from every agent: each predicted agent box grows by this
+    /// much on every side (0 = touching boxes only).
+    pub collision_margin: f32,
 }
 
 impl Default for SelectionLimits {
@@ -70,6 +73,7 @@ impl Default for SelectionLimits {
             predict_braking: true,
             agent_hist_dt: 0.1,
             collision_check_dt: 0.1,
+            collision_margin: 0.0,
         }
     }
 }
@@ -201,6 +205,7 @@ impl SelectionScene {
             1
         };
         let off = f64::from(limits.ego_box_offset);
+        let grow = 2.0 * f64::from(limits.collision_margin).max(0.0);
         let mut prev = [0.0, 0.0];
         for (k, (p, &yaw)) in traj.iter().zip(&headings).enumerate() {
             for j in 1..=sub {
@@ -221,8 +226,8 @@ impl SelectionScene {
                     let moved = OrientedBox::new(
                         P2::new(b.center.x + v[0] * fa, b.center.y + v[1] * fa),
                         b.yaw,
-                        b.length,
-                        b.width,
+                        b.length + grow,
+                        b.width + grow,
                     );
                     if ego.overlaps(&moved) {
                         return 1.0;

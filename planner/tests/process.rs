@@ -102,6 +102,7 @@ fn bad_weights_are_rejected_while_planning_continues() {
             brake_fallback: "8".into(),
             agent_prediction: diver_planner::AgentPrediction::Braking,
             collision_check_dt: diver_planner::SelectionLimits::default().collision_check_dt,
+            collision_margin: diver_planner::SelectionLimits::default().collision_margin,
             reversing: diver_planner::Reversing::Auto,
             anchor_noise: diver_planner::AnchorNoise::Auto,
             max_frames: Some(3),

@@ -293,3 +293,30 @@ fn a_mode_cannot_jump_over_a_stopped_car_between_waypoints() {
         0.0
     );
 }
+
+/// A mode that passes a stopped car 0.3 m from its side is free without clearance and a
+/// collision with `collision_margin` 0.5 m; one a lane over is free either way.
+#[test]
+fn the_collision_margin_keeps_clear_of_a_car_alongside() {
+    let cfg = PadgConfig::default();
+    let mut scene = synthetic_scene(&cfg, &SyntheticSizes::default(), 4);
+    scene.agents.data.fill(0.0);
+    scene.agent_hist.data.fill(0.0);
+    scene.ego[3] = 4.0;
+    scene.ego[6] = 4.6;
+    scene.ego[7] = 1.9;
+    scene.agents.data[..10].copy_from_slice(&[10.0, 0.0, 0.0, 0.0, 0.0, 4.5, 1.9, 1.0, 1.0, 7.0]);
+    let geometry = SelectionScene::new(&scene, 0.5);
+    // beside it: widths 1.9 + 1.9 → centres 1.9 m apart touch; 2.2 m leaves 0.3 m
+    let passing: Vec<[f64; 2]> = (1..=6).map(|k| [4.0 * k as f64, 2.2]).collect();
+    let none = SelectionLimits::default();
+    assert_eq!(none.collision_margin, 0.0, "no clearance by default");
+    assert_eq!(geometry.collision(&passing, &none), 0.0);
+    let margin = SelectionLimits {
+        collision_margin: 0.5,
+        ..none
+    };
+    assert_eq!(geometry.collision(&passing, &margin), 1.0);
+    let lane_over: Vec<[f64; 2]> = passing.iter().map(|p| [p[0], 3.5]).collect();
+    assert_eq!(geometry.collision(&lane_over, &margin), 0.0);
+}

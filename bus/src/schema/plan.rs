@@ -83,11 +83,12 @@ pub const ANCHOR_NOISE: TensorDef = TensorDef::new(
 pub const SELECTION_CHECK: TensorDef = TensorDef::new(
     "plan_selection_check",
     DType::F32,
-    &[Dim::Fixed(2)],
+    &[Dim::Fixed(3)],
     "how selection checked the modes for collisions: the largest time step (s) between \
-     checked points (0 = at the waypoints only), and the agents' prediction (0 = constant \
-     velocity, 1 = braking as their history shows); absent from plans recorded before it \
-     existed, all of them checked at the waypoints",
+     checked points (0 = at the waypoints only), the agents' prediction (0 = constant \
+     velocity, 1 = braking as their history shows) and the clearance kept from agents (m); \
+     absent from plans recorded before it existed, all of them checked at the waypoints \
+     without clearance",
 );
 
 /// Tensors of [`TENSORS`] that plans recorded before them lack; each one's reader says what
@@ -205,13 +206,16 @@ pub struct SelectionCheck {
     pub collision_check_dt: f32,
     /// Agents predicted braking as their history shows, not at constant velocity.
     pub predict_braking: bool,
+    /// Clearance (m) kept from every agent box.
+    pub collision_margin: f32,
 }
 
 impl SelectionCheck {
-    pub fn row(&self) -> [f32; 2] {
+    pub fn row(&self) -> [f32; 3] {
         [
             self.collision_check_dt,
             f32::from(u8::from(self.predict_braking)),
+            self.collision_margin,
         ]
     }
 }
@@ -226,14 +230,21 @@ pub fn selection_check(v: &FrameView<'_>) -> Result<Option<SelectionCheck>> {
     }
     let t = SELECTION_CHECK.check::<f32>(v, &super::AnySize)?;
     match t.data {
-        [dt, p] if dt.is_finite() && *dt >= 0.0 && (*p == 0.0 || *p == 1.0) => {
+        [dt, p, m]
+            if dt.is_finite()
+                && *dt >= 0.0
+                && (*p == 0.0 || *p == 1.0)
+                && m.is_finite()
+                && *m >= 0.0 =>
+        {
             Ok(Some(SelectionCheck {
                 collision_check_dt: *dt,
                 predict_braking: *p == 1.0,
+                collision_margin: *m,
             }))
         }
         other => Err(BusError::InvalidFrame(format!(
-            "{} is {other:?}, not (a step ≥ 0 s, 0 or 1)",
+            "{} is {other:?}, not (a step ≥ 0 s, 0 or 1, a clearance ≥ 0 m)",
             SELECTION_CHECK.name
         ))),
     }
@@ -284,7 +295,7 @@ mod tests {
 
     #[test]
     fn selection_check_reads_old_plans_as_unknown_and_refuses_bad_values() {
-        let with = |row: Option<[f32; 2]>| {
+        let with = |row: Option<[f32; 3]>| {
             let mut f = frame(true, 1);
             match row {
                 Some(r) => f.f32_mut(SELECTION_CHECK.name).unwrap().copy_from_slice(&r),
@@ -305,13 +316,21 @@ mod tests {
         let c = SelectionCheck {
             collision_check_dt: 0.1,
             predict_braking: true,
+            collision_margin: 0.25,
         };
         assert_eq!(with(Some(c.row())).unwrap(), Some(c));
         assert_eq!(
-            with(Some([0.0, 0.0])).unwrap().map(|c| c.predict_braking),
+            with(Some([0.0, 0.0, 0.0]))
+                .unwrap()
+                .map(|c| c.predict_braking),
             Some(false)
         );
-        for bad in [[0.1, 0.5], [-1.0, 0.0], [f32::NAN, 1.0]] {
+        for bad in [
+            [0.1, 0.5, 0.0],
+            [-1.0, 0.0, 0.0],
+            [f32::NAN, 1.0, 0.0],
+            [0.1, 1.0, -0.5],
+        ] {
             let err = with(Some(bad)).unwrap_err().to_string();
             assert!(err.contains("plan_selection_check"), "{bad:?}: {err}");
         }
