@@ -266,19 +266,25 @@ fn braking_prediction_sees_a_lead_that_brakes() {
 
 /// A fast mode whose waypoints fall either side of a stopped car (10 m apart at 20 m/s, more
 /// than the two boxes' lengths) is a collision: the check runs between the waypoints too.
-#[test]
-fn a_mode_cannot_jump_over_a_stopped_car_between_waypoints() {
+/// The geometry of a scene with one stopped 4.5 × 1.9 m car centred `x` m ahead in the ego
+/// lane and a 4.6 × 1.9 m ego at `speed`.
+fn stopped_car_ahead(seed: u64, speed: f32, x: f32) -> SelectionScene {
     let cfg = PadgConfig::default();
-    let mut scene = synthetic_scene(&cfg, &SyntheticSizes::default(), 3);
+    let mut scene = synthetic_scene(&cfg, &SyntheticSizes::default(), seed);
     scene.agents.data.fill(0.0);
     scene.agent_hist.data.fill(0.0);
-    scene.ego[3] = 20.0;
+    scene.ego[3] = speed;
     scene.ego[6] = 4.6;
     scene.ego[7] = 1.9;
-    // a stopped car centred 15.5 m ahead: the ego boxes at the waypoints (centres 10.5 m and
-    // 20.5 m with the 0.5 m offset) are 5 m from it, further than 2.3 m + 2.25 m
-    scene.agents.data[..10].copy_from_slice(&[15.5, 0.0, 0.0, 0.0, 0.0, 4.5, 1.9, 1.0, 1.0, 7.0]);
-    let geometry = SelectionScene::new(&scene, 0.5);
+    scene.agents.data[..10].copy_from_slice(&[x, 0.0, 0.0, 0.0, 0.0, 4.5, 1.9, 1.0, 1.0, 7.0]);
+    SelectionScene::new(&scene, 0.5)
+}
+
+#[test]
+fn a_mode_cannot_jump_over_a_stopped_car_between_waypoints() {
+    // centred 15.5 m ahead: the ego boxes at the waypoints (centres 10.5 m and 20.5 m with
+    // the 0.5 m offset) are 5 m from it, further than 2.3 m + 2.25 m
+    let geometry = stopped_car_ahead(3, 20.0, 15.5);
     let mode: Vec<[f64; 2]> = (1..=6).map(|k| [10.0 * k as f64, 0.0]).collect();
     let waypoints_only = SelectionLimits {
         collision_check_dt: 0.0,
@@ -298,15 +304,7 @@ fn a_mode_cannot_jump_over_a_stopped_car_between_waypoints() {
 /// collision with `collision_margin` 0.5 m; one a lane over is free either way.
 #[test]
 fn the_collision_margin_keeps_clear_of_a_car_alongside() {
-    let cfg = PadgConfig::default();
-    let mut scene = synthetic_scene(&cfg, &SyntheticSizes::default(), 4);
-    scene.agents.data.fill(0.0);
-    scene.agent_hist.data.fill(0.0);
-    scene.ego[3] = 4.0;
-    scene.ego[6] = 4.6;
-    scene.ego[7] = 1.9;
-    scene.agents.data[..10].copy_from_slice(&[10.0, 0.0, 0.0, 0.0, 0.0, 4.5, 1.9, 1.0, 1.0, 7.0]);
-    let geometry = SelectionScene::new(&scene, 0.5);
+    let geometry = stopped_car_ahead(4, 4.0, 10.0);
     // beside it: widths 1.9 + 1.9 → centres 1.9 m apart touch; 2.2 m leaves 0.3 m
     let passing: Vec<[f64; 2]> = (1..=6).map(|k| [4.0 * k as f64, 2.2]).collect();
     let none = SelectionLimits::default();
