@@ -57,14 +57,8 @@ pub fn write_plan(
     t.f32_mut(plan::SAMPLER.name)?
         .copy_from_slice(&sampler_info::encode(&plan.sampler));
     t.i32_mut(plan::ANCHOR_NOISE.name)?[0] = i32::from(plan.sampler.anchor_noise);
-    t.f32_mut(plan::SELECTION_CHECK.name)?.copy_from_slice(
-        &plan::SelectionCheck {
-            collision_check_dt: plan.limits.collision_check_dt,
-            predict_braking: plan.limits.predict_braking,
-            collision_margin: plan.limits.collision_margin,
-        }
-        .row(),
-    );
+    t.f32_mut(plan::SELECTION_CHECK.name)?
+        .copy_from_slice(&plan.limits.recorded_check().row());
     Ok(())
 }
 

@@ -78,6 +78,17 @@ impl Default for SelectionLimits {
     }
 }
 
+impl SelectionLimits {
+    /// The collision-check part a plan records (`plan_selection_check`).
+    pub fn recorded_check(&self) -> diver_bus::schema::plan::SelectionCheck {
+        diver_bus::schema::plan::SelectionCheck {
+            collision_check_dt: self.collision_check_dt,
+            predict_braking: self.predict_braking,
+            collision_margin: self.collision_margin,
+        }
+    }
+}
+
 /// Per-mode components, as in the `selection` tensor `[M, 5]`.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ModeScore {

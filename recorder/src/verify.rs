@@ -155,25 +155,18 @@ pub fn verify(path: &Path, oracle: &mut impl PlanOracle) -> Result<VerifyReport>
         }
         let version = recorded.header().weights_version;
         versions.insert(version);
+        let bad_plan = |source| RecorderError::BadFrame {
+            topic: topics::PLAN.name.into(),
+            log_time: f.log_time,
+            source,
+        };
         let scene = RecordedScene {
             scene: &f.frame,
             weights_version: version,
             weights: weights.get(&version).map(Vec::as_slice),
             plan_info,
-            anchor_noise: schema::plan::anchor_noise(&rec_view).map_err(|source| {
-                RecorderError::BadFrame {
-                    topic: topics::PLAN.name.into(),
-                    log_time: f.log_time,
-                    source,
-                }
-            })?,
-            selection_check: schema::plan::selection_check(&rec_view).map_err(|source| {
-                RecorderError::BadFrame {
-                    topic: topics::PLAN.name.into(),
-                    log_time: f.log_time,
-                    source,
-                }
-            })?,
+            anchor_noise: schema::plan::anchor_noise(&rec_view).map_err(bad_plan)?,
+            selection_check: schema::plan::selection_check(&rec_view).map_err(bad_plan)?,
             metadata: &metadata,
         };
         let fresh = oracle.plan(&scene).map_err(|e| {
@@ -264,7 +257,11 @@ mod tests {
     #[test]
     fn a_tensor_added_later_is_no_difference_but_any_other_is() {
         let noise = schema::plan::ANCHOR_NOISE.name;
+        let check = schema::plan::SELECTION_CHECK.name;
         assert_eq!(compare(&plan(&[noise]), &plan(&[])), None);
+        assert_eq!(compare(&plan(&[check]), &plan(&[])), None);
+        assert_eq!(compare(&plan(&[noise, check]), &plan(&[])), None);
+        assert!(compare(&plan(&[]), &plan(&[check])).is_some());
         assert_eq!(compare(&plan(&[]), &plan(&[])), None);
         let missing = compare(&plan(&[]), &plan(&[noise])).unwrap();
         assert!(missing.contains("missing"), "{missing}");

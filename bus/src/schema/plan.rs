@@ -276,17 +276,20 @@ mod tests {
     use super::*;
     use crate::frame::{FrameLayout, OwnedFrame, TensorsMut};
 
-    fn frame(with_flag: bool, value: i32) -> OwnedFrame {
+    /// A small plan frame without the tensors named in `without`.
+    fn frame_without(without: &[&str]) -> OwnedFrame {
         let sizes = PlanSizes {
             modes: 2,
             waypoints: 3,
             steps: 1,
         };
         let mut specs = layout(&sizes).unwrap();
-        if !with_flag {
-            specs.retain(|s| s.name != ANCHOR_NOISE.name);
-        }
-        let mut f = OwnedFrame::with_layout(&FrameLayout::new(&specs).unwrap());
+        specs.retain(|s| !without.contains(&s.name.as_str()));
+        OwnedFrame::with_layout(&FrameLayout::new(&specs).unwrap())
+    }
+
+    fn frame(with_flag: bool, value: i32) -> OwnedFrame {
+        let mut f = frame_without(if with_flag { &[] } else { &[ANCHOR_NOISE.name] });
         if with_flag {
             f.i32_mut(ANCHOR_NOISE.name).unwrap()[0] = value;
         }
@@ -296,20 +299,14 @@ mod tests {
     #[test]
     fn selection_check_reads_old_plans_as_unknown_and_refuses_bad_values() {
         let with = |row: Option<[f32; 3]>| {
-            let mut f = frame(true, 1);
-            match row {
-                Some(r) => f.f32_mut(SELECTION_CHECK.name).unwrap().copy_from_slice(&r),
-                None => {
-                    let sizes = PlanSizes {
-                        modes: 2,
-                        waypoints: 3,
-                        steps: 1,
-                    };
-                    let mut specs = layout(&sizes).unwrap();
-                    specs.retain(|s| s.name != SELECTION_CHECK.name);
-                    f = OwnedFrame::with_layout(&FrameLayout::new(&specs).unwrap());
+            let f = match row {
+                Some(r) => {
+                    let mut f = frame_without(&[]);
+                    f.f32_mut(SELECTION_CHECK.name).unwrap().copy_from_slice(&r);
+                    f
                 }
-            }
+                None => frame_without(&[SELECTION_CHECK.name]),
+            };
             selection_check(&f.view(false).unwrap())
         };
         assert_eq!(with(None).unwrap(), None);
