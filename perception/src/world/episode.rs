@@ -28,6 +28,10 @@ pub struct EpisodeStats {
     pub steps: u64,
     pub progress_m: f64,
     pub route_length_m: f64,
+    /// On a recorded world, how far along the route the logged vehicle got by the step the
+    /// episode ends at the latest (`EndReason::EndOfRecording`): the completion's
+    /// denominator there (`None`: `route_length_m`).
+    pub reachable_m: Option<f64>,
     pub collisions: u32,
     pub offroad: u32,
     pub comfortable_steps: u64,
@@ -72,11 +76,14 @@ impl EpisodeStats {
         }
     }
 
+    /// Progress over the route's length, or on a recorded world over the logged vehicle's
+    /// progress by the end of its recording ([`Self::reachable_m`]), at most 1.
     pub fn route_completion(&self) -> f64 {
-        if self.route_length_m <= 0.0 {
+        let length = self.reachable_m.unwrap_or(self.route_length_m);
+        if length <= 0.0 {
             return 0.0;
         }
-        (self.progress_m / self.route_length_m).clamp(0.0, 1.0)
+        (self.progress_m / length).clamp(0.0, 1.0)
     }
 
     pub fn comfort(&self) -> f64 {

@@ -57,6 +57,13 @@ impl WorldConfig {
     pub fn substeps(&self) -> usize {
         (self.plan_dt / self.dt).round().max(1.0) as usize
     }
+
+    /// Simulation steps a plan spans (`horizon` waypoints `plan_dt` apart): a recorded world
+    /// ends this long before its recording does, so that the logged future of a full plan
+    /// exists.
+    pub fn horizon_steps(&self) -> i64 {
+        (self.horizon as f64 * self.plan_dt / self.dt).round() as i64
+    }
 }
 
 /// The lane route the ego should follow to its goal.
@@ -124,8 +131,17 @@ impl World {
         recorded_ego: Option<Arc<DynamicObstacle>>,
     ) -> World {
         let route_s0 = route.path.project(ego.pose.position()).s;
+        // A recorded world ends `horizon` before its recording (`EndReason::EndOfRecording`),
+        // so no driver can cover the logged route's last stretch: its completion counts
+        // against how far the logged vehicle itself got by then, as nuPlan's ego progress
+        // counts against the logged expert's.
+        let reachable_m = recorded_ego
+            .as_ref()
+            .and_then(|track| track.state_at(track.last_step() - cfg.horizon_steps()))
+            .map(|end| (route.path.project(end.position).s - route_s0).max(1.0));
         let stats = EpisodeStats {
             route_length_m: (route.path.length() - route_s0).max(1.0),
+            reachable_m,
             ..Default::default()
         };
         World {
@@ -336,12 +352,10 @@ impl World {
         if self.stats.route_length_m - self.stats.progress_m < GOAL_TOLERANCE_M {
             return Some(EndReason::GoalReached);
         }
-        if let Some(track) = &self.recorded_ego {
-            let horizon_steps =
-                (self.cfg.horizon as f64 * self.cfg.plan_dt / self.cfg.dt).round() as i64;
-            if self.step + horizon_steps > track.last_step() {
-                return Some(EndReason::EndOfRecording);
-            }
+        if let Some(track) = &self.recorded_ego
+            && self.step + self.cfg.horizon_steps() > track.last_step()
+        {
+            return Some(EndReason::EndOfRecording);
         }
         if self.t >= self.cfg.timeout_s - 1e-9 {
             return Some(EndReason::Timeout);
