@@ -378,6 +378,7 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
             paired: None,
             targets: None,
             of_expert: None,
+            success_possible_every_row: None,
             failed,
         });
         closed_by_job.push(row_closed);
@@ -399,6 +400,9 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
         for (row, jobs) in rows.iter_mut().zip(&views).skip(1) {
             row.paired = report::paired(against.clone(), base, jobs);
         }
+    }
+    for (row, common) in rows.iter_mut().zip(report::common_possible(&views)) {
+        row.success_possible_every_row = common;
     }
     targets::annotate(&mut rows);
     pb.finish_and_clear();

@@ -143,6 +143,12 @@ pub struct Row {
     /// A planner row's driving score over the expert row's, when the table has one.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub of_expert: Option<f64>,
+    /// Success over the closed-loop episodes that no row of the table labelled impossible
+    /// (tables of two rows or more): `success_rate_possible` leaves out each row's own
+    /// impossible episodes, and those depend on the driver (an ego that brakes harder is
+    /// rear-ended more), so its rows count different episodes.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub success_possible_every_row: Option<CommonPossible>,
     /// Jobs that could not run (one line each: what and why).
     pub failed: Vec<String>,
 }
@@ -175,6 +181,41 @@ pub struct Paired {
     pub div_avg_diff_se: f64,
     pub mode_feasibility_diff: f64,
     pub mode_feasibility_diff_se: f64,
+}
+
+/// Success over a set of closed-loop episodes shared by every row (see
+/// [`Row::success_possible_every_row`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct CommonPossible {
+    pub episodes: usize,
+    pub success_rate: f64,
+}
+
+/// Each row's success over the closed-loop jobs every row finished and none labelled
+/// impossible; `None` for every row of a table with fewer than two rows, or when no such job
+/// exists.
+pub fn common_possible(views: &[ByJob]) -> Vec<Option<CommonPossible>> {
+    let jobs = views.iter().map(|v| v.closed.len()).min().unwrap_or(0);
+    let shared: Vec<usize> = (0..jobs)
+        .filter(|&i| {
+            views
+                .iter()
+                .all(|v| v.closed[i].is_some_and(|e| e.impossible.is_none()))
+        })
+        .collect();
+    views
+        .iter()
+        .map(|v| {
+            (views.len() >= 2 && !shared.is_empty()).then(|| CommonPossible {
+                episodes: shared.len(),
+                success_rate: shared
+                    .iter()
+                    .filter(|&&i| v.closed[i].is_some_and(|e| e.success))
+                    .count() as f64
+                    / shared.len() as f64,
+            })
+        })
+        .collect()
 }
 
 /// One row's results by job (`None`: the job is of the other kind, or it failed).
@@ -412,6 +453,23 @@ pub fn markdown(rows: &[Row]) -> String {
             c.mean_episode_s
         ));
     }
+    if let Some(n) = rows
+        .iter()
+        .find_map(|r| r.success_possible_every_row.map(|c| c.episodes))
+    {
+        s.push_str(&format!(
+            "\nSuccess over the {n} episodes no row labelled impossible: "
+        ));
+        let cells: Vec<String> = rows
+            .iter()
+            .filter_map(|r| {
+                r.success_possible_every_row
+                    .map(|c| format!("{} {:.3}", name(r), c.success_rate))
+            })
+            .collect();
+        s.push_str(&cells.join("; "));
+        s.push('\n');
+    }
     let families: Vec<String> = rows
         .iter()
         .flat_map(|r| r.closed_loop.per_family.keys().cloned())
@@ -548,6 +606,58 @@ mod tests {
         }
     }
 
+    /// Episodes one row found impossible leave every row's common rate; a job one row did
+    /// not finish too.
+    #[test]
+    fn common_possible_counts_the_episodes_no_row_labelled_impossible() {
+        let mut rear_ended = episode(1, 0.2, false);
+        rear_ended.impossible = Some(diver_perception::world::no_fault::Impossible::RearEnded);
+        let a = [
+            episode(0, 1.0, true),
+            rear_ended,
+            episode(2, 0.5, false),
+            episode(3, 1.0, true),
+        ];
+        let b = [
+            episode(0, 0.3, false),
+            episode(1, 1.0, true),
+            episode(2, 1.0, true),
+            episode(3, 1.0, true),
+        ];
+        fn view(eps: &[EpisodeSummary], skip: Option<usize>) -> ByJob<'_> {
+            ByJob {
+                closed: eps
+                    .iter()
+                    .enumerate()
+                    .map(|(i, e)| (Some(i) != skip).then_some(e))
+                    .collect(),
+                open: Vec::new(),
+            }
+        }
+        let got = common_possible(&[view(&a, None), view(&b, Some(3))]);
+        // Shared: jobs 0 and 2 (1 impossible for a, 3 not finished by b).
+        assert_eq!(
+            got[0],
+            Some(CommonPossible {
+                episodes: 2,
+                success_rate: 0.5
+            })
+        );
+        assert_eq!(
+            got[1],
+            Some(CommonPossible {
+                episodes: 2,
+                success_rate: 0.5
+            })
+        );
+        let one = common_possible(&[view(&a, None)]);
+        assert_eq!(
+            one,
+            vec![None],
+            "a single row has its own success_rate_possible"
+        );
+    }
+
     #[test]
     fn mean_se_is_the_sample_standard_error() {
         assert_eq!(mean_se(&[]), (0.0, 0.0));
@@ -652,6 +762,7 @@ mod tests {
             paired,
             targets: None,
             of_expert: None,
+            success_possible_every_row: None,
             failed: vec![],
         };
         let md = markdown(&[row("a", &base, None), row("b", &better[..4], Some(p))]);

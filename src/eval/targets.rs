@@ -213,6 +213,7 @@ mod tests {
             paired: None,
             targets: None,
             of_expert: None,
+            success_possible_every_row: None,
             failed: vec![],
         }
     }
