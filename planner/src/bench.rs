@@ -9,7 +9,7 @@ use diver_padg::{Anchors, PadgConfig, SamplerConfig};
 use serde::Serialize;
 
 use crate::planner::{Planner, PlannerConfig};
-use crate::selection::{SelectionLimits, SelectionWeights};
+use crate::selection::{SelectionLimits, SelectionScene, SelectionWeights, select_with_fallback};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchArgs {
@@ -76,6 +76,13 @@ pub struct BenchReport {
     pub plan_ms_ratio_to_torch: Option<f64>,
     /// diver / torch batch-8 plans/s (target ≥ 1)
     pub batch8_ratio_to_torch: Option<f64>,
+    /// Selection of one plan (scene geometry, every mode's collision / compliance / comfort
+    /// terms and the braking fallback) on the same scenes and modes, p50 ms: with the default
+    /// limits (collision check every 0.1 s between waypoints) and at the waypoints only.
+    pub selection_ms_p50: f64,
+    pub selection_waypoints_only_ms_p50: f64,
+    /// `selection_ms_p50` over `plan_ms_p50` (selection runs inside every timed plan).
+    pub selection_share_of_plan: f64,
 }
 
 /// Multiply-adds ×2 of one plan (encode + `steps` denoiser calls) for one scene.
@@ -182,6 +189,38 @@ fn measure(
     Ok((percentile(&ms, 0.5), percentile(&ms, 0.99), per_s))
 }
 
+/// p50 ms of selection ([`select_with_fallback`] with the scene geometry built) under `limits`
+/// on the deterministic plans of the bench's scenes: selection's share of a plan, apart from
+/// the network's.
+fn selection_ms(
+    planner: &Planner,
+    sizes: &SyntheticSizes,
+    limits: &SelectionLimits,
+    iters: usize,
+) -> anyhow::Result<f64> {
+    let cfg = &planner.config().model;
+    let cases = (0..8)
+        .map(|i| {
+            let scene = synthetic_scene(cfg, sizes, 1000 + i);
+            let plan = planner.plan(&scene, i)?;
+            Ok((scene, plan.modes, plan.scores))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let weights = planner.config().weights;
+    let mut ms = Vec::with_capacity(iters);
+    for i in 0..iters.max(1) {
+        let (scene, modes, scores) = &cases[i % cases.len()];
+        let start = Instant::now();
+        let geometry = SelectionScene::new(scene, cfg.dt);
+        std::hint::black_box(select_with_fallback(
+            &geometry, modes, scores, &weights, limits,
+        ));
+        ms.push(start.elapsed().as_secs_f64() * 1e3);
+    }
+    ms.sort_by(f64::total_cmp);
+    Ok(percentile(&ms, 0.5))
+}
+
 /// The largest matmul of a batch-8 plan: image stage 2 as im2col,
 /// `[8·NC·h2·w2, 9·c1] × [9·c1, c2]`.
 fn largest_matmul(cfg: &PadgConfig, sizes: &SyntheticSizes) -> [usize; 3] {
@@ -261,6 +300,13 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<BenchReport> {
     let threads = candle_core::utils::get_num_threads();
     let shape = largest_matmul(&det.config().model, &sizes);
     let sgemm = sgemm_gflops(shape)?;
+    let limits = det.config().limits;
+    let selection = selection_ms(&det, &sizes, &limits, args.iters)?;
+    let waypoints_only = SelectionLimits {
+        collision_check_dt: 0.0,
+        ..limits
+    };
+    let selection_waypoints = selection_ms(&det, &sizes, &waypoints_only, args.iters)?;
     let torch = if args.no_torch {
         None
     } else {
@@ -287,6 +333,9 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<BenchReport> {
         torch_version: torch.as_ref().map(|t| t.torch_version.clone()),
         plan_ms_ratio_to_torch: torch.as_ref().map(|t| p50 / t.torch_plan_ms_p50),
         batch8_ratio_to_torch: torch.as_ref().map(|t| b8 / t.torch_batch8_plans_per_s),
+        selection_ms_p50: selection,
+        selection_waypoints_only_ms_p50: selection_waypoints,
+        selection_share_of_plan: selection / p50,
     };
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
@@ -308,6 +357,12 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<BenchReport> {
         println!(
             "batch 8 / batch 1: {:.2}x; batch 8 {:.2} GFLOP/s vs candle sgemm {:.1} GFLOP/s on {:?}",
             report.batch8_speedup, report.batch8_gflops, report.sgemm_gflops, report.sgemm_shape
+        );
+        println!(
+            "selection: p50 {:.3} ms ({:.1} % of a plan), at the waypoints only {:.3} ms",
+            report.selection_ms_p50,
+            100.0 * report.selection_share_of_plan,
+            report.selection_waypoints_only_ms_p50
         );
         if let (Some(p), Some(b)) = (report.torch_plan_ms_p50, report.torch_batch8_plans_per_s) {
             println!(
