@@ -88,6 +88,8 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
                 Some(c) => {
                     pa.collision_check_dt = c.collision_check_dt;
                     pa.collision_margin = c.collision_margin;
+                    // The recorded margin is the one that frame's selection applied.
+                    pa.collision_margin_below = f32::INFINITY;
                     pa.agent_prediction = if c.predict_braking {
                         AgentPrediction::Braking
                     } else {
@@ -97,6 +99,7 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
                 None => {
                     pa.collision_check_dt = 0.0;
                     pa.collision_margin = 0.0;
+                    pa.collision_margin_below = f32::INFINITY;
                     if !prediction_named {
                         pa.agent_prediction = AgentPrediction::ConstantVelocity;
                     }

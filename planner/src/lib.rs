@@ -91,6 +91,10 @@ pub struct PlannerArgs {
     /// `SelectionLimits::collision_margin`).
     #[arg(long, default_value_t = SelectionLimits::default().collision_margin)]
     pub collision_margin: f32,
+    /// Apply `--collision-margin` only while the ego is slower than this (m/s; `inf`, the
+    /// default, at every speed; see `SelectionLimits::collision_margin_below`).
+    #[arg(long, default_value_t = SelectionLimits::default().collision_margin_below)]
+    pub collision_margin_below: f32,
     /// Whether decoded modes are projected so that they never step backwards (the worlds'
     /// bicycle cannot reverse; see `forward_only`): a waypoint behind the direction of travel
     /// becomes the last one kept; the chain and its log-probs stay as sampled. `auto` (the
@@ -279,11 +283,18 @@ pub fn planner_from_args(args: &PlannerArgs) -> anyhow::Result<Planner> {
             args.collision_margin
         );
     }
+    if args.collision_margin_below.is_nan() || args.collision_margin_below < 0.0 {
+        anyhow::bail!(
+            "--collision-margin-below must be ≥ 0 m/s (or inf), got {}",
+            args.collision_margin_below
+        );
+    }
     let limits = SelectionLimits {
         brake_decels: brake_decels(&args.brake_fallback)?,
         predict_braking: args.agent_prediction == AgentPrediction::Braking,
         collision_check_dt: args.collision_check_dt,
         collision_margin: args.collision_margin,
+        collision_margin_below: args.collision_margin_below,
         ..SelectionLimits::default()
     };
     let cfg = PlannerConfig {

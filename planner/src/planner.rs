@@ -265,12 +265,13 @@ impl Planner {
             }
             let scene_scores = scores[bi * m..(bi + 1) * m].to_vec();
             let geometry = SelectionScene::new(scene, self.cfg.model.dt);
+            let limits = self.cfg.limits.at_speed(scene.ego[3]);
             let (chosen, selection, brake) = select_with_fallback(
                 &geometry,
                 &scene_modes,
                 &scene_scores,
                 &self.cfg.weights,
-                &self.cfg.limits,
+                &limits,
             );
             let mut scene_chain = Vec::with_capacity((s + 1) * m * per_mode);
             for k in 0..=s {
@@ -299,7 +300,7 @@ impl Planner {
                 stochastic: sampler.stochastic(),
                 weights_version: self.weights_version,
                 sampler: *sampler,
-                limits: self.cfg.limits,
+                limits,
             });
         }
         Ok(out)

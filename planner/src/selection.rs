@@ -59,6 +59,9 @@ pub struct SelectionLimits {
     /// Clearance (m) the check keeps from every agent: each predicted agent box grows by this
     /// much on every side (0 = touching boxes only).
     pub collision_margin: f32,
+    /// The margin applies only while the ego is slower than this (m/s; ∞ = at every speed):
+    /// see [`Self::at_speed`].
+    pub collision_margin_below: f32,
 }
 
 impl Default for SelectionLimits {
@@ -74,11 +77,27 @@ impl Default for SelectionLimits {
             agent_hist_dt: 0.1,
             collision_check_dt: 0.1,
             collision_margin: 0.0,
+            collision_margin_below: f32::INFINITY,
         }
     }
 }
 
 impl SelectionLimits {
+    /// The limits one frame's selection uses at ego speed `v` (m/s): the margin where `v` is
+    /// below [`Self::collision_margin_below`], none above; the result applies its margin at
+    /// every speed, so that what a plan records (`recorded_check`) is what its selection used.
+    pub fn at_speed(&self, v: f32) -> Self {
+        Self {
+            collision_margin: if v < self.collision_margin_below {
+                self.collision_margin
+            } else {
+                0.0
+            },
+            collision_margin_below: f32::INFINITY,
+            ..*self
+        }
+    }
+
     /// The collision-check part a plan records (`plan_selection_check`).
     pub fn recorded_check(&self) -> diver_bus::schema::plan::SelectionCheck {
         diver_bus::schema::plan::SelectionCheck {

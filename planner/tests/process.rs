@@ -103,6 +103,8 @@ fn bad_weights_are_rejected_while_planning_continues() {
             agent_prediction: diver_planner::AgentPrediction::Braking,
             collision_check_dt: diver_planner::SelectionLimits::default().collision_check_dt,
             collision_margin: diver_planner::SelectionLimits::default().collision_margin,
+            collision_margin_below: diver_planner::SelectionLimits::default()
+                .collision_margin_below,
             reversing: diver_planner::Reversing::Auto,
             anchor_noise: diver_planner::AnchorNoise::Auto,
             max_frames: Some(3),

@@ -318,3 +318,35 @@ fn the_collision_margin_keeps_clear_of_a_car_alongside() {
     let lane_over: Vec<[f64; 2]> = passing.iter().map(|p| [p[0], 3.5]).collect();
     assert_eq!(geometry.collision(&lane_over, &margin), 0.0);
 }
+
+/// With `collision_margin_below` the margin holds only below that ego speed; the limits a
+/// frame uses carry the margin it applied, so a plan records what its selection checked.
+#[test]
+fn the_collision_margin_can_apply_at_low_speed_only() {
+    let geometry = stopped_car_ahead(4, 4.0, 10.0);
+    let passing: Vec<[f64; 2]> = (1..=6).map(|k| [4.0 * k as f64, 2.2]).collect();
+    let limits = SelectionLimits {
+        collision_margin: 0.5,
+        collision_margin_below: 2.0,
+        ..SelectionLimits::default()
+    };
+    let slow = limits.at_speed(1.5);
+    assert_eq!(slow.collision_margin, 0.5);
+    assert_eq!(geometry.collision(&passing, &slow), 1.0);
+    let fast = limits.at_speed(2.0);
+    assert_eq!(fast.collision_margin, 0.0, "no margin at or above 2 m/s");
+    assert_eq!(geometry.collision(&passing, &fast), 0.0);
+    for l in [slow, fast] {
+        assert!(l.collision_margin_below.is_infinite());
+        assert_eq!(l.recorded_check().collision_margin, l.collision_margin);
+    }
+    let always = SelectionLimits {
+        collision_margin: 0.5,
+        ..SelectionLimits::default()
+    };
+    assert_eq!(
+        always.at_speed(30.0).collision_margin,
+        0.5,
+        "∞ by default: every speed"
+    );
+}
