@@ -615,7 +615,7 @@ mod tests {
         let a = [
             episode(0, 1.0, true),
             rear_ended,
-            episode(2, 0.5, false),
+            episode(2, 1.0, true),
             episode(3, 1.0, true),
         ];
         let b = [
@@ -635,12 +635,13 @@ mod tests {
             }
         }
         let got = common_possible(&[view(&a, None), view(&b, Some(3))]);
-        // Shared: jobs 0 and 2 (1 impossible for a, 3 not finished by b).
+        // Shared: jobs 0 and 2 (1 impossible for a, 3 not finished by b); a succeeds in
+        // both, b in one, so each row is counted over its own outcomes.
         assert_eq!(
             got[0],
             Some(CommonPossible {
                 episodes: 2,
-                success_rate: 0.5
+                success_rate: 1.0
             })
         );
         assert_eq!(
