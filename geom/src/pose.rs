@@ -57,6 +57,12 @@ impl Se2 {
         V2::new(c * v.x + s * v.y, -s * v.x + c * v.y)
     }
 
+    /// Vector in this frame → world (rotation only).
+    pub fn vec_to_world(&self, v: V2) -> V2 {
+        let (s, c) = self.yaw.sin_cos();
+        V2::new(c * v.x - s * v.y, s * v.x + c * v.y)
+    }
+
     /// `self ∘ other`: `other` given in this frame, result in the world frame.
     pub fn compose(&self, other: &Se2) -> Se2 {
         let p = self.to_world(other.position());
@@ -90,6 +96,10 @@ mod tests {
         let ahead = up.to_world(P2::new(2.0, 0.0));
         assert!((ahead - P2::new(1.0, 3.0)).norm() < 1e-12);
         assert!((up.to_local(P2::new(0.0, 1.0)) - P2::new(0.0, 1.0)).norm() < 1e-12);
+        // Vectors rotate only: forward of a pose facing +y is +y in the world.
+        let v = V2::new(3.0, -1.0);
+        assert!((pose.vec_to_world(pose.vec_to_local(v)) - v).norm() < 1e-12);
+        assert!((up.vec_to_world(V2::new(1.0, 0.0)) - V2::new(0.0, 1.0)).norm() < 1e-12);
     }
 
     #[test]

@@ -96,6 +96,10 @@ pub struct PerceptionArgs {
     /// the expert's labels include recoveries (imitation data; `diver train cache --perturb`).
     #[arg(long, default_value_t = 0.0)]
     pub perturb: f64,
+    /// Planning frames a missed detection's track is coasted for (0: a missed agent is absent
+    /// from that frame; see `sensors/tracker.rs`).
+    #[arg(long, default_value_t = crate::sensors::DetectionModel::default().max_coast)]
+    pub coast_frames: usize,
     /// Leave out `agent_future`, the world's forecast of its agents that only the rewarder
     /// reads: it runs each world ahead over the plan horizon for every frame, which frames for
     /// imitation (`diver train cache`) and evaluation do not need.
@@ -174,6 +178,10 @@ pub fn source(args: &PerceptionArgs) -> anyhow::Result<SceneSource> {
         threads: args.threads.max(1),
         world,
         perturb: crate::scenarios::Perturbation::scaled(args.perturb),
+        detector: crate::sensors::DetectionModel {
+            max_coast: args.coast_frames,
+            ..crate::sensors::DetectionModel::default()
+        },
         scene: SceneConfig {
             agent_future: !args.no_agent_future,
             ..SceneConfig::default()

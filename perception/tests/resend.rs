@@ -37,6 +37,7 @@ fn args(max_frames: u64, give_up_s: f64) -> PerceptionArgs {
         render_dir: None,
         perturb: 0.0,
         no_agent_future: false,
+        coast_frames: diver_perception::sensors::DetectionModel::default().max_coast,
     }
 }
 

@@ -15,7 +15,7 @@ use diver_padg::{HostTensor, SceneInputs};
 use diver_perception::expert::{ExpertConfig, ExpertOutput, plan as expert_plan};
 use diver_perception::scenarios::{Catalog, Family, build, build_on_map, pseudo_ego_world};
 use diver_perception::scene::{SceneConfig, SceneFrame, TensorData};
-use diver_perception::sensors::{CameraRig, DetectionModel, GroundCache};
+use diver_perception::sensors::{CameraRig, DetectionModel, GroundCache, Tracker};
 use diver_perception::world::{
     Behaviour, EndReason, EpisodeSummary, ExportedEpisode, World, WorldConfig,
 };
@@ -186,6 +186,7 @@ pub(crate) fn planner_frame(
         &mut streams.ground,
         &setup.detector,
         &mut streams.rng,
+        &mut streams.tracker,
         false,
     )
 }
@@ -253,10 +254,12 @@ fn points(flat: &[f32]) -> Vec<P2> {
         .collect()
 }
 
-/// Per-episode streams: the detection noise (as perception seeds it) and the plan seeds.
+/// Per-episode streams: the detection noise (as perception seeds it), the tracks, and the plan
+/// seeds.
 pub(crate) struct Streams {
     pub(crate) ground: GroundCache,
     pub(crate) rng: ChaCha8Rng,
+    pub(crate) tracker: Tracker,
     pub(crate) key: u64,
 }
 
@@ -266,6 +269,7 @@ impl Streams {
         Streams {
             ground: GroundCache::default(),
             rng: ChaCha8Rng::seed_from_u64(mix(key)),
+            tracker: Tracker::default(),
             key,
         }
     }

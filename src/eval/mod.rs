@@ -77,6 +77,10 @@ pub struct EvalArgs {
     /// Episode time limit (s).
     #[arg(long, default_value_t = 30.0)]
     pub episode_timeout: f64,
+    /// Planning frames a missed detection's track is coasted for (0: a missed agent is absent
+    /// from that frame, as before tracking; see `perception/src/sensors/tracker.rs`).
+    #[arg(long, default_value_t = DetectionModel::default().max_coast)]
+    pub coast_frames: usize,
     /// Worker threads over episodes (changes only the wall time).
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
@@ -297,7 +301,10 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
         },
         expert: Default::default(),
         rig: &rig,
-        detector: DetectionModel::default(),
+        detector: DetectionModel {
+            max_coast: args.coast_frames,
+            ..DetectionModel::default()
+        },
         export: args.export.is_some(),
     };
     let pb = indicatif::ProgressBar::new((jobs.len() * rows_to_run.len()) as u64);

@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::expert::ExpertOutput;
 use crate::sensors::{
-    CameraRig, DetectionModel, GroundCache, map_tokens, route_command, route_tokens,
+    CameraRig, DetectionModel, GroundCache, Tracker, map_tokens, route_command, route_tokens,
 };
 use crate::world::World;
 use crate::world::forecast::agent_forecast;
@@ -111,6 +111,7 @@ impl SceneFrame {
         ground: &mut GroundCache,
         detector: &DetectionModel,
         rng: &mut ChaCha8Rng,
+        tracker: &mut Tracker,
         done: bool,
     ) -> SceneFrame {
         let t = world.cfg.horizon;
@@ -133,7 +134,7 @@ impl SceneFrame {
         ];
         let route_s = world.route_s();
         let (cmd, target) = route_command(world, route_s);
-        let det = detector.detect(world, rng, cfg.na, cfg.h, cfg.hist_every);
+        let det = detector.detect(world, rng, tracker, cfg.na, cfg.h, cfg.hist_every);
         let mt = map_tokens(&world.map, &e.pose, cfg.nl, cfg.ne, cfg.p, cfg.map_radius);
         let nc = rig.len();
         let (hh, ww) = rig.cameras.first().map_or((0, 0), |c| (c.height, c.width));

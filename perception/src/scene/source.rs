@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use super::frame::{SceneConfig, SceneFrame};
 use crate::expert::{ExpertConfig, ExpertOutput, plan};
 use crate::scenarios::{Catalog, Family, Perturbation, ScenarioError, build, perturb_start};
-use crate::sensors::{CameraRig, DetectionModel, GroundCache, RigConfig};
+use crate::sensors::{CameraRig, DetectionModel, GroundCache, RigConfig, Tracker};
 use crate::world::{EpisodeSummary, World, WorldConfig};
 
 /// Who drives the ego.
@@ -75,6 +75,8 @@ struct Slot {
     world: World,
     ground: GroundCache,
     rng: ChaCha8Rng,
+    /// The episode's tracks (coasting missed detections).
+    tracker: Tracker,
     expert: Option<ExpertOutput>,
     /// Episodes started in this slot.
     episodes: u64,
@@ -137,6 +139,7 @@ fn episode(
         world,
         ground: GroundCache::default(),
         rng: ChaCha8Rng::seed_from_u64(mix(seed)),
+        tracker: Tracker::default(),
         expert: None,
         episodes: k + 1,
         done: false,
@@ -205,6 +208,7 @@ impl SceneSource {
                 &mut slot.ground,
                 &detector,
                 &mut slot.rng,
+                &mut slot.tracker,
                 slot.done,
             );
             slot.expert = Some(out);

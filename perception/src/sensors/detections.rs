@@ -1,10 +1,14 @@
 //! Detections as agent tokens: range limit, misses, occlusion by nearer vehicles, Gaussian
-//! noise on box, heading and velocity, and a short (noise-free) history.
+//! noise on box, heading and velocity, a short (noise-free) history, and the tracker's coasted
+//! tracks in the place of missed agents (`tracker.rs`).
 
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
+use diver_geom::V2;
+
+use super::tracker::{Tracker, to_ego};
 use crate::world::World;
 use crate::world::agents::class_id;
 
@@ -19,6 +23,11 @@ pub struct DetectionModel {
     pub pos_sigma: f64,
     pub yaw_sigma: f64,
     pub vel_sigma: f64,
+    /// Planning frames a missed agent's track is coasted for (0: a miss drops the agent from
+    /// that frame). Default 0: 3 (CenterPoint's nuScenes `max_age`) halved the IL's `val`
+    /// collisions but lowered DIVER's score by 0.006, and a default of the benchmark changes
+    /// only where both checkpoints' scores rise (README, "Missed detections").
+    pub max_coast: usize,
 }
 
 impl Default for DetectionModel {
@@ -30,6 +39,7 @@ impl Default for DetectionModel {
             pos_sigma: 0.1,
             yaw_sigma: 0.03,
             vel_sigma: 0.3,
+            max_coast: 0,
         }
     }
 }
@@ -57,11 +67,13 @@ fn occluded(world: &World, target: usize) -> bool {
 }
 
 impl DetectionModel {
-    /// `hist_every`: world steps between history samples.
+    /// `hist_every`: world steps between history samples. `tracker` holds the episode's
+    /// tracks: detections update them, a missed agent is reported at its coasted track.
     pub fn detect(
         &self,
         world: &World,
         rng: &mut ChaCha8Rng,
+        tracker: &mut Tracker,
         na: usize,
         h: usize,
         hist_every: usize,
@@ -80,6 +92,7 @@ impl DetectionModel {
         let mut agents = vec![0f32; na * 10];
         let mut hist = vec![0f32; na * h * 3];
         let mut n = 0;
+        tracker.begin_frame();
         for (dist, i) in order {
             if n >= na {
                 break;
@@ -101,18 +114,31 @@ impl DetectionModel {
                 draw(self.vel_sigma),
                 draw(self.vel_sigma),
             );
-            if miss {
-                continue;
-            }
             let a = &world.agents[i];
-            let c = pose.to_local(a.pose.position());
-            let v = pose.vec_to_local(a.velocity());
+            let (c, yaw, v) = if miss {
+                match tracker.coast(a.id, world.t, self.max_coast) {
+                    Some(track) => to_ego(&pose, &track),
+                    None => continue,
+                }
+            } else {
+                let c = pose.to_local(a.pose.position()) + V2::new(nx, ny);
+                let yaw = pose.yaw_to_local(a.pose.yaw) + nyaw;
+                let v = pose.vec_to_local(a.velocity()) + V2::new(nvx, nvy);
+                tracker.update(
+                    a.id,
+                    pose.to_world(c),
+                    pose.yaw + yaw,
+                    pose.vec_to_world(v),
+                    world.t,
+                );
+                (c, yaw, v)
+            };
             let row = [
-                (c.x + nx) as f32,
-                (c.y + ny) as f32,
-                (pose.yaw_to_local(a.pose.yaw) + nyaw) as f32,
-                (v.x + nvx) as f32,
-                (v.y + nvy) as f32,
+                c.x as f32,
+                c.y as f32,
+                yaw as f32,
+                v.x as f32,
+                v.y as f32,
                 a.length as f32,
                 a.width as f32,
                 class_id(&a.kind),
@@ -140,6 +166,7 @@ impl DetectionModel {
             }
             n += 1;
         }
+        tracker.end_frame(self.max_coast);
         Detections {
             agents,
             hist,

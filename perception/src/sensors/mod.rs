@@ -1,4 +1,4 @@
-//! Sensors: semantic/depth cameras by ray casting, noisy detections as agent tokens, lane
+//! Sensors: semantic/depth cameras by ray casting, noisy detections as agent tokens (missed tracks coasted), lane
 //! polylines as map tokens, the route command and the route near the ego.
 
 pub mod cameras;
@@ -7,6 +7,7 @@ pub mod detections;
 pub mod ground;
 pub mod map_tokens;
 pub mod route;
+pub mod tracker;
 
 pub use cameras::{CameraRig, RigConfig};
 pub use command::{Command, route_command};
@@ -14,3 +15,4 @@ pub use detections::{DetectionModel, Detections};
 pub use ground::{GroundCache, GroundClass};
 pub use map_tokens::{MapTokens, map_tokens};
 pub use route::route_tokens;
+pub use tracker::Tracker;
