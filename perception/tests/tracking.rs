@@ -53,22 +53,36 @@ fn step(world: &mut World) {
     world.advance();
 }
 
-#[test]
-fn a_missed_agent_is_coasted_for_max_coast_frames_and_the_noise_stream_is_unchanged() {
+/// A car-following world (it has a lead car) on the shared data.
+fn car_following() -> World {
     let catalog = Catalog::open(&data()).unwrap_or_else(|e| panic!("{e}"));
-    let mut world = build(&catalog, Family::CarFollowing, 7, &WorldConfig::default())
-        .unwrap_or_else(|e| panic!("{e}"));
-    let sees_all = DetectionModel {
+    build(&catalog, Family::CarFollowing, 7, &WorldConfig::default())
+        .unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// A detector that misses nothing.
+fn sees_all() -> DetectionModel {
+    DetectionModel {
         p_miss: 0.0,
         p_miss_occluded: 0.0,
         ..DetectionModel::default()
-    };
-    let blind = |max_coast| DetectionModel {
+    }
+}
+
+/// A detector that misses everything, its tracker coasting for `max_coast` frames.
+fn blind(max_coast: usize) -> DetectionModel {
+    DetectionModel {
         p_miss: 1.0,
         p_miss_occluded: 1.0,
         max_coast,
         ..DetectionModel::default()
-    };
+    }
+}
+
+#[test]
+fn a_missed_agent_is_coasted_for_max_coast_frames_and_the_noise_stream_is_unchanged() {
+    let mut world = car_following();
+    let sees_all = sees_all();
     let (mut rng_coast, mut rng_none) =
         (ChaCha8Rng::seed_from_u64(1), ChaCha8Rng::seed_from_u64(1));
     let (mut coasting, mut not_coasting) = (Tracker::default(), Tracker::default());
@@ -112,20 +126,8 @@ fn a_missed_agent_is_coasted_for_max_coast_frames_and_the_noise_stream_is_unchan
 
 #[test]
 fn a_detection_restarts_the_coast() {
-    let catalog = Catalog::open(&data()).unwrap_or_else(|e| panic!("{e}"));
-    let mut world = build(&catalog, Family::CarFollowing, 7, &WorldConfig::default())
-        .unwrap_or_else(|e| panic!("{e}"));
-    let sees_all = DetectionModel {
-        p_miss: 0.0,
-        p_miss_occluded: 0.0,
-        ..DetectionModel::default()
-    };
-    let blind = DetectionModel {
-        p_miss: 1.0,
-        p_miss_occluded: 1.0,
-        max_coast: 1,
-        ..DetectionModel::default()
-    };
+    let mut world = car_following();
+    let (sees_all, blind) = (sees_all(), blind(1));
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let mut tracker = Tracker::default();
     let first = ids(&sees_all.detect(&world, &mut rng, &mut tracker, NA, 5, 1));
