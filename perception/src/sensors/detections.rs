@@ -24,7 +24,7 @@ pub struct DetectionModel {
     pub yaw_sigma: f64,
     pub vel_sigma: f64,
     /// Planning frames a missed agent's track is coasted for (0: a miss drops the agent from
-    /// that frame). Default 0: 3 (CenterPoint's nuScenes `max_age`) halved the IL's `val`
+    /// that frame). Default 0: 3 (CenterPoint's nuScenes `max_age`, how long it keeps a lost track) halved the IL's `val`
     /// collisions but lowered DIVER's score by 0.006, and a default of the benchmark changes
     /// only where both checkpoints' scores rise (README, "Missed detections").
     pub max_coast: usize,

@@ -1,10 +1,13 @@
 //! The tracks behind the detections: an agent the detector misses for a frame is not dropped
 //! from the agent tokens but coasted, kept at its last detected state moved at its last
-//! detected velocity, for up to `max_coast` planning frames. That is what a driving stack's
-//! tracker does between detector outputs (CenterPoint and AB3DMOT keep an unmatched track for
-//! `max_age` frames: 3 at nuScenes' 2 Hz key frames, the rate of our scene frames). Without it a
-//! stopped car the planner has been waiting behind vanishes for a whole 0.5 s plan whenever a
-//! 3 % miss falls on it, and the plan of that frame drives into it. Off by default
+//! detected velocity, for up to `max_coast` planning frames, as a driving stack's tracker
+//! predicts a track between the detector outputs that update it. The length follows
+//! CenterPoint's nuScenes tracker, which keeps an unmatched track for `max_age` = 3 frames at
+//! nuScenes' 2 Hz key frames, the rate of our scene frames (it keeps it to re-associate it and
+//! leaves it out of its output; reporting the prediction meanwhile is our choice, the one a
+//! planner needs). Without it a stopped car the planner has been waiting behind vanishes for
+//! a whole 0.5 s plan whenever a 3 % miss falls on it, and the plan of that frame drives into
+//! it. Off by default
 //! (`DetectionModel::max_coast` 0; `--coast-frames` on `diver eval` and `diver perception`).
 //!
 //! Association is the simulator's agent id (an oracle tracker): a coasted track is always a
