@@ -24,9 +24,10 @@ pub struct DetectionModel {
     pub yaw_sigma: f64,
     pub vel_sigma: f64,
     /// Planning frames a missed agent's track is coasted for (0: a miss drops the agent from
-    /// that frame). Default 0: 3 (CenterPoint's nuScenes `max_age`, how long it keeps a lost track) halved the IL's `val`
-    /// collisions but lowered DIVER's score by 0.006, and a default of the benchmark changes
-    /// only where both checkpoints' scores rise (README, "Missed detections").
+    /// that frame). Default 0: at 3 (how long CenterPoint's nuScenes tracker keeps a lost
+    /// track) the IL's `val` collisions fell by 42 % but DIVER's score by 0.006, and a default
+    /// of the benchmark changes only where both checkpoints' scores rise (README, "A tracker
+    /// in perception").
     pub max_coast: usize,
 }
 

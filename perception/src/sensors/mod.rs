@@ -1,5 +1,6 @@
-//! Sensors: semantic/depth cameras by ray casting, noisy detections as agent tokens (missed tracks coasted), lane
-//! polylines as map tokens, the route command and the route near the ego.
+//! Sensors: semantic/depth cameras by ray casting, noisy detections as agent tokens (missed
+//! ones coasted by a tracker, when asked), lane polylines as map tokens, the route command and
+//! the route near the ego.
 
 pub mod cameras;
 pub mod command;
