@@ -165,7 +165,8 @@ fn missing_or_malformed_checkpoint_is_a_clear_error() {
     assert!(err.contains("--planner-args"), "{err}");
 }
 
-/// `--planner-args` evaluates the same weights under other planner flags and says so in the row.
+/// `--planner-args` evaluates the same weights under other planner flags and says so in the row,
+/// as does `--coast-frames` (JSON and Markdown).
 #[test]
 fn planner_args_are_applied_and_recorded() {
     let scratch = common::tmpdir("eval_pargs");
@@ -181,8 +182,16 @@ fn planner_args_are_applied_and_recorded() {
             "--episode-timeout",
             "4",
         ])
-        .args(["--planner-args", "--brake-fallback off", "--json"])
+        .args([
+            "--planner-args",
+            "--brake-fallback off",
+            "--coast-frames",
+            "2",
+        ])
+        .arg("--json")
         .arg(&p)
+        .arg("--md")
+        .arg(scratch.path().join("off.md"))
         .output()
         .unwrap();
     assert!(
@@ -192,6 +201,12 @@ fn planner_args_are_applied_and_recorded() {
     );
     let v = json(&p);
     assert_eq!(v["planner_args"], "--brake-fallback off", "{v}");
+    assert_eq!(v["coast_frames"], 2, "{v}");
+    let md = std::fs::read_to_string(scratch.path().join("off.md")).unwrap();
+    assert!(
+        md.contains("for up to 2 planning frames (`--coast-frames 2`)"),
+        "{md}"
+    );
 }
 
 #[test]

@@ -379,6 +379,7 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
             } else {
                 "scenarios".to_string()
             },
+            coast_frames: args.coast_frames,
             episodes: summaries.len(),
             closed_loop: report::closed_loop(&summaries),
             open_loop: report::open_loop(&open),

@@ -130,6 +130,10 @@ pub struct Row {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub planner_args: Option<String>,
     pub split: String,
+    /// `--coast-frames` of the run (every row of a table shares it): how many planning frames
+    /// a missed detection is reported at its track. It changes the scores (on `val` the IL's
+    /// collisions 0.137 → 0.080 at 3), so a row must say which detections it drove on.
+    pub coast_frames: usize,
     pub episodes: usize,
     pub closed_loop: ClosedLoopReport,
     pub open_loop: OpenLoopReport,
@@ -435,6 +439,16 @@ pub fn markdown(rows: &[Row]) -> String {
         _ => r.driver.clone(),
     };
     let mut s = String::new();
+    if let Some(r) = rows.first() {
+        s.push_str(&match r.coast_frames {
+            0 => "Detections: a missed agent is absent from its frame (`--coast-frames 0`).\n\n"
+                .to_string(),
+            n => format!(
+                "Detections: a missed agent is reported at its track for up to {n} planning \
+                 frames (`--coast-frames {n}`).\n\n"
+            ),
+        });
+    }
     s.push_str("| driver | episodes | driving score | success | collision | off-road | route compl. | progress (m) | comfort | mean length (s) |\n");
     s.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
@@ -757,6 +771,7 @@ mod tests {
             checkpoint_sha256: Some(format!("{ck}0123456789abcdef")),
             planner_args: None,
             split: "val".into(),
+            coast_frames: 0,
             episodes: eps.len(),
             closed_loop: closed_loop(&eps.iter().collect::<Vec<_>>()),
             open_loop: OpenLoopReport::default(),
@@ -767,6 +782,10 @@ mod tests {
             failed: vec![],
         };
         let md = markdown(&[row("a", &base, None), row("b", &better[..4], Some(p))]);
+        assert!(
+            md.starts_with("Detections: a missed agent is absent"),
+            "{md}"
+        );
         assert!(
             md.contains(
                 "| 4 | +0.055 ± 0.003 | +0.250 ± 0.250 | 3 | +0.100 ± 0.000 | +0.167 ± 0.441 |"

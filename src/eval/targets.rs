@@ -189,6 +189,7 @@ mod tests {
             checkpoint_sha256: (driver == "planner").then(|| format!("{ck}0123456789ab")),
             planner_args: None,
             split: "val".into(),
+            coast_frames: 0,
             episodes: 350,
             closed_loop: ClosedLoopReport {
                 overall: ClosedLoop {
