@@ -30,7 +30,7 @@ fn kill_each_node_in_turn_loses_nothing_recorded_and_never_stalls() {
         c.env("DIVER_DATA", &data)
             .current_dir(env!("CARGO_MANIFEST_DIR"))
             .args([
-                "bench", "faults", "--json", "--for", "75s", "--every", "12s",
+                "bench", "faults", "--json", "--for", "54s", "--every", "9s",
             ])
             .args(["--stop-for", "3s", "--rss-warmup", "10s"])
             .arg("--launch")
