@@ -29,9 +29,7 @@ fn kill_each_node_in_turn_loses_nothing_recorded_and_never_stalls() {
         let mut c = diver("faults");
         c.env("DIVER_DATA", &data)
             .current_dir(env!("CARGO_MANIFEST_DIR"))
-            .args([
-                "bench", "faults", "--json", "--for", "54s", "--every", "9s",
-            ])
+            .args(["bench", "faults", "--json", "--for", "54s", "--every", "9s"])
             .args(["--stop-for", "3s", "--rss-warmup", "10s"])
             .arg("--launch")
             .arg(&launch)

@@ -28,6 +28,7 @@ pub mod session;
 pub mod setup;
 pub mod stream;
 pub mod train;
+pub mod weights_out;
 
 pub use bench::{BenchArgs, BenchReport, bench};
 pub use error::{Error, Result};

@@ -19,7 +19,9 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use diver_bus::{Bus, BusError, OwnedFrame, Publisher, TensorSpec, TensorsMut, schema, topics};
+use diver_bus::{
+    Bus, BusError, BusOptions, OwnedFrame, Publisher, TensorSpec, TensorsMut, schema, topics,
+};
 use serde::Serialize;
 
 use crate::checkpoint;
@@ -32,6 +34,7 @@ use crate::rewards::{self, REWARD_COLUMNS, RewardConfig};
 // The rewards topic schema documents the columns the reward terms fill.
 const _: () = assert!(REWARD_COLUMNS == schema::rewards::COLUMNS);
 use crate::setup::ModelArgs;
+use crate::weights_out::WeightsPublisher;
 
 /// Options of the learner process.
 #[derive(clap::Args, Debug, Clone)]
@@ -205,7 +208,7 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
     }
     let bus = Bus::new("rewarder")?;
     let mut out = Outputs {
-        weights: bus.publisher(&topics::WEIGHTS)?,
+        weights: WeightsPublisher::start(BusOptions::default())?,
         metrics: bus.publisher(&topics::METRICS)?,
         published: PublishedVersion::in_dir(&out_dir),
         dir: out_dir,
@@ -219,7 +222,7 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
     // A fresh version at start: the planner only accepts versions above its live one, and this
     // aligns its weights with the learner's π_θ before the first rollout.
     learner.bump_weights_version();
-    publish_weights(&mut out.weights, &learner, &out.published)?;
+    publish_weights(&out.weights, &learner, &out.published)?;
     bus.ready()?;
     tracing::info!(
         step = learner.step(),
@@ -234,11 +237,6 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
         }
         if args.max_updates.is_some_and(|m| state.updates_here >= m) {
             break Ok(());
-        }
-        // A planner that (re)started since the last publish gets the newest weights now, from
-        // the topic's history, not only at the next publish (which waits for rollouts).
-        if let Err(e) = out.weights.update_connections() {
-            tracing::debug!(error = %e, "weights: updating connections failed");
         }
         let Some((batch, ingest_stats)) = take_batch(&shared, args.batch)? else {
             continue;
@@ -279,7 +277,8 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
 
 /// Where the learner's results go: the `weights` and `metrics` topics and its directory.
 struct Outputs {
-    weights: Publisher,
+    /// In its own thread, so a (re)started planner gets the newest weights during an update.
+    weights: WeightsPublisher,
     metrics: Publisher,
     published: PublishedVersion,
     dir: PathBuf,
@@ -389,7 +388,7 @@ impl UpdateLoop {
         let (ups, sps) = rates(&self.window);
         if learner.step().is_multiple_of(args.publish_every.max(1)) {
             learner.bump_weights_version();
-            publish_weights(&mut out.weights, learner, &out.published)?;
+            publish_weights(&out.weights, learner, &out.published)?;
         }
         let metrics = Metrics {
             update: *report,
@@ -499,23 +498,17 @@ fn write_checkpoint(
 /// Publishes the learner's weights under its current version, recorded first (see
 /// [`crate::published`]).
 fn publish_weights(
-    publisher: &mut Publisher,
+    publisher: &WeightsPublisher,
     learner: &Learner,
     published: &PublishedVersion,
 ) -> anyhow::Result<()> {
     let bytes = learner.weights_safetensors()?;
+    let len = bytes.len();
     published.record(learner.weights_version())?;
-    let mut loan = publisher.loan(&[TensorSpec::u8(
-        schema::weights::SAFETENSORS.name,
-        &[bytes.len()],
-    )])?;
-    loan.header_mut().weights_version = learner.weights_version();
-    loan.u8_mut(schema::weights::SAFETENSORS.name)?
-        .copy_from_slice(&bytes);
-    loan.send()?;
+    publisher.publish(learner.weights_version(), bytes)?;
     tracing::info!(
         version = learner.weights_version(),
-        bytes = bytes.len(),
+        bytes = len,
         "published weights"
     );
     Ok(())
