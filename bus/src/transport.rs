@@ -357,8 +357,10 @@ impl Bus {
             .map_err(|e| BusError::ipc("notify", spec.name, e))?;
         Ok(Publisher {
             spec: *spec,
+            service,
             publisher,
             notifier,
+            known_subscribers: Vec::new(),
             sequence: 0,
             stats,
         })
@@ -367,16 +369,19 @@ impl Bus {
     /// A subscriber for `spec`, woken by the topic's event service.
     pub fn subscriber(&self, spec: &TopicSpec) -> Result<Subscriber> {
         let service = self.open_service(spec)?;
-        let subscriber = service
-            .subscriber_builder()
-            .buffer_size(spec.buffer)
-            .create()
-            .map_err(|e| BusError::ipc("create subscriber", spec.name, e))?;
+        // The listener first: a publisher that sees the new subscriber and hands it the
+        // topic's history wakes it through this listener ([`Publisher::update_connections`]),
+        // so the listener must exist by the time the subscriber can be seen.
         let listener = self
             .open_event(spec.name)?
             .listener_builder()
             .create()
             .map_err(|e| BusError::ipc("create listener", spec.name, e))?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(spec.buffer)
+            .create()
+            .map_err(|e| BusError::ipc("create subscriber", spec.name, e))?;
         let waitset = WaitSetBuilder::new()
             .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
             .create::<Ipc>()
@@ -520,8 +525,11 @@ pub struct PubStats {
 /// A typed publisher on one topic.
 pub struct Publisher {
     spec: TopicSpec,
+    service: PubSubFactory,
     publisher: IoxPublisher<Ipc, [u8], FrameHeader>,
     notifier: Notifier<Ipc>,
+    /// Subscriber ids seen at the last [`Publisher::update_connections`], sorted.
+    known_subscribers: Vec<u128>,
     sequence: u64,
     stats: Arc<PubStats>,
 }
@@ -540,11 +548,36 @@ impl Publisher {
     /// connections (on a send), so a publisher that sends rarely (the learner's weights while
     /// no rollouts come) calls this between sends: a restarted planner then gets the newest
     /// weights at once instead of at the next publish.
-    pub fn update_connections(&self) -> Result<()> {
+    ///
+    /// History arrives without an event, so a new subscriber asleep in
+    /// [`Subscriber::recv_timeout`] would find it only when its wait ends (a restarted planner
+    /// waited its whole 1 s). When subscribers joined since the last call, the topic's event
+    /// is notified too; returns how many joined. The ids are read before the connections are
+    /// updated: one that registers in between is connected now and counted (and woken) at the
+    /// next call.
+    pub fn update_connections(&mut self) -> Result<usize> {
         use iceoryx2::port::update_connections::UpdateConnections as _;
+        use iceoryx2::service::port_factory::PortFactory as _;
+        let mut now = Vec::with_capacity(self.known_subscribers.len() + 1);
+        self.service.dynamic_config().list_subscribers(|d| {
+            now.push(d.subscriber_id.value());
+            CallbackProgression::Continue
+        });
+        now.sort_unstable();
         self.publisher
             .update_connections()
-            .map_err(|e| BusError::ipc("update connections", self.spec.name, e))
+            .map_err(|e| BusError::ipc("update connections", self.spec.name, e))?;
+        let joined = now
+            .iter()
+            .filter(|id| self.known_subscribers.binary_search(id).is_err())
+            .count();
+        self.known_subscribers = now;
+        if joined > 0 {
+            self.notifier
+                .notify()
+                .map_err(|e| BusError::ipc("notify", self.spec.name, e))?;
+        }
+        Ok(joined)
     }
 
     /// Loans a sample sized exactly for `specs`; fill it with [`TensorsMut`], then [`Loan::send`].

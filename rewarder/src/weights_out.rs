@@ -7,6 +7,9 @@
 //! 1.9 s measured (test build, 2 loaded cores; `tests/restart.rs` then saw the restarted
 //! planner answer with its start checkpoint). This thread updates the connections every
 //! [`CONNECT_EVERY`] whatever the learner is doing, and sends each version it is handed.
+//! History fires no event of its own; the update wakes subscribers that joined since the last
+//! one ([`Publisher::update_connections`]), so a restarted planner starts with the newest
+//! weights about [`CONNECT_EVERY`] after it subscribes instead of at the end of its 1 s wait.
 
 use std::sync::mpsc::{self, RecvTimeoutError};
 use std::thread::JoinHandle;
@@ -113,8 +116,10 @@ fn serve(
             Err(RecvTimeoutError::Timeout) => {}
             Err(RecvTimeoutError::Disconnected) => break,
         }
-        if let Err(e) = publisher.update_connections() {
-            tracing::debug!(error = %e, "weights: updating connections failed");
+        match publisher.update_connections() {
+            Ok(0) => {}
+            Ok(joined) => tracing::debug!(joined, "weights: history handed to new subscribers"),
+            Err(e) => tracing::debug!(error = %e, "weights: updating connections failed"),
         }
     }
 }
@@ -144,7 +149,9 @@ mod tests {
     /// A subscriber that connects after the last send (a restarted planner) gets that version
     /// from the history within the planner's 1 s wait while the publishing thread's owner is
     /// busy and sends nothing (an update in progress): the thread, not the next publish,
-    /// hands it over. (History wakes no waiter: `recv_timeout` finds it when its wait ends.)
+    /// hands it over, and wakes the waiting subscriber: it has the version a few
+    /// [`CONNECT_EVERY`] after subscribing, not at the end of its wait (without the wake,
+    /// `recv_timeout` found the history only when its 1 s ran out).
     #[test]
     fn a_late_subscriber_gets_the_newest_version_while_the_owner_is_busy() {
         let weights = WeightsPublisher::start(opts()).unwrap();
@@ -153,10 +160,18 @@ mod tests {
         let bus = Bus::with_options("planner-test", opts()).unwrap();
         let mut sub = bus.subscriber(&topics::WEIGHTS).unwrap();
         assert_eq!(sub.publishers(), 1);
+        let t0 = std::time::Instant::now();
         let frame = sub
             .recv_timeout(Duration::from_secs(1))
             .unwrap()
             .expect("no history within the planner's 1 s wait");
+        let waited = t0.elapsed();
+        // Two ticks is the expectation; five leaves room for a loaded CI machine and stays
+        // half the wait it replaces.
+        assert!(
+            waited < 5 * CONNECT_EVERY,
+            "history after {waited:?}: the new subscriber was not woken"
+        );
         assert_eq!(frame.header().weights_version, 7);
         let bytes = frame.u8(schema::weights::SAFETENSORS.name).unwrap();
         assert_eq!(bytes.data, &[4, 5, 6, 7]);
