@@ -11,11 +11,19 @@
 //! reference GTs stay the expert's answer for the state the planner reached: perception's
 //! `SceneSource::frames` runs the Frenet-lattice expert on the world's current state for every
 //! frame whoever drives, so relabelling is free — the expert answers any state.
+//!
+//! **Handover.** With `handover_s > 0` the expert drives the first `h` seconds of each
+//! planner-driven episode, `h` seeded per episode and uniform in `[0, handover_s]`, and the
+//! planner drives from then on. Without it the planner drives from the first step, and in the
+//! families where it stalls the relabelled states are mostly ones it is already stuck in, where
+//! the expert's own answer is to wait (behind a slow car it plans 12 m in 3 s against 38 m from
+//! its own states): a handover puts states from before the expert's pass/go decision in the data.
 
 use anyhow::Context;
 use diver_bus::schema;
 use diver_geom::P2;
 use diver_perception::scene::{SceneFrame, SceneSource};
+use diver_perception::world::World;
 use diver_planner::Planner;
 
 /// The planner side of DAgger.
@@ -26,6 +34,9 @@ pub struct Dagger {
     /// The cache's seed: which episodes the planner drives is a function of it and the
     /// episode id alone.
     pub seed: u64,
+    /// Longest expert-driven start of a planner-driven episode (s); 0 = the planner from the
+    /// first step.
+    pub handover_s: f64,
 }
 
 /// SplitMix64 (as perception mixes its seeds).
@@ -42,6 +53,21 @@ impl Dagger {
         let u =
             (mix(self.seed ^ mix(episode_seed ^ 0x6461_6767)) >> 11) as f64 / (1u64 << 53) as f64;
         u < self.fraction
+    }
+
+    /// When the planner takes over the episode whose seed is `episode_seed` (s since its start).
+    pub fn handover_at(&self, episode_seed: u64) -> f64 {
+        if self.handover_s <= 0.0 {
+            return 0.0;
+        }
+        let u =
+            (mix(self.seed ^ mix(episode_seed ^ 0x6861_6e64)) >> 11) as f64 / (1u64 << 53) as f64;
+        u * self.handover_s
+    }
+
+    /// Whether the planner drives this step of the world's episode.
+    fn drives_now(&self, w: &World) -> bool {
+        self.drives(w.seed) && w.planning_steps as f64 * w.cfg.plan_dt >= self.handover_at(w.seed)
     }
 }
 
@@ -62,14 +88,17 @@ fn points(flat: &[f32]) -> Vec<P2> {
 /// One planning step of every world: the frames for the current states, then each world
 /// advanced by its driver's plan.
 pub fn step(src: &mut SceneSource, dagger: Option<&Dagger>) -> anyhow::Result<Vec<Stepped>> {
-    let worlds: Vec<(u64, u64, u64)> = src
+    let worlds: Vec<(bool, u64, u64)> = src
         .worlds()
-        .map(|w| (w.seed, w.episode_id, w.planning_steps))
+        .map(|w| {
+            let driven = dagger.is_some_and(|d| d.drives_now(w));
+            (driven, w.episode_id, w.planning_steps)
+        })
         .collect();
     let frames = src.frames();
     let mut out = Vec::with_capacity(frames.len());
-    for (frame, &(seed, episode, steps)) in frames.into_iter().zip(&worlds) {
-        let planner = dagger.filter(|d| d.drives(seed));
+    for (frame, &(driven, episode, steps)) in frames.into_iter().zip(&worlds) {
+        let planner = dagger.filter(|_| driven);
         let executed = match planner {
             Some(d) => {
                 let inputs = crate::eval::episode::scene_inputs(&frame)?;
@@ -99,7 +128,6 @@ mod tests {
 
     use super::*;
     use diver_perception::expert::plan as expert_plan;
-    use diver_perception::world::World;
 
     fn source(driver: &str, seed: u64) -> SceneSource {
         let args = diver_perception::process::args_from([
@@ -128,6 +156,7 @@ mod tests {
             planner: crate::eval::planner_for(std::path::Path::new(weights)).unwrap(),
             fraction: 1.0,
             seed: 5,
+            handover_s: 0.0,
         };
         let mut src = source("planner", 5);
         let expert_cfg = src.cfg.expert.clone();
@@ -179,6 +208,50 @@ mod tests {
         }
     }
 
+    /// With a handover the expert drives each episode's start (the ego executes its GT) and
+    /// the planner from the episode's own seeded handover time on; the times spread over
+    /// `[0, handover_s]`.
+    #[test]
+    fn dagger_hands_over_from_the_expert_at_a_seeded_time() {
+        let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/models/padg-il.safetensors");
+        let dagger = Dagger {
+            planner: crate::eval::planner_for(std::path::Path::new(weights)).unwrap(),
+            fraction: 1.0,
+            seed: 3,
+            handover_s: 3.0,
+        };
+        let at: Vec<f64> = (0..10_000u64).map(|s| dagger.handover_at(s)).collect();
+        assert!(at.iter().all(|h| (0.0..=3.0).contains(h)));
+        let mean = at.iter().sum::<f64>() / at.len() as f64;
+        assert!(
+            (1.4..1.6).contains(&mean),
+            "mean handover {mean} s, not uniform"
+        );
+        let mut src = source("planner", 3);
+        let (mut expert_steps, mut planner_steps) = (0, 0);
+        for _ in 0..10 {
+            let before: Vec<World> = src.worlds().cloned().collect();
+            for (s, w) in step(&mut src, Some(&dagger)).unwrap().iter().zip(&before) {
+                let elapsed = w.planning_steps as f64 * w.cfg.plan_dt;
+                assert_eq!(s.planner_driven, elapsed >= dagger.handover_at(w.seed));
+                if s.planner_driven {
+                    planner_steps += 1;
+                } else {
+                    expert_steps += 1;
+                    assert_eq!(
+                        points(s.frame.f32(schema::scene::GT.name).unwrap()),
+                        s.executed,
+                        "before the handover the ego executes the expert's GT"
+                    );
+                }
+            }
+        }
+        assert!(
+            expert_steps > 0 && planner_steps > 0,
+            "{expert_steps} / {planner_steps}"
+        );
+    }
+
     #[test]
     fn dagger_fraction_is_honoured() {
         let planner = crate::eval::planner_for(std::path::Path::new(concat!(
@@ -190,6 +263,7 @@ mod tests {
             planner,
             fraction: 0.3,
             seed: 1,
+            handover_s: 0.0,
         };
         let n = (0..10_000u64).filter(|&s| d.drives(s)).count();
         assert!(

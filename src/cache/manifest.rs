@@ -26,6 +26,10 @@ pub struct DaggerParams {
     pub weights_sha256: String,
     /// Fraction of episodes driven by the planner.
     pub fraction: f64,
+    /// Longest expert-driven start of a planner-driven episode (s); caches written before the
+    /// option existed handed over at the first step.
+    #[serde(default)]
+    pub handover_s: f64,
 }
 
 /// Everything that determines the frames: a resume must match these exactly.

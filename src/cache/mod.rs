@@ -52,6 +52,16 @@ pub struct CacheArgs {
     /// Fraction of episodes the `--dagger` planner drives.
     #[arg(long, default_value_t = 0.5, requires = "dagger")]
     pub dagger_fraction: f64,
+    /// DAgger handover: the expert drives the first `h` seconds of each planner-driven
+    /// episode, `h` seeded per episode and uniform in `[0, SECONDS]` (0 = the planner from the
+    /// first step), so the relabelled states include those before the expert's decisions.
+    #[arg(
+        long,
+        default_value_t = 0.0,
+        requires = "dagger",
+        value_name = "SECONDS"
+    )]
+    pub dagger_handover: f64,
     /// Scenario families the worlds are drawn from (comma list or `all`), as perception's
     /// `--scenario`: a DAgger round can revisit only the families where the planner fails.
     #[arg(long, default_value = "all")]
@@ -64,6 +74,10 @@ fn params(args: &CacheArgs) -> anyhow::Result<Params> {
     anyhow::ensure!(
         (0.0..=1.0).contains(&args.dagger_fraction),
         "--dagger-fraction must be in [0, 1]"
+    );
+    anyhow::ensure!(
+        args.dagger_handover.is_finite() && args.dagger_handover >= 0.0,
+        "--dagger-handover must be a finite number of seconds ≥ 0"
     );
     anyhow::ensure!(
         args.perturb.is_finite() && args.perturb >= 0.0,
@@ -79,6 +93,7 @@ fn params(args: &CacheArgs) -> anyhow::Result<Params> {
             weights_sha256: manifest::file_sha256(w)
                 .with_context(|| format!("--dagger weights {}", w.display()))?,
             fraction: args.dagger_fraction,
+            handover_s: args.dagger_handover,
         }),
         None => None,
     };
@@ -199,6 +214,7 @@ pub fn run(args: CacheArgs) -> anyhow::Result<()> {
             planner: crate::eval::planner_for(w)?,
             fraction: args.dagger_fraction,
             seed: p.seed,
+            handover_s: args.dagger_handover,
         }),
         None => None,
     };

@@ -83,6 +83,10 @@ pub struct RecipeArgs {
     /// Share of the DAgger episodes the IL planner drives (the rest the expert).
     #[arg(long, default_value_t = 0.7)]
     pub dagger_fraction: f64,
+    /// Longest expert-driven start of a planner-driven DAgger episode, in seconds (`diver train
+    /// cache --dagger-handover`): the planner takes over at a seeded time in `[0, SECONDS]`.
+    #[arg(long, default_value_t = 0.0, value_name = "SECONDS")]
+    pub dagger_handover: f64,
     /// Imitation updates of each DAgger round (on the expert and all DAgger caches so far).
     #[arg(long, default_value_t = 2000)]
     pub dagger_steps: u64,
@@ -164,6 +168,7 @@ pub(crate) struct Sizes {
     dagger_frames: u64,
     dagger_rounds: u64,
     dagger_fraction: f64,
+    dagger_handover: f64,
     dagger_steps: u64,
     dagger_scenario: String,
     il_batch: u64,
@@ -192,6 +197,7 @@ impl Sizes {
                 dagger_frames: 24,
                 dagger_rounds: 2,
                 dagger_fraction: a.dagger_fraction,
+                dagger_handover: a.dagger_handover,
                 dagger_steps: 2,
                 dagger_scenario: a.dagger_scenario.clone(),
                 il_batch: 2,
@@ -209,6 +215,7 @@ impl Sizes {
                 dagger_frames: a.dagger_frames,
                 dagger_rounds: a.dagger_rounds,
                 dagger_fraction: a.dagger_fraction,
+                dagger_handover: a.dagger_handover,
                 dagger_steps: a.dagger_steps,
                 dagger_scenario: a.dagger_scenario.clone(),
                 il_batch: 8,
@@ -260,6 +267,12 @@ pub fn run(args: RecipeArgs) -> Result<()> {
         bail!(
             "--dagger-fraction is a share in [0, 1], got {}",
             args.dagger_fraction
+        );
+    }
+    if !(args.dagger_handover.is_finite() && args.dagger_handover >= 0.0) {
+        bail!(
+            "--dagger-handover is a number of seconds ≥ 0, got {}",
+            args.dagger_handover
         );
     }
     let grpo_extra = grpo_learner_args(&args.grpo_learner_args)?;
@@ -469,6 +482,12 @@ fn cache_command(
             "--scenario".into(),
             sizes.dagger_scenario.clone(),
         ]);
+        if sizes.dagger_handover > 0.0 {
+            cmd.extend([
+                "--dagger-handover".into(),
+                sizes.dagger_handover.to_string(),
+            ]);
+        }
     }
     cmd
 }
@@ -760,6 +779,15 @@ mod tests {
         let expert = cache_command(&sizes, Path::new("c"), 7, 0.5, None);
         assert_eq!(flag(&expert, "--seed"), "7");
         assert!(!expert.contains(&"--scenario".to_string()), "{expert:?}");
+        // No handover unless asked (earlier runs' command lines unchanged), then passed on.
+        let round = cache_command(&sizes, Path::new("d"), 7, 0.5, Some((w, 1)));
+        assert!(
+            !round.contains(&"--dagger-handover".to_string()),
+            "{round:?}"
+        );
+        let sizes = Sizes::of(&args(&["--dagger-handover", "8"]));
+        let round = cache_command(&sizes, Path::new("d"), 7, 0.5, Some((w, 1)));
+        assert_eq!(flag(&round, "--dagger-handover"), "8");
     }
 
     /// GRPO's extra learner flags are the learner's own: taken word by word, a typo refused.
