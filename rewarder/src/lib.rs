@@ -7,6 +7,7 @@
 pub mod bench;
 pub mod checkpoint;
 pub mod curves;
+pub mod decisions;
 pub mod error;
 pub mod experience;
 pub mod frames;

@@ -188,6 +188,11 @@ pub struct Streamed<'a> {
     /// Scenes read in the current epoch (an epoch without any is an error, not a hang).
     epoch_scenes: usize,
     pub epochs: u64,
+    /// Copies of each decision scene ([`crate::decisions`]) put into the buffer (1 = none).
+    oversample: usize,
+    /// Scenes read from the shards, and how many of them were decisions.
+    pub scenes_read: usize,
+    pub decisions_read: usize,
 }
 
 impl<'a> Streamed<'a> {
@@ -217,7 +222,17 @@ impl<'a> Streamed<'a> {
             rejected: 0,
             epoch_scenes: 0,
             epochs: 0,
+            oversample: 1,
+            scenes_read: 0,
+            decisions_read: 0,
         }
+    }
+
+    /// Each scene where the expert pulls out or sets off ([`crate::decisions::is_decision`])
+    /// goes into the shuffle buffer `k` times, so batches draw it `k` times as often.
+    pub fn with_oversampled_decisions(mut self, k: usize) -> Self {
+        self.oversample = k.max(1);
+        self
     }
 
     /// The next valid scene of the stream, starting a new epoch (shards reshuffled) when the
@@ -280,6 +295,13 @@ impl Batches for Streamed<'_> {
     ) -> anyhow::Result<Vec<ImitationScene>> {
         while self.buffer.len() < self.capacity.max(n) {
             let s = self.next_scene(rng)?;
+            self.scenes_read += 1;
+            if crate::decisions::is_decision(&s.0) {
+                self.decisions_read += 1;
+                for _ in 1..self.oversample {
+                    self.buffer.push(s.clone());
+                }
+            }
             self.buffer.push(s);
             self.peak = self.peak.max(self.buffer.len() + self.resident_extra);
         }
@@ -295,5 +317,84 @@ impl Batches for Streamed<'_> {
     }
     fn rejected(&self) -> usize {
         self.rejected
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
+    use rand::SeedableRng;
+
+    use super::*;
+    use diver_padg::synthetic::{SyntheticSizes, synthetic_scene};
+    use diver_padg::{HostTensor, PadgConfig};
+
+    /// One "shard" of scene frames held in memory: every fourth scene's expert pulls out.
+    struct Frames(Vec<OwnedFrame>);
+
+    impl ShardReader for Frames {
+        fn frames<'a>(
+            &'a self,
+            _shard: &Path,
+        ) -> anyhow::Result<Box<dyn Iterator<Item = anyhow::Result<OwnedFrame>> + 'a>> {
+            Ok(Box::new(self.0.iter().cloned().map(Ok)))
+        }
+    }
+
+    fn frames(n: usize) -> Frames {
+        let cfg = PadgConfig::default();
+        let sizes = SyntheticSizes::default();
+        Frames(
+            (0..n)
+                .map(|i| {
+                    let mut s = synthetic_scene(&cfg, &sizes, i as u64);
+                    s.ego[3] = 10.0;
+                    let lateral = if i % 4 == 0 { 3.0 } else { 0.0 };
+                    s.gt = HostTensor {
+                        data: (1..=6)
+                            .flat_map(|k| [5.0 * k as f32, lateral * k as f32 / 6.0])
+                            .collect(),
+                        shape: vec![6, 2],
+                    };
+                    diver_padg::scene_frame(&s, 1, i as u64, i as u64).unwrap()
+                })
+                .collect(),
+        )
+    }
+
+    /// Share of pulling-out scenes among `draws` batch scenes.
+    fn drawn_share(reader: &Frames, k: usize, draws: usize) -> (f64, usize, usize) {
+        let cache = SceneCache {
+            shards: vec![PathBuf::from("a"), PathBuf::from("b")],
+            frames: 2 * reader.0.len() as u64,
+            manifest_sha256: String::new(),
+            reader,
+        };
+        let mut s = Streamed::new(&cache, 16, 0, 0, None).with_oversampled_decisions(k);
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let mut pulls = 0;
+        for _ in 0..draws / 4 {
+            for scene in s.next_batch(&mut rng, 4).unwrap() {
+                pulls += usize::from(crate::decisions::is_decision(&scene.0));
+            }
+        }
+        (pulls as f64 / draws as f64, s.decisions_read, s.scenes_read)
+    }
+
+    /// Without oversampling a quarter of the draws pull out; with k = 4, 4 / (4 + 3) of them;
+    /// every decision read is counted either way.
+    #[test]
+    fn oversampled_decisions_are_drawn_k_times_as_often() {
+        let reader = frames(40);
+        let (plain, d1, n1) = drawn_share(&reader, 1, 2000);
+        assert!((0.20..0.30).contains(&plain), "share {plain} at k = 1");
+        assert!(
+            d1 * 4 <= n1 + 4 && d1 * 4 + 4 >= n1,
+            "{d1} decisions of {n1}"
+        );
+        let (over, d4, n4) = drawn_share(&reader, 4, 2000);
+        assert!((0.50..0.65).contains(&over), "share {over} at k = 4");
+        assert!(d4 > 0 && n4 < n1, "{d4} / {n4} against {n1}");
     }
 }

@@ -42,6 +42,10 @@ pub struct TrainIlArgs {
     /// held in memory; ~100 kB each).
     #[arg(long, default_value_t = 2000, requires = "cache")]
     pub shuffle_buffer: usize,
+    /// With `--cache`: scenes where the expert pulls out or sets off (`decisions.rs`) are drawn
+    /// this many times as often (1 = as they come).
+    #[arg(long, default_value_t = 1, requires = "cache", value_parser = clap::value_parser!(u64).range(1..=100))]
+    pub oversample_decisions: u64,
     /// With `--cache`: held-out scenes (from the last shard).
     #[arg(long, default_value_t = 256, requires = "cache")]
     pub val_scenes: usize,
@@ -277,13 +281,17 @@ pub fn train_il_cached(
     let sample = args.anchor_sample;
     let anchors = || crate::stream::anchor_sample(cache, sample, val_frames, &mut anchor_rng);
     let mut batches =
-        crate::stream::Streamed::new(cache, args.shuffle_buffer, val_frames, val.len(), key);
+        crate::stream::Streamed::new(cache, args.shuffle_buffer, val_frames, val.len(), key)
+            .with_oversampled_decisions(args.oversample_decisions as usize);
     let n_train = (cache.frames as usize).saturating_sub(val_frames);
     let mut s = run_il(args, val, n_train, anchors, &mut batches, &mut rng)?;
     s.rejected_frames += batches.rejected();
     tracing::info!(
         epochs = batches.epochs,
         peak_resident = s.resident_scenes,
+        scenes_read = batches.scenes_read,
+        decisions_read = batches.decisions_read,
+        oversample_decisions = args.oversample_decisions,
         "streamed the cache"
     );
     Ok(s)
