@@ -1,13 +1,15 @@
-//! Which imitation scenes hold one of the expert's decisions: it pulls out (its plan ends more
-//! than [`PULL_OUT_M`] sideways) or it sets off (below [`SLOW_MPS`], its plan reaches more than
-//! [`GO_GAIN_M`] beyond where the current speed would carry it). `diver train il
-//! --oversample-decisions K` shows those scenes K times as often.
+//! Which imitation scenes hold one of the expert's decisions: it pulls out (on a straight
+//! navigation command, its plan ends more than [`PULL_OUT_M`] sideways) or it sets off (below
+//! [`SLOW_MPS`], its plan reaches more than [`GO_GAIN_M`] beyond where the current speed would
+//! carry it). `diver train il --oversample-decisions K` shows those scenes K times as often. A
+//! turn ends sideways too, but it follows the route rather than deciding anything: with turns
+//! counted, a quarter of the recipe's cache scenes were "decisions".
 //!
-//! Why (issue #12): the shipped IL's closed-loop failures are mostly time-outs where the expert
-//! goes — following a slow car instead of passing it, standing at a give-way line. On the
-//! expert's own states its modes contain the expert's plan (passing included), but such frames
-//! are a small share of the expert's driving, most of which is lane keeping at speed, and the
-//! score head picks the mode that does what most frames do.
+//! Why (issue #12): in overtaking and give way many of the shipped IL's episodes time out where
+//! the expert goes — it follows the slow car instead of passing, stands at the give-way line.
+//! On the expert's own states its modes contain the expert's plan, passing included, but those
+//! frames are a small share of the expert's driving, most of which is lane keeping; seeing them
+//! more often is meant to make the model (and its score head) weigh them more.
 
 use diver_padg::SceneInputs;
 
@@ -18,6 +20,9 @@ pub const SLOW_MPS: f32 = 5.0;
 /// Distance (m) beyond constant speed over the plan's horizon: 3 m in 3 s is a mean
 /// acceleration of 0.67 m/s².
 pub const GO_GAIN_M: f32 = 3.0;
+/// The navigation command of a straight route (`SceneInputs::command`: 0 left, 1 straight,
+/// 2 right).
+pub const STRAIGHT: i32 = 1;
 /// Time between GT waypoints: the world's planning period (perception's `--plan-dt`, which the
 /// scene cache keeps at its default).
 pub const GT_DT_S: f32 = 0.5;
@@ -31,7 +36,7 @@ pub fn is_decision(s: &SceneInputs) -> bool {
     let waypoints = gt.len() / 2;
     let (x, y) = (gt[2 * waypoints - 2], gt[2 * waypoints - 1]);
     let speed = s.ego[3];
-    let pulls_out = y.abs() > PULL_OUT_M;
+    let pulls_out = s.command == STRAIGHT && y.abs() > PULL_OUT_M;
     let sets_off = speed < SLOW_MPS && x - speed.max(0.0) * waypoints as f32 * GT_DT_S > GO_GAIN_M;
     pulls_out || sets_off
 }
@@ -50,6 +55,7 @@ mod tests {
             0,
         );
         s.ego[3] = speed;
+        s.command = STRAIGHT;
         s.gt = HostTensor {
             data: gt.iter().flat_map(|&(x, y)| [x, y]).collect(),
             shape: vec![gt.len(), 2],
@@ -77,6 +83,16 @@ mod tests {
             .map(|(x, _)| (x, 0.05 * x))
             .collect();
         assert!(!is_decision(&scene(10.0, &drift)), "1.5 m sideways");
+        let turn: Vec<(f32, f32)> = straight(8.0, 0.0)
+            .into_iter()
+            .enumerate()
+            .map(|(k, (x, _))| (x, 0.8 * (k + 1) as f32))
+            .collect();
+        for command in [0, 2] {
+            let mut s = scene(8.0, &turn);
+            s.command = command;
+            assert!(!is_decision(&s), "a turn on command {command}");
+        }
     }
 
     #[test]

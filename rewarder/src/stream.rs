@@ -350,6 +350,7 @@ mod tests {
                 .map(|i| {
                     let mut s = synthetic_scene(&cfg, &sizes, i as u64);
                     s.ego[3] = 10.0;
+                    s.command = crate::decisions::STRAIGHT;
                     let lateral = if i % 4 == 0 { 3.0 } else { 0.0 };
                     s.gt = HostTensor {
                         data: (1..=6)
