@@ -1,9 +1,12 @@
 //! Imitation from an on-disk scene cache (`diver train il --cache DIR`), streamed: 200 000
 //! scenes of ~100 kB each do not fit in memory, so the trainer holds only a shuffle buffer
-//! (refilled from the shards as batches are drawn from it, shard order reshuffled every epoch
-//! with the seed) and a small fixed validation set (the first scenes of the last shard, which
-//! training skips). The shard format belongs to the binary (it alone sees the recorder), so
-//! it hands the shards in through [`ShardReader`].
+//! (refilled as batches are drawn from it) and a small fixed validation set (the first scenes of
+//! the last shard, which training skips). The buffer is filled from **all shards at once**: each
+//! next scene comes from a shard drawn with probability proportional to the frames it has left
+//! in the epoch (WebDataset-style interleaving). Read shard after shard, a 1 000-step run's
+//! ~10 000 reads came from one shard of the thirteen it was given — one cache, often not the new
+//! DAgger round (issue #12). The shard format belongs to the binary (it alone sees the
+//! recorder), so it hands the shards in through [`ShardReader`].
 
 use std::path::{Path, PathBuf};
 
@@ -28,6 +31,8 @@ pub trait ShardReader {
 pub struct SceneCache<'a> {
     /// Shard files in manifest order (the last one holds the validation scenes).
     pub shards: Vec<PathBuf>,
+    /// Frames of each shard (from the manifests), in the order of `shards`.
+    pub shard_frames: Vec<u64>,
     /// Frames in all the shards (from the manifest).
     pub frames: u64,
     /// sha256 of the manifest's bytes (written into the weights' provenance).
@@ -171,15 +176,21 @@ pub fn anchor_sample(
     Ok(out)
 }
 
+/// One shard in the current epoch.
+struct OpenShard<'a> {
+    index: usize,
+    frames: Option<Box<dyn Iterator<Item = anyhow::Result<OwnedFrame>> + 'a>>,
+    left: u64,
+}
+
 /// Batches drawn from a shuffle buffer that is refilled from the shards.
 pub struct Streamed<'a> {
     cache: &'a SceneCache<'a>,
     capacity: usize,
     val_frames: usize,
-    order: Vec<usize>,
-    /// Index into `order` of the shard being read.
-    next_shard: usize,
-    current: Option<Box<dyn Iterator<Item = anyhow::Result<OwnedFrame>> + 'a>>,
+    /// The epoch's shards: each one's reader (opened at its first draw) and training frames
+    /// still unread.
+    open: Vec<OpenShard<'a>>,
     buffer: Vec<ImitationScene>,
     key: Option<Vec<usize>>,
     resident_extra: usize,
@@ -212,9 +223,7 @@ impl<'a> Streamed<'a> {
             cache,
             capacity,
             val_frames,
-            order: Vec::new(),
-            next_shard: 0,
-            current: None,
+            open: Vec::new(),
             buffer: Vec::with_capacity(capacity.max(1)),
             key,
             resident_extra: val_scenes,
@@ -235,54 +244,105 @@ impl<'a> Streamed<'a> {
         self
     }
 
-    /// The next valid scene of the stream, starting a new epoch (shards reshuffled) when the
-    /// last one ends.
+    /// Training frames of shard `i` in an epoch (the last shard's validation frames left out).
+    fn training_frames(&self, i: usize) -> u64 {
+        let frames = self.cache.shard_frames.get(i).copied().unwrap_or(0);
+        if i + 1 == self.cache.shards.len() {
+            frames.saturating_sub(self.val_frames as u64)
+        } else {
+            frames
+        }
+    }
+
+    /// The next valid scene of the stream: from a shard drawn in proportion to the frames it
+    /// has left, starting a new epoch when every shard is read.
     fn next_scene(&mut self, rng: &mut ChaCha8Rng) -> anyhow::Result<ImitationScene> {
         loop {
-            if let Some(it) = self.current.as_mut() {
-                match it.next() {
-                    Some(f) => {
-                        let Some(s) = parse(f?) else {
-                            self.rejected += 1;
-                            continue;
-                        };
-                        let k = shape_key(&s);
-                        match &self.key {
-                            Some(key) if *key != k => {
-                                self.rejected += 1;
-                                continue;
-                            }
-                            Some(_) => {}
-                            None => self.key = Some(k),
-                        }
-                        self.epoch_scenes += 1;
-                        return Ok(s);
-                    }
-                    None => self.current = None,
-                }
-            }
-            if self.next_shard >= self.order.len() {
+            let total: u64 = self.open.iter().map(|o| o.left).sum();
+            if total == 0 {
                 anyhow::ensure!(
                     self.epochs == 0 || self.epoch_scenes > 0,
                     "the cache's shards hold no usable training scene"
                 );
-                self.order = (0..self.cache.shards.len()).collect();
-                self.order.shuffle(rng);
-                self.next_shard = 0;
+                anyhow::ensure!(!self.cache.shards.is_empty(), "the cache has no shards");
+                anyhow::ensure!(
+                    self.cache.shard_frames.len() == self.cache.shards.len(),
+                    "the cache names {} shards but the frames of {}",
+                    self.cache.shards.len(),
+                    self.cache.shard_frames.len()
+                );
+                self.open = (0..self.cache.shards.len())
+                    .map(|index| OpenShard {
+                        index,
+                        frames: None,
+                        left: self.training_frames(index),
+                    })
+                    .filter(|o| o.left > 0)
+                    .collect();
+                anyhow::ensure!(!self.open.is_empty(), "the cache's shards hold no frames");
                 self.epoch_scenes = 0;
                 self.epochs += 1;
-                anyhow::ensure!(!self.order.is_empty(), "the cache has no shards");
+                continue;
             }
-            let i = self.order[self.next_shard];
-            self.next_shard += 1;
-            let skip = if i + 1 == self.cache.shards.len() {
-                self.val_frames
-            } else {
-                0
+            let mut u = rng.random_range(0..total);
+            let k = self
+                .open
+                .iter()
+                .position(|o| {
+                    if u < o.left {
+                        true
+                    } else {
+                        u -= o.left;
+                        false
+                    }
+                })
+                .unwrap_or(self.open.len() - 1);
+            let shard = &mut self.open[k];
+            if shard.frames.is_none() {
+                let skip = if shard.index + 1 == self.cache.shards.len() {
+                    self.val_frames
+                } else {
+                    0
+                };
+                shard.frames = Some(Box::new(
+                    self.cache
+                        .reader
+                        .frames(&self.cache.shards[shard.index])?
+                        .skip(skip),
+                ));
+            }
+            let next = shard.frames.as_mut().and_then(|it| it.next());
+            shard.left = shard.left.saturating_sub(1);
+            if shard.left == 0 {
+                // Read to its end, so a shard longer than its manifest or damaged after its
+                // last frame is still reported; then its reader is dropped.
+                if let Some(mut it) = shard.frames.take()
+                    && let Some(Err(e)) = it.next()
+                {
+                    return Err(e);
+                }
+            }
+            let Some(f) = next else {
+                // Fewer frames than the manifest says: the reader reports it as an error
+                // at its end, so an exhausted reader only means this shard is done.
+                self.open[k].left = 0;
+                continue;
             };
-            self.current = Some(Box::new(
-                self.cache.reader.frames(&self.cache.shards[i])?.skip(skip),
-            ));
+            let Some(s) = parse(f?) else {
+                self.rejected += 1;
+                continue;
+            };
+            let key = shape_key(&s);
+            match &self.key {
+                Some(k) if *k != key => {
+                    self.rejected += 1;
+                    continue;
+                }
+                Some(_) => {}
+                None => self.key = Some(key),
+            }
+            self.epoch_scenes += 1;
+            return Ok(s);
         }
     }
 }
@@ -368,6 +428,7 @@ mod tests {
     fn drawn_share(reader: &Frames, k: usize, draws: usize) -> (f64, usize, usize) {
         let cache = SceneCache {
             shards: vec![PathBuf::from("a"), PathBuf::from("b")],
+            shard_frames: vec![reader.0.len() as u64; 2],
             frames: 2 * reader.0.len() as u64,
             manifest_sha256: String::new(),
             reader,
@@ -397,5 +458,79 @@ mod tests {
         let (over, d4, n4) = drawn_share(&reader, 4, 2000);
         assert!((0.50..0.65).contains(&over), "share {over} at k = 4");
         assert!(d4 > 0 && n4 < n1, "{d4} / {n4} against {n1}");
+    }
+
+    /// Shards told apart by their scenes' ego x (shard i: 1000·i + k).
+    struct Tagged(Vec<Vec<OwnedFrame>>);
+
+    impl ShardReader for Tagged {
+        fn frames<'a>(
+            &'a self,
+            shard: &Path,
+        ) -> anyhow::Result<Box<dyn Iterator<Item = anyhow::Result<OwnedFrame>> + 'a>> {
+            let i: usize = shard.to_str().unwrap().parse().unwrap();
+            Ok(Box::new(self.0[i].iter().cloned().map(Ok)))
+        }
+    }
+
+    /// Every batch mixes the shards from the first draw on (read one after the other, the
+    /// first 16 + 96 reads all came from shard 0), and one epoch reads each training frame
+    /// exactly once, the last shard's validation frames never.
+    #[test]
+    fn batches_mix_every_shard_and_an_epoch_reads_each_frame_once() {
+        let cfg = PadgConfig::default();
+        let sizes = SyntheticSizes::default();
+        let lens = [300usize, 150, 200];
+        let reader = Tagged(
+            lens.iter()
+                .enumerate()
+                .map(|(i, &n)| {
+                    (0..n)
+                        .map(|k| {
+                            let mut s = synthetic_scene(&cfg, &sizes, k as u64);
+                            s.ego[0] = (1000 * i + k) as f32;
+                            diver_padg::scene_frame(&s, 1, k as u64, k as u64).unwrap()
+                        })
+                        .collect()
+                })
+                .collect(),
+        );
+        let val_frames = 20;
+        let cache = SceneCache {
+            shards: (0..3).map(|i| PathBuf::from(i.to_string())).collect(),
+            shard_frames: lens.iter().map(|&n| n as u64).collect(),
+            frames: lens.iter().sum::<usize>() as u64,
+            manifest_sha256: String::new(),
+            reader: &reader,
+        };
+        let mut s = Streamed::new(&cache, 16, val_frames, 0, None);
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let tag = |sc: &ImitationScene| sc.0.ego[0] as usize;
+        let first: Vec<usize> = (0..12)
+            .flat_map(|_| s.next_batch(&mut rng, 8).unwrap())
+            .map(|sc| tag(&sc) / 1000)
+            .collect();
+        for shard in 0..3 {
+            let n = first.iter().filter(|&&x| x == shard).count();
+            assert!(
+                n >= 10,
+                "shard {shard}: {n} of the first 96 draws ({first:?})"
+            );
+        }
+        // Drain the rest of the epoch straight from the stream.
+        let mut s = Streamed::new(&cache, 1, val_frames, 0, None);
+        let epoch = lens.iter().sum::<usize>() - val_frames;
+        let mut seen = std::collections::BTreeSet::new();
+        for _ in 0..epoch {
+            assert!(seen.insert(tag(&s.next_scene(&mut rng).unwrap())));
+        }
+        assert_eq!(s.epochs, 1);
+        assert!(
+            (0..val_frames).all(|k| !seen.contains(&(2000 + k))),
+            "a validation frame was trained on"
+        );
+        assert!(seen.contains(&(2000 + val_frames)) && seen.contains(&149) && seen.contains(&1149));
+        s.next_scene(&mut rng).unwrap();
+        assert_eq!(s.epochs, 2, "the next read starts a new epoch");
     }
 }

@@ -308,6 +308,7 @@ pub fn train_il(
     args: &diver_rewarder::TrainIlArgs,
 ) -> anyhow::Result<diver_rewarder::TrainSummary> {
     let mut all_shards = Vec::new();
+    let mut shard_frames = Vec::new();
     let mut expected = BTreeMap::new();
     let mut hashes = Vec::new();
     let mut frames = 0;
@@ -336,6 +337,7 @@ pub fn train_il(
         frames += m.frames();
         hashes.push(sha);
         expected.extend(reader.expected);
+        shard_frames.extend(m.shards.iter().map(|s| s.frames));
         all_shards.extend(shards);
     }
     let (split, split_file) = split.context("train il --cache needs at least one cache")?;
@@ -351,8 +353,15 @@ pub fn train_il(
         command: diver_rewarder::provenance::command_line(),
     });
     let reader = shard::CacheShards { expected };
+    anyhow::ensure!(
+        shard_frames.len() == all_shards.len(),
+        "the caches' manifests list {} shards, their folders hold {}",
+        shard_frames.len(),
+        all_shards.len()
+    );
     let cache = diver_rewarder::stream::SceneCache {
         shards: all_shards,
+        shard_frames,
         frames,
         manifest_sha256,
         reader: &reader,
