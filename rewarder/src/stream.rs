@@ -314,8 +314,9 @@ impl<'a> Streamed<'a> {
             let next = shard.frames.as_mut().and_then(|it| it.next());
             shard.left = shard.left.saturating_sub(1);
             if shard.left == 0 {
-                // Read to its end, so a shard longer than its manifest or damaged after its
-                // last frame is still reported; then its reader is dropped.
+                // Read to its end, so damage or a truncation after its last frame is still
+                // reported (a shard longer than its manifest is not; the size check at open
+                // sees that); then its reader is dropped.
                 if let Some(mut it) = shard.frames.take()
                     && let Some(Err(e)) = it.next()
                 {
