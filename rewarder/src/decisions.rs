@@ -3,7 +3,8 @@
 //! [`SLOW_MPS`], its plan reaches more than [`GO_GAIN_M`] beyond where the current speed would
 //! carry it). `diver train il --oversample-decisions K` shows those scenes K times as often. A
 //! turn ends sideways too, but it follows the route rather than deciding anything: with turns
-//! counted, a quarter of the recipe's cache scenes were "decisions".
+//! counted, a quarter of an expert shard's scenes were "decisions" (8.5 % without them; 32 % of
+//! the recipe's expert + DAgger mix, whose DAgger states often stand where the expert sets off).
 //!
 //! Why (issue #12): in overtaking and give way many of the shipped IL's episodes time out where
 //! the expert goes — it follows the slow car instead of passing, stands at the give-way line.
