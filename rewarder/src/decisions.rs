@@ -24,12 +24,9 @@ pub const GO_GAIN_M: f32 = 3.0;
 /// The navigation command of a straight route (`SceneInputs::command`: 0 left, 1 straight,
 /// 2 right).
 pub const STRAIGHT: i32 = 1;
-/// Time between GT waypoints: the world's planning period (perception's `--plan-dt`, which the
-/// scene cache keeps at its default).
-pub const GT_DT_S: f32 = 0.5;
-
-/// Whether the expert's GT of `s` pulls out or sets off.
-pub fn is_decision(s: &SceneInputs) -> bool {
+/// Whether the expert's GT of `s`, waypoints `dt` seconds apart (the model configuration's
+/// `dt`, which the scene's GT shares), pulls out or sets off.
+pub fn is_decision(s: &SceneInputs, dt: f32) -> bool {
     let gt = &s.gt.data;
     if gt.len() < 2 || !gt.iter().all(|v| v.is_finite()) {
         return false;
@@ -38,7 +35,7 @@ pub fn is_decision(s: &SceneInputs) -> bool {
     let (x, y) = (gt[2 * waypoints - 2], gt[2 * waypoints - 1]);
     let speed = s.ego[3];
     let pulls_out = s.command == STRAIGHT && y.abs() > PULL_OUT_M;
-    let sets_off = speed < SLOW_MPS && x - speed.max(0.0) * waypoints as f32 * GT_DT_S > GO_GAIN_M;
+    let sets_off = speed < SLOW_MPS && x - speed.max(0.0) * waypoints as f32 * dt > GO_GAIN_M;
     pulls_out || sets_off
 }
 
@@ -48,6 +45,8 @@ mod tests {
 
     use super::*;
     use diver_padg::HostTensor;
+
+    const DT: f32 = 0.5;
 
     fn scene(speed: f32, gt: &[(f32, f32)]) -> SceneInputs {
         let mut s = diver_padg::synthetic::synthetic_scene(
@@ -67,7 +66,7 @@ mod tests {
     fn straight(speed: f32, accel: f32) -> Vec<(f32, f32)> {
         (1..=6)
             .map(|k| {
-                let t = k as f32 * GT_DT_S;
+                let t = k as f32 * DT;
                 (speed * t + 0.5 * accel * t * t, 0.0)
             })
             .collect()
@@ -75,15 +74,15 @@ mod tests {
 
     #[test]
     fn lane_keeping_and_following_are_not_decisions() {
-        assert!(!is_decision(&scene(12.0, &straight(12.0, 0.0))));
-        assert!(!is_decision(&scene(12.0, &straight(12.0, 1.5))));
-        assert!(!is_decision(&scene(3.0, &straight(3.0, 0.3))));
-        assert!(!is_decision(&scene(0.0, &straight(0.0, 0.0))));
+        assert!(!is_decision(&scene(12.0, &straight(12.0, 0.0)), DT));
+        assert!(!is_decision(&scene(12.0, &straight(12.0, 1.5)), DT));
+        assert!(!is_decision(&scene(3.0, &straight(3.0, 0.3)), DT));
+        assert!(!is_decision(&scene(0.0, &straight(0.0, 0.0)), DT));
         let drift: Vec<(f32, f32)> = straight(10.0, 0.0)
             .into_iter()
             .map(|(x, _)| (x, 0.05 * x))
             .collect();
-        assert!(!is_decision(&scene(10.0, &drift)), "1.5 m sideways");
+        assert!(!is_decision(&scene(10.0, &drift), DT), "1.5 m sideways");
         let turn: Vec<(f32, f32)> = straight(8.0, 0.0)
             .into_iter()
             .enumerate()
@@ -92,7 +91,7 @@ mod tests {
         for command in [0, 2] {
             let mut s = scene(8.0, &turn);
             s.command = command;
-            assert!(!is_decision(&s), "a turn on command {command}");
+            assert!(!is_decision(&s, DT), "a turn on command {command}");
         }
     }
 
@@ -103,22 +102,22 @@ mod tests {
             .enumerate()
             .map(|(k, (x, _))| (x, 0.5 * (k + 1) as f32))
             .collect();
-        assert!(is_decision(&scene(8.0, &pull)), "3 m to the left");
+        assert!(is_decision(&scene(8.0, &pull), DT), "3 m to the left");
         let right: Vec<(f32, f32)> = pull.iter().map(|&(x, y)| (x, -y)).collect();
-        assert!(is_decision(&scene(8.0, &right)), "3 m to the right");
+        assert!(is_decision(&scene(8.0, &right), DT), "3 m to the right");
         assert!(
-            is_decision(&scene(0.0, &straight(0.0, 1.0))),
+            is_decision(&scene(0.0, &straight(0.0, 1.0)), DT),
             "4.5 m from rest"
         );
-        assert!(is_decision(&scene(4.0, &straight(4.0, 1.0))));
+        assert!(is_decision(&scene(4.0, &straight(4.0, 1.0)), DT));
     }
 
     #[test]
     fn a_broken_gt_is_not_a_decision() {
         let mut s = scene(8.0, &straight(8.0, 0.0));
         s.gt.data[11] = f32::NAN;
-        assert!(!is_decision(&s));
+        assert!(!is_decision(&s, DT));
         let s = scene(0.0, &[]);
-        assert!(!is_decision(&s));
+        assert!(!is_decision(&s, DT));
     }
 }

@@ -72,13 +72,20 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &PathBuf) -> anyhow::Result<T
 }
 
 impl ModelArgs {
-    pub fn load(&self) -> anyhow::Result<Setup> {
-        let padg: PadgConfig = self
+    /// The model configuration (`--model-config`, else the default), before the initial
+    /// weights decide whether it has a route token: horizon and waypoint spacing, which every
+    /// scene's GT shares, are known without reading the weights.
+    pub fn padg_config(&self) -> anyhow::Result<PadgConfig> {
+        Ok(self
             .model_config
             .as_ref()
             .map(read_json)
             .transpose()?
-            .unwrap_or_default();
+            .unwrap_or_default())
+    }
+
+    pub fn load(&self) -> anyhow::Result<Setup> {
+        let padg = self.padg_config()?;
         let mut learner: LearnerConfig = self
             .learner_config
             .as_ref()

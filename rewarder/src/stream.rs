@@ -27,17 +27,28 @@ pub trait ShardReader {
     ) -> anyhow::Result<Box<dyn Iterator<Item = anyhow::Result<OwnedFrame>> + 'a>>;
 }
 
+/// One shard file of a cache and the frames its manifest lists for it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CacheShard {
+    pub path: PathBuf,
+    pub frames: u64,
+}
+
 /// A finished cache as the binary read it from its manifest.
 pub struct SceneCache<'a> {
-    /// Shard files in manifest order (the last one holds the validation scenes).
-    pub shards: Vec<PathBuf>,
-    /// Frames of each shard (from the manifests), in the order of `shards`.
-    pub shard_frames: Vec<u64>,
-    /// Frames in all the shards (from the manifest).
-    pub frames: u64,
+    /// Shards in manifest order (the last one holds the validation scenes); each carries its
+    /// own frame count, so there is no separate list or total that could disagree with it.
+    pub shards: Vec<CacheShard>,
     /// sha256 of the manifest's bytes (written into the weights' provenance).
     pub manifest_sha256: String,
     pub reader: &'a dyn ShardReader,
+}
+
+impl SceneCache<'_> {
+    /// Frames in all the shards.
+    pub fn frames(&self) -> u64 {
+        self.shards.iter().map(|s| s.frames).sum()
+    }
 }
 
 /// A source of training batches (in memory or streamed).
@@ -124,13 +135,13 @@ pub fn validation(cache: &SceneCache, n: usize) -> anyhow::Result<(Vec<Imitation
         .ok_or_else(|| anyhow::anyhow!("the cache has no shards"))?;
     // A single shard also has to leave scenes to train on.
     let n = if cache.shards.len() == 1 {
-        n.min((cache.frames as usize / 10).max(1))
+        n.min((cache.frames() as usize / 10).max(1))
     } else {
         n
     };
     let mut val = Vec::with_capacity(n);
     let mut used = 0;
-    for f in cache.reader.frames(last)? {
+    for f in cache.reader.frames(&last.path)? {
         if val.len() >= n {
             break;
         }
@@ -157,7 +168,7 @@ pub fn anchor_sample(
     let mut out = Vec::with_capacity(n);
     'shards: for i in order {
         let skip = if i == last { val_frames } else { 0 };
-        for f in cache.reader.frames(&cache.shards[i])?.skip(skip) {
+        for f in cache.reader.frames(&cache.shards[i].path)?.skip(skip) {
             if out.len() >= n {
                 break 'shards;
             }
@@ -199,8 +210,9 @@ pub struct Streamed<'a> {
     /// Scenes read in the current epoch (an epoch without any is an error, not a hang).
     epoch_scenes: usize,
     pub epochs: u64,
-    /// Copies of each decision scene ([`crate::decisions`]) put into the buffer (1 = none).
-    oversample: usize,
+    /// Copies of each decision scene ([`crate::decisions`]) put into the buffer (1 = none),
+    /// and the GT's waypoint spacing (s) that tells one; `None`: decisions are not looked for.
+    decisions: Option<(usize, f32)>,
     /// Scenes read from the shards, and how many of them were decisions.
     pub scenes_read: usize,
     pub decisions_read: usize,
@@ -217,7 +229,7 @@ impl<'a> Streamed<'a> {
         key: Option<Vec<usize>>,
     ) -> Streamed<'a> {
         // A buffer larger than the cache would only hold copies of the same scenes.
-        let train_frames = (cache.frames as usize).saturating_sub(val_frames).max(1);
+        let train_frames = (cache.frames() as usize).saturating_sub(val_frames).max(1);
         let capacity = capacity.min(train_frames).max(1);
         Streamed {
             cache,
@@ -231,22 +243,23 @@ impl<'a> Streamed<'a> {
             rejected: 0,
             epoch_scenes: 0,
             epochs: 0,
-            oversample: 1,
+            decisions: None,
             scenes_read: 0,
             decisions_read: 0,
         }
     }
 
-    /// Each scene where the expert pulls out or sets off ([`crate::decisions::is_decision`])
-    /// goes into the shuffle buffer `k` times, so batches draw it `k` times as often.
-    pub fn with_oversampled_decisions(mut self, k: usize) -> Self {
-        self.oversample = k.max(1);
+    /// Each scene where the expert pulls out or sets off ([`crate::decisions::is_decision`],
+    /// GT waypoints `dt` s apart) is counted and goes into the shuffle buffer `k` times, so
+    /// batches draw it `k` times as often (k = 1: only counted).
+    pub fn with_oversampled_decisions(mut self, k: usize, dt: f32) -> Self {
+        self.decisions = Some((k.max(1), dt));
         self
     }
 
     /// Training frames of shard `i` in an epoch (the last shard's validation frames left out).
     fn training_frames(&self, i: usize) -> u64 {
-        let frames = self.cache.shard_frames.get(i).copied().unwrap_or(0);
+        let frames = self.cache.shards.get(i).map_or(0, |s| s.frames);
         if i + 1 == self.cache.shards.len() {
             frames.saturating_sub(self.val_frames as u64)
         } else {
@@ -265,12 +278,6 @@ impl<'a> Streamed<'a> {
                     "the cache's shards hold no usable training scene"
                 );
                 anyhow::ensure!(!self.cache.shards.is_empty(), "the cache has no shards");
-                anyhow::ensure!(
-                    self.cache.shard_frames.len() == self.cache.shards.len(),
-                    "the cache names {} shards but the frames of {}",
-                    self.cache.shards.len(),
-                    self.cache.shard_frames.len()
-                );
                 self.open = (0..self.cache.shards.len())
                     .map(|index| OpenShard {
                         index,
@@ -307,7 +314,7 @@ impl<'a> Streamed<'a> {
                 shard.frames = Some(Box::new(
                     self.cache
                         .reader
-                        .frames(&self.cache.shards[shard.index])?
+                        .frames(&self.cache.shards[shard.index].path)?
                         .skip(skip),
                 ));
             }
@@ -357,9 +364,11 @@ impl Batches for Streamed<'_> {
         while self.buffer.len() < self.capacity.max(n) {
             let s = self.next_scene(rng)?;
             self.scenes_read += 1;
-            if crate::decisions::is_decision(&s.0) {
+            if let Some((k, dt)) = self.decisions
+                && crate::decisions::is_decision(&s.0, dt)
+            {
                 self.decisions_read += 1;
-                for _ in 1..self.oversample {
+                for _ in 1..k {
                     self.buffer.push(s.clone());
                 }
             }
@@ -390,6 +399,9 @@ mod tests {
     use super::*;
     use diver_padg::synthetic::{SyntheticSizes, synthetic_scene};
     use diver_padg::{HostTensor, PadgConfig};
+
+    /// The synthetic GTs' waypoint spacing (s).
+    const DT: f32 = 0.5;
 
     /// One "shard" of scene frames held in memory: every fourth scene's expert pulls out.
     struct Frames(Vec<OwnedFrame>);
@@ -428,18 +440,21 @@ mod tests {
     /// Share of pulling-out scenes among `draws` batch scenes.
     fn drawn_share(reader: &Frames, k: usize, draws: usize) -> (f64, usize, usize) {
         let cache = SceneCache {
-            shards: vec![PathBuf::from("a"), PathBuf::from("b")],
-            shard_frames: vec![reader.0.len() as u64; 2],
-            frames: 2 * reader.0.len() as u64,
+            shards: ["a", "b"]
+                .map(|p| CacheShard {
+                    path: PathBuf::from(p),
+                    frames: reader.0.len() as u64,
+                })
+                .to_vec(),
             manifest_sha256: String::new(),
             reader,
         };
-        let mut s = Streamed::new(&cache, 16, 0, 0, None).with_oversampled_decisions(k);
+        let mut s = Streamed::new(&cache, 16, 0, 0, None).with_oversampled_decisions(k, DT);
         let mut rng = ChaCha8Rng::seed_from_u64(4);
         let mut pulls = 0;
         for _ in 0..draws / 4 {
             for scene in s.next_batch(&mut rng, 4).unwrap() {
-                pulls += usize::from(crate::decisions::is_decision(&scene.0));
+                pulls += usize::from(crate::decisions::is_decision(&scene.0, DT));
             }
         }
         (pulls as f64 / draws as f64, s.decisions_read, s.scenes_read)
@@ -498,9 +513,14 @@ mod tests {
         );
         let val_frames = 20;
         let cache = SceneCache {
-            shards: (0..3).map(|i| PathBuf::from(i.to_string())).collect(),
-            shard_frames: lens.iter().map(|&n| n as u64).collect(),
-            frames: lens.iter().sum::<usize>() as u64,
+            shards: lens
+                .iter()
+                .enumerate()
+                .map(|(i, &n)| CacheShard {
+                    path: PathBuf::from(i.to_string()),
+                    frames: n as u64,
+                })
+                .collect(),
             manifest_sha256: String::new(),
             reader: &reader,
         };

@@ -282,8 +282,11 @@ pub fn train_il_cached(
     let anchors = || crate::stream::anchor_sample(cache, sample, val_frames, &mut anchor_rng);
     let mut batches =
         crate::stream::Streamed::new(cache, args.shuffle_buffer, val_frames, val.len(), key)
-            .with_oversampled_decisions(args.oversample_decisions as usize);
-    let n_train = (cache.frames as usize).saturating_sub(val_frames);
+            .with_oversampled_decisions(
+                args.oversample_decisions as usize,
+                args.model.padg_config()?.dt,
+            );
+    let n_train = (cache.frames() as usize).saturating_sub(val_frames);
     let mut s = run_il(args, val, n_train, anchors, &mut batches, &mut rng)?;
     s.rejected_frames += batches.rejected();
     tracing::info!(

@@ -308,10 +308,8 @@ pub fn train_il(
     args: &diver_rewarder::TrainIlArgs,
 ) -> anyhow::Result<diver_rewarder::TrainSummary> {
     let mut all_shards = Vec::new();
-    let mut shard_frames = Vec::new();
     let mut expected = BTreeMap::new();
     let mut hashes = Vec::new();
-    let mut frames = 0;
     let mut split: Option<(String, String)> = None;
     for dir in &args.cache {
         let (m, sha, shards, reader) = shard::open(dir)?;
@@ -334,11 +332,15 @@ pub fn train_il(
             manifest_sha256 = %sha,
             "imitation on a scene cache"
         );
-        frames += m.frames();
         hashes.push(sha);
         expected.extend(reader.expected);
-        shard_frames.extend(m.shards.iter().map(|s| s.frames));
-        all_shards.extend(shards);
+        // `shard::open` verified every manifest shard's file, in manifest order.
+        all_shards.extend(shards.into_iter().zip(&m.shards).map(|(path, s)| {
+            diver_rewarder::stream::CacheShard {
+                path,
+                frames: s.frames,
+            }
+        }));
     }
     let (split, split_file) = split.context("train il --cache needs at least one cache")?;
     let manifest_sha256 = match hashes.as_slice() {
@@ -353,16 +355,8 @@ pub fn train_il(
         command: diver_rewarder::provenance::command_line(),
     });
     let reader = shard::CacheShards { expected };
-    anyhow::ensure!(
-        shard_frames.len() == all_shards.len(),
-        "the caches' manifests list {} shards, their folders hold {}",
-        shard_frames.len(),
-        all_shards.len()
-    );
     let cache = diver_rewarder::stream::SceneCache {
         shards: all_shards,
-        shard_frames,
-        frames,
         manifest_sha256,
         reader: &reader,
     };
