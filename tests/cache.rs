@@ -149,6 +149,15 @@ fn cache_round_trip_and_bounded_streaming() {
     assert!(meta["diver.command"].contains("--cache"), "{meta:?}");
     assert!(il.join("anchors.json").is_file());
 
+    // One repeat count per cache, or the run is refused before it reads anything.
+    let err = failure(
+        il_cmd(&data, &dir, &scratch.path().join("il-rep")).args(["--cache-repeats", "2,1"]),
+    );
+    assert!(
+        err.contains("--cache-repeats has 2 counts for 1 caches"),
+        "{err}"
+    );
+
     // Another run with other parameters into the same folder is refused, naming the difference.
     let err = failure(&mut cache_cmd(&data, &dir, 300, 120, 4));
     assert!(err.contains("seed"), "{err}");

@@ -37,7 +37,9 @@ pub struct CacheShard {
 /// A finished cache as the binary read it from its manifest.
 pub struct SceneCache<'a> {
     /// Shards in manifest order (the last one holds the validation scenes); each carries its
-    /// own frame count, so there is no separate list or total that could disagree with it.
+    /// own frame count, so there is no separate list or total that could disagree with it. A
+    /// shard listed more than once is read that many times per epoch (`--cache-repeats`);
+    /// every entry of the validation shard skips its validation frames.
     pub shards: Vec<CacheShard>,
     /// sha256 of the manifest's bytes (written into the weights' provenance).
     pub manifest_sha256: String,
@@ -45,9 +47,35 @@ pub struct SceneCache<'a> {
 }
 
 impl SceneCache<'_> {
-    /// Frames in all the shards.
+    /// Frames in all the shards (a repeated shard counted each time).
     pub fn frames(&self) -> u64 {
         self.shards.iter().map(|s| s.frames).sum()
+    }
+
+    /// Whether entry `i` is (a copy of) the last shard, whose leading frames are the
+    /// validation set.
+    pub fn holds_validation(&self, i: usize) -> bool {
+        match (self.shards.get(i), self.shards.last()) {
+            (Some(s), Some(last)) => s.path == last.path,
+            _ => false,
+        }
+    }
+
+    /// Frames an epoch trains on: every entry's, less the validation frames of each entry of
+    /// the validation shard.
+    pub fn training_frames(&self, val_frames: u64) -> u64 {
+        (0..self.shards.len())
+            .map(|i| self.entry_training_frames(i, val_frames))
+            .sum()
+    }
+
+    fn entry_training_frames(&self, i: usize, val_frames: u64) -> u64 {
+        let frames = self.shards.get(i).map_or(0, |s| s.frames);
+        if self.holds_validation(i) {
+            frames.saturating_sub(val_frames)
+        } else {
+            frames
+        }
     }
 }
 
@@ -133,9 +161,9 @@ pub fn validation(cache: &SceneCache, n: usize) -> anyhow::Result<(Vec<Imitation
         .shards
         .last()
         .ok_or_else(|| anyhow::anyhow!("the cache has no shards"))?;
-    // A single shard also has to leave scenes to train on.
-    let n = if cache.shards.len() == 1 {
-        n.min((cache.frames() as usize / 10).max(1))
+    // A single shard (however often it is listed) also has to leave scenes to train on.
+    let n = if (0..cache.shards.len()).all(|i| cache.holds_validation(i)) {
+        n.min((last.frames as usize / 10).max(1))
     } else {
         n
     };
@@ -164,10 +192,13 @@ pub fn anchor_sample(
 ) -> anyhow::Result<Vec<(Vec<f32>, i32)>> {
     let mut order: Vec<usize> = (0..cache.shards.len()).collect();
     order.shuffle(rng);
-    let last = cache.shards.len().saturating_sub(1);
     let mut out = Vec::with_capacity(n);
     'shards: for i in order {
-        let skip = if i == last { val_frames } else { 0 };
+        let skip = if cache.holds_validation(i) {
+            val_frames
+        } else {
+            0
+        };
         for f in cache.reader.frames(&cache.shards[i].path)?.skip(skip) {
             if out.len() >= n {
                 break 'shards;
@@ -229,7 +260,7 @@ impl<'a> Streamed<'a> {
         key: Option<Vec<usize>>,
     ) -> Streamed<'a> {
         // A buffer larger than the cache would only hold copies of the same scenes.
-        let train_frames = (cache.frames() as usize).saturating_sub(val_frames).max(1);
+        let train_frames = (cache.training_frames(val_frames as u64) as usize).max(1);
         let capacity = capacity.min(train_frames).max(1);
         Streamed {
             cache,
@@ -257,14 +288,9 @@ impl<'a> Streamed<'a> {
         self
     }
 
-    /// Training frames of shard `i` in an epoch (the last shard's validation frames left out).
+    /// Training frames of shard entry `i` in an epoch (the validation frames left out).
     fn training_frames(&self, i: usize) -> u64 {
-        let frames = self.cache.shards.get(i).map_or(0, |s| s.frames);
-        if i + 1 == self.cache.shards.len() {
-            frames.saturating_sub(self.val_frames as u64)
-        } else {
-            frames
-        }
+        self.cache.entry_training_frames(i, self.val_frames as u64)
     }
 
     /// The next valid scene of the stream: from a shard drawn in proportion to the frames it
@@ -306,7 +332,7 @@ impl<'a> Streamed<'a> {
                 .unwrap_or(self.open.len() - 1);
             let shard = &mut self.open[k];
             if shard.frames.is_none() {
-                let skip = if shard.index + 1 == self.cache.shards.len() {
+                let skip = if self.cache.holds_validation(shard.index) {
                     self.val_frames
                 } else {
                     0
@@ -553,5 +579,62 @@ mod tests {
         assert!(seen.contains(&(2000 + val_frames)) && seen.contains(&149) && seen.contains(&1149));
         s.next_scene(&mut rng).unwrap();
         assert_eq!(s.epochs, 2, "the next read starts a new epoch");
+    }
+
+    /// `--cache-repeats 2,2` lists each shard twice: an epoch reads every training frame
+    /// twice and a validation frame never, in every copy of the validation shard.
+    #[test]
+    fn a_repeated_cache_is_read_that_many_times_per_epoch() {
+        let cfg = PadgConfig::default();
+        let sizes = SyntheticSizes::default();
+        let lens = [100usize, 60];
+        let reader = Tagged(
+            lens.iter()
+                .enumerate()
+                .map(|(i, &n)| {
+                    (0..n)
+                        .map(|k| {
+                            let mut s = synthetic_scene(&cfg, &sizes, k as u64);
+                            s.ego[0] = (1000 * i + k) as f32;
+                            diver_padg::scene_frame(&s, 1, k as u64, k as u64).unwrap()
+                        })
+                        .collect()
+                })
+                .collect(),
+        );
+        let entry = |i: usize| CacheShard {
+            path: PathBuf::from(i.to_string()),
+            frames: lens[i] as u64,
+        };
+        let cache = SceneCache {
+            shards: vec![entry(0), entry(0), entry(1), entry(1)],
+            manifest_sha256: String::new(),
+            reader: &reader,
+        };
+        let val_frames = 10;
+        assert!(cache.holds_validation(2) && cache.holds_validation(3));
+        assert!(!cache.holds_validation(1));
+        let epoch = 2 * 100 + 2 * (60 - val_frames);
+        assert_eq!(cache.training_frames(val_frames as u64), epoch as u64);
+        let mut s = Streamed::new(&cache, 1, val_frames, 0, None);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut seen = std::collections::BTreeMap::<usize, usize>::new();
+        for _ in 0..epoch {
+            *seen
+                .entry(s.next_scene(&mut rng).unwrap().0.ego[0] as usize)
+                .or_default() += 1;
+        }
+        assert_eq!(s.epochs, 1);
+        assert_eq!(seen.len(), 100 + 60 - val_frames, "{seen:?}");
+        assert!(seen.values().all(|&n| n == 2), "{seen:?}");
+        assert!((0..val_frames).all(|k| !seen.contains_key(&(1000 + k))));
+        // One shard listed twice is still one shard: it keeps scenes to train on.
+        let single = SceneCache {
+            shards: vec![entry(0), entry(0)],
+            manifest_sha256: String::new(),
+            reader: &reader,
+        };
+        let (val, used) = validation(&single, 256).unwrap();
+        assert_eq!((val.len(), used), (10, 10));
     }
 }

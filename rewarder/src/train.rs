@@ -46,6 +46,12 @@ pub struct TrainIlArgs {
     /// this many times as often (1 = as they come).
     #[arg(long, default_value_t = 1, requires = "cache", value_parser = clap::value_parser!(u64).range(1..=100))]
     pub oversample_decisions: u64,
+    /// With `--cache`: how many times an epoch reads each cache, one count per `--cache` in
+    /// their order (default: once each). The stream draws a shard in proportion to the frames
+    /// it has left, so `--cache-repeats 3,1` makes the first cache three times as frequent in
+    /// every batch as its size alone would (e.g. the expert cache among DAgger rounds).
+    #[arg(long, value_delimiter = ',', requires = "cache", value_parser = clap::value_parser!(u32).range(1..=100))]
+    pub cache_repeats: Vec<u32>,
     /// With `--cache`: held-out scenes (from the last shard).
     #[arg(long, default_value_t = 256, requires = "cache")]
     pub val_scenes: usize,
@@ -286,7 +292,7 @@ pub fn train_il_cached(
                 args.oversample_decisions as usize,
                 args.model.padg_config()?.dt,
             );
-    let n_train = (cache.frames() as usize).saturating_sub(val_frames);
+    let n_train = cache.training_frames(val_frames as u64) as usize;
     let mut s = run_il(args, val, n_train, anchors, &mut batches, &mut rng)?;
     s.rejected_frames += batches.rejected();
     tracing::info!(

@@ -311,7 +311,14 @@ pub fn train_il(
     let mut expected = BTreeMap::new();
     let mut hashes = Vec::new();
     let mut split: Option<(String, String)> = None;
-    for dir in &args.cache {
+    anyhow::ensure!(
+        args.cache_repeats.is_empty() || args.cache_repeats.len() == args.cache.len(),
+        "--cache-repeats has {} counts for {} caches: give one per --cache, in their order",
+        args.cache_repeats.len(),
+        args.cache.len()
+    );
+    for (c, dir) in args.cache.iter().enumerate() {
+        let repeats = args.cache_repeats.get(c).copied().unwrap_or(1);
         let (m, sha, shards, reader) = shard::open(dir)?;
         let this = (m.params.split.clone(), m.params.split_file.clone());
         match &split {
@@ -329,18 +336,24 @@ pub fn train_il(
             cache = %dir.display(),
             frames = m.frames(),
             shards = shards.len(),
+            repeats,
             manifest_sha256 = %sha,
             "imitation on a scene cache"
         );
         hashes.push(sha);
         expected.extend(reader.expected);
         // `shard::open` verified every manifest shard's file, in manifest order.
-        all_shards.extend(shards.into_iter().zip(&m.shards).map(|(path, s)| {
-            diver_rewarder::stream::CacheShard {
+        let entries: Vec<_> = shards
+            .into_iter()
+            .zip(&m.shards)
+            .map(|(path, s)| diver_rewarder::stream::CacheShard {
                 path,
                 frames: s.frames,
-            }
-        }));
+            })
+            .collect();
+        for _ in 0..repeats {
+            all_shards.extend(entries.iter().cloned());
+        }
     }
     let (split, split_file) = split.context("train il --cache needs at least one cache")?;
     let manifest_sha256 = match hashes.as_slice() {
