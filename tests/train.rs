@@ -178,7 +178,8 @@ fn recipe_runs_imitation_grpo_and_val_eval_at_toy_size() {
     let stdout = common::stdout_of_success(
         common::diver("recipe")
             .env("DIVER_DATA", &data)
-            .args(["train", "recipe", "--toy", "--seed", "3", "--out"])
+            .args(["train", "recipe", "--toy", "--seed", "3"])
+            .args(["--dagger-expert-repeats", "2", "--out"])
             .arg(&out),
     );
     let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
@@ -238,6 +239,10 @@ fn recipe_runs_imitation_grpo_and_val_eval_at_toy_size() {
     for name in ["il", "il-dagger", "il-dagger-2"] {
         assert!(flag(&command(name), "--learner-config").ends_with("learner.json"));
     }
+    // The expert cache (always the first) is read twice per epoch in every DAgger round.
+    assert!(!command("il").contains(&"--cache-repeats".to_string()));
+    assert_eq!(flag(&command("il-dagger"), "--cache-repeats"), "2,1");
+    assert_eq!(flag(&command("il-dagger-2"), "--cache-repeats"), "2,1,1");
     assert!(flag(&command("cache-dagger"), "--dagger").ends_with("il/weights.safetensors"));
     assert!(
         flag(&command("cache-dagger-2"), "--dagger").ends_with("il-dagger/weights.safetensors")

@@ -90,6 +90,11 @@ pub struct RecipeArgs {
     /// Imitation updates of each DAgger round (on the expert and all DAgger caches so far).
     #[arg(long, default_value_t = 2000)]
     pub dagger_steps: u64,
+    /// Times each DAgger round's epoch reads the expert cache (`train il --cache-repeats N,1,…`):
+    /// with N = 1 the later rounds train mostly on DAgger states (after five rounds of 15 000
+    /// frames, 30 000 of 105 000 frames are the expert's own).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=100))]
+    pub dagger_expert_repeats: u32,
     /// Scenario families the DAgger rounds' worlds are drawn from (comma list or `all`; the
     /// expert cache always draws from all).
     #[arg(long, default_value = "all")]
@@ -170,6 +175,7 @@ pub(crate) struct Sizes {
     dagger_fraction: f64,
     dagger_handover: f64,
     dagger_steps: u64,
+    dagger_expert_repeats: u32,
     dagger_scenario: String,
     il_batch: u64,
     grpo: Duration,
@@ -199,6 +205,7 @@ impl Sizes {
                 dagger_fraction: a.dagger_fraction,
                 dagger_handover: a.dagger_handover,
                 dagger_steps: 2,
+                dagger_expert_repeats: a.dagger_expert_repeats,
                 dagger_scenario: a.dagger_scenario.clone(),
                 il_batch: 2,
                 grpo: Duration::from_secs(12),
@@ -217,6 +224,7 @@ impl Sizes {
                 dagger_fraction: a.dagger_fraction,
                 dagger_handover: a.dagger_handover,
                 dagger_steps: a.dagger_steps,
+                dagger_expert_repeats: a.dagger_expert_repeats,
                 dagger_scenario: a.dagger_scenario.clone(),
                 il_batch: 8,
                 grpo: Duration::from_secs(a.grpo_seconds),
@@ -358,6 +366,14 @@ pub fn run(args: RecipeArgs) -> Result<()> {
             let il2_dir = out.join(format!("il-dagger{suffix}"));
             let cache_refs: Vec<&Path> = caches.iter().map(PathBuf::as_path).collect();
             let mut cmd = il_command(&sizes, sizes.dagger_steps, &cache_refs, &il2_dir, &seed);
+            if sizes.dagger_expert_repeats > 1 {
+                // The expert cache is always the first.
+                let repeats: Vec<String> = std::iter::once(sizes.dagger_expert_repeats)
+                    .chain(std::iter::repeat_n(1, cache_refs.len() - 1))
+                    .map(|r| r.to_string())
+                    .collect();
+                cmd.extend(["--cache-repeats".into(), repeats.join(",")]);
+            }
             cmd.extend(["--init-weights".into(), latest.display().to_string()]);
             cmd.extend(il_args.iter().cloned());
             stages.push(stage(out, &format!("il-dagger{suffix}"), &cmd)?);
