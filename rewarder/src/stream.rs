@@ -505,6 +505,28 @@ mod tests {
     /// Shards told apart by their scenes' ego x (shard i: 1000·i + k).
     struct Tagged(Vec<Vec<OwnedFrame>>);
 
+    impl Tagged {
+        /// Shards of `lens[i]` synthetic scenes each.
+        fn new(lens: &[usize]) -> Tagged {
+            let cfg = PadgConfig::default();
+            let sizes = SyntheticSizes::default();
+            Tagged(
+                lens.iter()
+                    .enumerate()
+                    .map(|(i, &n)| {
+                        (0..n)
+                            .map(|k| {
+                                let mut s = synthetic_scene(&cfg, &sizes, k as u64);
+                                s.ego[0] = (1000 * i + k) as f32;
+                                diver_padg::scene_frame(&s, 1, k as u64, k as u64).unwrap()
+                            })
+                            .collect()
+                    })
+                    .collect(),
+            )
+        }
+    }
+
     impl ShardReader for Tagged {
         fn frames<'a>(
             &'a self,
@@ -520,23 +542,8 @@ mod tests {
     /// exactly once, the last shard's validation frames never.
     #[test]
     fn batches_mix_every_shard_and_an_epoch_reads_each_frame_once() {
-        let cfg = PadgConfig::default();
-        let sizes = SyntheticSizes::default();
         let lens = [300usize, 150, 200];
-        let reader = Tagged(
-            lens.iter()
-                .enumerate()
-                .map(|(i, &n)| {
-                    (0..n)
-                        .map(|k| {
-                            let mut s = synthetic_scene(&cfg, &sizes, k as u64);
-                            s.ego[0] = (1000 * i + k) as f32;
-                            diver_padg::scene_frame(&s, 1, k as u64, k as u64).unwrap()
-                        })
-                        .collect()
-                })
-                .collect(),
-        );
+        let reader = Tagged::new(&lens);
         let val_frames = 20;
         let cache = SceneCache {
             shards: lens
@@ -585,23 +592,8 @@ mod tests {
     /// twice and a validation frame never, in every copy of the validation shard.
     #[test]
     fn a_repeated_cache_is_read_that_many_times_per_epoch() {
-        let cfg = PadgConfig::default();
-        let sizes = SyntheticSizes::default();
         let lens = [100usize, 60];
-        let reader = Tagged(
-            lens.iter()
-                .enumerate()
-                .map(|(i, &n)| {
-                    (0..n)
-                        .map(|k| {
-                            let mut s = synthetic_scene(&cfg, &sizes, k as u64);
-                            s.ego[0] = (1000 * i + k) as f32;
-                            diver_padg::scene_frame(&s, 1, k as u64, k as u64).unwrap()
-                        })
-                        .collect()
-                })
-                .collect(),
-        );
+        let reader = Tagged::new(&lens);
         let entry = |i: usize| CacheShard {
             path: PathBuf::from(i.to_string()),
             frames: lens[i] as u64,
