@@ -149,6 +149,55 @@ fn cache_round_trip_and_bounded_streaming() {
     assert!(meta["diver.command"].contains("--cache"), "{meta:?}");
     assert!(il.join("anchors.json").is_file());
 
+    // `diver eval stalls` plans the cached frames with those weights: with every frame matching
+    // (any speed "stands", GTs beyond -1 km "go"), all 40 asked for are planned and every plan
+    // goes; with GTs that go 3 m, a mode goes at least as often as the executed plan does.
+    let stalls = |go: &str, json: &Path| {
+        common::stdout_of_success(
+            common::diver("cache")
+                .env("DIVER_DATA", &data)
+                .args(["eval", "stalls", "--family", "all", "--stand-mps", "1000"])
+                .arg(format!("--go-m={go}"))
+                .args(["--max-frames", "40", "--checkpoint"])
+                .arg(il.join("weights.safetensors"))
+                .arg("--cache")
+                .arg(&dir)
+                .arg("--json")
+                .arg(json),
+        );
+        let rows: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
+        rows[0].clone()
+    };
+    let all = stalls("-1000", &scratch.path().join("stalls-all.json"));
+    assert_eq!(all["frames"], 40, "{all}");
+    assert_eq!(all["any_mode_goes"], 1.0, "{all}");
+    assert_eq!(all["executed_goes"], 1.0, "{all}");
+    let go = stalls("3", &scratch.path().join("stalls-go.json"));
+    let share = |k: &str| go[k].as_f64().unwrap();
+    assert!(go["frames"].as_u64().unwrap() <= 40, "{go}");
+    assert!(share("any_mode_goes") >= share("executed_goes"), "{go}");
+    assert!(
+        share("executed_goes") + share("executed_stays") <= 1.0,
+        "{go}"
+    );
+    assert!(go["frames"] == 0 || share("expert_reach_m") > 3.0, "{go}");
+    let err = failure(
+        common::diver("cache")
+            .env("DIVER_DATA", &data)
+            .args([
+                "eval",
+                "stalls",
+                "--family",
+                "nope",
+                "--checkpoint",
+                "x",
+                "--cache",
+            ])
+            .arg(&dir),
+    );
+    assert!(err.contains("unknown scenario family"), "{err}");
+
     // One repeat count per cache, or the run is refused before it reads anything.
     let err = failure(
         il_cmd(&data, &dir, &scratch.path().join("il-rep")).args(["--cache-repeats", "2,1"]),

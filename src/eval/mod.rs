@@ -11,6 +11,7 @@ pub mod contacts;
 pub mod episode;
 pub mod report;
 pub mod scenes;
+pub mod stalls;
 pub mod targets;
 
 use std::path::{Path, PathBuf};
@@ -106,6 +107,9 @@ pub enum EvalCommand {
     /// The paper's ablation of components: IL-L1, + matching loss, + GRPO (r_div + r_safe),
     /// + r_TC + r_LK, each trained from the same seed and data, then evaluated on one split.
     Ablation(ablation::AblationArgs),
+    /// What checkpoints plan on a scene cache's frames where the ego stands and the expert's
+    /// plan goes (does a mode go, does the executed plan, where the score head ranks it).
+    Stalls(stalls::StallsArgs),
 }
 
 /// Parses `A..B`.
@@ -220,8 +224,10 @@ fn job_name(job: &Job, catalog: &Catalog) -> String {
 
 /// `diver eval`.
 pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
-    if let Some(EvalCommand::Ablation(a)) = args.command.take() {
-        return ablation::run(a);
+    match args.command.take() {
+        Some(EvalCommand::Ablation(a)) => return ablation::run(a),
+        Some(EvalCommand::Stalls(a)) => return stalls::run(a),
+        None => {}
     }
     let started = Instant::now();
     let data = diver_perception::data_root(args.data.as_deref());

@@ -1,0 +1,200 @@
+//! `diver eval stalls`: what a checkpoint plans on the cached frames where the ego stands and
+//! the expert's plan goes.
+//!
+//! Why (issue #12): DAgger rounds made the IL stall at give-way lines, although the expert's
+//! labels at those stalled states say go in 70–94 % of them (`examples/cache_stalls.py`). This
+//! runs the deterministic planner (`diver eval`'s, the planner process's defaults) on exactly
+//! those frames of a scene cache and says whether any of its modes goes, whether the executed
+//! plan goes, and how the score head ranks the mode that reaches farthest — so a stall can be
+//! told apart as missing modes, selection, or a plan too short to move the ego.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use diver_bus::schema::scene;
+use serde::Serialize;
+
+use crate::cache::shard;
+use diver_rewarder::stream::ShardReader;
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct StallsArgs {
+    /// Checkpoints to plan with (one row each).
+    #[arg(long, required = true)]
+    pub checkpoint: Vec<PathBuf>,
+    /// Scene caches (`diver train cache --out DIR`) whose frames are planned.
+    #[arg(long, required = true)]
+    pub cache: Vec<PathBuf>,
+    /// Scenario family of the frames (`diver scenarios list`), or `all`.
+    #[arg(long, default_value = "give_way")]
+    pub family: String,
+    /// The ego stands below this speed (m/s).
+    #[arg(long, default_value_t = 0.5)]
+    pub stand_mps: f32,
+    /// A plan goes when its last waypoint is farther ahead than this (m).
+    #[arg(long, default_value_t = 3.0)]
+    pub go_m: f32,
+    /// At most this many matching frames (the first ones, caches and shards in order).
+    #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_frames: u64,
+    /// Also write the rows as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// One checkpoint's plans on the matching frames.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct StallRow {
+    pub checkpoint: String,
+    pub frames: usize,
+    /// Share of frames where at least one mode goes.
+    pub any_mode_goes: f64,
+    /// Share of frames where the executed plan goes.
+    pub executed_goes: f64,
+    /// Share of frames where the executed plan ends within 1 m (stays).
+    pub executed_stays: f64,
+    /// Mean reach (m) of the executed plan's last and first waypoints, and of the expert's.
+    pub executed_reach_m: f64,
+    pub executed_first_m: f64,
+    pub expert_reach_m: f64,
+    /// Mean rank (0 = first) by score of the mode that reaches farthest.
+    pub farthest_mode_rank: f64,
+}
+
+/// The matching frames of the caches: family, standing ego, expert GT that goes.
+fn matching_scenes(a: &StallsArgs) -> anyhow::Result<Vec<diver_padg::SceneInputs>> {
+    let families: Vec<i32> = diver_perception::process::families(&a.family)?
+        .into_iter()
+        .map(|f| f.id())
+        .collect();
+    let mut out = Vec::new();
+    for dir in &a.cache {
+        let (_, _, shards, reader) = shard::open(dir)?;
+        for path in &shards {
+            for f in reader.frames(path)? {
+                if out.len() as u64 >= a.max_frames {
+                    return Ok(out);
+                }
+                let f = f?;
+                let v = f
+                    .view(true)
+                    .with_context(|| format!("a frame of {}", path.display()))?;
+                let info = v.i32(scene::INFO.name)?;
+                let family = info.data.get(scene::info::FAMILY).copied().unwrap_or(-1);
+                if !families.contains(&family) {
+                    continue;
+                }
+                let s = diver_padg::bus_frames::scene_inputs_from_frame(&v)
+                    .with_context(|| format!("a scene of {}", path.display()))?;
+                let gt = &s.gt.data;
+                let Some(&reach) = gt.len().checked_sub(2).and_then(|i| gt.get(i)) else {
+                    continue;
+                };
+                let speed = s.ego.get(scene::ego::SPEED).copied().unwrap_or(f32::NAN);
+                if speed < a.stand_mps && reach > a.go_m {
+                    out.push(s);
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Plans `scenes` with the deterministic planner of `checkpoint`.
+fn row(
+    checkpoint: &std::path::Path,
+    scenes: &[diver_padg::SceneInputs],
+    go_m: f32,
+    pb: &indicatif::ProgressBar,
+) -> anyhow::Result<StallRow> {
+    let planner = super::planner_for(checkpoint)?;
+    let (mut any, mut exec, mut stays) = (0usize, 0usize, 0usize);
+    let (mut reach, mut first, mut expert, mut rank) = (0.0, 0.0, 0.0, 0.0);
+    for (i, chunk) in scenes.chunks(16).enumerate() {
+        let seeds: Vec<u64> = (0..chunk.len())
+            .map(|k| planner.frame_seed((i * 16 + k) as u64))
+            .collect();
+        let plans = planner.plan_batch(chunk, &seeds)?;
+        for (s, p) in chunk.iter().zip(&plans) {
+            let t = p.horizon();
+            let m = p.n_modes();
+            anyhow::ensure!(
+                t > 0 && m > 0 && p.modes.len() == m * t * 2,
+                "the planner returned {m} modes of {t} waypoints in {} values",
+                p.modes.len()
+            );
+            let mode_reach = |j: usize| p.modes[(j * t + t - 1) * 2];
+            let farthest = (0..m)
+                .max_by(|&x, &y| mode_reach(x).total_cmp(&mode_reach(y)))
+                .unwrap_or(0);
+            any += usize::from((0..m).any(|j| mode_reach(j) > go_m));
+            let r = p.trajectory[(t - 1) * 2];
+            exec += usize::from(r > go_m);
+            stays += usize::from(r < 1.0);
+            reach += f64::from(r);
+            first += f64::from(p.trajectory[0]);
+            expert += f64::from(s.gt.data[s.gt.data.len() - 2]);
+            rank += p.scores.iter().filter(|&&x| x > p.scores[farthest]).count() as f64;
+        }
+        pb.inc(chunk.len() as u64);
+    }
+    let n = scenes.len().max(1) as f64;
+    Ok(StallRow {
+        checkpoint: checkpoint.display().to_string(),
+        frames: scenes.len(),
+        any_mode_goes: any as f64 / n,
+        executed_goes: exec as f64 / n,
+        executed_stays: stays as f64 / n,
+        executed_reach_m: reach / n,
+        executed_first_m: first / n,
+        expert_reach_m: expert / n,
+        farthest_mode_rank: rank / n,
+    })
+}
+
+/// `diver eval stalls`.
+pub fn run(a: StallsArgs) -> anyhow::Result<()> {
+    let scenes = matching_scenes(&a)?;
+    tracing::info!(
+        frames = scenes.len(),
+        family = %a.family,
+        "frames where the ego stands and the expert goes"
+    );
+    let pb = indicatif::ProgressBar::new((scenes.len() * a.checkpoint.len()) as u64);
+    let rows = a
+        .checkpoint
+        .iter()
+        .map(|c| row(c, &scenes, a.go_m, &pb))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    pb.finish_and_clear();
+    println!(
+        "Frames of {} where the ego stands (< {} m/s) and the expert's plan goes (> {} m): {}\n",
+        a.family,
+        a.stand_mps,
+        a.go_m,
+        scenes.len()
+    );
+    println!(
+        "| checkpoint | frames | any mode goes | executed goes | executed stays | executed reach / first (m) | expert reach (m) | farthest mode's rank |"
+    );
+    println!("|---|---|---|---|---|---|---|---|");
+    for r in &rows {
+        println!(
+            "| {} | {} | {:.3} | {:.3} | {:.3} | {:.2} / {:.2} | {:.2} | {:.2} |",
+            r.checkpoint,
+            r.frames,
+            r.any_mode_goes,
+            r.executed_goes,
+            r.executed_stays,
+            r.executed_reach_m,
+            r.executed_first_m,
+            r.expert_reach_m,
+            r.farthest_mode_rank
+        );
+    }
+    if let Some(path) = &a.json {
+        std::fs::write(path, serde_json::to_vec_pretty(&rows)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
