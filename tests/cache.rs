@@ -158,7 +158,13 @@ fn cache_round_trip_and_bounded_streaming() {
                 .env("DIVER_DATA", &data)
                 .args(["eval", "stalls", "--family", "all", "--stand-mps", "1000"])
                 .arg(format!("--go-m={go}"))
-                .args(["--max-frames", "40", "--checkpoint"])
+                .args([
+                    "--max-frames",
+                    "40",
+                    "--planner-args",
+                    "--brake-fallback off",
+                ])
+                .arg("--checkpoint")
                 .arg(il.join("weights.safetensors"))
                 .arg("--cache")
                 .arg(&dir)

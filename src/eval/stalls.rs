@@ -37,6 +37,10 @@ pub struct StallsArgs {
     /// At most this many matching frames (the first ones, caches and shards in order).
     #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(1..))]
     pub max_frames: u64,
+    /// Planner flags for every checkpoint, as `diver planner` takes them (e.g. `--select-collision
+    /// 0 --brake-fallback off` to see the score head's choice alone). Default: its defaults.
+    #[arg(long, default_value = "", allow_hyphen_values = true)]
+    pub planner_args: String,
     /// Also write the rows as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -46,6 +50,7 @@ pub struct StallsArgs {
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct StallRow {
     pub checkpoint: String,
+    pub planner_args: String,
     pub frames: usize,
     /// Share of frames where at least one mode goes.
     pub any_mode_goes: f64,
@@ -100,14 +105,15 @@ fn matching_scenes(a: &StallsArgs) -> anyhow::Result<Vec<diver_padg::SceneInputs
     Ok(out)
 }
 
-/// Plans `scenes` with the deterministic planner of `checkpoint`.
+/// Plans `scenes` with the deterministic planner of `checkpoint` (and `--planner-args`).
 fn row(
     checkpoint: &std::path::Path,
     scenes: &[diver_padg::SceneInputs],
-    go_m: f32,
+    a: &StallsArgs,
     pb: &indicatif::ProgressBar,
 ) -> anyhow::Result<StallRow> {
-    let planner = super::planner_for(checkpoint)?;
+    let planner = super::planner_with(checkpoint, &a.planner_args)?;
+    let go_m = a.go_m;
     let (mut any, mut exec, mut stays) = (0usize, 0usize, 0usize);
     let (mut reach, mut first, mut expert, mut rank) = (0.0, 0.0, 0.0, 0.0);
     for (i, chunk) in scenes.chunks(16).enumerate() {
@@ -141,6 +147,7 @@ fn row(
     let n = scenes.len().max(1) as f64;
     Ok(StallRow {
         checkpoint: checkpoint.display().to_string(),
+        planner_args: a.planner_args.clone(),
         frames: scenes.len(),
         any_mode_goes: any as f64 / n,
         executed_goes: exec as f64 / n,
@@ -164,7 +171,7 @@ pub fn run(a: StallsArgs) -> anyhow::Result<()> {
     let rows = a
         .checkpoint
         .iter()
-        .map(|c| row(c, &scenes, a.go_m, &pb))
+        .map(|c| row(c, &scenes, &a, &pb))
         .collect::<anyhow::Result<Vec<_>>>()?;
     pb.finish_and_clear();
     println!(
