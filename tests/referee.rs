@@ -30,12 +30,44 @@ fn commonroad_drivability_checker_agrees_with_diver_on_exported_episodes() {
                 "12",
             ])
             .args(["--checkpoint", ck, "--export"])
-            .arg(&dir),
+            .arg(&dir)
+            .arg("--json")
+            .arg(scratch.path().join("rows.json")),
     );
     let index: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("index.json")).unwrap()).unwrap();
     // 7 families × 2 seeds × 2 drivers.
     assert_eq!(index.as_array().unwrap().len(), 28, "{index}");
+    // Each entry carries its episode's score and success, and they make up the report's rows
+    // (so two exports of the same seeds can be paired episode by episode).
+    let rows: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(scratch.path().join("rows.json")).unwrap()).unwrap();
+    for row in rows.as_array().unwrap() {
+        let driver = row["driver"].as_str().unwrap();
+        let mine: Vec<&serde_json::Value> = index
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|e| e["driver"] == driver)
+            .collect();
+        assert_eq!(mine.len(), 14, "{driver}");
+        let n = mine.len() as f64;
+        let mean = |k: &str| mine.iter().map(|e| e[k].as_f64().unwrap()).sum::<f64>() / n;
+        let cl = &row["closed_loop"];
+        let score = cl["driving_score"].as_f64().unwrap();
+        assert!(
+            (mean("driving_score") - score).abs() < 1e-9,
+            "{driver}: {score}"
+        );
+        let rc = cl["route_completion"].as_f64().unwrap();
+        assert!(
+            (mean("route_completion") - rc).abs() < 1e-9,
+            "{driver}: {rc}"
+        );
+        let successes = mine.iter().filter(|e| e["success"] == true).count() as f64;
+        let rate = cl["success_rate"].as_f64().unwrap();
+        assert!((successes / n - rate).abs() < 1e-9, "{driver}: {rate}");
+    }
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/referee/check.py");
     let out = std::process::Command::new("python3")
         .arg(script)

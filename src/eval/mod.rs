@@ -138,6 +138,11 @@ struct IndexEntry {
     ego_obstacle_id: i64,
     collision_step: Option<usize>,
     offroad_step: Option<usize>,
+    /// The episode's own numbers, so that two exports of the same seeds (another checkpoint,
+    /// other `--planner-args`) can be compared episode by episode, paired.
+    driving_score: f64,
+    success: bool,
+    route_completion: f64,
 }
 
 /// What one row drives with.
@@ -361,6 +366,9 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
                             ego_obstacle_id: ex.ego_id,
                             collision_step: verdict.collision_step,
                             offroad_step: verdict.offroad_step,
+                            driving_score: c.summary.driving_score,
+                            success: c.summary.success,
+                            route_completion: c.summary.route_completion,
                         });
                     }
                     row_closed[i] = Some(c.summary);

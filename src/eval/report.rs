@@ -178,6 +178,14 @@ pub struct Paired {
     /// The same for success (1 / 0 per episode).
     pub success_diff: f64,
     pub success_diff_se: f64,
+    /// The same standard errors with the episodes of one map (scene file) as one cluster:
+    /// episodes on a map share its junctions and lanes, so a change that helps on one map
+    /// helps in all of its episodes, and the per-episode SE understates what another set of
+    /// maps would show (issue #12: a selection change at +0.013 ± 0.004 on `val` was ± 0.008
+    /// by map, and −0.006 on `test`'s other maps). Cluster-robust (CR1) SE of the mean.
+    pub maps: usize,
+    pub driving_score_diff_se_by_map: f64,
+    pub success_diff_se_by_map: f64,
     /// Open-loop samples both rows finished (with at least one mode each).
     pub samples: usize,
     /// Mean per-sample difference of Div avg and of the share of feasible modes.
@@ -263,6 +271,19 @@ pub fn paired(against: String, base: &ByJob, row: &ByJob) -> Option<Paired> {
     };
     let (driving_score_diff, driving_score_diff_se) = of_closed(&|e| e.driving_score);
     let (success_diff, success_diff_se) = of_closed(&success);
+    let by_map = |f: &dyn Fn(&EpisodeSummary) -> f64| {
+        clustered_se(
+            &closed
+                .iter()
+                .map(|(b, r)| (b.scene.as_str(), f(r) - f(b)))
+                .collect::<Vec<_>>(),
+        )
+    };
+    let maps = closed
+        .iter()
+        .map(|(b, _)| b.scene.as_str())
+        .collect::<std::collections::BTreeSet<_>>()
+        .len();
     let (div_avg_diff, div_avg_diff_se) = of_open(&|o| o.div.mean);
     let (mode_feasibility_diff, mode_feasibility_diff_se) =
         of_open(&|o| feasible_share(o).unwrap_or(0.0));
@@ -273,12 +294,32 @@ pub fn paired(against: String, base: &ByJob, row: &ByJob) -> Option<Paired> {
         driving_score_diff_se,
         success_diff,
         success_diff_se,
+        maps,
+        driving_score_diff_se_by_map: by_map(&|e| e.driving_score),
+        success_diff_se_by_map: by_map(&success),
         samples: open.len(),
         div_avg_diff,
         div_avg_diff_se,
         mode_feasibility_diff,
         mode_feasibility_diff_se,
     })
+}
+
+/// Cluster-robust (CR1) standard error of the mean of `xs` (cluster key, value): √(G/(G−1) ·
+/// Σ_g (Σ_{i∈g} (x_i − x̄))²) / n over G clusters; 0 below two clusters.
+pub fn clustered_se(xs: &[(&str, f64)]) -> f64 {
+    let n = xs.len();
+    let mean = mean_se(&xs.iter().map(|x| x.1).collect::<Vec<_>>()).0;
+    let mut sums: BTreeMap<&str, f64> = BTreeMap::new();
+    for (k, x) in xs {
+        *sums.entry(k).or_default() += x - mean;
+    }
+    let g = sums.len();
+    if g < 2 {
+        return 0.0;
+    }
+    let ss: f64 = sums.values().map(|s| s * s).sum();
+    (g as f64 / (g - 1) as f64 * ss).sqrt() / n as f64
 }
 
 /// Mean and standard error of the mean (sample standard deviation / √n; 0 below two values).
@@ -558,19 +599,22 @@ pub fn markdown(rows: &[Row]) -> String {
         .collect();
     if let Some((_, first)) = paired.first() {
         s.push_str(&format!(
-            "\nPaired against the first row ({}) on the jobs both finished: mean per-episode (closed loop) and per-sample (open loop) difference ± its standard error (a difference inside ±2 SE is within the noise of these jobs):\n\n",
+            "\nPaired against the first row ({}) on the jobs both finished: mean per-episode (closed loop) and per-sample (open loop) difference ± its standard error (a difference inside ±2 SE is within the noise of these jobs); in brackets the closed-loop SE with each map's episodes as one cluster (what another set of maps could show):\n\n",
             first.against
         ));
-        s.push_str("| driver | episodes | Δ driving score | Δ success | samples | Δ Div avg | Δ mode feasibility |\n|---|---|---|---|---|---|---|\n");
+        s.push_str("| driver | episodes (maps) | Δ driving score | Δ success | samples | Δ Div avg | Δ mode feasibility |\n|---|---|---|---|---|---|---|\n");
         for (r, p) in paired {
             s.push_str(&format!(
-                "| {} | {} | {:+.3} ± {:.3} | {:+.3} ± {:.3} | {} | {:+.3} ± {:.3} | {:+.3} ± {:.3} |\n",
+                "| {} | {} ({}) | {:+.3} ± {:.3} (± {:.3}) | {:+.3} ± {:.3} (± {:.3}) | {} | {:+.3} ± {:.3} | {:+.3} ± {:.3} |\n",
                 name(r),
                 p.episodes,
+                p.maps,
                 p.driving_score_diff,
                 p.driving_score_diff_se,
+                p.driving_score_diff_se_by_map,
                 p.success_diff,
                 p.success_diff_se,
+                p.success_diff_se_by_map,
                 p.samples,
                 p.div_avg_diff,
                 p.div_avg_diff_se,
@@ -618,6 +662,54 @@ mod tests {
             impossible: None,
             collision: None,
         }
+    }
+
+    /// A change that helps on one map and hurts on another in all of their episodes: the
+    /// per-episode SE is small, the map-clustered one is not; the clustered SE matches the CR1
+    /// formula by hand.
+    #[test]
+    fn the_map_clustered_se_sees_maps_not_episodes() {
+        let on = |scene: &str, seed: u64, s: f64| EpisodeSummary {
+            scene: scene.into(),
+            ..episode(seed, s, false)
+        };
+        let mut base = Vec::new();
+        let mut row = Vec::new();
+        for seed in 0..20 {
+            let (scene, d) = if seed < 12 { ("A", 0.1) } else { ("B", -0.05) };
+            base.push(on(scene, seed, 0.5));
+            row.push(on(scene, seed, 0.5 + d + 0.001 * (seed % 3) as f64));
+        }
+        fn v(e: &[EpisodeSummary]) -> ByJob<'_> {
+            ByJob {
+                closed: e.iter().map(Some).collect(),
+                open: vec![],
+            }
+        }
+        let p = paired("a".into(), &v(&base), &v(&row)).unwrap();
+        assert_eq!(p.maps, 2);
+        assert!(
+            p.driving_score_diff_se_by_map > 3.0 * p.driving_score_diff_se,
+            "{p:?}"
+        );
+        let diffs: Vec<(&str, f64)> = base
+            .iter()
+            .zip(&row)
+            .map(|(b, r)| (b.scene.as_str(), r.driving_score - b.driving_score))
+            .collect();
+        let mean = diffs.iter().map(|d| d.1).sum::<f64>() / 20.0;
+        let sum = |k: &str| {
+            diffs
+                .iter()
+                .filter(|d| d.0 == k)
+                .map(|d| d.1 - mean)
+                .sum::<f64>()
+        };
+        let by_hand = (2.0 * (sum("A").powi(2) + sum("B").powi(2))).sqrt() / 20.0;
+        assert!(
+            (p.driving_score_diff_se_by_map - by_hand).abs() < 1e-12,
+            "{p:?}"
+        );
     }
 
     /// Episodes one row found impossible leave every row's common rate; a job one row did
@@ -754,6 +846,8 @@ mod tests {
         );
         // Feasible shares −0.5, 0, +1: mean 1/6.
         assert!((p.mode_feasibility_diff - 1.0 / 6.0).abs() < 1e-12, "{p:?}");
+        // One map: no clustered SE to give.
+        assert_eq!((p.maps, p.driving_score_diff_se_by_map), (1, 0.0));
         let none = ByJob {
             closed: vec![None; 8],
             open: vec![None; 8],
@@ -788,7 +882,7 @@ mod tests {
         );
         assert!(
             md.contains(
-                "| 4 | +0.055 ± 0.003 | +0.250 ± 0.250 | 3 | +0.100 ± 0.000 | +0.167 ± 0.441 |"
+                "| 4 (1) | +0.055 ± 0.003 (± 0.000) | +0.250 ± 0.250 (± 0.000) | 3 | +0.100 ± 0.000 | +0.167 ± 0.441 |"
             ),
             "{md}"
         );
