@@ -9,7 +9,7 @@ use clap::parser::ValueSource;
 use clap::{CommandFactory, FromArgMatches, Parser};
 use diver_bus::{FrameLayout, OwnedFrame};
 use diver_planner::process::{plan_layout, stamp_plan_header, write_plan};
-use diver_planner::{AgentPrediction, AnchorNoise, PlannerArgs, planner_from_args};
+use diver_planner::{AgentPrediction, AnchorNoise, EdgeCheck, PlannerArgs, planner_from_args};
 use diver_recorder::{RecordedScene, ReplayArgs};
 
 #[derive(Parser)]
@@ -105,6 +105,13 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
                     }
                 }
             }
+            // As the recorded plan's compliance checked the edges; before it was recorded, at
+            // every waypoint.
+            pa.edge_check = if scene.edge_check.unwrap_or(false) {
+                EdgeCheck::OffCentre
+            } else {
+                EdgeCheck::Always
+            };
             // A relative --checkpoint was relative to the launch's working directory; when it
             // is not here, the recorded weights version replaces it anyway.
             if let Some(ck) = pa.checkpoint.as_ref()

@@ -95,6 +95,12 @@ pub struct PlannerArgs {
     /// default, at every speed; see `SelectionLimits::collision_margin_below`).
     #[arg(long, default_value_t = SelectionLimits::default().collision_margin_below)]
     pub collision_margin_below: f32,
+    /// Where lane compliance asks a waypoint to keep half an ego width from every road edge:
+    /// `always`, or `off-centre` (only where the ego body is not inside a lane; see
+    /// `SelectionLimits::edges_off_centre_only`): the map's edges include the bounds of a
+    /// junction's connector lanes, which cross the drivable area.
+    #[arg(long, value_enum, default_value_t = EdgeCheck::Always)]
+    pub edge_check: EdgeCheck,
     /// Whether decoded modes are projected so that they never step backwards (the worlds'
     /// bicycle cannot reverse; see `forward_only`): a waypoint behind the direction of travel
     /// becomes the last one kept; the chain and its log-probs stay as sampled. `auto` (the
@@ -169,6 +175,16 @@ pub enum AgentPrediction {
     ConstantVelocity,
     /// Constant velocity, but a decelerating history keeps decelerating to a stop.
     Braking,
+}
+
+/// `--edge-check`: where selection's compliance asks a waypoint to keep clear of road edges.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EdgeCheck {
+    /// At every waypoint (the check before issue #12's give-way finding).
+    Always,
+    /// Only where the ego body is not inside a lane (see
+    /// `SelectionLimits::edges_off_centre_only`).
+    OffCentre,
 }
 
 /// `--brake-fallback`: `off`, or one or two positive finite decelerations.
@@ -295,6 +311,7 @@ pub fn planner_from_args(args: &PlannerArgs) -> anyhow::Result<Planner> {
         collision_check_dt: args.collision_check_dt,
         collision_margin: args.collision_margin,
         collision_margin_below: args.collision_margin_below,
+        edges_off_centre_only: args.edge_check == EdgeCheck::OffCentre,
         ..SelectionLimits::default()
     };
     let cfg = PlannerConfig {

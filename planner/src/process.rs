@@ -57,6 +57,7 @@ pub fn write_plan(
     t.f32_mut(plan::SAMPLER.name)?
         .copy_from_slice(&sampler_info::encode(&plan.sampler));
     t.i32_mut(plan::ANCHOR_NOISE.name)?[0] = i32::from(plan.sampler.anchor_noise);
+    t.i32_mut(plan::EDGE_CHECK.name)?[0] = i32::from(plan.limits.edges_off_centre_only);
     t.f32_mut(plan::SELECTION_CHECK.name)?
         .copy_from_slice(&plan.limits.recorded_check().row());
     Ok(())

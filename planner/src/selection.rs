@@ -62,6 +62,17 @@ pub struct SelectionLimits {
     /// The margin applies only while the ego is slower than this (m/s; ∞ = at every speed):
     /// see [`Self::at_speed`].
     pub collision_margin_below: f32,
+    /// Skip the road-edge clearance of compliance at waypoints whose ego body lies within a
+    /// lane: closer to a centreline than `lane_half_width` less half the ego width (see
+    /// [`SelectionScene::compliance`]). The map's edges are lane bounds without a same-direction
+    /// neighbour, so inside a junction the bounds of the crossing connector lanes run through
+    /// the drivable area: the expert's own plan at give-way lines passes within half an ego
+    /// width of one at 69 % of the `val` frames where the IL stands, and scored 0.66
+    /// compliance against a standing plan's 0.95 (issue #12). Off by default: on `val` it
+    /// raised the shipped IL's driving score by 0.013 (± 0.004 paired over 1 400 episodes, but
+    /// ± 0.008 with the 20 maps as clusters) and on `test` it did not (−0.006 ± 0.005).
+    #[serde(default)]
+    pub edges_off_centre_only: bool,
 }
 
 impl Default for SelectionLimits {
@@ -78,6 +89,7 @@ impl Default for SelectionLimits {
             collision_check_dt: 0.1,
             collision_margin: 0.0,
             collision_margin_below: f32::INFINITY,
+            edges_off_centre_only: false,
         }
     }
 }
@@ -269,25 +281,35 @@ impl SelectionScene {
         0.0
     }
 
-    /// Fraction of waypoints near a lane centreline and clear of every road edge by half the
-    /// ego width. Without map information every waypoint counts as compliant.
+    /// Fraction of waypoints near a lane centreline (within `lane_half_width`) and clear of
+    /// every road edge by half the ego width; with `edges_off_centre_only`, a waypoint whose
+    /// ego body lies inside a lane (centreline within `lane_half_width` less half the ego width)
+    /// needs no edge clearance. Without map information every waypoint counts as compliant.
     pub fn compliance(&self, traj: &[[f64; 2]], limits: &SelectionLimits) -> f32 {
         if self.lanes.is_empty() && self.edges.is_empty() || traj.is_empty() {
             return 1.0;
         }
+        let half_lane = f64::from(limits.lane_half_width);
+        let body_inside = if limits.edges_off_centre_only {
+            half_lane - 0.5 * self.ego_width
+        } else {
+            f64::NEG_INFINITY
+        };
         let ok = traj
             .iter()
             .filter(|p| {
                 let q = P2::new(p[0], p[1]);
-                let in_lane = self.lanes.is_empty()
-                    || self
-                        .lanes
-                        .iter()
-                        .any(|l| l.distance_to(q) <= f64::from(limits.lane_half_width));
-                let clear = self
-                    .edges
+                let centre = self
+                    .lanes
                     .iter()
-                    .all(|e| e.distance_to(q) > 0.5 * self.ego_width);
+                    .map(|l| l.distance_to(q))
+                    .fold(f64::INFINITY, f64::min);
+                let in_lane = self.lanes.is_empty() || centre <= half_lane;
+                let clear = centre <= body_inside
+                    || self
+                        .edges
+                        .iter()
+                        .all(|e| e.distance_to(q) > 0.5 * self.ego_width);
                 in_lane && clear
             })
             .count();

@@ -105,6 +105,7 @@ fn bad_weights_are_rejected_while_planning_continues() {
             collision_margin: diver_planner::SelectionLimits::default().collision_margin,
             collision_margin_below: diver_planner::SelectionLimits::default()
                 .collision_margin_below,
+            edge_check: diver_planner::EdgeCheck::Always,
             reversing: diver_planner::Reversing::Auto,
             anchor_noise: diver_planner::AnchorNoise::Auto,
             max_frames: Some(3),

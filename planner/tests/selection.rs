@@ -350,3 +350,85 @@ fn the_collision_margin_can_apply_at_low_speed_only() {
         "∞ by default: every speed"
     );
 }
+
+/// A junction: the ego's lane runs along +x; a connector lane crosses it along +y at x = 10,
+/// and that connector's bounds (x = 8.25 and 11.75, no same-direction neighbour) are road
+/// edges by the map's rule, as are the ego lane's own bounds at y = ±1.75.
+fn junction() -> SelectionScene {
+    let cfg = PadgConfig::default();
+    let mut scene = synthetic_scene(&cfg, &SyntheticSizes::default(), 3);
+    scene.agents.data.fill(0.0);
+    scene.map_edges.data.fill(0.0);
+    scene.map_lanes.data.fill(0.0);
+    scene.ego[7] = 1.8;
+    let points = scene.map_lanes.shape[1];
+    let line = |data: &mut [f32], i: usize, from: [f32; 2], to: [f32; 2]| {
+        for p in 0..points {
+            let u = p as f32 / (points - 1).max(1) as f32;
+            let k = 3 * (i * points + p);
+            let q = [
+                from[0] + u * (to[0] - from[0]),
+                from[1] + u * (to[1] - from[1]),
+            ];
+            data[k..k + 3].copy_from_slice(&[q[0], q[1], 1.0]);
+        }
+    };
+    line(&mut scene.map_lanes.data, 0, [-5.0, 0.0], [55.0, 0.0]);
+    line(&mut scene.map_lanes.data, 1, [10.0, -30.0], [10.0, 30.0]);
+    line(&mut scene.map_edges.data, 0, [8.25, -30.0], [8.25, 30.0]);
+    line(&mut scene.map_edges.data, 1, [11.75, -30.0], [11.75, 30.0]);
+    line(&mut scene.map_edges.data, 2, [-5.0, 1.75], [55.0, 1.75]);
+    line(&mut scene.map_edges.data, 3, [-5.0, -1.75], [55.0, -1.75]);
+    SelectionScene::new(&scene, 0.5)
+}
+
+/// Inside a junction the connector bounds cross the drivable area: with `edges_off_centre_only`
+/// a plan along the lane centre through them is compliant, while a plan whose body overhangs
+/// the lane's own edge still is not.
+#[test]
+fn connector_bounds_do_not_make_a_centred_plan_leave_the_road() {
+    let geometry = junction();
+    let always = SelectionLimits::default();
+    assert!(!always.edges_off_centre_only, "the default");
+    let off_centre = SelectionLimits {
+        edges_off_centre_only: true,
+        ..always
+    };
+    let traj = |m: Vec<f32>| -> Vec<[f64; 2]> {
+        m.chunks_exact(2)
+            .map(|p| [f64::from(p[0]), f64::from(p[1])])
+            .collect()
+    };
+    // waypoints x = 4, 8, 12, 16, 20, 24: two of them within 0.9 m of a connector bound
+    let centred = traj(straight(8.0, 0.0));
+    assert!((geometry.compliance(&centred, &always) - 4.0 / 6.0).abs() < 1e-6);
+    assert_eq!(geometry.compliance(&centred, &off_centre), 1.0);
+    // 1.5 m left of the centre: within the 2 m of the centreline, body over the edge at 1.75
+    let hugging: Vec<[f64; 2]> = centred.iter().map(|p| [p[0], 1.5]).collect();
+    assert_eq!(geometry.compliance(&hugging, &always), 0.0);
+    assert_eq!(geometry.compliance(&hugging, &off_centre), 0.0);
+}
+
+/// `--edge-check` reaches the planner's limits; the default is `always`, as the limits'.
+#[test]
+fn the_edge_check_flag_sets_the_limits() {
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: diver_planner::PlannerArgs,
+    }
+    for (flags, want) in [
+        (vec!["planner"], false),
+        (vec!["planner", "--edge-check", "always"], false),
+        (vec!["planner", "--edge-check", "off-centre"], true),
+    ] {
+        let cli = <Cli as clap::Parser>::try_parse_from(&flags).unwrap();
+        let planner = diver_planner::planner_from_args(&cli.args).unwrap();
+        assert_eq!(
+            planner.config().limits.edges_off_centre_only,
+            want,
+            "{flags:?}"
+        );
+    }
+    assert!(<Cli as clap::Parser>::try_parse_from(["planner", "--edge-check", "never"]).is_err());
+}

@@ -29,6 +29,10 @@ pub struct RecordedScene<'a> {
     /// How the recorded plan's selection checked for collisions (`plan_selection_check`);
     /// `None` for a plan recorded before the tensor existed (checked at the waypoints only).
     pub selection_check: Option<schema::plan::SelectionCheck>,
+    /// Whether the recorded plan's compliance skipped the edge clearance inside lanes
+    /// (`plan_edge_check`); `None` for a plan recorded before the tensor existed (edges
+    /// checked at every waypoint).
+    pub edge_check: Option<bool>,
     /// Every metadata record of the session (launch file, seeds, model config, ...).
     pub metadata: &'a BTreeMap<String, BTreeMap<String, String>>,
 }
@@ -167,6 +171,7 @@ pub fn verify(path: &Path, oracle: &mut impl PlanOracle) -> Result<VerifyReport>
             plan_info,
             anchor_noise: schema::plan::anchor_noise(&rec_view).map_err(bad_plan)?,
             selection_check: schema::plan::selection_check(&rec_view).map_err(bad_plan)?,
+            edge_check: schema::plan::edge_check(&rec_view).map_err(bad_plan)?,
             metadata: &metadata,
         };
         let fresh = oracle.plan(&scene).map_err(|e| {
@@ -258,9 +263,12 @@ mod tests {
     fn a_tensor_added_later_is_no_difference_but_any_other_is() {
         let noise = schema::plan::ANCHOR_NOISE.name;
         let check = schema::plan::SELECTION_CHECK.name;
+        let edges = schema::plan::EDGE_CHECK.name;
         assert_eq!(compare(&plan(&[noise]), &plan(&[])), None);
         assert_eq!(compare(&plan(&[check]), &plan(&[])), None);
-        assert_eq!(compare(&plan(&[noise, check]), &plan(&[])), None);
+        assert_eq!(compare(&plan(&[edges]), &plan(&[])), None);
+        assert_eq!(compare(&plan(&[noise, check, edges]), &plan(&[])), None);
+        assert!(compare(&plan(&[]), &plan(&[edges])).is_some());
         assert!(compare(&plan(&[]), &plan(&[check])).is_some());
         assert_eq!(compare(&plan(&[]), &plan(&[])), None);
         let missing = compare(&plan(&[]), &plan(&[noise])).unwrap();

@@ -44,7 +44,7 @@ pub fn plan_frame(
     };
     let mut specs = plan::layout(&sizes)?;
     // No selection ran on these plans.
-    specs.retain(|s| s.name != plan::SELECTION_CHECK.name);
+    specs.retain(|s| s.name != plan::SELECTION_CHECK.name && s.name != plan::EDGE_CHECK.name);
     if p.sampler.is_none() {
         specs.retain(|s| s.name != plan::SAMPLER.name && s.name != plan::ANCHOR_NOISE.name);
     }

@@ -64,6 +64,19 @@ pub struct StallRow {
     pub expert_reach_m: f64,
     /// Mean rank (0 = first) by score of the mode that reaches farthest.
     pub farthest_mode_rank: f64,
+    /// Selection's lane compliance (share of waypoints near a lane and clear of the road edges)
+    /// of the executed mode, and of the most compliant going mode (mean over the frames where
+    /// one goes): where the second is low, selection stays because every going mode leaves
+    /// the lanes it was given.
+    pub executed_compliance: f64,
+    pub best_going_compliance: f64,
+    /// Share of frames where some going mode is collision-free under selection's check.
+    pub going_collision_free: f64,
+    /// The expert's plan under the same checks (same map tokens, agents and limits): its mean
+    /// compliance and the share of frames where selection would call it a collision. A low
+    /// compliance here blames the scene's lanes, not the model.
+    pub expert_compliance: f64,
+    pub expert_collision: f64,
 }
 
 /// The matching frames of the caches: family, standing ego, expert GT that goes.
@@ -113,9 +126,12 @@ fn row(
     pb: &indicatif::ProgressBar,
 ) -> anyhow::Result<StallRow> {
     let planner = super::planner_with(checkpoint, &a.planner_args)?;
+    let dt = planner.config().model.dt;
     let go_m = a.go_m;
     let (mut any, mut exec, mut stays) = (0usize, 0usize, 0usize);
     let (mut reach, mut first, mut expert, mut rank) = (0.0, 0.0, 0.0, 0.0);
+    let (mut exec_c, mut going_c, mut going_free) = (0.0, 0.0, 0usize);
+    let (mut expert_c, mut expert_hit) = (0.0, 0.0);
     for (i, chunk) in scenes.chunks(16).enumerate() {
         let seeds: Vec<u64> = (0..chunk.len())
             .map(|k| planner.frame_seed((i * 16 + k) as u64))
@@ -141,6 +157,27 @@ fn row(
             first += f64::from(p.trajectory[0]);
             expert += f64::from(s.gt.data[s.gt.data.len() - 2]);
             rank += p.scores.iter().filter(|&&x| x > p.scores[farthest]).count() as f64;
+            let going: Vec<&diver_planner::ModeScore> = (0..m)
+                .filter(|&j| mode_reach(j) > go_m)
+                .filter_map(|j| p.selection.get(j))
+                .collect();
+            exec_c += p
+                .selection
+                .get(p.chosen)
+                .map_or(0.0, |r| f64::from(r.compliance));
+            going_c += going
+                .iter()
+                .map(|r| f64::from(r.compliance))
+                .fold(0.0, f64::max);
+            going_free += usize::from(going.iter().any(|r| r.collision == 0.0));
+            let geometry = diver_planner::selection::SelectionScene::new(s, dt);
+            let gt: Vec<[f64; 2]> =
+                s.gt.data
+                    .chunks_exact(2)
+                    .map(|w| [f64::from(w[0]), f64::from(w[1])])
+                    .collect();
+            expert_c += f64::from(geometry.compliance(&gt, &p.limits));
+            expert_hit += f64::from(geometry.collision(&gt, &p.limits));
         }
         pb.inc(chunk.len() as u64);
     }
@@ -156,6 +193,11 @@ fn row(
         executed_first_m: first / n,
         expert_reach_m: expert / n,
         farthest_mode_rank: rank / n,
+        executed_compliance: exec_c / n,
+        best_going_compliance: going_c / (any.max(1) as f64),
+        going_collision_free: going_free as f64 / n,
+        expert_compliance: expert_c / n,
+        expert_collision: expert_hit / n,
     })
 }
 
@@ -182,12 +224,12 @@ pub fn run(a: StallsArgs) -> anyhow::Result<()> {
         scenes.len()
     );
     println!(
-        "| checkpoint | frames | any mode goes | executed goes | executed stays | executed reach / first (m) | expert reach (m) | farthest mode's rank |"
+        "| checkpoint | frames | any mode goes | executed goes | executed stays | executed reach / first (m) | expert reach (m) | farthest mode's rank | compliance executed / best going / expert | a going mode collision-free | expert collides |"
     );
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     for r in &rows {
         println!(
-            "| {} | {} | {:.3} | {:.3} | {:.3} | {:.2} / {:.2} | {:.2} | {:.2} |",
+            "| {} | {} | {:.3} | {:.3} | {:.3} | {:.2} / {:.2} | {:.2} | {:.2} | {:.3} / {:.3} / {:.3} | {:.3} | {:.3} |",
             r.checkpoint,
             r.frames,
             r.any_mode_goes,
@@ -196,7 +238,12 @@ pub fn run(a: StallsArgs) -> anyhow::Result<()> {
             r.executed_reach_m,
             r.executed_first_m,
             r.expert_reach_m,
-            r.farthest_mode_rank
+            r.farthest_mode_rank,
+            r.executed_compliance,
+            r.best_going_compliance,
+            r.expert_compliance,
+            r.going_collision_free,
+            r.expert_collision
         );
     }
     if let Some(path) = &a.json {

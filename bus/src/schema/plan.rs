@@ -91,10 +91,19 @@ pub const SELECTION_CHECK: TensorDef = TensorDef::new(
      without clearance",
 );
 
+pub const EDGE_CHECK: TensorDef = TensorDef::new(
+    "plan_edge_check",
+    DType::I32,
+    &[Dim::Fixed(1)],
+    "where selection's lane compliance asked the modes to keep clear of road edges: 0 = at \
+     every waypoint, 1 = only where the ego body is not inside a lane; absent from plans \
+     recorded before it existed, all of them 0",
+);
+
 /// Tensors of [`TENSORS`] that plans recorded before them lack; each one's reader says what
 /// its absence means ([`anchor_noise`]: noised anchors, the only rollout there was;
-/// [`selection_check`]: checked at the waypoints only).
-pub const ADDED_LATER: &[&str] = &[ANCHOR_NOISE.name, SELECTION_CHECK.name];
+/// [`selection_check`]: checked at the waypoints only; [`edge_check`]: at every waypoint).
+pub const ADDED_LATER: &[&str] = &[ANCHOR_NOISE.name, SELECTION_CHECK.name, EDGE_CHECK.name];
 
 /// Columns of `selection`.
 pub const SELECTION_COLUMNS: usize = 5;
@@ -115,6 +124,7 @@ pub const TENSORS: &[TensorDef] = &[
     SAMPLER,
     ANCHOR_NOISE,
     SELECTION_CHECK,
+    EDGE_CHECK,
 ];
 
 pub const SCHEMA: TopicSchema = TopicSchema {
@@ -185,18 +195,31 @@ pub fn plan_info(
 /// depends on the starting state, so the learner has nothing to refuse on it; `diver replay
 /// --verify planner` needs it to re-plan a recorded deterministic planner as it ran.
 pub fn anchor_noise(v: &FrameView<'_>) -> Result<Option<bool>> {
-    if !v.has(ANCHOR_NOISE.name) {
+    flag(v, &ANCHOR_NOISE)
+}
+
+/// A 0/1 tensor [`ADDED_LATER`]: `None` where the plan lacks it.
+fn flag(v: &FrameView<'_>, def: &TensorDef) -> Result<Option<bool>> {
+    if !v.has(def.name) {
         return Ok(None);
     }
-    let t = ANCHOR_NOISE.check::<i32>(v, &super::AnySize)?;
+    let t = def.check::<i32>(v, &super::AnySize)?;
     match t.data {
         [0] => Ok(Some(false)),
         [1] => Ok(Some(true)),
         other => Err(BusError::InvalidFrame(format!(
             "{} is {other:?}, not 0 or 1",
-            ANCHOR_NOISE.name
+            def.name
         ))),
     }
+}
+
+/// Whether a plan's selection skipped the road-edge clearance where the ego body lies inside a
+/// lane (`plan_edge_check`); `None` for a plan recorded before the tensor existed (it checked
+/// the edges at every waypoint). `diver replay --verify planner` needs it to re-plan a
+/// recording as it ran after the default changed.
+pub fn edge_check(v: &FrameView<'_>) -> Result<Option<bool>> {
+    flag(v, &EDGE_CHECK)
 }
 
 /// How a plan's selection checked its modes for collisions (`plan_selection_check`).
@@ -289,9 +312,15 @@ mod tests {
     }
 
     fn frame(with_flag: bool, value: i32) -> OwnedFrame {
-        let mut f = frame_without(if with_flag { &[] } else { &[ANCHOR_NOISE.name] });
+        flagged(&ANCHOR_NOISE, with_flag, value)
+    }
+
+    /// A plan frame with the 0/1 tensor `def` set to `value`, or without it.
+    fn flagged(def: &TensorDef, with_flag: bool, value: i32) -> OwnedFrame {
+        let without = [def.name];
+        let mut f = frame_without(if with_flag { &[] } else { &without });
         if with_flag {
-            f.i32_mut(ANCHOR_NOISE.name).unwrap()[0] = value;
+            f.i32_mut(def.name).unwrap()[0] = value;
         }
         f
     }
@@ -341,5 +370,17 @@ mod tests {
         assert_eq!(read(&frame(true, 1)).unwrap(), Some(true));
         let err = read(&frame(true, 2)).unwrap_err().to_string();
         assert!(err.contains("plan_anchor_noise"), "{err}");
+    }
+
+    #[test]
+    fn edge_check_reads_old_plans_as_unknown_and_refuses_other_values() {
+        let read = |f: &OwnedFrame| edge_check(&f.view(false).unwrap());
+        assert_eq!(read(&flagged(&EDGE_CHECK, false, 0)).unwrap(), None);
+        assert_eq!(read(&flagged(&EDGE_CHECK, true, 0)).unwrap(), Some(false));
+        assert_eq!(read(&flagged(&EDGE_CHECK, true, 1)).unwrap(), Some(true));
+        let err = read(&flagged(&EDGE_CHECK, true, -1))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("plan_edge_check"), "{err}");
     }
 }
