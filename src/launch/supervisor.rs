@@ -21,6 +21,11 @@ use diver_bus::{Bus, BusOptions, NODE_NAME_ENV, ReadyListener};
 
 use super::config::{LaunchFile, NodeConfig, Restart};
 
+/// How long an exited node's output may take to reach the console before its exit is handled:
+/// the pipes close when the node exits, unless a process it started keeps them open, which
+/// must not hold the exit back.
+const PIPE_DRAIN: Duration = Duration::from_secs(2);
+
 enum Event {
     Exited {
         node: usize,
@@ -174,7 +179,14 @@ impl Supervisor {
         Ok(cmd)
     }
 
-    fn pipe_output(&self, idx: usize, stream: impl std::io::Read + Send + 'static) {
+    /// Forwards a node's output stream to its log and the console, line by line; `done` is
+    /// sent once the stream has ended (the node closed it: exited), see [`PIPE_DRAIN`].
+    fn pipe_output(
+        &self,
+        idx: usize,
+        stream: impl std::io::Read + Send + 'static,
+        done: Sender<()>,
+    ) {
         let name = self.nodes[idx].cfg.name.get_ref().clone();
         let log = self.nodes[idx].log.clone();
         let colour = self.colour;
@@ -192,6 +204,7 @@ impl Supervisor {
                     writeln!(out, "[{name}] {line}")
                 };
             }
+            let _ = done.send(());
         });
     }
 
@@ -205,12 +218,17 @@ impl Supervisor {
             .spawn()
             .with_context(|| format!("starting node '{name}' ({})", self.nodes[idx].cfg.cmd))?;
         let pid = child.id();
+        let (piped, drained) = mpsc::channel();
+        let mut pipes = 0;
         if let Some(o) = child.stdout.take() {
-            self.pipe_output(idx, o);
+            self.pipe_output(idx, o, piped.clone());
+            pipes += 1;
         }
         if let Some(e) = child.stderr.take() {
-            self.pipe_output(idx, e);
+            self.pipe_output(idx, e, piped.clone());
+            pipes += 1;
         }
+        drop(piped);
         let node = &mut self.nodes[idx];
         node.generation += 1;
         node.pid = Some(pid);
@@ -218,6 +236,18 @@ impl Supervisor {
         let tx = self.tx.clone();
         std::thread::spawn(move || {
             let status = child.wait();
+            // The node's last lines, often the error it exited with, may still be in its pipes:
+            // forward them before the exit is handled, so that a launch that ends on this exit
+            // has printed why (it used to end first now and then, losing the message).
+            let until = Instant::now() + PIPE_DRAIN;
+            for _ in 0..pipes {
+                if drained
+                    .recv_timeout(until.saturating_duration_since(Instant::now()))
+                    .is_err()
+                {
+                    break;
+                }
+            }
             let _ = tx.send(Event::Exited {
                 node: idx,
                 generation,

@@ -111,7 +111,17 @@ impl Running {
         let end = Instant::now() + timeout;
         loop {
             if let Ok(Some(s)) = self.child.try_wait() {
-                self.drain();
+                // The reader threads may not have passed on the last lines yet (a launch
+                // test once saw the launcher's stderr but none of its stdout): take lines until
+                // both pipes have ended, bounded, since a process the child started may hold
+                // one open.
+                let until = Instant::now() + Duration::from_secs(5);
+                while let Ok(l) = self
+                    .lines
+                    .recv_timeout(until.saturating_duration_since(Instant::now()))
+                {
+                    self.seen.push(l);
+                }
                 return Some(s);
             }
             if Instant::now() > end {
