@@ -179,6 +179,26 @@ fn cache_round_trip_and_bounded_streaming() {
     assert_eq!(all["frames"], 40, "{all}");
     assert_eq!(all["any_mode_goes"], 1.0, "{all}");
     assert_eq!(all["executed_goes"], 1.0, "{all}");
+    // The expert's own plan under selection's checks: it follows the lanes, and its compliance
+    // is the share of waypoints meeting both conditions (between the union bound and either).
+    let of = |k: &str| all[k].as_f64().unwrap();
+    assert!(of("expert_in_lane") > 0.9, "{all}");
+    let (lane, clear, both) = (
+        of("expert_in_lane"),
+        of("expert_clear_of_edges"),
+        of("expert_compliance"),
+    );
+    assert!(
+        both <= lane.min(clear) + 1e-9 && both >= lane + clear - 1.0 - 1e-9,
+        "{all}"
+    );
+    for k in [
+        "executed_compliance",
+        "best_going_compliance",
+        "expert_collision",
+    ] {
+        assert!((0.0..=1.0).contains(&of(k)), "{k}: {all}");
+    }
     let go = stalls("3", &scratch.path().join("stalls-go.json"));
     let share = |k: &str| go[k].as_f64().unwrap();
     assert!(go["frames"].as_u64().unwrap() <= 40, "{go}");

@@ -120,6 +120,18 @@ impl SelectionLimits {
     }
 }
 
+/// Shares of a trajectory's waypoints that meet each condition of lane compliance.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Compliance {
+    /// Near a lane centreline.
+    pub in_lane: f32,
+    /// Clear of every road edge by half the ego width (or, with `edges_off_centre_only`, with
+    /// the ego body inside a lane).
+    pub clear_of_edges: f32,
+    /// Both: the compliance selection scores.
+    pub both: f32,
+}
+
 /// Per-mode components, as in the `selection` tensor `[M, 5]`.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ModeScore {
@@ -286,8 +298,18 @@ impl SelectionScene {
     /// ego body lies inside a lane (centreline within `lane_half_width` less half the ego width)
     /// needs no edge clearance. Without map information every waypoint counts as compliant.
     pub fn compliance(&self, traj: &[[f64; 2]], limits: &SelectionLimits) -> f32 {
+        self.compliance_parts(traj, limits).both
+    }
+
+    /// [`Self::compliance`] with its two conditions apart, so that a report can say which one
+    /// a plan fails (`diver eval stalls`: the expert's plan at give-way lines fails the edges).
+    pub fn compliance_parts(&self, traj: &[[f64; 2]], limits: &SelectionLimits) -> Compliance {
         if self.lanes.is_empty() && self.edges.is_empty() || traj.is_empty() {
-            return 1.0;
+            return Compliance {
+                in_lane: 1.0,
+                clear_of_edges: 1.0,
+                both: 1.0,
+            };
         }
         let half_lane = f64::from(limits.lane_half_width);
         let body_inside = if limits.edges_off_centre_only {
@@ -295,25 +317,30 @@ impl SelectionScene {
         } else {
             f64::NEG_INFINITY
         };
-        let ok = traj
-            .iter()
-            .filter(|p| {
-                let q = P2::new(p[0], p[1]);
-                let centre = self
-                    .lanes
+        let (mut in_lanes, mut clears, mut boths) = (0usize, 0usize, 0usize);
+        for p in traj {
+            let q = P2::new(p[0], p[1]);
+            let centre = self
+                .lanes
+                .iter()
+                .map(|l| l.distance_to(q))
+                .fold(f64::INFINITY, f64::min);
+            let in_lane = self.lanes.is_empty() || centre <= half_lane;
+            let clear = centre <= body_inside
+                || self
+                    .edges
                     .iter()
-                    .map(|l| l.distance_to(q))
-                    .fold(f64::INFINITY, f64::min);
-                let in_lane = self.lanes.is_empty() || centre <= half_lane;
-                let clear = centre <= body_inside
-                    || self
-                        .edges
-                        .iter()
-                        .all(|e| e.distance_to(q) > 0.5 * self.ego_width);
-                in_lane && clear
-            })
-            .count();
-        ok as f32 / traj.len() as f32
+                    .all(|e| e.distance_to(q) > 0.5 * self.ego_width);
+            in_lanes += usize::from(in_lane);
+            clears += usize::from(clear);
+            boths += usize::from(in_lane && clear);
+        }
+        let share = |k: usize| k as f32 / traj.len() as f32;
+        Compliance {
+            in_lane: share(in_lanes),
+            clear_of_edges: share(clears),
+            both: share(boths),
+        }
     }
 
     /// `1 / (1 + Σ relative excess)` over longitudinal acceleration, lateral acceleration and

@@ -77,6 +77,10 @@ pub struct StallRow {
     /// compliance here blames the scene's lanes, not the model.
     pub expert_compliance: f64,
     pub expert_collision: f64,
+    /// The expert plan's compliance apart: share of its waypoints near a lane centreline, and
+    /// clear of the road edges.
+    pub expert_in_lane: f64,
+    pub expert_clear_of_edges: f64,
 }
 
 /// The matching frames of the caches: family, standing ego, expert GT that goes.
@@ -132,6 +136,7 @@ fn row(
     let (mut reach, mut first, mut expert, mut rank) = (0.0, 0.0, 0.0, 0.0);
     let (mut exec_c, mut going_c, mut going_free) = (0.0, 0.0, 0usize);
     let (mut expert_c, mut expert_hit) = (0.0, 0.0);
+    let (mut expert_lane, mut expert_clear) = (0.0, 0.0);
     for (i, chunk) in scenes.chunks(16).enumerate() {
         let seeds: Vec<u64> = (0..chunk.len())
             .map(|k| planner.frame_seed((i * 16 + k) as u64))
@@ -176,7 +181,10 @@ fn row(
                     .chunks_exact(2)
                     .map(|w| [f64::from(w[0]), f64::from(w[1])])
                     .collect();
-            expert_c += f64::from(geometry.compliance(&gt, &p.limits));
+            let parts = geometry.compliance_parts(&gt, &p.limits);
+            expert_c += f64::from(parts.both);
+            expert_lane += f64::from(parts.in_lane);
+            expert_clear += f64::from(parts.clear_of_edges);
             expert_hit += f64::from(geometry.collision(&gt, &p.limits));
         }
         pb.inc(chunk.len() as u64);
@@ -198,6 +206,8 @@ fn row(
         going_collision_free: going_free as f64 / n,
         expert_compliance: expert_c / n,
         expert_collision: expert_hit / n,
+        expert_in_lane: expert_lane / n,
+        expert_clear_of_edges: expert_clear / n,
     })
 }
 
@@ -224,12 +234,12 @@ pub fn run(a: StallsArgs) -> anyhow::Result<()> {
         scenes.len()
     );
     println!(
-        "| checkpoint | frames | any mode goes | executed goes | executed stays | executed reach / first (m) | expert reach (m) | farthest mode's rank | compliance executed / best going / expert | a going mode collision-free | expert collides |"
+        "| checkpoint | frames | any mode goes | executed goes | executed stays | executed reach / first (m) | expert reach (m) | farthest mode's rank | compliance executed / best going / expert | expert in lane / clear of edges | a going mode collision-free | expert collides |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     for r in &rows {
         println!(
-            "| {} | {} | {:.3} | {:.3} | {:.3} | {:.2} / {:.2} | {:.2} | {:.2} | {:.3} / {:.3} / {:.3} | {:.3} | {:.3} |",
+            "| {} | {} | {:.3} | {:.3} | {:.3} | {:.2} / {:.2} | {:.2} | {:.2} | {:.3} / {:.3} / {:.3} | {:.3} / {:.3} | {:.3} | {:.3} |",
             r.checkpoint,
             r.frames,
             r.any_mode_goes,
@@ -242,6 +252,8 @@ pub fn run(a: StallsArgs) -> anyhow::Result<()> {
             r.executed_compliance,
             r.best_going_compliance,
             r.expert_compliance,
+            r.expert_in_lane,
+            r.expert_clear_of_edges,
             r.going_collision_free,
             r.expert_collision
         );
