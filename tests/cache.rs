@@ -10,6 +10,7 @@ use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+use common::failure;
 use sha2::{Digest, Sha256};
 
 fn cache_cmd(data: &str, out: &Path, frames: u64, shard: u64, seed: u64) -> Command {
@@ -59,14 +60,6 @@ fn manifest(dir: &Path) -> serde_json::Value {
 
 fn sha256_file(p: &Path) -> String {
     format!("{:x}", Sha256::digest(std::fs::read(p).unwrap()))
-}
-
-fn failure(cmd: &mut Command) -> String {
-    let out = cmd.output().unwrap();
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(!out.status.success(), "{cmd:?} should have failed");
-    assert!(!err.contains("panicked"), "a panic, not an error: {err}");
-    err
 }
 
 #[test]

@@ -15,25 +15,22 @@ fn commonroad_drivability_checker_agrees_with_diver_on_exported_episodes() {
     let scratch = common::tmpdir("referee");
     let dir = scratch.path().join("export");
     let ck = concat!(env!("CARGO_MANIFEST_DIR"), "/models/padg-il.safetensors");
-    common::stdout_of_success(
-        common::diver("referee")
-            .env("DIVER_DATA", common::data_dir())
-            .args([
-                "eval", "--split", "test", "--driver", "planner", "--driver", "expert",
-            ])
-            .args([
-                "--episodes",
-                "2",
-                "--open-loop",
-                "0",
-                "--episode-timeout",
-                "12",
-            ])
-            .args(["--checkpoint", ck, "--export"])
-            .arg(&dir)
-            .arg("--json")
-            .arg(scratch.path().join("rows.json")),
-    );
+    // Two seeds of each family on `test`, exported to `out`.
+    let export = |out: &std::path::Path, extra: &[&str]| {
+        common::stdout_of_success(
+            common::diver("referee")
+                .env("DIVER_DATA", common::data_dir())
+                .args(["eval", "--split", "test", "--driver", "planner"])
+                .args(["--episodes", "2", "--open-loop", "0"])
+                .args(["--episode-timeout", "12", "--checkpoint", ck])
+                .args(extra)
+                .arg("--export")
+                .arg(out),
+        )
+    };
+    let rows_json = scratch.path().join("rows.json");
+    let rows_arg = rows_json.to_str().unwrap();
+    export(&dir, &["--driver", "expert", "--json", rows_arg]);
     let index: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("index.json")).unwrap()).unwrap();
     // 7 families × 2 seeds × 2 drivers.
@@ -81,4 +78,72 @@ fn commonroad_drivability_checker_agrees_with_diver_on_exported_episodes() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(stdout.contains("28 episodes"), "{stdout}");
+
+    // `diver eval compare`: the same seeds under another selection, paired episode by episode.
+    let other = scratch.path().join("export-off-centre");
+    export(&other, &["--planner-args", "--edge-check off-centre"]);
+    let compare = |base: &std::path::Path, with: &std::path::Path| -> serde_json::Value {
+        let json = scratch.path().join("compare.json");
+        common::stdout_of_success(
+            common::diver("referee")
+                .args(["eval", "compare", "--base"])
+                .arg(base)
+                .arg("--other")
+                .arg(with)
+                .arg("--json")
+                .arg(&json),
+        );
+        serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap()
+    };
+    // The expert row is only in the first export: left out; the planner's 14 episodes pair, and
+    // the mean difference is the difference of the two exports' means.
+    let rows = compare(&dir, &other);
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 1, "{rows:?}");
+    assert_eq!(rows[0]["episodes"], 14, "{rows:?}");
+    let mean_of = |d: &std::path::Path| {
+        let v: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(d.join("index.json")).unwrap()).unwrap();
+        let s: Vec<f64> = v
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|e| e["driver"] == "planner")
+            .map(|e| e["driving_score"].as_f64().unwrap())
+            .collect();
+        s.iter().sum::<f64>() / s.len() as f64
+    };
+    let d = &rows[0]["driving_score"];
+    assert!(
+        (d["diff"].as_f64().unwrap() - (mean_of(&other) - mean_of(&dir))).abs() < 1e-9,
+        "{d}"
+    );
+    assert!(
+        (d["base"].as_f64().unwrap() - mean_of(&dir)).abs() < 1e-9,
+        "{d}"
+    );
+    assert!(d["se_by_map"].as_f64().unwrap() >= 0.0, "{d}");
+    // An export against itself: both rows, every difference zero.
+    let same = compare(&dir, &dir);
+    let same = same.as_array().unwrap();
+    assert_eq!(same.len(), 2, "{same:?}");
+    for r in same {
+        for k in [
+            "driving_score",
+            "success",
+            "collision",
+            "off_road",
+            "timeout",
+        ] {
+            assert_eq!(r[k]["diff"], 0.0, "{k}: {r}");
+        }
+    }
+    let err = common::failure(
+        common::diver("referee")
+            .args(["eval", "compare", "--base"])
+            .arg(scratch.path().join("nowhere"))
+            .arg("--other")
+            .arg(&dir),
+    );
+    assert!(err.contains("index.json"), "{err}");
 }

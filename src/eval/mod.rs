@@ -7,6 +7,7 @@
 pub mod ablation;
 pub mod ablation_figures;
 pub mod checkpoint;
+pub mod compare;
 pub mod contacts;
 pub mod episode;
 pub mod report;
@@ -110,6 +111,9 @@ pub enum EvalCommand {
     /// What checkpoints plan on a scene cache's frames where the ego stands and the expert's
     /// plan goes (does a mode go, does the executed plan, where the score head ranks it).
     Stalls(stalls::StallsArgs),
+    /// Two `--export` folders of the same seeds (e.g. other `--planner-args`), paired episode
+    /// by episode: each row's differences with per-episode and by-map standard errors.
+    Compare(compare::CompareArgs),
 }
 
 /// Parses `A..B`.
@@ -125,24 +129,25 @@ fn parse_seeds(s: &str) -> anyhow::Result<(u64, u64)> {
     Ok((a, b))
 }
 
-/// One entry of the export's index.json.
-#[derive(Debug, Serialize)]
-struct IndexEntry {
-    episode: usize,
-    file: String,
-    driver: String,
-    family: String,
-    scene: String,
-    seed: u64,
-    end: diver_perception::world::EndReason,
-    ego_obstacle_id: i64,
-    collision_step: Option<usize>,
-    offroad_step: Option<usize>,
+/// One entry of the export's index.json (`diver eval compare` reads them back).
+#[derive(Debug, Serialize, serde::Deserialize)]
+pub(crate) struct IndexEntry {
+    pub(crate) episode: usize,
+    /// `<row tag>_<episode>.xml`: the row tag names the driver and checkpoint.
+    pub(crate) file: String,
+    pub(crate) driver: String,
+    pub(crate) family: String,
+    pub(crate) scene: String,
+    pub(crate) seed: u64,
+    pub(crate) end: diver_perception::world::EndReason,
+    pub(crate) ego_obstacle_id: i64,
+    pub(crate) collision_step: Option<usize>,
+    pub(crate) offroad_step: Option<usize>,
     /// The episode's own numbers, so that two exports of the same seeds (another checkpoint,
     /// other `--planner-args`) can be compared episode by episode, paired.
-    driving_score: f64,
-    success: bool,
-    route_completion: f64,
+    pub(crate) driving_score: f64,
+    pub(crate) success: bool,
+    pub(crate) route_completion: f64,
 }
 
 /// What one row drives with.
@@ -232,6 +237,7 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
     match args.command.take() {
         Some(EvalCommand::Ablation(a)) => return ablation::run(a),
         Some(EvalCommand::Stalls(a)) => return stalls::run(a),
+        Some(EvalCommand::Compare(a)) => return compare::run(a),
         None => {}
     }
     let started = Instant::now();

@@ -202,6 +202,15 @@ pub fn data_dir() -> String {
 }
 
 /// Runs `cmd` to the end, asserts it exited 0 (showing both streams if not), returns stdout.
+/// Runs `cmd`, which must fail with an error (not a panic); returns its stderr.
+pub fn failure(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success(), "{cmd:?} should have failed");
+    assert!(!err.contains("panicked"), "a panic, not an error: {err}");
+    err
+}
+
 pub fn stdout_of_success(cmd: &mut Command) -> String {
     let out = cmd.output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();

@@ -1,10 +1,10 @@
 //! Per-episode bookkeeping and scoring: route completion, infractions, progress and comfort,
 //! combined like the CARLA leaderboard's driving score (completion × infraction penalties).
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Why an episode ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EndReason {
     Collision,
