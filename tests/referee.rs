@@ -123,6 +123,15 @@ fn commonroad_drivability_checker_agrees_with_diver_on_exported_episodes() {
         "{d}"
     );
     assert!(d["se_by_map"].as_f64().unwrap() >= 0.0, "{d}");
+    // The maps are the planner's episodes' distinct scene files.
+    let scenes: std::collections::BTreeSet<String> = index
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| e["driver"] == "planner")
+        .map(|e| e["scene"].as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(rows[0]["maps"], scenes.len(), "{rows:?}");
     // An export against itself: both rows, every difference zero.
     let same = compare(&dir, &dir);
     let same = same.as_array().unwrap();

@@ -71,7 +71,8 @@ fn row_of(e: &IndexEntry) -> &str {
     e.file.rsplit_once('_').map_or(e.file.as_str(), |(r, _)| r)
 }
 
-fn diff(pairs: &[(&IndexEntry, &IndexEntry)], f: &dyn Fn(&IndexEntry) -> f64) -> Diff {
+/// The mean difference of `f` over `pairs`, and the number of maps they span.
+fn diff(pairs: &[(&IndexEntry, &IndexEntry)], f: &dyn Fn(&IndexEntry) -> f64) -> (Diff, usize) {
     let n = pairs.len().max(1) as f64;
     let d: Vec<f64> = pairs.iter().map(|(b, o)| f(o) - f(b)).collect();
     let keyed: Vec<(&str, f64)> = pairs
@@ -80,12 +81,14 @@ fn diff(pairs: &[(&IndexEntry, &IndexEntry)], f: &dyn Fn(&IndexEntry) -> f64) ->
         .map(|((b, _), x)| (b.scene.as_str(), *x))
         .collect();
     let (diff, se) = mean_se(&d);
-    Diff {
+    let (se_by_map, maps) = clustered_se(&keyed);
+    let d = Diff {
         base: pairs.iter().map(|(b, _)| f(b)).sum::<f64>() / n,
         diff,
         se,
-        se_by_map: clustered_se(&keyed),
-    }
+        se_by_map,
+    };
+    (d, maps)
 }
 
 /// Pairs `base` and `other` by row, family, scene and seed; rows found in only one are left out.
@@ -116,22 +119,19 @@ pub fn compare(base: &[IndexEntry], other: &[IndexEntry]) -> Vec<CompareRow> {
             for p in &pairs {
                 fams.entry(p.0.family.clone()).or_default().push(*p);
             }
+            let (driving_score, maps) = diff(&pairs, &|e| e.driving_score);
             CompareRow {
                 row,
                 episodes: pairs.len(),
-                maps: pairs
-                    .iter()
-                    .map(|p| p.0.scene.as_str())
-                    .collect::<std::collections::BTreeSet<_>>()
-                    .len(),
-                driving_score: diff(&pairs, &|e| e.driving_score),
-                success: diff(&pairs, &|e| f64::from(u8::from(e.success))),
-                collision: diff(&pairs, &ended(EndReason::Collision)),
-                off_road: diff(&pairs, &ended(EndReason::OffRoad)),
-                timeout: diff(&pairs, &ended(EndReason::Timeout)),
+                maps,
+                driving_score,
+                success: diff(&pairs, &|e| f64::from(u8::from(e.success))).0,
+                collision: diff(&pairs, &ended(EndReason::Collision)).0,
+                off_road: diff(&pairs, &ended(EndReason::OffRoad)).0,
+                timeout: diff(&pairs, &ended(EndReason::Timeout)).0,
                 per_family: fams
                     .into_iter()
-                    .map(|(f, p)| (f, diff(&p, &|e| e.driving_score)))
+                    .map(|(f, p)| (f, diff(&p, &|e| e.driving_score).0))
                     .collect(),
             }
         })

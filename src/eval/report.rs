@@ -279,11 +279,7 @@ pub fn paired(against: String, base: &ByJob, row: &ByJob) -> Option<Paired> {
                 .collect::<Vec<_>>(),
         )
     };
-    let maps = closed
-        .iter()
-        .map(|(b, _)| b.scene.as_str())
-        .collect::<std::collections::BTreeSet<_>>()
-        .len();
+    let (driving_score_diff_se_by_map, maps) = by_map(&|e| e.driving_score);
     let (div_avg_diff, div_avg_diff_se) = of_open(&|o| o.div.mean);
     let (mode_feasibility_diff, mode_feasibility_diff_se) =
         of_open(&|o| feasible_share(o).unwrap_or(0.0));
@@ -295,8 +291,8 @@ pub fn paired(against: String, base: &ByJob, row: &ByJob) -> Option<Paired> {
         success_diff,
         success_diff_se,
         maps,
-        driving_score_diff_se_by_map: by_map(&|e| e.driving_score),
-        success_diff_se_by_map: by_map(&success),
+        driving_score_diff_se_by_map,
+        success_diff_se_by_map: by_map(&success).0,
         samples: open.len(),
         div_avg_diff,
         div_avg_diff_se,
@@ -306,8 +302,8 @@ pub fn paired(against: String, base: &ByJob, row: &ByJob) -> Option<Paired> {
 }
 
 /// Cluster-robust (CR1) standard error of the mean of `xs` (cluster key, value): √(G/(G−1) ·
-/// Σ_g (Σ_{i∈g} (x_i − x̄))²) / n over G clusters; 0 below two clusters.
-pub fn clustered_se(xs: &[(&str, f64)]) -> f64 {
+/// Σ_g (Σ_{i∈g} (x_i − x̄))²) / n over G clusters, 0 below two; and G.
+pub fn clustered_se(xs: &[(&str, f64)]) -> (f64, usize) {
     let n = xs.len();
     let mean = mean_se(&xs.iter().map(|x| x.1).collect::<Vec<_>>()).0;
     let mut sums: BTreeMap<&str, f64> = BTreeMap::new();
@@ -316,10 +312,10 @@ pub fn clustered_se(xs: &[(&str, f64)]) -> f64 {
     }
     let g = sums.len();
     if g < 2 {
-        return 0.0;
+        return (0.0, g);
     }
     let ss: f64 = sums.values().map(|s| s * s).sum();
-    (g as f64 / (g - 1) as f64 * ss).sqrt() / n as f64
+    ((g as f64 / (g - 1) as f64 * ss).sqrt() / n as f64, g)
 }
 
 /// Mean and standard error of the mean (sample standard deviation / √n; 0 below two values).

@@ -83,6 +83,47 @@ pub struct StallRow {
     pub expert_clear_of_edges: f64,
 }
 
+/// The expert's plans under selection's checks: the same for every checkpoint (they share
+/// `--planner-args`), so computed once.
+#[derive(Debug, Clone, Copy, Default)]
+struct ExpertChecks {
+    compliance: f64,
+    in_lane: f64,
+    clear_of_edges: f64,
+    collision: f64,
+}
+
+/// Means over `scenes` of the expert's plan (the GT) under the checks `cfg`'s selection makes.
+fn expert_checks(
+    scenes: &[diver_padg::SceneInputs],
+    cfg: &diver_planner::PlannerConfig,
+) -> ExpertChecks {
+    let mut sum = ExpertChecks::default();
+    for s in scenes {
+        let geometry = diver_planner::selection::SelectionScene::new(s, cfg.model.dt);
+        let limits = cfg
+            .limits
+            .at_speed(s.ego.get(scene::ego::SPEED).copied().unwrap_or(0.0));
+        let gt: Vec<[f64; 2]> =
+            s.gt.data
+                .chunks_exact(2)
+                .map(|w| [f64::from(w[0]), f64::from(w[1])])
+                .collect();
+        let parts = geometry.compliance_parts(&gt, &limits);
+        sum.compliance += f64::from(parts.both);
+        sum.in_lane += f64::from(parts.in_lane);
+        sum.clear_of_edges += f64::from(parts.clear_of_edges);
+        sum.collision += f64::from(geometry.collision(&gt, &limits));
+    }
+    let n = scenes.len().max(1) as f64;
+    ExpertChecks {
+        compliance: sum.compliance / n,
+        in_lane: sum.in_lane / n,
+        clear_of_edges: sum.clear_of_edges / n,
+        collision: sum.collision / n,
+    }
+}
+
 /// The matching frames of the caches: family, standing ego, expert GT that goes.
 fn matching_scenes(a: &StallsArgs) -> anyhow::Result<Vec<diver_padg::SceneInputs>> {
     let families: Vec<i32> = diver_perception::process::families(&a.family)?
@@ -122,21 +163,20 @@ fn matching_scenes(a: &StallsArgs) -> anyhow::Result<Vec<diver_padg::SceneInputs
     Ok(out)
 }
 
-/// Plans `scenes` with the deterministic planner of `checkpoint` (and `--planner-args`).
+/// Plans `scenes` with `planner`, the deterministic planner of `checkpoint` (and
+/// `--planner-args`).
 fn row(
     checkpoint: &std::path::Path,
+    planner: &diver_planner::Planner,
     scenes: &[diver_padg::SceneInputs],
     a: &StallsArgs,
+    experts: ExpertChecks,
     pb: &indicatif::ProgressBar,
 ) -> anyhow::Result<StallRow> {
-    let planner = super::planner_with(checkpoint, &a.planner_args)?;
-    let dt = planner.config().model.dt;
     let go_m = a.go_m;
     let (mut any, mut exec, mut stays) = (0usize, 0usize, 0usize);
     let (mut reach, mut first, mut expert, mut rank) = (0.0, 0.0, 0.0, 0.0);
     let (mut exec_c, mut going_c, mut going_free) = (0.0, 0.0, 0usize);
-    let (mut expert_c, mut expert_hit) = (0.0, 0.0);
-    let (mut expert_lane, mut expert_clear) = (0.0, 0.0);
     for (i, chunk) in scenes.chunks(16).enumerate() {
         let seeds: Vec<u64> = (0..chunk.len())
             .map(|k| planner.frame_seed((i * 16 + k) as u64))
@@ -175,17 +215,6 @@ fn row(
                 .map(|r| f64::from(r.compliance))
                 .fold(0.0, f64::max);
             going_free += usize::from(going.iter().any(|r| r.collision == 0.0));
-            let geometry = diver_planner::selection::SelectionScene::new(s, dt);
-            let gt: Vec<[f64; 2]> =
-                s.gt.data
-                    .chunks_exact(2)
-                    .map(|w| [f64::from(w[0]), f64::from(w[1])])
-                    .collect();
-            let parts = geometry.compliance_parts(&gt, &p.limits);
-            expert_c += f64::from(parts.both);
-            expert_lane += f64::from(parts.in_lane);
-            expert_clear += f64::from(parts.clear_of_edges);
-            expert_hit += f64::from(geometry.collision(&gt, &p.limits));
         }
         pb.inc(chunk.len() as u64);
     }
@@ -204,10 +233,10 @@ fn row(
         executed_compliance: exec_c / n,
         best_going_compliance: going_c / (any.max(1) as f64),
         going_collision_free: going_free as f64 / n,
-        expert_compliance: expert_c / n,
-        expert_collision: expert_hit / n,
-        expert_in_lane: expert_lane / n,
-        expert_clear_of_edges: expert_clear / n,
+        expert_compliance: experts.compliance,
+        expert_collision: experts.collision,
+        expert_in_lane: experts.in_lane,
+        expert_clear_of_edges: experts.clear_of_edges,
     })
 }
 
@@ -219,11 +248,21 @@ pub fn run(a: StallsArgs) -> anyhow::Result<()> {
         family = %a.family,
         "frames where the ego stands and the expert goes"
     );
+    let planners = a
+        .checkpoint
+        .iter()
+        .map(|c| super::planner_with(c, &a.planner_args))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let experts = planners
+        .first()
+        .map(|p| expert_checks(&scenes, p.config()))
+        .unwrap_or_default();
     let pb = indicatif::ProgressBar::new((scenes.len() * a.checkpoint.len()) as u64);
     let rows = a
         .checkpoint
         .iter()
-        .map(|c| row(c, &scenes, &a, &pb))
+        .zip(&planners)
+        .map(|(c, p)| row(c, p, &scenes, &a, experts, &pb))
         .collect::<anyhow::Result<Vec<_>>>()?;
     pb.finish_and_clear();
     println!(
