@@ -83,6 +83,7 @@ pub fn for_worlds(
         split_file: file,
         data_sha256: hex(&lines),
         command: command_line(),
+        map_edges: None,
     })
 }
 
@@ -95,7 +96,10 @@ pub fn for_perception_argv(argv: &[String]) -> anyhow::Result<Provenance> {
     .context("perception flags")?;
     let a = cli.args;
     let data = diver_perception::data_root(a.data.as_deref());
-    for_worlds(&data, a.split.as_deref(), a.splits.as_deref(), a.seed)
+    Ok(Provenance {
+        map_edges: Some(a.map_edges.name().to_string()),
+        ..for_worlds(&data, a.split.as_deref(), a.splits.as_deref(), a.seed)?
+    })
 }
 
 /// The perception node's flags of a launch file's text.
@@ -127,6 +131,7 @@ pub fn for_rewarder() -> Provenance {
             split_file: BUILTIN_NAME.to_string(),
             data_sha256: UNKNOWN.to_string(),
             command: command_line(),
+            map_edges: None,
         }
     })
 }
@@ -176,14 +181,15 @@ pub fn for_sessions(paths: &[PathBuf]) -> anyhow::Result<Provenance> {
         let cli =
             PerceptionCli::try_parse_from(std::iter::once("perception".to_string()).chain(argv))
                 .ok()?;
-        Some((cli.args.split, cli.args.splits))
+        Some((cli.args.split, cli.args.splits, cli.args.map_edges))
     });
+    let map_edges = recorded.as_ref().map(|r| r.2.name().to_string());
     let (split, split_file) = match recorded {
-        Some((Some(s), file)) => (
+        Some((Some(s), file, _)) => (
             s,
             file.map_or_else(|| BUILTIN_NAME.to_string(), |p| p.display().to_string()),
         ),
-        Some((None, _)) => (ALL.to_string(), BUILTIN_NAME.to_string()),
+        Some((None, _, _)) => (ALL.to_string(), BUILTIN_NAME.to_string()),
         None => (UNKNOWN.to_string(), BUILTIN_NAME.to_string()),
     };
     Ok(Provenance {
@@ -191,5 +197,6 @@ pub fn for_sessions(paths: &[PathBuf]) -> anyhow::Result<Provenance> {
         split_file,
         data_sha256: hex(&lines),
         command: command_line(),
+        map_edges,
     })
 }

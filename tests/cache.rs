@@ -73,6 +73,7 @@ fn cache_round_trip_and_bounded_streaming() {
     assert_eq!(m["params"]["split"], "train");
     assert_eq!(m["params"]["seed"], 3);
     assert_eq!(m["params"]["generator_version"], 1);
+    assert_eq!(m["params"]["map_edges"], "lane-bounds");
     assert!(m["command"].as_str().unwrap().contains("train cache"));
     let shards = m["shards"].as_array().unwrap();
     let frames: Vec<u64> = shards
@@ -140,6 +141,21 @@ fn cache_round_trip_and_bounded_streaming() {
         sha256_file(&dir.join("cache.json"))
     );
     assert!(meta["diver.command"].contains("--cache"), "{meta:?}");
+    assert_eq!(meta["diver.map_edges"], "lane-bounds", "{meta:?}");
+
+    // A cache of the drivable area's boundary says so, and cannot train one checkpoint with a
+    // cache of the lane bounds: the weights would learn two meanings of one token.
+    let drivable = scratch.path().join("cache-drivable");
+    common::stdout_of_success(
+        cache_cmd(&data, &drivable, 24, 24, 5).args(["--map-edges", "drivable"]),
+    );
+    assert_eq!(manifest(&drivable)["params"]["map_edges"], "drivable");
+    let err = failure(
+        il_cmd(&data, &dir, &scratch.path().join("il-mixed"))
+            .arg("--cache")
+            .arg(&drivable),
+    );
+    assert!(err.contains("different road edges"), "{err}");
     assert!(il.join("anchors.json").is_file());
 
     // `diver eval stalls` plans the cached frames with those weights: with every frame matching

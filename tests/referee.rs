@@ -79,24 +79,41 @@ fn commonroad_drivability_checker_agrees_with_diver_on_exported_episodes() {
     );
     assert!(stdout.contains("28 episodes"), "{stdout}");
 
-    // `diver eval compare`: the same seeds under another selection, paired episode by episode.
+    // `diver eval compare`: the same seeds under another selection and the drivable area's
+    // boundary as the scenes' road edges, paired episode by episode.
     let other = scratch.path().join("export-off-centre");
-    export(&other, &["--planner-args", "--edge-check off-centre"]);
-    let compare = |base: &std::path::Path, with: &std::path::Path| -> serde_json::Value {
-        let json = scratch.path().join("compare.json");
-        common::stdout_of_success(
-            common::diver("referee")
-                .args(["eval", "compare", "--base"])
-                .arg(base)
-                .arg("--other")
-                .arg(with)
-                .arg("--json")
-                .arg(&json),
-        );
-        serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap()
-    };
+    let out = export(
+        &other,
+        &[
+            "--planner-args",
+            "--edge-check off-centre",
+            "--map-edges",
+            "drivable",
+        ],
+    );
+    // The shipped IL trained on the lane bounds: said, not refused.
+    assert!(
+        out.contains("trained on road edges lane-bounds, evaluated with --map-edges drivable"),
+        "{out}"
+    );
+    let compare_rows =
+        |base: &std::path::Path, with: &std::path::Path, extra: &[&str]| -> serde_json::Value {
+            let json = scratch.path().join("compare.json");
+            common::stdout_of_success(
+                common::diver("referee")
+                    .args(["eval", "compare", "--base"])
+                    .arg(base)
+                    .arg("--other")
+                    .arg(with)
+                    .args(extra)
+                    .arg("--json")
+                    .arg(&json),
+            );
+            serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap()
+        };
     // The expert row is only in the first export: left out; the planner's 14 episodes pair, and
     // the mean difference is the difference of the two exports' means.
+    let compare = |base: &std::path::Path, with: &std::path::Path| compare_rows(base, with, &[]);
     let rows = compare(&dir, &other);
     let rows = rows.as_array().unwrap();
     assert_eq!(rows.len(), 1, "{rows:?}");
@@ -147,6 +164,37 @@ fn commonroad_drivability_checker_agrees_with_diver_on_exported_episodes() {
             assert_eq!(r[k]["diff"], 0.0, "{k}: {r}");
         }
     }
+    // Two rows of one export paired with each other: the expert against the planner.
+    let planner_row = rows[0]["row"].as_str().unwrap().to_string();
+    let pair = format!("{planner_row}=expert");
+    let crossed = compare_rows(&dir, &dir, &["--pair", &pair]);
+    let crossed = crossed.as_array().unwrap();
+    assert_eq!(crossed.len(), 1, "{crossed:?}");
+    assert_eq!(crossed[0]["episodes"], 14, "{crossed:?}");
+    let mean_driver = |driver: &str| {
+        let s: Vec<f64> = index
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|e| e["driver"] == driver)
+            .map(|e| e["driving_score"].as_f64().unwrap())
+            .collect();
+        s.iter().sum::<f64>() / s.len() as f64
+    };
+    let d = crossed[0]["driving_score"]["diff"].as_f64().unwrap();
+    assert!(
+        (d - (mean_driver("expert") - mean_driver("planner"))).abs() < 1e-9,
+        "{crossed:?}"
+    );
+    let err = common::failure(
+        common::diver("referee")
+            .args(["eval", "compare", "--base"])
+            .arg(&dir)
+            .arg("--other")
+            .arg(&dir)
+            .args(["--pair", "planner-nothere=expert"]),
+    );
+    assert!(err.contains("planner-nothere"), "{err}");
     let err = common::failure(
         common::diver("referee")
             .args(["eval", "compare", "--base"])

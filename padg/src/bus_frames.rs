@@ -124,6 +124,9 @@ pub fn fill_scene(
         fill(f, def, &t.data)?;
     }
     fill(f, scene::CAMERAS, &s.cameras.data)?;
+    // Host inputs do not say which road edges `map_edges` holds (the model reads the tokens,
+    // not the code): written as the lane bounds (0), never left as whatever a loan held.
+    f.i32_mut(scene::MAP_EDGE_SET.name)?.fill(0);
     let info = f.i32_mut(scene::INFO.name)?;
     info[scene::info::WORLD] = frame_id as i32;
     info[scene::info::PREV_PLAN_VALID] = i32::from(s.prev_plan_valid);

@@ -136,6 +136,14 @@ const MAP_INPUT_WEIGHT: &str = "map_encoder.mlp.fc1.weight";
 /// wide and load as `route_token = false`, so every shipped and recorded checkpoint keeps
 /// working. Bytes that are not safetensors, or whose width matches neither, leave `cfg` as it
 /// is (loading them then fails with the shape that differs).
+/// The road-edge set a checkpoint was trained on (its `diver.map_edges` metadata, written by
+/// `diver train il --cache` and the learners); `None` when the file does not say (every file
+/// from before the option, all trained on `lane-bounds`).
+pub fn trained_map_edges(bytes: &[u8]) -> Option<String> {
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).ok()?;
+    meta.metadata().as_ref()?.get("diver.map_edges").cloned()
+}
+
 pub fn config_for_weights(cfg: &PadgConfig, bytes: &[u8]) -> PadgConfig {
     let mut out = cfg.clone();
     let width = safetensors::SafeTensors::deserialize(bytes)

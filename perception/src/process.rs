@@ -105,6 +105,12 @@ pub struct PerceptionArgs {
     /// imitation (`diver train cache`) and evaluation do not need.
     #[arg(long)]
     pub no_agent_future: bool,
+    /// Which road edges the scene's `map_edges` tokens (and the `map` topic) carry:
+    /// `lane-bounds` (every lane bound without a same-direction neighbour, a junction's
+    /// connector bounds included; what the shipped checkpoints were trained on) or `drivable`
+    /// (the drivable area's boundary, `perception/src/map/boundary.rs`).
+    #[arg(long, value_enum, default_value_t = crate::map::EdgeSet::default())]
+    pub map_edges: crate::map::EdgeSet,
     /// Write PNG renders (cameras, depth, BEV of GT + references) of each episode's first frame here.
     #[arg(long)]
     pub render_dir: Option<PathBuf>,
@@ -184,6 +190,7 @@ pub fn source(args: &PerceptionArgs) -> anyhow::Result<SceneSource> {
         },
         scene: SceneConfig {
             agent_future: !args.no_agent_future,
+            edges: args.map_edges,
             ..SceneConfig::default()
         },
         ..SourceConfig::default()
@@ -307,7 +314,7 @@ fn publish_map(
         return Ok(());
     };
     let p = src.cfg.scene.p;
-    let (lanes, nl, edges, ne) = world_map(&w.map, p);
+    let (lanes, nl, edges, ne) = world_map(&w.map, src.cfg.scene.edges, p);
     let mut loan = publisher.loan(&[
         TensorSpec::f32(schema::map::LANES.name, &[nl, p, 3]),
         TensorSpec::f32(schema::map::EDGES.name, &[ne, p, 3]),

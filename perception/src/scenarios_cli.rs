@@ -78,6 +78,14 @@ fn show(file: &std::path::Path) -> anyhow::Result<()> {
         map.edges.len(),
         map.dangling_refs
     );
+    let length = |pls: &[diver_geom::Polyline]| pls.iter().map(|p| p.length()).sum::<f64>();
+    let (edges_m, boundary_m) = (length(&map.edges), length(&map.boundary));
+    println!(
+        "road edges {edges_m:.0} m; drivable boundary {boundary_m:.0} m in {} pieces \
+         ({:.1} % of the edges' length runs inside another lane)",
+        map.boundary.len(),
+        100.0 * (1.0 - boundary_m / edges_m.max(1e-9))
+    );
     println!(
         "drivable area bounds x [{:.1}, {:.1}] y [{:.1}, {:.1}]",
         lo.x, hi.x, lo.y, hi.y

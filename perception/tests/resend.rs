@@ -38,6 +38,7 @@ fn args(max_frames: u64, give_up_s: f64) -> PerceptionArgs {
         perturb: 0.0,
         no_agent_future: false,
         coast_frames: diver_perception::sensors::DetectionModel::default().max_coast,
+        map_edges: Default::default(),
     }
 }
 

@@ -65,6 +65,8 @@ fn scene_frames_follow_the_bus_schema() {
         }
         let info = f.i32(scene::INFO.name).unwrap();
         assert_eq!(info[scene::info::WORLD] as usize, f.world);
+        // The default road edges are the lane bounds, code 0.
+        assert_eq!(f.i32(scene::MAP_EDGE_SET.name).unwrap(), [0]);
         // The route starts under the ego (5 m behind its foot point, within a lane of it) and
         // runs ahead of it, every point valid at the start of an episode.
         let route = f.f32(scene::ROUTE.name).unwrap();

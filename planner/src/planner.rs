@@ -107,6 +107,8 @@ pub struct Planner {
     anchors: Anchors,
     weights_version: u64,
     origin: WeightsOrigin,
+    /// The road-edge set the checkpoint says it trained on (`diver.map_edges`).
+    trained_edges: Option<String>,
     device: Device,
 }
 
@@ -158,6 +160,9 @@ impl Planner {
             }
             _ => WeightsOrigin::SeededInit(cfg.seed),
         };
+        let trained_edges = bytes
+            .as_deref()
+            .and_then(diver_padg::weights::trained_map_edges);
         Ok(Self {
             cfg,
             varmap,
@@ -165,6 +170,7 @@ impl Planner {
             anchors,
             weights_version: 0,
             origin,
+            trained_edges,
             device,
         })
     }
@@ -179,6 +185,14 @@ impl Planner {
 
     pub fn origin(&self) -> &WeightsOrigin {
         &self.origin
+    }
+
+    /// The road-edge set the weights were trained on: the checkpoint's `diver.map_edges`, else
+    /// `lane-bounds` (every checkpoint from before the option, and a seeded init).
+    pub fn trained_edges(&self) -> &str {
+        self.trained_edges
+            .as_deref()
+            .unwrap_or(diver_bus::schema::scene::EDGE_SETS[0])
     }
 
     pub fn varmap(&self) -> &VarMap {

@@ -11,7 +11,7 @@ use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use diver_bus::schema::{plan, weights as weights_schema};
+use diver_bus::schema::{self, plan, weights as weights_schema};
 use diver_bus::{Bus, BusError, Frame, Publisher, TensorSpec, TensorsMut, topics};
 use diver_padg::{sampler_info, scene_inputs_from_frame};
 use tracing::{debug, info, warn};
@@ -180,6 +180,8 @@ pub fn serve(bus: &Bus, planner: &mut Planner, max_frames: Option<u64>) -> anyho
     // The last answer per world, by the (sequence, wall time) of the scene it answered.
     let mut answered: HashMap<u64, ((u64, i64), PlanOutput)> = HashMap::new();
     let mut duplicates = 0u64;
+    // The scene edge set last checked against the weights' (a warning once per change).
+    let mut warned_edges: Option<i32> = None;
     while !bus.should_stop() && max_frames.is_none_or(|n| planned < n) {
         // weights swap strictly between frames
         loop {
@@ -230,6 +232,24 @@ pub fn serve(bus: &Bus, planner: &mut Planner, max_frames: Option<u64>) -> anyho
                 continue;
             }
         };
+        let edges = schema::scene::map_edge_set(&frame.view()).unwrap_or(0);
+        if warned_edges != Some(edges) {
+            let name = usize::try_from(edges)
+                .ok()
+                .and_then(|c| schema::scene::EDGE_SETS.get(c))
+                .copied()
+                .unwrap_or("an unknown set");
+            if name != planner.trained_edges() {
+                // Not refused: running weights on another edge set is a measurement a user
+                // may want (`diver eval --map-edges`); but it is never silent.
+                warn!(
+                    "the scenes' road edges are {name} (perception --map-edges), the weights \
+                     trained on {}: their edge tokens mean something else to this model",
+                    planner.trained_edges()
+                );
+            }
+            warned_edges = Some(edges);
+        }
         drop(frame);
         let seed = planner.frame_seed(header.sequence);
         let plan = match planner.plan(&inputs, seed) {

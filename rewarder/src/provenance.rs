@@ -14,6 +14,10 @@ pub const SPLIT_FILE_KEY: &str = "diver.split_file";
 pub const DATA_SHA256_KEY: &str = "diver.data_sha256";
 /// Metadata key: the command line that made the file.
 pub const COMMAND_KEY: &str = "diver.command";
+/// Metadata key: which road edges the training scenes' edge tokens carried (perception's
+/// `--map-edges`: `lane-bounds` or `drivable`); absent where it cannot be known, and in every
+/// file written before the option existed (which trained on `lane-bounds`).
+pub const MAP_EDGES_KEY: &str = "diver.map_edges";
 
 /// The split name written when the training data's split cannot be known.
 pub const UNKNOWN: &str = "unknown";
@@ -24,17 +28,23 @@ pub struct Provenance {
     pub split_file: String,
     pub data_sha256: String,
     pub command: String,
+    /// The road-edge set of the training scenes, when known ([`MAP_EDGES_KEY`]).
+    pub map_edges: Option<String>,
 }
 
 impl Provenance {
     /// The safetensors metadata (`__metadata__`) entries.
     pub fn metadata(&self) -> HashMap<String, String> {
-        HashMap::from([
+        let mut m = HashMap::from([
             (SPLIT_KEY.to_string(), self.split.clone()),
             (SPLIT_FILE_KEY.to_string(), self.split_file.clone()),
             (DATA_SHA256_KEY.to_string(), self.data_sha256.clone()),
             (COMMAND_KEY.to_string(), self.command.clone()),
-        ])
+        ]);
+        if let Some(e) = &self.map_edges {
+            m.insert(MAP_EDGES_KEY.to_string(), e.clone());
+        }
+        m
     }
 }
 

@@ -7,6 +7,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
+use diver_perception::map::EdgeSet;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
@@ -50,6 +51,10 @@ pub struct Params {
     /// drew from all of them.
     #[serde(default = "all_families")]
     pub scenario: String,
+    /// Which road edges the scenes' edge tokens carry; caches written before the option
+    /// existed carry the lane bounds.
+    #[serde(default)]
+    pub map_edges: EdgeSet,
     pub generator_version: u32,
     pub contract_version: u32,
 }

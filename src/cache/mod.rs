@@ -12,6 +12,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, bail};
+use diver_perception::map::EdgeSet;
 
 use manifest::{DaggerParams, GENERATOR_VERSION, Manifest, Params};
 
@@ -66,6 +67,10 @@ pub struct CacheArgs {
     /// `--scenario`: a DAgger round can revisit only the families where the planner fails.
     #[arg(long, default_value = "all")]
     pub scenario: String,
+    /// Which road edges the cached scenes' edge tokens carry (perception's `--map-edges`):
+    /// weights trained on the cache read them, so a planner must be run with the same set.
+    #[arg(long, value_enum, default_value_t = EdgeSet::default())]
+    pub map_edges: EdgeSet,
 }
 
 fn params(args: &CacheArgs) -> anyhow::Result<Params> {
@@ -108,6 +113,7 @@ fn params(args: &CacheArgs) -> anyhow::Result<Params> {
         perturb: args.perturb,
         dagger,
         scenario: args.scenario.clone(),
+        map_edges: args.map_edges,
         generator_version: GENERATOR_VERSION,
         contract_version: diver_bus::CONTRACT_VERSION,
     })
@@ -141,6 +147,8 @@ fn shard_source(
         // Imitation reads no `agent_future` (the rewarder's forecast): without it a shard is
         // as small, and as fast to write, as before the forecast existed.
         "--no-agent-future".into(),
+        "--map-edges".into(),
+        p.map_edges.name().into(),
     ];
     if let Some(f) = &args.splits {
         argv.extend(["--splits".into(), f.display().to_string()]);
@@ -311,6 +319,7 @@ pub fn train_il(
     let mut expected = BTreeMap::new();
     let mut hashes = Vec::new();
     let mut split: Option<(String, String)> = None;
+    let mut edges: Option<EdgeSet> = None;
     anyhow::ensure!(
         args.cache_repeats.is_empty() || args.cache_repeats.len() == args.cache.len(),
         "--cache-repeats has {} counts for {} caches: give one per --cache, in their order",
@@ -321,6 +330,15 @@ pub fn train_il(
         let repeats = args.cache_repeats.get(c).copied().unwrap_or(1);
         let (m, sha, shards, reader) = shard::open(dir)?;
         let this = (m.params.split.clone(), m.params.split_file.clone());
+        match edges {
+            Some(e) if e != m.params.map_edges => bail!(
+                "caches with different road edges ({} vs {} in {}) cannot train one checkpoint",
+                e.name(),
+                m.params.map_edges.name(),
+                dir.display()
+            ),
+            _ => edges = Some(m.params.map_edges),
+        }
         match &split {
             Some(s) if *s != this => bail!(
                 "caches of different splits ({} of {} vs {} of {}) cannot train one checkpoint",
@@ -366,6 +384,7 @@ pub fn train_il(
         split_file,
         data_sha256: manifest_sha256.clone(),
         command: diver_rewarder::provenance::command_line(),
+        map_edges: edges.map(|e| e.name().to_string()),
     });
     let reader = shard::CacheShards { expected };
     let cache = diver_rewarder::stream::SceneCache {

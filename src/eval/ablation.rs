@@ -196,6 +196,7 @@ impl Sizes {
                     episodes: 1,
                     open_loop: 0,
                     episode_timeout: 4,
+                    map_edges: Default::default(),
                 },
                 episodes: 1,
                 open_loop: 4,
@@ -215,6 +216,7 @@ impl Sizes {
                     episodes: a.val_episodes,
                     open_loop: 0,
                     episode_timeout: 30,
+                    map_edges: Default::default(),
                 },
                 episodes: a.episodes,
                 open_loop: a.open_loop,
@@ -880,6 +882,7 @@ fn write_grpo_launch(
             by: "diver eval ablation",
             learner_args: &[&own[..], extra].concat(),
             learner_restart: "never",
+            map_edges: Default::default(),
         },
     )
 }

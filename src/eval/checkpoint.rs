@@ -64,6 +64,14 @@ impl Checkpoint {
         )
     }
 
+    /// The road-edge set the weights trained on (`diver.map_edges`; `lane-bounds` for every
+    /// file from before the option).
+    pub fn map_edges(&self) -> &str {
+        self.metadata
+            .get(diver_rewarder::provenance::MAP_EDGES_KEY)
+            .map_or(diver_bus::schema::scene::EDGE_SETS[0], String::as_str)
+    }
+
     /// Refuses evaluation on a split that shares files or seeds with the checkpoint's training
     /// split; without split metadata, says that the overlap cannot be checked.
     pub fn check_split(&self, splits: &SplitSet, eval: &str) -> anyhow::Result<()> {

@@ -25,9 +25,25 @@ pub struct CompareArgs {
     /// The other export, of the same split and seeds.
     #[arg(long)]
     pub other: PathBuf,
+    /// Pair one row of the base with another row of the other export, `BASE_ROW=OTHER_ROW`
+    /// (row tags as `planner-<checkpoint hash>`, `expert`): two checkpoints, each run with its
+    /// own world flags (`--map-edges`, say), on the same seeds. Without it rows pair by tag.
+    #[arg(long, value_name = "BASE_ROW=OTHER_ROW", value_parser = parse_pair)]
+    pub pair: Option<(String, String)>,
     /// Also write the rows as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
+}
+
+fn parse_pair(s: &str) -> Result<(String, String), String> {
+    match s.split_once('=') {
+        Some((b, o)) if !b.trim().is_empty() && !o.trim().is_empty() => {
+            Ok((b.trim().to_string(), o.trim().to_string()))
+        }
+        _ => Err(format!(
+            "{s:?}: expected BASE_ROW=OTHER_ROW, e.g. planner-a51dd6dc7ca6=planner-305f6849e0a1"
+        )),
+    }
 }
 
 /// A mean difference (other − base) with its standard errors.
@@ -92,23 +108,30 @@ fn diff(pairs: &[(&IndexEntry, &IndexEntry)], f: &dyn Fn(&IndexEntry) -> f64) ->
 }
 
 /// Pairs `base` and `other` by row, family, scene and seed; rows found in only one are left out.
-pub fn compare(base: &[IndexEntry], other: &[IndexEntry]) -> Vec<CompareRow> {
-    let key = |e: &IndexEntry| {
-        (
-            row_of(e).to_string(),
-            e.family.clone(),
-            e.scene.clone(),
-            e.seed,
-        )
+/// With `pair = (b, o)` only base row `b` and other row `o` are compared, with each other (the
+/// row is named `b → o`).
+pub fn compare(
+    base: &[IndexEntry],
+    other: &[IndexEntry],
+    pair: Option<(&str, &str)>,
+) -> Vec<CompareRow> {
+    let row_name = |e: &IndexEntry| match pair {
+        Some((b, o)) => (row_of(e) == b || row_of(e) == o).then(|| format!("{b} → {o}")),
+        None => Some(row_of(e).to_string()),
     };
-    let others: BTreeMap<_, &IndexEntry> = other.iter().map(|e| (key(e), e)).collect();
+    let key = |e: &IndexEntry, row: String| (row, e.family.clone(), e.scene.clone(), e.seed);
+    let in_other = |e: &&IndexEntry| pair.is_none_or(|(_, o)| row_of(e) == o);
+    let in_base = |e: &&IndexEntry| pair.is_none_or(|(b, _)| row_of(e) == b);
+    let others: BTreeMap<_, &IndexEntry> = other
+        .iter()
+        .filter(in_other)
+        .filter_map(|e| Some((key(e, row_name(e)?), e)))
+        .collect();
     let mut by_row: BTreeMap<String, Vec<(&IndexEntry, &IndexEntry)>> = BTreeMap::new();
-    for b in base {
-        if let Some(o) = others.get(&key(b)) {
-            by_row
-                .entry(row_of(b).to_string())
-                .or_default()
-                .push((b, o));
+    for b in base.iter().filter(in_base) {
+        let Some(row) = row_name(b) else { continue };
+        if let Some(o) = others.get(&key(b, row.clone())) {
+            by_row.entry(row).or_default().push((b, o));
         }
     }
     let ended = |r: EndReason| move |e: &IndexEntry| f64::from(u8::from(e.end == r));
@@ -147,12 +170,17 @@ fn cell(d: &Diff) -> String {
 
 /// `diver eval compare`.
 pub fn run(a: CompareArgs) -> anyhow::Result<()> {
-    let rows = compare(&read(&a.base)?, &read(&a.other)?);
+    let pair = a.pair.as_ref().map(|(b, o)| (b.as_str(), o.as_str()));
+    let rows = compare(&read(&a.base)?, &read(&a.other)?, pair);
     anyhow::ensure!(
         !rows.is_empty(),
-        "{} and {} share no episode (same split, seeds and checkpoints?)",
+        "{} and {} share no episode (same split, seeds and checkpoints{}?)",
         a.base.display(),
-        a.other.display()
+        a.other.display(),
+        match pair {
+            Some((b, o)) => format!("; rows {b} and {o}"),
+            None => String::new(),
+        }
     );
     println!(
         "{} against {}, paired by row, family, scene and seed: base value, then other − base ± SE over episodes (± SE with each map as a cluster)\n",

@@ -21,6 +21,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use anyhow::{Context, bail};
+use diver_perception::map::EdgeSet;
 use diver_perception::scenarios::{Catalog, Family};
 use diver_perception::scene::SceneConfig;
 use diver_perception::sensors::{CameraRig, DetectionModel, RigConfig};
@@ -83,6 +84,13 @@ pub struct EvalArgs {
     /// from that frame, as before tracking; see `perception/src/sensors/tracker.rs`).
     #[arg(long, default_value_t = DetectionModel::default().max_coast)]
     pub coast_frames: usize,
+    /// Which road edges the scenes' edge tokens carry, and so what selection's lane compliance
+    /// keeps plans clear of (`lane-bounds`: every bound without a same-direction neighbour, a
+    /// junction's connector bounds included, what the shipped checkpoints were trained on;
+    /// `drivable`: the drivable area's boundary). Episode outcomes are judged on the drivable
+    /// area either way.
+    #[arg(long, value_enum, default_value_t = EdgeSet::default())]
+    pub map_edges: EdgeSet,
     /// Worker threads over episodes (changes only the wall time).
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
@@ -254,6 +262,16 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
                     let ck = Checkpoint::open(path)?;
                     println!("{}", ck.provenance_line());
                     ck.check_split(&splits, &args.split)?;
+                    let trained = ck.map_edges();
+                    if trained != args.map_edges.name() {
+                        // A measurement a user may want (weights on another edge set), never a
+                        // silent one: the row's edge tokens mean something else to the model.
+                        println!(
+                            "note: {} trained on road edges {trained}, evaluated with --map-edges {}",
+                            path.display(),
+                            args.map_edges.name()
+                        );
+                    }
                     let planner = planner_with(path, &args.planner_args)?;
                     rows_to_run.push(RowDriver::Planner(Box::new(planner), ck));
                 }
@@ -314,6 +332,7 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
         // The planner reads no `agent_future`; building it would only cost eval time.
         scene: SceneConfig {
             agent_future: false,
+            edges: args.map_edges,
             ..SceneConfig::default()
         },
         expert: Default::default(),
@@ -400,6 +419,7 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
                 "scenarios".to_string()
             },
             coast_frames: args.coast_frames,
+            map_edges: args.map_edges,
             episodes: summaries.len(),
             closed_loop: report::closed_loop(&summaries),
             open_loop: report::open_loop(&open),

@@ -5,6 +5,7 @@
 
 use std::collections::BTreeMap;
 
+use diver_perception::map::EdgeSet;
 use diver_perception::world::{EndReason, EpisodeSummary};
 use serde::Serialize;
 
@@ -134,6 +135,8 @@ pub struct Row {
     /// a missed detection is reported at its track. It changes the scores (on `val` the IL's
     /// collisions 0.137 → 0.080 at 3), so a row must say which detections it drove on.
     pub coast_frames: usize,
+    /// `--map-edges` of the run: which road edges the scenes carried (every row shares it).
+    pub map_edges: EdgeSet,
     pub episodes: usize,
     pub closed_loop: ClosedLoopReport,
     pub open_loop: OpenLoopReport,
@@ -485,6 +488,12 @@ pub fn markdown(rows: &[Row]) -> String {
                  frames (`--coast-frames {n}`).\n\n"
             ),
         });
+        if r.map_edges != EdgeSet::default() {
+            s.push_str(&format!(
+                "Road edges of the scenes: `--map-edges {}`.\n\n",
+                r.map_edges.name()
+            ));
+        }
     }
     s.push_str("| driver | episodes | driving score | success | collision | off-road | route compl. | progress (m) | comfort | mean length (s) |\n");
     s.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
@@ -862,6 +871,7 @@ mod tests {
             planner_args: None,
             split: "val".into(),
             coast_frames: 0,
+            map_edges: EdgeSet::default(),
             episodes: eps.len(),
             closed_loop: closed_loop(&eps.iter().collect::<Vec<_>>()),
             open_loop: OpenLoopReport::default(),

@@ -32,6 +32,8 @@ pub struct ValSizes {
     /// Open-loop samples (0: closed loop only, all a choice by driving score needs).
     pub open_loop: u64,
     pub episode_timeout: u64,
+    /// The scenes' road edges (`diver eval --map-edges`).
+    pub map_edges: diver_perception::map::EdgeSet,
 }
 
 /// What a choice stage decided.
@@ -44,12 +46,12 @@ pub struct Choice {
 }
 
 /// `diver eval --split val --checkpoint C1 --checkpoint C2 ...` into `OUT/<name>.{json,md}`.
-pub fn eval_val(
+pub(crate) fn eval_command(
     out: &Path,
     name: &str,
     sizes: &ValSizes,
     checkpoints: &[&Path],
-) -> Result<(Stage, PathBuf)> {
+) -> (Vec<String>, PathBuf) {
     let json = out.join(format!("{name}.json"));
     let mut cmd: Vec<String> = vec!["eval".into(), "--split".into(), "val".into()];
     for c in checkpoints {
@@ -67,6 +69,20 @@ pub fn eval_val(
         "--md".into(),
         out.join(format!("{name}.md")).display().to_string(),
     ]);
+    if sizes.map_edges != diver_perception::map::EdgeSet::default() {
+        cmd.extend(["--map-edges".into(), sizes.map_edges.name().into()]);
+    }
+    (cmd, json)
+}
+
+/// Runs [`eval_command`] as the recipe stage `name`.
+pub fn eval_val(
+    out: &Path,
+    name: &str,
+    sizes: &ValSizes,
+    checkpoints: &[&Path],
+) -> Result<(Stage, PathBuf)> {
+    let (cmd, json) = eval_command(out, name, sizes, checkpoints);
     Ok((stage(out, name, &cmd)?, json))
 }
 

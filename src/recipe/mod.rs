@@ -40,6 +40,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+use diver_perception::map::EdgeSet;
 use indicatif::{ProgressBar, ProgressStyle};
 use sha2::{Digest, Sha256};
 
@@ -130,6 +131,11 @@ pub struct RecipeArgs {
     /// Closed-loop `val` episodes per scenario family for the choice.
     #[arg(long, default_value_t = 10)]
     pub val_episodes: u64,
+    /// Which road edges every stage's scenes carry (`diver train cache`, GRPO's perception and
+    /// the `val` evaluations, `--map-edges`): `lane-bounds`, what the shipped pair trained on,
+    /// or `drivable`, the drivable area's boundary (a junction's connector bounds left out).
+    #[arg(long, value_enum, default_value_t = EdgeSet::default())]
+    pub map_edges: EdgeSet,
     /// Every stage at toy size (CI: the chain runs end to end in about a minute).
     #[arg(long)]
     pub toy: bool,
@@ -182,6 +188,7 @@ pub(crate) struct Sizes {
     val_episodes: u64,
     open_loop: u64,
     episode_timeout: u64,
+    map_edges: EdgeSet,
 }
 
 impl Sizes {
@@ -190,6 +197,7 @@ impl Sizes {
             episodes: self.val_episodes,
             open_loop: self.open_loop,
             episode_timeout: self.episode_timeout,
+            map_edges: self.map_edges,
         }
     }
 
@@ -212,6 +220,7 @@ impl Sizes {
                 val_episodes: 1,
                 open_loop: 4,
                 episode_timeout: 4,
+                map_edges: a.map_edges,
             }
         } else {
             Sizes {
@@ -231,6 +240,7 @@ impl Sizes {
                 val_episodes: a.val_episodes,
                 open_loop: 200,
                 episode_timeout: 30,
+                map_edges: a.map_edges,
             }
         }
     }
@@ -402,6 +412,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
             by: "diver train recipe",
             learner_args: &[learner_args.clone(), grpo_extra].concat(),
             learner_restart: "on-failure",
+            map_edges: sizes.map_edges,
         },
     )?;
     let grpo_cmd = launch_command(&launch, sizes.grpo, &grpo_dir);
@@ -489,6 +500,9 @@ fn cache_command(
         "--out".into(),
         dir.display().to_string(),
     ];
+    if sizes.map_edges != EdgeSet::default() {
+        cmd.extend(["--map-edges".into(), sizes.map_edges.name().into()]);
+    }
     if let Some((w, _)) = dagger {
         cmd.extend([
             "--dagger".into(),
@@ -570,6 +584,8 @@ pub(crate) struct GrpoLaunch<'a> {
     /// The learner's restart policy: `never` ends the launch when the learner stops at its
     /// update budget.
     pub learner_restart: &'a str,
+    /// The road edges of perception's scenes.
+    pub map_edges: EdgeSet,
 }
 
 /// The launch file of closed-loop GRPO: the default pipeline's perception (train split,
@@ -591,6 +607,11 @@ pub(crate) fn write_grpo_launch(
         .map(|a| format!(", {}", toml::Value::String(a.clone())))
         .collect();
     let (by, restart) = (how.by, how.learner_restart);
+    // Only a non-default set is spelled out: the default launch file is unchanged.
+    let edges = match how.map_edges {
+        EdgeSet::LaneBounds => String::new(),
+        e => format!(r#", "--map-edges", "{}""#, e.name()),
+    };
     let text = format!(
         r#"# Written by `{by}`: closed-loop GRPO from {init}.
 [session]
@@ -615,7 +636,7 @@ stop_timeout_s = 20
 [[node]]
 name = "perception"
 cmd = "perception"
-args = ["--worlds", "2", "--scenario", "all", "--split", "train", "--seed", "{seed}", "--learner-paced"]
+args = ["--worlds", "2", "--scenario", "all", "--split", "train", "--seed", "{seed}", "--learner-paced"{edges}]
 restart = "on-failure"
 depends_on = ["planner", "rewarder"]
 "#
@@ -804,6 +825,49 @@ mod tests {
         let sizes = Sizes::of(&args(&["--dagger-handover", "8"]));
         let round = cache_command(&sizes, Path::new("d"), 7, 0.5, Some((w, 1)));
         assert_eq!(flag(&round, "--dagger-handover"), "8");
+    }
+
+    /// `--map-edges` reaches every stage that builds scenes: the caches, GRPO's perception and
+    /// the `val` evaluations; the default writes the command lines of earlier runs unchanged.
+    #[test]
+    fn map_edges_reach_every_stage() {
+        let w = Path::new("w.safetensors");
+        for (extra, want) in [
+            (&[][..], None),
+            (&["--map-edges", "drivable"][..], Some("drivable")),
+        ] {
+            let a = args(extra);
+            let sizes = Sizes::of(&a);
+            let expert = cache_command(&sizes, Path::new("c"), 7, 0.5, None);
+            let round = cache_command(&sizes, Path::new("d"), 7, 0.5, Some((w, 1)));
+            let (eval, _) = choice::eval_command(Path::new("o"), "val-il", &sizes.val(), &[w]);
+            for cmd in [&expert, &round, &eval] {
+                match want {
+                    Some(e) => assert_eq!(flag(cmd, "--map-edges"), e, "{cmd:?}"),
+                    None => assert!(!cmd.contains(&"--map-edges".to_string()), "{cmd:?}"),
+                }
+            }
+            let dir = tempfile::tempdir().unwrap();
+            let (init, launch) = (
+                dir.path().join("init.safetensors"),
+                dir.path().join("l.toml"),
+            );
+            std::fs::write(&init, b"").unwrap();
+            let how = GrpoLaunch {
+                by: "test",
+                learner_args: &[],
+                learner_restart: "never",
+                map_edges: sizes.map_edges,
+            };
+            write_grpo_launch(&launch, &init, "7", &how).unwrap();
+            let text = std::fs::read_to_string(&launch).unwrap();
+            let parsed = crate::launch::config::LaunchFile::parse(&launch, text).unwrap();
+            let perception = parsed.nodes.iter().find(|n| n.cmd == "perception").unwrap();
+            match want {
+                Some(e) => assert_eq!(flag(&perception.args, "--map-edges"), e),
+                None => assert!(!perception.args.contains(&"--map-edges".to_string())),
+            }
+        }
     }
 
     /// GRPO's extra learner flags are the learner's own: taken word by word, a typo refused.

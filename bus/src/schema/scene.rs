@@ -52,6 +52,17 @@ pub const MAP_EDGES: TensorDef = TensorDef::new(
     &[Dim::Of(Size::Edges), Dim::Of(Size::Points), Dim::Fixed(3)],
     "road edge polylines x, y, valid (ego frame)",
 );
+pub const MAP_EDGE_SET: TensorDef = TensorDef::new(
+    "map_edge_set",
+    DType::I32,
+    &[Dim::Fixed(1)],
+    "which road edges map_edges carries: 0 every lane bound without a same-direction neighbour \
+     (a junction's connector bounds across it included), 1 the drivable area's boundary (those \
+     bounds where they do not run inside another lane). Absent in frames recorded before it: 0",
+);
+/// The names of the [`MAP_EDGE_SET`] codes (index = code), as perception's `--map-edges` and
+/// a checkpoint's `diver.map_edges` metadata spell them.
+pub const EDGE_SETS: &[&str] = &["lane-bounds", "drivable"];
 pub const ROUTE: TensorDef = TensorDef::new(
     "route",
     DType::F32,
@@ -140,6 +151,7 @@ pub const TENSORS: &[TensorDef] = &[
     AGENT_HIST,
     MAP_LANES,
     MAP_EDGES,
+    MAP_EDGE_SET,
     ROUTE,
     CAMERAS,
     DEPTH,
@@ -312,6 +324,20 @@ pub fn route<'a>(v: &FrameView<'a>) -> Result<Option<crate::frame::TensorView<'a
         return Ok(None);
     }
     ROUTE.check::<f32>(v, &super::AnySize).map(Some)
+}
+
+/// The road-edge set code of a scene frame's `map_edges` ([`MAP_EDGE_SET`]): 0 for a frame
+/// recorded before the tensor existed, whose edges were the lane bounds.
+pub fn map_edge_set(v: &FrameView<'_>) -> Result<i32> {
+    if !v.has(MAP_EDGE_SET.name) {
+        return Ok(0);
+    }
+    Ok(MAP_EDGE_SET
+        .check::<i32>(v, &super::AnySize)?
+        .data
+        .first()
+        .copied()
+        .unwrap_or(0))
 }
 
 /// The world's agent forecast of a scene frame, checked against `t` waypoints; `None` for a

@@ -1,6 +1,7 @@
 //! Road maps derived from CommonRoad lanelet networks: lanes, the routable lane graph and the
 //! drivable area.
 
+pub mod boundary;
 pub mod drivable;
 pub mod graph;
 pub mod lanes;
@@ -20,6 +21,45 @@ pub enum MapError {
     Empty(String),
 }
 
+/// Which polylines a scene's road-edge tokens (`map_edges`) carry. The shipped checkpoints
+/// were trained on [`EdgeSet::LaneBounds`], so it stays the default.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum EdgeSet {
+    /// Every lane bound without a same-direction neighbour, a junction's connector bounds
+    /// across it included ([`RoadMap::edges`]).
+    #[default]
+    LaneBounds,
+    /// Those bounds where they do not run inside another lane: the drivable area's boundary
+    /// ([`RoadMap::boundary`]).
+    Drivable,
+}
+
+impl EdgeSet {
+    /// The value the scene's `map_edge_set` tensor carries.
+    pub fn code(self) -> i32 {
+        match self {
+            EdgeSet::LaneBounds => 0,
+            EdgeSet::Drivable => 1,
+        }
+    }
+
+    /// The set's name (`diver_bus::schema::scene::EDGE_SETS`, what `--map-edges` takes).
+    pub fn name(self) -> &'static str {
+        diver_bus::schema::scene::EDGE_SETS[self.code() as usize]
+    }
+}
+
 /// A lane-level road map.
 #[derive(Debug, Clone)]
 pub struct RoadMap {
@@ -27,8 +67,12 @@ pub struct RoadMap {
     pub lanes: Vec<Lane>,
     pub graph: LaneGraph,
     pub drivable: DrivableArea,
-    /// Road boundaries: lane bounds with no same-direction neighbour on that side.
+    /// Road-edge candidates: lane bounds with no same-direction neighbour on that side
+    /// (a junction's connector bounds among them).
     pub edges: Vec<Polyline>,
+    /// The parts of [`Self::edges`] not inside another lane: where the drivable area ends
+    /// (and the bound shared with an oncoming lane); see [`boundary`].
+    pub boundary: Vec<Polyline>,
     /// References to lanelets missing from the file (dropped).
     pub dangling_refs: usize,
 }
@@ -63,23 +107,34 @@ impl RoadMap {
         let (graph, dangling_refs) =
             LaneGraph::build(&lanelets, lanes.iter().map(Lane::length).collect());
         let drivable = DrivableArea::build(&lanes);
-        let mut edges = Vec::new();
+        let mut owned = Vec::new();
         for (i, l) in lanes.iter().enumerate() {
             if graph.left[i].is_none() {
-                edges.push(l.left.clone());
+                owned.push((i, &l.left));
             }
             if graph.right[i].is_none() {
-                edges.push(l.right.clone());
+                owned.push((i, &l.right));
             }
         }
+        let boundary = boundary::drivable_boundary(&lanes, &drivable, owned.iter().copied());
+        let edges = owned.into_iter().map(|(_, e)| e.clone()).collect();
         Ok(RoadMap {
             name,
             lanes,
             graph,
             drivable,
             edges,
+            boundary,
             dangling_refs,
         })
+    }
+
+    /// The road edges of `set`: what the scene's edge tokens carry.
+    pub fn edge_polylines(&self, set: EdgeSet) -> &[Polyline] {
+        match set {
+            EdgeSet::LaneBounds => &self.edges,
+            EdgeSet::Drivable => &self.boundary,
+        }
     }
 
     pub fn is_drivable(&self, p: P2) -> bool {

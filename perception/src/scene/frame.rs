@@ -6,6 +6,7 @@ use diver_geom::P2;
 use rand_chacha::ChaCha8Rng;
 
 use crate::expert::ExpertOutput;
+use crate::map::EdgeSet;
 use crate::sensors::{
     CameraRig, DetectionModel, GroundCache, Tracker, map_tokens, route_command, route_tokens,
 };
@@ -25,6 +26,8 @@ pub struct SceneConfig {
     /// Points per map polyline.
     pub p: usize,
     pub map_radius: f64,
+    /// Which road edges the `map_edges` tokens carry.
+    pub edges: EdgeSet,
     /// Build `agent_future` (the world run ahead over the horizon: the frame's largest cost
     /// after the cameras); only the rewarder reads it.
     pub agent_future: bool,
@@ -40,6 +43,7 @@ impl Default for SceneConfig {
             ne: 16,
             p: 20,
             map_radius: 60.0,
+            edges: EdgeSet::default(),
             agent_future: true,
         }
     }
@@ -135,7 +139,15 @@ impl SceneFrame {
         let route_s = world.route_s();
         let (cmd, target) = route_command(world, route_s);
         let det = detector.detect(world, rng, tracker, cfg.na, cfg.h, cfg.hist_every);
-        let mt = map_tokens(&world.map, &e.pose, cfg.nl, cfg.ne, cfg.p, cfg.map_radius);
+        let mt = map_tokens(
+            &world.map,
+            cfg.edges,
+            &e.pose,
+            cfg.nl,
+            cfg.ne,
+            cfg.p,
+            cfg.map_radius,
+        );
         let nc = rig.len();
         let (hh, ww) = rig.cameras.first().map_or((0, 0), |c| (c.height, c.width));
         let mut rgb = vec![0u8; nc * hh * ww * 3];
@@ -175,6 +187,11 @@ impl SceneFrame {
             f(schema::AGENT_HIST.name, vec![cfg.na, cfg.h, 3], det.hist),
             f(schema::MAP_LANES.name, vec![cfg.nl, cfg.p, 3], mt.lanes),
             f(schema::MAP_EDGES.name, vec![cfg.ne, cfg.p, 3], mt.edges),
+            Tensor {
+                name: schema::MAP_EDGE_SET.name,
+                shape: vec![1],
+                data: TensorData::I32(vec![cfg.edges.code()]),
+            },
             f(
                 schema::ROUTE.name,
                 vec![cfg.p, 3],

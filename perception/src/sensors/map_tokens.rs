@@ -3,7 +3,7 @@
 
 use diver_geom::{P2, Polyline, Se2};
 
-use crate::map::RoadMap;
+use crate::map::{EdgeSet, RoadMap};
 
 /// Window of a polyline kept around the ego's foot point (m behind, m ahead).
 pub const BEHIND: f64 = 20.0;
@@ -41,6 +41,7 @@ fn fill(out: &mut [f32], polys: Vec<(f64, Polyline)>, pose: &Se2, n: usize, p: u
 
 pub fn map_tokens(
     map: &RoadMap,
+    set: EdgeSet,
     pose: &Se2,
     nl: usize,
     ne: usize,
@@ -64,7 +65,7 @@ pub fn map_tokens(
         .filter_map(|l| near(&l.centerline, Some(l.bbox)))
         .collect();
     let edges = map
-        .edges
+        .edge_polylines(set)
         .iter()
         .filter_map(|e| near(e, diver_geom::polygon::bounds(e.points())))
         .collect();
@@ -78,7 +79,7 @@ pub fn map_tokens(
 }
 
 /// World-frame lanes and edges of the whole map for the `map` topic: ([NL, P, 3], [NE, P, 3]).
-pub fn world_map(map: &RoadMap, p: usize) -> (Vec<f32>, usize, Vec<f32>, usize) {
+pub fn world_map(map: &RoadMap, set: EdgeSet, p: usize) -> (Vec<f32>, usize, Vec<f32>, usize) {
     let pack = |pls: &mut dyn Iterator<Item = &Polyline>| {
         let mut out = Vec::new();
         let mut n = 0;
@@ -91,6 +92,6 @@ pub fn world_map(map: &RoadMap, p: usize) -> (Vec<f32>, usize, Vec<f32>, usize) 
         (out, n)
     };
     let (lanes, nl) = pack(&mut map.lanes.iter().map(|l| &l.centerline));
-    let (edges, ne) = pack(&mut map.edges.iter());
+    let (edges, ne) = pack(&mut map.edge_polylines(set).iter());
     (lanes, nl, edges, ne)
 }
