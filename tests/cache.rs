@@ -73,7 +73,7 @@ fn cache_round_trip_and_bounded_streaming() {
     assert_eq!(m["params"]["split"], "train");
     assert_eq!(m["params"]["seed"], 3);
     assert_eq!(m["params"]["generator_version"], 1);
-    assert_eq!(m["params"]["map_edges"], "lane-bounds");
+    assert_eq!(m["params"]["road_edges"], "lane-bounds");
     assert!(m["command"].as_str().unwrap().contains("train cache"));
     let shards = m["shards"].as_array().unwrap();
     let frames: Vec<u64> = shards
@@ -149,7 +149,7 @@ fn cache_round_trip_and_bounded_streaming() {
     common::stdout_of_success(
         cache_cmd(&data, &drivable, 24, 24, 5).args(["--map-edges", "drivable"]),
     );
-    assert_eq!(manifest(&drivable)["params"]["map_edges"], "drivable");
+    assert_eq!(manifest(&drivable)["params"]["road_edges"], "drivable");
     let err = failure(
         il_cmd(&data, &dir, &scratch.path().join("il-mixed"))
             .arg("--cache")

@@ -54,7 +54,7 @@ pub struct Params {
     /// Which road edges the scenes' edge tokens carry; caches written before the option
     /// existed carry the lane bounds.
     #[serde(default)]
-    pub map_edges: EdgeSet,
+    pub road_edges: EdgeSet,
     pub generator_version: u32,
     pub contract_version: u32,
 }

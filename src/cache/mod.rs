@@ -113,7 +113,7 @@ fn params(args: &CacheArgs) -> anyhow::Result<Params> {
         perturb: args.perturb,
         dagger,
         scenario: args.scenario.clone(),
-        map_edges: args.map_edges,
+        road_edges: args.map_edges,
         generator_version: GENERATOR_VERSION,
         contract_version: diver_bus::CONTRACT_VERSION,
     })
@@ -148,7 +148,7 @@ fn shard_source(
         // as small, and as fast to write, as before the forecast existed.
         "--no-agent-future".into(),
         "--map-edges".into(),
-        p.map_edges.name().into(),
+        p.road_edges.name().into(),
     ];
     if let Some(f) = &args.splits {
         argv.extend(["--splits".into(), f.display().to_string()]);
@@ -331,13 +331,13 @@ pub fn train_il(
         let (m, sha, shards, reader) = shard::open(dir)?;
         let this = (m.params.split.clone(), m.params.split_file.clone());
         match edges {
-            Some(e) if e != m.params.map_edges => bail!(
+            Some(e) if e != m.params.road_edges => bail!(
                 "caches with different road edges ({} vs {} in {}) cannot train one checkpoint",
                 e.name(),
-                m.params.map_edges.name(),
+                m.params.road_edges.name(),
                 dir.display()
             ),
-            _ => edges = Some(m.params.map_edges),
+            _ => edges = Some(m.params.road_edges),
         }
         match &split {
             Some(s) if *s != this => bail!(

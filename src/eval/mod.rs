@@ -419,7 +419,7 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
                 "scenarios".to_string()
             },
             coast_frames: args.coast_frames,
-            map_edges: args.map_edges,
+            road_edges: args.map_edges,
             episodes: summaries.len(),
             closed_loop: report::closed_loop(&summaries),
             open_loop: report::open_loop(&open),

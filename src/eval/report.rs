@@ -136,7 +136,7 @@ pub struct Row {
     /// collisions 0.137 → 0.080 at 3), so a row must say which detections it drove on.
     pub coast_frames: usize,
     /// `--map-edges` of the run: which road edges the scenes carried (every row shares it).
-    pub map_edges: EdgeSet,
+    pub road_edges: EdgeSet,
     pub episodes: usize,
     pub closed_loop: ClosedLoopReport,
     pub open_loop: OpenLoopReport,
@@ -488,10 +488,10 @@ pub fn markdown(rows: &[Row]) -> String {
                  frames (`--coast-frames {n}`).\n\n"
             ),
         });
-        if r.map_edges != EdgeSet::default() {
+        if r.road_edges != EdgeSet::default() {
             s.push_str(&format!(
                 "Road edges of the scenes: `--map-edges {}`.\n\n",
-                r.map_edges.name()
+                r.road_edges.name()
             ));
         }
     }
@@ -871,7 +871,7 @@ mod tests {
             planner_args: None,
             split: "val".into(),
             coast_frames: 0,
-            map_edges: EdgeSet::default(),
+            road_edges: EdgeSet::default(),
             episodes: eps.len(),
             closed_loop: closed_loop(&eps.iter().collect::<Vec<_>>()),
             open_loop: OpenLoopReport::default(),

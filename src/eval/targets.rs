@@ -190,7 +190,7 @@ mod tests {
             planner_args: None,
             split: "val".into(),
             coast_frames: 0,
-            map_edges: diver_perception::map::EdgeSet::default(),
+            road_edges: diver_perception::map::EdgeSet::default(),
             episodes: 350,
             closed_loop: ClosedLoopReport {
                 overall: ClosedLoop {
