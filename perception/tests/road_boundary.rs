@@ -9,7 +9,6 @@ use std::path::PathBuf;
 
 use diver_geom::{P2, Polyline, V2};
 use diver_perception::commonroad::read_scenario;
-use diver_perception::map::boundary::JOIN;
 use diver_perception::map::synthetic::straight_road;
 use diver_perception::map::{EdgeSet, RoadMap};
 use diver_perception::sensors::map_tokens;
@@ -39,10 +38,9 @@ fn samples(pls: &[Polyline], step: f64) -> Vec<P2> {
 fn a_straight_road_keeps_both_edges_whole() {
     let map = RoadMap::from_scenario(&straight_road(3, 300.0, 3.5, 3)).unwrap();
     assert!(!map.edges.is_empty());
-    // Nothing of either outer bound runs inside another lanelet, so the boundary is the edges;
-    // consecutive lanelets' bounds meet end to end and are joined: one edge per road side.
-    assert_eq!(map.edges.len(), 6, "two sides of three lanelets");
-    assert_eq!(map.boundary.len(), 2);
+    // Consecutive lanelets of one lane meet end to end: nothing of either outer bound runs
+    // inside another lanelet, so the boundary is the edges (each piece as long as its bound).
+    assert_eq!(map.boundary.len(), map.edges.len());
     assert!((length(&map.boundary) - length(&map.edges)).abs() < 1e-6);
     assert_eq!(map.edge_polylines(EdgeSet::LaneBounds), &map.edges[..]);
     assert_eq!(map.edge_polylines(EdgeSet::Drivable), &map.boundary[..]);
@@ -58,12 +56,6 @@ fn a_junction_loses_its_connector_bounds_and_keeps_its_rim() {
         (0.25..0.5).contains(&removed),
         "{removed:.3} of {edges:.0} m removed"
     );
-    // Joined where pieces meet: fewer polylines than candidates.
-    assert!(
-        map.boundary.len() < map.edges.len(),
-        "{} pieces",
-        map.boundary.len()
-    );
     // Every boundary piece lies on a candidate edge.
     for p in samples(&map.boundary, 2.0) {
         let d = map
@@ -71,8 +63,7 @@ fn a_junction_loses_its_connector_bounds_and_keeps_its_rim() {
             .iter()
             .map(|e| e.distance_to(p))
             .fold(f64::MAX, f64::min);
-        // On an edge, or on a joint between two pieces (ends less than `JOIN` apart).
-        assert!(d < JOIN, "boundary point {p:?} off every edge by {d}");
+        assert!(d < 1e-6, "boundary point {p:?} off every edge by {d}");
     }
     // What was removed is road on both sides: a quarter metre either side of it (inside the
     // removal's 0.3 m margin) is drivable.

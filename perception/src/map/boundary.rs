@@ -105,106 +105,14 @@ pub fn outside_pieces(
     pieces
 }
 
-/// Pieces whose ends lie this close (m) are one edge: consecutive lanelets' bounds meet end to
-/// end, and a junction's rim is cut into a piece per lanelet.
-pub const JOIN: f64 = 0.3;
-
-/// Joins pieces that meet end to end (either may be reversed) into longer polylines, so that
-/// a rim split across lanelets is one edge: the scene keeps only the nearest few edges as
-/// tokens, and short pieces would crowd the farther ones out. A join must keep going the same
-/// way (less than 90° between the two directions at the joint): the bound an oncoming lane
-/// shares is a candidate of both lanes, once each way, and is not folded back onto itself.
-pub fn chain(pieces: Vec<Polyline>) -> Vec<Polyline> {
-    let mut open: Vec<Vec<P2>> = pieces.iter().map(|p| p.points().to_vec()).collect();
-    let mut done = Vec::new();
-    while let Some(mut c) = open.pop() {
-        // Grow the chain at its tail, then (reversed) at its head, while a piece meets it.
-        for _ in 0..2 {
-            while let Some((j, flip)) = next_piece(&c, &open) {
-                let mut q = open.swap_remove(j);
-                if flip {
-                    q.reverse();
-                }
-                c.extend(q);
-            }
-            c.reverse();
-        }
-        done.extend(Polyline::new(c));
-    }
-    done
-}
-
-/// A piece of `open` that continues `c` at its tail: its index, and whether it runs backwards.
-fn next_piece(c: &[P2], open: &[Vec<P2>]) -> Option<(usize, bool)> {
-    let (tail, before) = (c[c.len() - 1], c[c.len() - 2]);
-    let dir = tail - before;
-    open.iter().enumerate().find_map(|(j, q)| {
-        let (first, last) = (q[0], q[q.len() - 1]);
-        let goes_on = |from: P2, to: P2| (to - from).dot(&dir) > 0.0;
-        if (first - tail).norm() < JOIN && goes_on(first, q[1]) {
-            Some((j, false))
-        } else if (last - tail).norm() < JOIN && goes_on(last, q[q.len() - 2]) {
-            Some((j, true))
-        } else {
-            None
-        }
-    })
-}
-
-/// The drivable boundary of the road-edge candidates `(owner lane, bound)`: their pieces
-/// outside the other lanes, joined where they meet.
+/// The drivable boundary of the road-edge candidates `(owner lane, bound)`.
 pub fn drivable_boundary<'a>(
     lanes: &[Lane],
     area: &DrivableArea,
     candidates: impl IntoIterator<Item = (usize, &'a Polyline)>,
 ) -> Vec<Polyline> {
-    chain(
-        candidates
-            .into_iter()
-            .flat_map(|(owner, bound)| outside_pieces(lanes, area, owner, bound))
-            .collect(),
-    )
-}
-
-#[cfg(test)]
-mod tests {
-    #![allow(clippy::unwrap_used)] // a panic is how a test reports
-
-    use super::*;
-
-    fn pl(pts: &[(f64, f64)]) -> Polyline {
-        Polyline::new(pts.iter().map(|&(x, y)| P2::new(x, y))).unwrap()
-    }
-
-    #[test]
-    fn pieces_that_meet_are_joined_either_way_round() {
-        // A, then B continuing it, then C continuing B but drawn backwards.
-        let out = chain(vec![
-            pl(&[(0.0, 0.0), (5.0, 0.0)]),
-            pl(&[(5.1, 0.0), (10.0, 0.0)]),
-            pl(&[(20.0, 1.0), (10.0, 0.1)]),
-        ]);
-        assert_eq!(out.len(), 1);
-        assert!((out[0].length() - 20.1).abs() < 0.05, "{}", out[0].length());
-        // A piece far away stays apart.
-        assert_eq!(
-            chain(vec![
-                pl(&[(0.0, 0.0), (5.0, 0.0)]),
-                pl(&[(6.0, 0.0), (9.0, 0.0)])
-            ])
-            .len(),
-            2
-        );
-    }
-
-    #[test]
-    fn a_bound_shared_with_an_oncoming_lane_is_not_folded_back() {
-        // The same segment once each way (both lanes' candidate): the ends meet, the way back
-        // does not go on, so they stay two edges.
-        let out = chain(vec![
-            pl(&[(0.0, 0.0), (5.0, 0.0)]),
-            pl(&[(5.0, 0.0), (0.0, 0.0)]),
-        ]);
-        assert_eq!(out.len(), 2);
-    }
+    candidates
+        .into_iter()
+        .flat_map(|(owner, bound)| outside_pieces(lanes, area, owner, bound))
+        .collect()
 }
