@@ -225,14 +225,15 @@ pub fn serve(bus: &Bus, planner: &mut Planner, max_frames: Option<u64>) -> anyho
             );
             continue;
         }
-        let inputs = match scene_inputs_from_frame(&frame.view()) {
+        let view = frame.view();
+        let inputs = match scene_inputs_from_frame(&view) {
             Ok(s) => s,
             Err(e) => {
                 warn!("scene {} unreadable: {e}", header.sequence);
                 continue;
             }
         };
-        let edges = schema::scene::map_edge_set(&frame.view()).unwrap_or(0);
+        let edges = schema::scene::map_edge_set(&view).unwrap_or(0);
         if warned_edges != Some(edges) {
             let name = usize::try_from(edges)
                 .ok()

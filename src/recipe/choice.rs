@@ -69,9 +69,7 @@ pub(crate) fn eval_command(
         "--md".into(),
         out.join(format!("{name}.md")).display().to_string(),
     ]);
-    if sizes.map_edges != diver_perception::map::EdgeSet::default() {
-        cmd.extend(["--map-edges".into(), sizes.map_edges.name().into()]);
-    }
+    cmd.extend(sizes.map_edges.flag());
     (cmd, json)
 }
 

@@ -500,9 +500,7 @@ fn cache_command(
         "--out".into(),
         dir.display().to_string(),
     ];
-    if sizes.map_edges != EdgeSet::default() {
-        cmd.extend(["--map-edges".into(), sizes.map_edges.name().into()]);
-    }
+    cmd.extend(sizes.map_edges.flag());
     if let Some((w, _)) = dagger {
         cmd.extend([
             "--dagger".into(),
@@ -608,10 +606,12 @@ pub(crate) fn write_grpo_launch(
         .collect();
     let (by, restart) = (how.by, how.learner_restart);
     // Only a non-default set is spelled out: the default launch file is unchanged.
-    let edges = match how.map_edges {
-        EdgeSet::LaneBounds => String::new(),
-        e => format!(r#", "--map-edges", "{}""#, e.name()),
-    };
+    let edges: String = how
+        .map_edges
+        .flag()
+        .into_iter()
+        .map(|a| format!(", {}", toml::Value::String(a)))
+        .collect();
     let text = format!(
         r#"# Written by `{by}`: closed-loop GRPO from {init}.
 [session]

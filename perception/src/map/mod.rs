@@ -54,6 +54,16 @@ impl EdgeSet {
         }
     }
 
+    /// The flag that asks for this set, for a stage's command line: `--map-edges NAME`, or
+    /// nothing for the default (so the command lines of runs before the option are unchanged).
+    pub fn flag(self) -> Vec<String> {
+        if self == EdgeSet::default() {
+            Vec::new()
+        } else {
+            vec!["--map-edges".to_string(), self.name().to_string()]
+        }
+    }
+
     /// The set's name (`diver_bus::schema::scene::EDGE_SETS`, what `--map-edges` takes).
     pub fn name(self) -> &'static str {
         diver_bus::schema::scene::EDGE_SETS[self.code() as usize]
