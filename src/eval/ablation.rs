@@ -611,7 +611,7 @@ pub fn run(args: AblationArgs) -> Result<()> {
         {
             bar.set_message(format!("{} on val", spec.name));
             let (st, scored) = choice::scored_on_val(
-                out,
+                out.as_path(),
                 "val-il-matching",
                 &sizes.val,
                 std::slice::from_ref(&weights.path),

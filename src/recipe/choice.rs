@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use serde_json::Value;
 
-use super::{Stage, stage};
+use super::{Stage, Stages};
 
 /// One candidate's val numbers, as the recipe's JSON records them.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -74,26 +74,26 @@ pub(crate) fn eval_command(
 }
 
 /// Runs [`eval_command`] as the recipe stage `name`.
-pub fn eval_val(
-    out: &Path,
+pub fn eval_val<R: Stages + ?Sized>(
+    run: &R,
     name: &str,
     sizes: &ValSizes,
     checkpoints: &[&Path],
 ) -> Result<(Stage, PathBuf)> {
-    let (cmd, json) = eval_command(out, name, sizes, checkpoints);
-    Ok((stage(out, name, &cmd)?, json))
+    let (cmd, json) = eval_command(run.out(), name, sizes, checkpoints);
+    Ok((run.stage(name, &cmd)?, json))
 }
 
 /// Evaluates `checkpoints` on val (one `diver eval`) and returns the stage and each one's
 /// numbers, in the order given.
-pub fn scored_on_val(
-    out: &Path,
+pub fn scored_on_val<R: Stages + ?Sized>(
+    run: &R,
     name: &str,
     sizes: &ValSizes,
     checkpoints: &[PathBuf],
 ) -> Result<(Stage, Vec<Scored>)> {
     let refs: Vec<&Path> = checkpoints.iter().map(PathBuf::as_path).collect();
-    let (st, json) = eval_val(out, name, sizes, &refs)?;
+    let (st, json) = eval_val(run, name, sizes, &refs)?;
     let text =
         std::fs::read_to_string(&json).with_context(|| format!("reading {}", json.display()))?;
     let v: Value =
@@ -105,13 +105,13 @@ pub fn scored_on_val(
 /// Evaluates `candidates` on val and returns the stage and the choice: the highest driving
 /// score; a tie goes to the higher success rate, then to the later candidate (more training
 /// for the same val result).
-pub fn choose_on_val(
-    out: &Path,
+pub fn choose_on_val<R: Stages + ?Sized>(
+    run: &R,
     name: &str,
     sizes: &ValSizes,
     candidates: &[PathBuf],
 ) -> Result<(Stage, Choice)> {
-    let (st, scored) = scored_on_val(out, name, sizes, candidates)?;
+    let (st, scored) = scored_on_val(run, name, sizes, candidates)?;
     let chosen = decide(
         name,
         "highest val closed-loop driving score (then success rate, then the later)",
@@ -144,8 +144,8 @@ fn decide(
 /// among the candidates: the most DIVER targets met against `il` (Div avg ≥ 1.6×, mode
 /// feasibility, collision, off-road, driving score and success no worse), then as [`best`].
 /// The IL's row is in the stage's eval JSON, not among the returned candidates.
-pub fn choose_on_val_by_targets(
-    out: &Path,
+pub fn choose_on_val_by_targets<R: Stages + ?Sized>(
+    run: &R,
     name: &str,
     sizes: &ValSizes,
     il: &Path,
@@ -154,7 +154,7 @@ pub fn choose_on_val_by_targets(
     let all: Vec<PathBuf> = std::iter::once(il.to_path_buf())
         .chain(candidates.iter().cloned())
         .collect();
-    let (st, mut scored) = scored_on_val(out, name, sizes, &all)?;
+    let (st, mut scored) = scored_on_val(run, name, sizes, &all)?;
     scored.remove(0);
     let chosen = decide(
         name,

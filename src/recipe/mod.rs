@@ -45,6 +45,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use sha2::{Digest, Sha256};
 
 pub(crate) mod choice;
+pub(crate) mod resume;
 pub(crate) mod snapshots;
 
 /// Learning rate of the recipe's imitation stages.
@@ -139,6 +140,10 @@ pub struct RecipeArgs {
     /// Every stage at toy size (CI: the chain runs end to end in about a minute).
     #[arg(long)]
     pub toy: bool,
+    /// Continue the interrupted run in `--out` (same flags): the stages it finished with the
+    /// same command lines are kept, the rest run ([`resume`]).
+    #[arg(long)]
+    pub resume: bool,
 }
 
 /// What the recipe ran and made (`OUT/recipe.json`).
@@ -155,12 +160,35 @@ struct Report {
     total_s: f64,
 }
 
-#[derive(Debug, serde::Serialize)]
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
 pub(crate) struct Stage {
     pub(crate) name: String,
     pub(crate) command: Vec<String>,
     pub(crate) seconds: f64,
     pub(crate) log: PathBuf,
+    /// Finished by an earlier run of the same command line and kept (`--resume`): `seconds` is
+    /// that run's.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub(crate) kept: bool,
+}
+
+/// Where a run's stages go: a plain folder (each stage just runs) or the recipe's
+/// [`resume::Ledger`] (each stage recorded, kept on `--resume`).
+pub(crate) trait Stages {
+    /// The run's output folder.
+    fn out(&self) -> &Path;
+    /// Runs (or keeps) stage `name`, `diver ARGS`.
+    fn stage(&self, name: &str, args: &[String]) -> Result<Stage>;
+}
+
+impl Stages for Path {
+    fn out(&self) -> &Path {
+        self
+    }
+
+    fn stage(&self, name: &str, args: &[String]) -> Result<Stage> {
+        stage(self, name, args)
+    }
 }
 
 #[derive(Debug, serde::Serialize)]
@@ -299,7 +327,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
         check_from_il(w)?;
     }
     let out = &args.out;
-    fresh_out_dir(out, "recipe")?;
+    let ledger = resume::Ledger::start(out, args.resume)?;
     let sizes = Sizes::of(&args);
     let seed = args.seed.to_string();
     let started = Instant::now();
@@ -308,8 +336,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
 
     // The learner configuration every imitation stage and GRPO's L_match share.
     let learner_cfg = out.join("learner.json");
-    std::fs::write(&learner_cfg, serde_json::to_string_pretty(&learner_json)?)
-        .with_context(|| format!("writing {}", learner_cfg.display()))?;
+    ledger.write_input(&learner_cfg, &serde_json::to_string_pretty(&learner_json)?)?;
     let learner_args = vec![
         "--learner-config".to_string(),
         learner_cfg.display().to_string(),
@@ -327,7 +354,8 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     bar.set_message("scene cache (train cache)");
     let cache_dir = out.join("cache");
     let cache_cmd = cache_command(&sizes, &cache_dir, args.seed, args.perturb, None);
-    stages.push(stage(out, "cache", &cache_cmd)?);
+    // The cache continues its own unfinished shards: nothing to clear.
+    stages.push(ledger.run("cache", &cache_cmd, &[])?);
     bar.inc(1);
 
     // 2. Imitation streamed from the cache, k-means anchors (or the weights to continue from,
@@ -340,7 +368,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
             let mut il_cmd = il_command(&sizes, sizes.il_steps, &[&cache_dir], &il_dir, &seed);
             il_cmd.push("--kmeans-anchors".into());
             il_cmd.extend(il_args.iter().cloned());
-            stages.push(stage(out, "il", &il_cmd)?);
+            stages.push(ledger.run("il", &il_cmd, &[&il_dir])?);
             il_dir.join("weights.safetensors")
         }
     };
@@ -371,7 +399,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
                 args.perturb,
                 Some((&latest, round)),
             );
-            stages.push(stage(out, &format!("cache-dagger{suffix}"), &cmd)?);
+            stages.push(ledger.run(&format!("cache-dagger{suffix}"), &cmd, &[])?);
             caches.push(dagger_dir);
             let il2_dir = out.join(format!("il-dagger{suffix}"));
             let cache_refs: Vec<&Path> = caches.iter().map(PathBuf::as_path).collect();
@@ -386,11 +414,11 @@ pub fn run(args: RecipeArgs) -> Result<()> {
             }
             cmd.extend(["--init-weights".into(), latest.display().to_string()]);
             cmd.extend(il_args.iter().cloned());
-            stages.push(stage(out, &format!("il-dagger{suffix}"), &cmd)?);
+            stages.push(ledger.run(&format!("il-dagger{suffix}"), &cmd, &[&il2_dir])?);
             candidates.push(il2_dir.join("weights.safetensors"));
         }
         bar.set_message("IL rounds on val (eval)");
-        let (st, chosen) = choice::choose_on_val(out, "val-il", &sizes.val(), &candidates)?;
+        let (st, chosen) = choice::choose_on_val(&ledger, "val-il", &sizes.val(), &candidates)?;
         stages.push(st);
         il_weights = chosen.chosen.clone();
         choices.push(chosen);
@@ -404,26 +432,41 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     bar.set_message("closed-loop GRPO (launch)");
     let grpo_dir = out.join("grpo");
     let launch = out.join("grpo-launch.toml");
-    write_grpo_launch(
+    ledger.write_input(
         &launch,
-        &il.path,
-        &seed,
-        &GrpoLaunch {
-            by: "diver train recipe",
-            learner_args: &[learner_args.clone(), grpo_extra].concat(),
-            learner_restart: "on-failure",
-            map_edges: sizes.map_edges,
-        },
+        &grpo_launch_text(
+            &il.path,
+            &seed,
+            &GrpoLaunch {
+                by: "diver train recipe",
+                learner_args: &[learner_args.clone(), grpo_extra].concat(),
+                learner_restart: "on-failure",
+                map_edges: sizes.map_edges,
+            },
+        )?,
     )?;
     let grpo_cmd = launch_command(&launch, sizes.grpo, &grpo_dir);
-    let snapshotter = snapshots::Snapshotter::start(
-        &grpo_dir.join("learner").join("checkpoints"),
-        &out.join("grpo-snapshots"),
-        sizes.grpo / u32::try_from(args.grpo_snapshots).unwrap_or(u32::MAX),
-    )?;
-    let grpo = stage(out, "grpo", &grpo_cmd);
-    let taken = snapshotter.finish();
-    stages.push(grpo?);
+    let snapshot_dir = out.join("grpo-snapshots");
+    let taken = match ledger.kept("grpo", &grpo_cmd)? {
+        Some(st) => {
+            stages.push(st);
+            snapshots::on_disk(&snapshot_dir)?
+        }
+        None => {
+            // A GRPO run cut off is run again whole: its session and snapshots go first, then
+            // the snapshotter starts beside it.
+            ledger.prepare(&[&grpo_dir, &snapshot_dir])?;
+            let snapshotter = snapshots::Snapshotter::start(
+                &grpo_dir.join("learner").join("checkpoints"),
+                &snapshot_dir,
+                sizes.grpo / u32::try_from(args.grpo_snapshots).unwrap_or(u32::MAX),
+            )?;
+            let grpo = ledger.run("grpo", &grpo_cmd, &[]);
+            let taken = snapshotter.finish();
+            stages.push(grpo?);
+            taken
+        }
+    };
     if taken.is_empty() {
         // Names the folder and says why (no update made).
         latest_checkpoint(&grpo_dir.join("learner").join("checkpoints"))?;
@@ -431,7 +474,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     }
     bar.set_message("GRPO snapshots on val (eval)");
     let (st, chosen) =
-        choice::choose_on_val_by_targets(out, "val-grpo", &sizes.val(), &il.path, &taken)?;
+        choice::choose_on_val_by_targets(&ledger, "val-grpo", &sizes.val(), &il.path, &taken)?;
     stages.push(st);
     let diver = copy_weights(&chosen.chosen, &out.join("padg-diver.safetensors"))?;
     choices.push(chosen);
@@ -440,7 +483,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     // 5. Both shipped checkpoints on val, deterministic planner (test is never touched here).
     bar.set_message("eval on val");
     let (st, eval_json) =
-        choice::eval_val(out, "eval-val", &sizes.val(), &[&il.path, &diver.path])?;
+        choice::eval_val(&ledger, "eval-val", &sizes.val(), &[&il.path, &diver.path])?;
     stages.push(st);
     bar.inc(1);
     bar.finish_with_message("done");
@@ -565,11 +608,10 @@ pub(crate) fn stage(out: &Path, name: &str, args: &[String]) -> Result<Stage> {
     }
     Ok(Stage {
         name: name.to_string(),
-        command: std::iter::once("diver".to_string())
-            .chain(args.iter().cloned())
-            .collect(),
+        command: resume::command_line(args),
         seconds: t.elapsed().as_secs_f64(),
         log,
+        kept: false,
     })
 }
 
@@ -595,6 +637,12 @@ pub(crate) fn write_grpo_launch(
     seed: &str,
     how: &GrpoLaunch,
 ) -> Result<()> {
+    let text = grpo_launch_text(init, seed, how)?;
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
+/// The text of [`write_grpo_launch`]'s file.
+pub(crate) fn grpo_launch_text(init: &Path, seed: &str, how: &GrpoLaunch) -> Result<String> {
     let init = init
         .canonicalize()
         .with_context(|| format!("resolving {}", init.display()))?;
@@ -641,7 +689,7 @@ restart = "on-failure"
 depends_on = ["planner", "rewarder"]
 "#
     );
-    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+    Ok(text)
 }
 
 /// `diver launch LAUNCH --for Ns --session-dir SESSION`: a GRPO stage's command line.

@@ -55,6 +55,23 @@ impl Snapshotter {
     }
 }
 
+/// The snapshots a finished run left in `dir` (`--resume` of a recipe whose GRPO stage is
+/// kept), oldest first as [`Snapshotter::finish`] returns them: by learner step, then name; a
+/// `.part` file (a copy cut off) is not a snapshot.
+pub fn on_disk(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let path = entry
+            .with_context(|| format!("reading {}", dir.display()))?
+            .path();
+        if path.extension().is_some_and(|e| e == "safetensors") {
+            found.push(path);
+        }
+    }
+    found.sort_by(|a, b| step_of(a).cmp(&step_of(b)).then(a.cmp(b)));
+    Ok(found)
+}
+
 /// The learner step of a snapshot (`…/step-00001234.safetensors` → 1234).
 pub fn step_of(snapshot: &Path) -> Option<u64> {
     snapshot
@@ -202,5 +219,10 @@ mod tests {
         let all = s.finish();
         assert_eq!(all, [snaps.join("step-00000030.safetensors")]);
         assert_eq!(std::fs::read(&all[0]).unwrap(), b"c");
+        // What a resumed recipe finds on disk is every snapshot taken, oldest first, without
+        // a cut-off copy.
+        std::fs::write(snaps.join("step-00000040.safetensors.part"), b"half").unwrap();
+        let expected: Vec<PathBuf> = taken.iter().chain(&all).cloned().collect();
+        assert_eq!(on_disk(&snaps).unwrap(), expected);
     }
 }

@@ -1,0 +1,301 @@
+//! Continuing an interrupted recipe (`diver train recipe --resume`).
+//!
+//! A full-size recipe runs for hours (200 000 cached frames, DAgger rounds, 30 min of closed-loop
+//! GRPO, `val` evaluations); a session cut off, a machine rebooted or a process killed for memory
+//! would otherwise cost all of it. So each stage that exits 0 leaves a record,
+//! `OUT/stages/<name>.json` (its command line, seconds and log; written to a temporary name and
+//! renamed, so never half a file), and `--resume` keeps the stages recorded with the very command
+//! line this run would give them, in order, up to the first that is not recorded. From there
+//! every stage runs again and the later records are deleted: a stage run twice need not write
+//! the same bits (GRPO's closed loop depends on timing), so nothing made after it is trusted. A
+//! stage recorded with another command line is refused — the flags differ from the first run's —
+//! and so is a configuration file the recipe writes from its flags that differs from the one on
+//! disk.
+//!
+//! A stage that runs again starts from a clean output folder (the `scratch` its caller names),
+//! except the scene cache, which continues its own unfinished shards (`diver train cache`
+//! resumes a cache of the same parameters) and so keeps what it finished.
+
+use std::cell::RefCell;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+
+use super::{Stage, Stages, fresh_out_dir, stage};
+
+/// The folder of the stage records inside a recipe's output.
+const STAGES: &str = "stages";
+
+/// The recipe's stage runner: runs each stage, records it, and on `--resume` keeps what an
+/// earlier run of the same command lines finished.
+pub(crate) struct Ledger {
+    out: PathBuf,
+    resume: bool,
+    state: RefCell<State>,
+}
+
+#[derive(Default)]
+struct State {
+    /// A stage ran in this invocation: every later one runs too.
+    ran: bool,
+    /// The stages kept so far (their records stay).
+    kept: Vec<String>,
+}
+
+impl Ledger {
+    /// A new run into an empty `out`, or (`resume`) the continuation of the recipe run in `out`.
+    pub(crate) fn start(out: &Path, resume: bool) -> Result<Ledger> {
+        let records = out.join(STAGES);
+        if resume {
+            if !records.is_dir() {
+                bail!(
+                    "--resume: {} holds no recipe's stage records ({} is missing); start the \
+                     recipe without --resume",
+                    out.display(),
+                    records.display()
+                );
+            }
+            std::fs::create_dir_all(out.join("logs"))
+                .with_context(|| format!("creating {}", out.join("logs").display()))?;
+        } else {
+            fresh_out_dir(out, "recipe")?;
+            std::fs::create_dir_all(&records)
+                .with_context(|| format!("creating {}", records.display()))?;
+        }
+        Ok(Ledger {
+            out: out.to_path_buf(),
+            resume,
+            state: RefCell::new(State::default()),
+        })
+    }
+
+    /// Writes a file the recipe makes from its flags (the learner configuration, GRPO's launch
+    /// file). On `--resume` the file the first run wrote must be the same: the stages kept were
+    /// made with it.
+    pub(crate) fn write_input(&self, path: &Path, text: &str) -> Result<()> {
+        if self.resume
+            && let Ok(before) = std::fs::read_to_string(path)
+            && before != text
+        {
+            bail!(
+                "--resume: {} differs from what these flags write (the first run used other \
+                 flags); resume with the first run's flags or start a new --out",
+                path.display()
+            );
+        }
+        std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+    }
+
+    /// The record of stage `name` if this run keeps it: `--resume`, no stage run yet in this
+    /// invocation, and a record of exactly the command line `diver ARGS`.
+    pub(crate) fn kept(&self, name: &str, args: &[String]) -> Result<Option<Stage>> {
+        if !self.resume || self.state.borrow().ran {
+            return Ok(None);
+        }
+        let path = self.record(name);
+        let text = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+        };
+        let mut st: Stage = serde_json::from_str(&text).with_context(|| {
+            format!(
+                "{} is not a stage record (delete it to run the stage again)",
+                path.display()
+            )
+        })?;
+        let want = command_line(args);
+        if st.name != name || st.command != want {
+            bail!(
+                "--resume: stage {name} was run as\n  {}\nbut these flags run it as\n  {}\n\
+                 resume with the first run's flags or start a new --out",
+                st.command.join(" "),
+                want.join(" ")
+            );
+        }
+        tracing::info!(
+            stage = name,
+            seconds = st.seconds,
+            "recipe stage kept (finished by an earlier run)"
+        );
+        st.kept = true;
+        self.state.borrow_mut().kept.push(name.to_string());
+        Ok(Some(st))
+    }
+
+    /// Stage `name` (`diver ARGS`): kept from an earlier run where [`Ledger::kept`] says so,
+    /// else run — after removing `scratch` (the stage's own outputs, which must lie inside the
+    /// recipe's folder) and, the first time in this invocation, every record not kept.
+    pub(crate) fn run(&self, name: &str, args: &[String], scratch: &[&Path]) -> Result<Stage> {
+        if let Some(st) = self.kept(name, args)? {
+            return Ok(st);
+        }
+        self.prepare(scratch)?;
+        let st = stage(&self.out, name, args)?;
+        self.save(&st)?;
+        Ok(st)
+    }
+
+    /// Before a stage that is not kept runs on `--resume`: the stale records go, and so do
+    /// `scratch`, the stage's unfinished outputs. Nothing to do in a new run.
+    pub(crate) fn prepare(&self, scratch: &[&Path]) -> Result<()> {
+        if self.resume {
+            self.forget_stale()?;
+            for p in scratch {
+                self.clear(p)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn record(&self, name: &str) -> PathBuf {
+        self.out.join(STAGES).join(format!("{name}.json"))
+    }
+
+    /// Deletes the records of stages not kept (once): they describe outputs this run replaces.
+    fn forget_stale(&self) -> Result<()> {
+        let mut state = self.state.borrow_mut();
+        if state.ran {
+            return Ok(());
+        }
+        state.ran = true;
+        let dir = self.out.join(STAGES);
+        for entry in
+            std::fs::read_dir(&dir).with_context(|| format!("reading {}", dir.display()))?
+        {
+            let path = entry?.path();
+            let stem = path
+                .file_stem()
+                .and_then(|s| s.to_str())
+                .unwrap_or_default();
+            if !state.kept.iter().any(|k| k == stem) {
+                std::fs::remove_file(&path)
+                    .with_context(|| format!("removing the stale record {}", path.display()))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Removes a stage's earlier, unfinished outputs; refuses a path outside the recipe's folder.
+    fn clear(&self, p: &Path) -> Result<()> {
+        if !p.starts_with(&self.out) {
+            bail!(
+                "{} lies outside the recipe's folder {}: not removed",
+                p.display(),
+                self.out.display()
+            );
+        }
+        let removed = if p.is_dir() {
+            std::fs::remove_dir_all(p)
+        } else if p.exists() {
+            std::fs::remove_file(p)
+        } else {
+            return Ok(());
+        };
+        tracing::info!(path = %p.display(), "unfinished stage output removed");
+        removed.with_context(|| format!("removing {}", p.display()))
+    }
+
+    fn save(&self, st: &Stage) -> Result<()> {
+        let path = self.record(&st.name);
+        let part = path.with_extension("json.part");
+        std::fs::write(&part, serde_json::to_string_pretty(st)?)
+            .with_context(|| format!("writing {}", part.display()))?;
+        std::fs::rename(&part, &path).with_context(|| format!("writing {}", path.display()))
+    }
+}
+
+impl Stages for Ledger {
+    fn out(&self) -> &Path {
+        &self.out
+    }
+
+    fn stage(&self, name: &str, args: &[String]) -> Result<Stage> {
+        self.run(name, args, &[])
+    }
+}
+
+/// The command line a stage record holds: `diver` and the stage's arguments.
+pub(crate) fn command_line(args: &[String]) -> Vec<String> {
+    std::iter::once("diver".to_string())
+        .chain(args.iter().cloned())
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
+
+    use super::*;
+
+    fn rec(out: &Path, name: &str, args: &[&str]) {
+        let st = Stage {
+            name: name.into(),
+            command: command_line(&args.iter().map(|a| a.to_string()).collect::<Vec<_>>()),
+            seconds: 1.0,
+            log: out.join("logs").join(format!("{name}.log")),
+            kept: false,
+        };
+        let l = Ledger::start(out, true).unwrap();
+        l.save(&st).unwrap();
+    }
+
+    fn words(a: &[&str]) -> Vec<String> {
+        a.iter().map(|s| s.to_string()).collect()
+    }
+
+    /// Records of the same command line are kept in order; another command line is refused by
+    /// name; once a stage is not kept, no later one is, and its stale records go.
+    #[test]
+    fn keeps_matching_records_up_to_the_first_missing_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("r");
+        drop(Ledger::start(&out, false).unwrap());
+        rec(&out, "a", &["x", "1"]);
+        rec(&out, "c", &["z"]);
+        let l = Ledger::start(&out, true).unwrap();
+        assert!(l.kept("a", &words(&["x", "1"])).unwrap().unwrap().kept);
+        assert!(l.kept("b", &words(&["y"])).unwrap().is_none());
+        let err = format!(
+            "{:#}",
+            Ledger::start(&out, true)
+                .unwrap()
+                .kept("a", &words(&["x", "2"]))
+                .unwrap_err()
+        );
+        assert!(
+            err.contains("stage a") && err.contains("diver x 1"),
+            "{err}"
+        );
+        // Running b (here it fails: `diver` is this test binary) drops c's record first.
+        l.forget_stale().unwrap();
+        assert!(out.join(STAGES).join("a.json").exists());
+        assert!(!out.join(STAGES).join("c.json").exists());
+        assert!(l.kept("c", &words(&["z"])).unwrap().is_none());
+    }
+
+    /// A resume needs records; a new run needs an empty folder; a stage's scratch must lie
+    /// inside the recipe's folder; a changed input file is refused.
+    #[test]
+    fn refuses_what_it_cannot_continue() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("r");
+        let err = format!("{:#}", Ledger::start(&out, true).err().unwrap());
+        assert!(err.contains("--resume") && err.contains("stages"), "{err}");
+        let l = Ledger::start(&out, false).unwrap();
+        assert!(Ledger::start(&out, false).is_err(), "not empty");
+        l.write_input(&out.join("learner.json"), "{}").unwrap();
+        let l = Ledger::start(&out, true).unwrap();
+        l.write_input(&out.join("learner.json"), "{}").unwrap();
+        let err = format!(
+            "{:#}",
+            l.write_input(&out.join("learner.json"), "{1}").unwrap_err()
+        );
+        assert!(err.contains("learner.json"), "{err}");
+        let err = format!("{:#}", l.clear(dir.path()).unwrap_err());
+        assert!(err.contains("outside"), "{err}");
+        std::fs::create_dir_all(out.join("il").join("x")).unwrap();
+        l.clear(&out.join("il")).unwrap();
+        assert!(!out.join("il").exists());
+    }
+}
