@@ -318,6 +318,47 @@ fn ablation_trains_four_rows_from_one_seed_and_evaluates_them_on_test() {
         String::from_utf8_lossy(&other_seed.stderr)
     );
 
+    // An ablation cut off before its last stage (its record gone, as a kill leaves it)
+    // continues: every finished stage kept, the last one run again, the rows the same.
+    let run_json = |out: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(out.join("ablation-run.json")).unwrap())
+            .unwrap()
+    };
+    let before = run_json(&out);
+    let names: Vec<String> = before["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap().to_string())
+        .collect();
+    let last = names.last().unwrap();
+    std::fs::remove_file(out.join("stages").join(format!("{last}.json"))).unwrap();
+    std::fs::remove_file(out.join("ablation.json")).unwrap();
+    common::stdout_of_success(
+        common::diver("ablation")
+            .env("DIVER_DATA", &data)
+            .args([
+                "eval", "ablation", "--toy", "--seed", "5", "--resume", "--out",
+            ])
+            .arg(&out),
+    );
+    let after = run_json(&out);
+    let stages = after["stages"].as_array().unwrap();
+    let again_names: Vec<&str> = stages.iter().map(|s| s["name"].as_str().unwrap()).collect();
+    assert_eq!(again_names, names, "{after}");
+    for s in stages {
+        assert_eq!(s["kept"] == true, s["name"] != last.as_str(), "{s}");
+    }
+    assert!(out.join("ablation.json").exists());
+    for (b, a) in before["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(after["rows"].as_array().unwrap())
+    {
+        assert_eq!(b["weights"]["sha256"], a["weights"]["sha256"], "{a}");
+    }
+
     // A finished run is never written over.
     let again = common::diver("ablation")
         .env("DIVER_DATA", &data)

@@ -29,8 +29,9 @@ use diver_rewarder::rewards::RewardConfig;
 use serde_json::Value;
 
 use crate::recipe::choice::{self, Scored, ValSizes};
+use crate::recipe::resume::Ledger;
 use crate::recipe::snapshots::{self, Snapshotter};
-use crate::recipe::{self, FileInfo, Stage};
+use crate::recipe::{self, FileInfo, Stage, Stages};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct AblationArgs {
@@ -96,6 +97,10 @@ pub struct AblationArgs {
     /// evaluations) and stop: nothing is trained or evaluated (a changed figure, a lost PNG).
     #[arg(long, conflicts_with_all = ["from_il", "toy"])]
     pub replot: bool,
+    /// Continue the interrupted ablation in `--out` (same flags): the stages it finished with
+    /// the same command lines are kept, the rest run (as `diver train recipe --resume`).
+    #[arg(long, conflicts_with = "replot")]
+    pub resume: bool,
 }
 
 /// `--grpo-learner-args` as words, refused before any stage runs when the learner would not
@@ -296,7 +301,7 @@ struct GrpoRow {
 /// and shows the spread between runs next to the row's number.
 #[allow(clippy::too_many_arguments)]
 fn grpo_row(
-    out: &Path,
+    ledger: &Ledger,
     spec: &RowSpec,
     sizes: &Sizes,
     args: &AblationArgs,
@@ -305,7 +310,7 @@ fn grpo_row(
     extra: &[String],
     stages: &mut Vec<Stage>,
 ) -> Result<GrpoRow> {
-    let row_dir = out.join("rows").join(spec.slug);
+    let row_dir = ledger.out().join("rows").join(spec.slug);
     let mut runs = Vec::new();
     let mut candidates: Vec<(usize, PathBuf)> = Vec::new();
     for r in 1..=sizes.grpo_runs {
@@ -318,19 +323,31 @@ fn grpo_row(
             .seed
             .checked_add(r - 1)
             .with_context(|| format!("--seed {} leaves no seed for GRPO run {r}", args.seed))?;
-        write_grpo_launch(&launch, init, seed, lambda, sizes.grpo_updates, extra)?;
+        ledger.write_input(
+            &launch,
+            &grpo_launch_text(init, seed, lambda, sizes.grpo_updates, extra)?,
+        )?;
         let cmd = recipe::launch_command(&launch, sizes.grpo_cap, &session);
         let learner = session.join("learner");
-        // Every checkpoint the learner writes (it keeps only its newest few), copied as it
-        // comes and thinned afterwards: the run's speed is not known beforehand.
-        let snapshotter = Snapshotter::start(
-            &learner.join("checkpoints"),
-            &run_dir.join("snapshots"),
-            Duration::from_secs(2),
-        )?;
-        let stage = recipe::stage(out, &format!("{}-run-{r}", spec.slug), &cmd);
-        let taken = snapshotter.finish();
-        let stage = stage?;
+        let name = format!("{}-run-{r}", spec.slug);
+        let snapshot_dir = run_dir.join("snapshots");
+        let (stage, taken) = match ledger.kept(&name, &cmd)? {
+            // Thinned when it finished; thinning them again keeps them all.
+            Some(st) => (st, snapshots::on_disk(&snapshot_dir)?),
+            None => {
+                ledger.prepare(&[&session, &snapshot_dir])?;
+                // Every checkpoint the learner writes (it keeps only its newest few), copied as
+                // it comes and thinned afterwards: the run's speed is not known beforehand.
+                let snapshotter = Snapshotter::start(
+                    &learner.join("checkpoints"),
+                    &snapshot_dir,
+                    Duration::from_secs(2),
+                )?;
+                let stage = ledger.run(&name, &cmd, &[]);
+                let taken = snapshotter.finish();
+                (stage?, taken)
+            }
+        };
         let command = stage.command.clone();
         stages.push(stage);
         let updates = learner_updates(&learner.join("metrics.csv"))?;
@@ -363,7 +380,7 @@ fn grpo_row(
     if candidates.len() > 1 {
         let paths: Vec<PathBuf> = candidates.iter().map(|(_, p)| p.clone()).collect();
         let (st, c) =
-            choice::choose_on_val(out, &format!("val-{}", spec.slug), &sizes.val, &paths)?;
+            choice::choose_on_val(ledger, &format!("val-{}", spec.slug), &sizes.val, &paths)?;
         stages.push(st);
         for (i, run) in runs.iter_mut().enumerate() {
             let mine: Vec<Scored> = c
@@ -388,11 +405,7 @@ fn grpo_row(
     for run in &runs {
         let dir = row_dir.join(format!("run-{}", run.run));
         let cmd = eval_command(sizes, &args.split, &run.weights, &run.eval_json, &dir);
-        stages.push(recipe::stage(
-            out,
-            &format!("eval-{}-run-{}", spec.slug, run.run),
-            &cmd,
-        )?);
+        stages.push(ledger.run(&format!("eval-{}-run-{}", spec.slug, run.run), &cmd, &[])?);
     }
     Ok(GrpoRow {
         runs,
@@ -544,7 +557,7 @@ pub fn run(args: AblationArgs) -> Result<()> {
     }
     let out = &args.out;
     let extra = extra_learner_args(&args.grpo_learner_args)?;
-    recipe::fresh_out_dir(out, "ablation")?;
+    let ledger = Ledger::start(out, args.resume, "ablation")?;
     let sizes = Sizes::of(&args);
     let started = Instant::now();
     let specs = rows();
@@ -569,7 +582,7 @@ pub fn run(args: AblationArgs) -> Result<()> {
                 None => {
                     let train_dir = row_dir.join("train");
                     let cmd = imitation_command(&sizes, args.seed, loss, &train_dir);
-                    let stage = recipe::stage(out, spec.slug, &cmd)?;
+                    let stage = ledger.run(spec.slug, &cmd, &[&train_dir])?;
                     (
                         stage.command.clone(),
                         Some(stage),
@@ -584,7 +597,16 @@ pub fn run(args: AblationArgs) -> Result<()> {
                 let init = matching_weights.as_deref().context(
                     "the GRPO rows start from the `IL + matching` row, which is missing",
                 )?;
-                let row = grpo_row(out, spec, &sizes, &args, init, lambda, &extra, &mut stages)?;
+                let row = grpo_row(
+                    &ledger,
+                    spec,
+                    &sizes,
+                    &args,
+                    init,
+                    lambda,
+                    &extra,
+                    &mut stages,
+                )?;
                 let chosen = &row.runs[row.chosen];
                 let fields = (
                     chosen.command.clone(),
@@ -611,7 +633,7 @@ pub fn run(args: AblationArgs) -> Result<()> {
         {
             bar.set_message(format!("{} on val", spec.name));
             let (st, scored) = choice::scored_on_val(
-                out.as_path(),
+                &ledger,
                 "val-il-matching",
                 &sizes.val,
                 std::slice::from_ref(&weights.path),
@@ -636,7 +658,7 @@ pub fn run(args: AblationArgs) -> Result<()> {
             None => {
                 bar.set_message(format!("evaluating {} on {}", spec.name, args.split));
                 let cmd = eval_command(&sizes, &args.split, &weights.path, &eval_json, &row_dir);
-                stages.push(recipe::stage(out, spec.eval_stage, &cmd)?);
+                stages.push(ledger.run(spec.eval_stage, &cmd, &[])?);
             }
         }
         bar.inc(1);
@@ -860,22 +882,20 @@ fn lambda_flag(l: [f32; 4]) -> String {
 /// budget and the run's extra learner flags. The learner is `restart = "never"`: when it stops
 /// at its budget the launch ends cleanly, so both GRPO rows stop after the same number of
 /// updates.
-fn write_grpo_launch(
-    path: &Path,
+fn grpo_launch_text(
     init: &Path,
     seed: u64,
     lambda: [f32; 4],
     updates: u64,
     extra: &[String],
-) -> Result<()> {
+) -> Result<String> {
     let own = [
         "--reward-weights".into(),
         lambda_flag(lambda),
         "--max-updates".into(),
         updates.to_string(),
     ];
-    recipe::write_grpo_launch(
-        path,
+    recipe::grpo_launch_text(
         init,
         &seed.to_string(),
         &recipe::GrpoLaunch {
@@ -1120,7 +1140,8 @@ mod tests {
         let launch = dir.path().join("l.toml");
         let init = dir.path().join("init.safetensors");
         std::fs::write(&init, b"").unwrap();
-        write_grpo_launch(&launch, &init, 3, [0.5, 0.3, 0.0, 0.0], 40, &extra).unwrap();
+        let text = grpo_launch_text(&init, 3, [0.5, 0.3, 0.0, 0.0], 40, &extra).unwrap();
+        std::fs::write(&launch, text).unwrap();
         let text = std::fs::read_to_string(&launch).unwrap();
         let at = |w: &str| {
             text.find(w)

@@ -327,7 +327,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
         check_from_il(w)?;
     }
     let out = &args.out;
-    let ledger = resume::Ledger::start(out, args.resume)?;
+    let ledger = resume::Ledger::start(out, args.resume, "recipe")?;
     let sizes = Sizes::of(&args);
     let seed = args.seed.to_string();
     let started = Instant::now();
@@ -630,18 +630,8 @@ pub(crate) struct GrpoLaunch<'a> {
 
 /// The launch file of closed-loop GRPO: the default pipeline's perception (train split,
 /// learner-paced), the stochastic planner and the learner, both from `init`; no recorder (the
-/// checkpoints are what is kept).
-pub(crate) fn write_grpo_launch(
-    path: &Path,
-    init: &Path,
-    seed: &str,
-    how: &GrpoLaunch,
-) -> Result<()> {
-    let text = grpo_launch_text(init, seed, how)?;
-    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
-}
-
-/// The text of [`write_grpo_launch`]'s file.
+/// checkpoints are what is kept). Its text, which the caller writes through its
+/// [`resume::Ledger`] (a resumed run refuses a launch file that differs from the first run's).
 pub(crate) fn grpo_launch_text(init: &Path, seed: &str, how: &GrpoLaunch) -> Result<String> {
     let init = init
         .canonicalize()
@@ -907,7 +897,7 @@ mod tests {
                 learner_restart: "never",
                 map_edges: sizes.map_edges,
             };
-            write_grpo_launch(&launch, &init, "7", &how).unwrap();
+            std::fs::write(&launch, grpo_launch_text(&init, "7", &how).unwrap()).unwrap();
             let text = std::fs::read_to_string(&launch).unwrap();
             let parsed = crate::launch::config::LaunchFile::parse(&launch, text).unwrap();
             let perception = parsed.nodes.iter().find(|n| n.cmd == "perception").unwrap();

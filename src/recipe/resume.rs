@@ -1,4 +1,5 @@
-//! Continuing an interrupted recipe (`diver train recipe --resume`).
+//! Continuing an interrupted recipe or ablation (`diver train recipe --resume`, `diver eval
+//! ablation --resume`).
 //!
 //! A full-size recipe runs for hours (200 000 cached frames, DAgger rounds, 30 min of closed-loop
 //! GRPO, `val` evaluations); a session cut off, a machine rebooted or a process killed for memory
@@ -26,8 +27,8 @@ use super::{Stage, Stages, fresh_out_dir, stage};
 /// The folder of the stage records inside a recipe's output.
 const STAGES: &str = "stages";
 
-/// The recipe's stage runner: runs each stage, records it, and on `--resume` keeps what an
-/// earlier run of the same command lines finished.
+/// The stage runner of a multi-stage run (the recipe, the ablation): runs each stage, records
+/// it, and on `--resume` keeps what an earlier run of the same command lines finished.
 pub(crate) struct Ledger {
     out: PathBuf,
     resume: bool,
@@ -43,14 +44,15 @@ struct State {
 }
 
 impl Ledger {
-    /// A new run into an empty `out`, or (`resume`) the continuation of the recipe run in `out`.
-    pub(crate) fn start(out: &Path, resume: bool) -> Result<Ledger> {
+    /// A new run into an empty `out`, or (`resume`) the continuation of the run in `out`
+    /// (`what` names the command in the errors: `recipe`, `ablation`).
+    pub(crate) fn start(out: &Path, resume: bool, what: &str) -> Result<Ledger> {
         let records = out.join(STAGES);
         if resume {
             if !records.is_dir() {
                 bail!(
-                    "--resume: {} holds no recipe's stage records ({} is missing); start the \
-                     recipe without --resume",
+                    "--resume: {} holds no {what}'s stage records ({} is missing); start the \
+                     {what} without --resume",
                     out.display(),
                     records.display()
                 );
@@ -58,7 +60,7 @@ impl Ledger {
             std::fs::create_dir_all(out.join("logs"))
                 .with_context(|| format!("creating {}", out.join("logs").display()))?;
         } else {
-            fresh_out_dir(out, "recipe")?;
+            fresh_out_dir(out, what)?;
             std::fs::create_dir_all(&records)
                 .with_context(|| format!("creating {}", records.display()))?;
         }
@@ -236,7 +238,7 @@ mod tests {
             log: out.join("logs").join(format!("{name}.log")),
             kept: false,
         };
-        let l = Ledger::start(out, true).unwrap();
+        let l = Ledger::start(out, true, "recipe").unwrap();
         l.save(&st).unwrap();
     }
 
@@ -250,15 +252,15 @@ mod tests {
     fn keeps_matching_records_up_to_the_first_missing_one() {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("r");
-        drop(Ledger::start(&out, false).unwrap());
+        drop(Ledger::start(&out, false, "recipe").unwrap());
         rec(&out, "a", &["x", "1"]);
         rec(&out, "c", &["z"]);
-        let l = Ledger::start(&out, true).unwrap();
+        let l = Ledger::start(&out, true, "recipe").unwrap();
         assert!(l.kept("a", &words(&["x", "1"])).unwrap().unwrap().kept);
         assert!(l.kept("b", &words(&["y"])).unwrap().is_none());
         let err = format!(
             "{:#}",
-            Ledger::start(&out, true)
+            Ledger::start(&out, true, "recipe")
                 .unwrap()
                 .kept("a", &words(&["x", "2"]))
                 .unwrap_err()
@@ -280,12 +282,12 @@ mod tests {
     fn refuses_what_it_cannot_continue() {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("r");
-        let err = format!("{:#}", Ledger::start(&out, true).err().unwrap());
+        let err = format!("{:#}", Ledger::start(&out, true, "recipe").err().unwrap());
         assert!(err.contains("--resume") && err.contains("stages"), "{err}");
-        let l = Ledger::start(&out, false).unwrap();
-        assert!(Ledger::start(&out, false).is_err(), "not empty");
+        let l = Ledger::start(&out, false, "recipe").unwrap();
+        assert!(Ledger::start(&out, false, "recipe").is_err(), "not empty");
         l.write_input(&out.join("learner.json"), "{}").unwrap();
-        let l = Ledger::start(&out, true).unwrap();
+        let l = Ledger::start(&out, true, "recipe").unwrap();
         l.write_input(&out.join("learner.json"), "{}").unwrap();
         let err = format!(
             "{:#}",
