@@ -33,7 +33,8 @@
 //!
 //! Each stage is the same `diver` subcommand a user would run (its command line is in the
 //! recipe's JSON and each weights file's metadata); logs go to `OUT/logs/<stage>.log`.
-//! `--toy` shrinks every stage so the whole chain runs in CI in about a minute.
+//! `--toy` shrinks every stage so the whole chain runs in CI in about a minute; `--resume`
+//! continues an interrupted run, its finished stages kept ([`resume`]).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
