@@ -56,21 +56,7 @@ fn a_killed_recipe_resumes_with_its_finished_stages_kept() {
     let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     let stages = report["stages"].as_array().unwrap();
     let names: Vec<&str> = stages.iter().map(|s| s["name"].as_str().unwrap()).collect();
-    assert_eq!(
-        names,
-        [
-            "cache",
-            "il",
-            "cache-dagger",
-            "il-dagger",
-            "cache-dagger-2",
-            "il-dagger-2",
-            "val-il",
-            "grpo",
-            "val-grpo",
-            "eval-val"
-        ]
-    );
+    assert_eq!(names, common::TOY_RECIPE_STAGES, "{report}");
     // The finished stages are kept (a prefix: the kill may have come after cache-dagger-2 too);
     // from the first stage run again on, nothing is kept.
     let kept: Vec<bool> = stages.iter().map(|s| s["kept"] == true).collect();

@@ -189,22 +189,7 @@ fn recipe_runs_imitation_grpo_and_val_eval_at_toy_size() {
         .iter()
         .map(|s| s["name"].as_str().unwrap())
         .collect();
-    assert_eq!(
-        names,
-        [
-            "cache",
-            "il",
-            "cache-dagger",
-            "il-dagger",
-            "cache-dagger-2",
-            "il-dagger-2",
-            "val-il",
-            "grpo",
-            "val-grpo",
-            "eval-val"
-        ],
-        "{report}"
-    );
+    assert_eq!(names, common::TOY_RECIPE_STAGES, "{report}");
     // Both choices were made on val among real candidates, and what was shipped is what was
     // chosen: the IL round or its DAgger continuation, and one of the GRPO snapshots.
     let choices = report["choices"].as_array().unwrap();

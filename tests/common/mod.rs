@@ -32,6 +32,20 @@ pub fn diver(test: &str) -> Command {
     c
 }
 
+/// The stages of `diver train recipe --toy` (two DAgger rounds), in order.
+pub const TOY_RECIPE_STAGES: [&str; 10] = [
+    "cache",
+    "il",
+    "cache-dagger",
+    "il-dagger",
+    "cache-dagger-2",
+    "il-dagger-2",
+    "val-il",
+    "grpo",
+    "val-grpo",
+    "eval-val",
+];
+
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
