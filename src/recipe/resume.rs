@@ -33,6 +33,11 @@ pub(crate) struct Ledger {
     out: PathBuf,
     resume: bool,
     state: RefCell<State>,
+    /// `OUT/run.lock`, locked (`flock`) while this run lives: a second run in the same folder
+    /// (a `--resume` started while the first still runs) is refused instead of interleaving
+    /// its stages with the first's. The kernel drops the lock when the process dies, so a
+    /// killed run leaves nothing to clean up.
+    _lock: std::fs::File,
 }
 
 #[derive(Default)]
@@ -64,10 +69,25 @@ impl Ledger {
             std::fs::create_dir_all(&records)
                 .with_context(|| format!("creating {}", records.display()))?;
         }
+        let lock_path = out.join("run.lock");
+        let lock = std::fs::File::create(&lock_path)
+            .with_context(|| format!("creating {}", lock_path.display()))?;
+        match lock.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => bail!(
+                "another {what} is running in {} (it holds {}); wait for it or stop it first",
+                out.display(),
+                lock_path.display()
+            ),
+            Err(std::fs::TryLockError::Error(e)) => {
+                return Err(e).with_context(|| format!("locking {}", lock_path.display()));
+            }
+        }
         Ok(Ledger {
             out: out.to_path_buf(),
             resume,
             state: RefCell::new(State::default()),
+            _lock: lock,
         })
     }
 
@@ -255,9 +275,6 @@ mod tests {
         drop(Ledger::start(&out, false, "recipe").unwrap());
         rec(&out, "a", &["x", "1"]);
         rec(&out, "c", &["z"]);
-        let l = Ledger::start(&out, true, "recipe").unwrap();
-        assert!(l.kept("a", &words(&["x", "1"])).unwrap().unwrap().kept);
-        assert!(l.kept("b", &words(&["y"])).unwrap().is_none());
         let err = format!(
             "{:#}",
             Ledger::start(&out, true, "recipe")
@@ -269,6 +286,9 @@ mod tests {
             err.contains("stage a") && err.contains("diver x 1"),
             "{err}"
         );
+        let l = Ledger::start(&out, true, "recipe").unwrap();
+        assert!(l.kept("a", &words(&["x", "1"])).unwrap().unwrap().kept);
+        assert!(l.kept("b", &words(&["y"])).unwrap().is_none());
         // Running b (here it fails: `diver` is this test binary) drops c's record first.
         l.forget_stale().unwrap();
         assert!(out.join(STAGES).join("a.json").exists());
@@ -276,8 +296,8 @@ mod tests {
         assert!(l.kept("c", &words(&["z"])).unwrap().is_none());
     }
 
-    /// A resume needs records; a new run needs an empty folder; a stage's scratch must lie
-    /// inside the recipe's folder; a changed input file is refused.
+    /// A resume needs records; a new run needs an empty folder; one run at a time; a stage's
+    /// scratch must lie inside the recipe's folder; a changed input file is refused.
     #[test]
     fn refuses_what_it_cannot_continue() {
         let dir = tempfile::tempdir().unwrap();
@@ -287,8 +307,12 @@ mod tests {
         let l = Ledger::start(&out, false, "recipe").unwrap();
         assert!(Ledger::start(&out, false, "recipe").is_err(), "not empty");
         l.write_input(&out.join("learner.json"), "{}").unwrap();
+        drop(l);
         let l = Ledger::start(&out, true, "recipe").unwrap();
         l.write_input(&out.join("learner.json"), "{}").unwrap();
+        // While it lives, no second run starts in the folder.
+        let err = format!("{:#}", Ledger::start(&out, true, "recipe").err().unwrap());
+        assert!(err.contains("another recipe is running"), "{err}");
         let err = format!(
             "{:#}",
             l.write_input(&out.join("learner.json"), "{1}").unwrap_err()
