@@ -64,7 +64,7 @@ pub fn on_disk(dir: &Path) -> Result<Vec<PathBuf>> {
         let path = entry
             .with_context(|| format!("reading {}", dir.display()))?
             .path();
-        if path.extension().is_some_and(|e| e == "safetensors") {
+        if path.to_str().is_some_and(|p| p.ends_with(".safetensors")) {
             found.push(path);
         }
     }
