@@ -30,7 +30,7 @@ use serde_json::Value;
 
 use crate::recipe::choice::{self, Scored, ValSizes};
 use crate::recipe::resume::Ledger;
-use crate::recipe::snapshots::{self, Snapshotter};
+use crate::recipe::snapshots;
 use crate::recipe::{self, FileInfo, Stage, Stages};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -330,24 +330,16 @@ fn grpo_row(
         let cmd = recipe::launch_command(&launch, sizes.grpo_cap, &session);
         let learner = session.join("learner");
         let name = format!("{}-run-{r}", spec.slug);
-        let snapshot_dir = run_dir.join("snapshots");
-        let (stage, taken) = match ledger.kept(&name, &cmd)? {
-            // Thinned when it finished; thinning them again keeps them all.
-            Some(st) => (st, snapshots::on_disk(&snapshot_dir)?),
-            None => {
-                ledger.prepare(&[&session, &snapshot_dir])?;
-                // Every checkpoint the learner writes (it keeps only its newest few), copied as
-                // it comes and thinned afterwards: the run's speed is not known beforehand.
-                let snapshotter = Snapshotter::start(
-                    &learner.join("checkpoints"),
-                    &snapshot_dir,
-                    Duration::from_secs(2),
-                )?;
-                let stage = ledger.run(&name, &cmd, &[]);
-                let taken = snapshotter.finish();
-                (stage?, taken)
-            }
-        };
+        // Every checkpoint the learner writes (it keeps only its newest few), copied as it
+        // comes and thinned afterwards: the run's speed is not known beforehand. A kept run's
+        // snapshots were thinned when it finished; thinning them again keeps them all.
+        let (stage, taken) = ledger.run_snapshotted(
+            &name,
+            &cmd,
+            &session,
+            &run_dir.join("snapshots"),
+            Duration::from_secs(2),
+        )?;
         let command = stage.command.clone();
         stages.push(stage);
         let updates = learner_updates(&learner.join("metrics.csv"))?;

@@ -448,26 +448,14 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     )?;
     let grpo_cmd = launch_command(&launch, sizes.grpo, &grpo_dir);
     let snapshot_dir = out.join("grpo-snapshots");
-    let taken = match ledger.kept("grpo", &grpo_cmd)? {
-        Some(st) => {
-            stages.push(st);
-            snapshots::on_disk(&snapshot_dir)?
-        }
-        None => {
-            // A GRPO run cut off is run again whole: its session and snapshots go first, then
-            // the snapshotter starts beside it.
-            ledger.prepare(&[&grpo_dir, &snapshot_dir])?;
-            let snapshotter = snapshots::Snapshotter::start(
-                &grpo_dir.join("learner").join("checkpoints"),
-                &snapshot_dir,
-                sizes.grpo / u32::try_from(args.grpo_snapshots).unwrap_or(u32::MAX),
-            )?;
-            let grpo = ledger.run("grpo", &grpo_cmd, &[]);
-            let taken = snapshotter.finish();
-            stages.push(grpo?);
-            taken
-        }
-    };
+    let (grpo, taken) = ledger.run_snapshotted(
+        "grpo",
+        &grpo_cmd,
+        &grpo_dir,
+        &snapshot_dir,
+        sizes.grpo / u32::try_from(args.grpo_snapshots).unwrap_or(u32::MAX),
+    )?;
+    stages.push(grpo);
     if taken.is_empty() {
         // Names the folder and says why (no update made).
         latest_checkpoint(&grpo_dir.join("learner").join("checkpoints"))?;

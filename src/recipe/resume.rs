@@ -19,9 +19,11 @@
 
 use std::cell::RefCell;
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 
+use super::snapshots::{self, Snapshotter};
 use super::{Stage, Stages, fresh_out_dir, stage};
 
 /// The folder of the stage records inside a recipe's output.
@@ -170,6 +172,33 @@ impl Ledger {
         Ok(())
     }
 
+    /// A closed-loop GRPO stage `name` (`diver launch … --session-dir SESSION`) with the
+    /// learner's weights copied into `snapshot_dir` every `every` while it runs
+    /// ([`Snapshotter`]): the stage and its snapshots, oldest first. A kept stage's snapshots
+    /// are read back from disk; one that runs again (the recipe's and the ablation's GRPO, cut
+    /// off) starts whole, its session and snapshots removed first.
+    pub(crate) fn run_snapshotted(
+        &self,
+        name: &str,
+        args: &[String],
+        session: &Path,
+        snapshot_dir: &Path,
+        every: Duration,
+    ) -> Result<(Stage, Vec<PathBuf>)> {
+        if let Some(st) = self.kept(name, args)? {
+            return Ok((st, snapshots::on_disk(snapshot_dir)?));
+        }
+        self.prepare(&[session, snapshot_dir])?;
+        let snapshotter = Snapshotter::start(
+            &session.join("learner").join("checkpoints"),
+            snapshot_dir,
+            every,
+        )?;
+        let st = self.run(name, args, &[]);
+        let taken = snapshotter.finish();
+        Ok((st?, taken))
+    }
+
     fn record(&self, name: &str) -> PathBuf {
         self.out.join(STAGES).join(format!("{name}.json"))
     }
@@ -289,7 +318,7 @@ mod tests {
         let l = Ledger::start(&out, true, "recipe").unwrap();
         assert!(l.kept("a", &words(&["x", "1"])).unwrap().unwrap().kept);
         assert!(l.kept("b", &words(&["y"])).unwrap().is_none());
-        // Running b (here it fails: `diver` is this test binary) drops c's record first.
+        // Before b would run, c's record (made after b's place in the order) is dropped.
         l.forget_stale().unwrap();
         assert!(out.join(STAGES).join("a.json").exists());
         assert!(!out.join(STAGES).join("c.json").exists());
