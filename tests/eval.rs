@@ -209,6 +209,64 @@ fn planner_args_are_applied_and_recorded() {
     );
 }
 
+/// Without `--map-edges` the scenes carry the road edges the checkpoint trained on (its
+/// `diver.map_edges`), and checkpoints trained on different sets are refused in one run.
+#[test]
+fn road_edges_default_to_the_checkpoints() {
+    let scratch = common::tmpdir("eval_edges");
+    // The shipped weights relabelled as trained on the drivable boundary (every other key kept).
+    let bytes = std::fs::read(shipped()).unwrap();
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let mut meta = header.metadata().clone().unwrap();
+    meta.insert("diver.map_edges".into(), "drivable".into());
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let drivable = scratch.path().join("drivable.safetensors");
+    std::fs::write(
+        &drivable,
+        safetensors::serialize(st.tensors(), Some(meta)).unwrap(),
+    )
+    .unwrap();
+    let md = scratch.path().join("edges.md");
+    let out = common::diver("eval_edges")
+        .env("DIVER_DATA", common::data_dir())
+        .args(["eval", "--split", "test", "--scenario", "car_following"])
+        .args([
+            "--episodes",
+            "1",
+            "--open-loop",
+            "0",
+            "--episode-timeout",
+            "4",
+        ])
+        .arg("--checkpoint")
+        .arg(&drivable)
+        .arg("--md")
+        .arg(&md)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(!stdout.contains("trained on road edges"), "{stdout}");
+    let md = std::fs::read_to_string(&md).unwrap();
+    assert!(
+        md.contains("Road edges of the scenes: `--map-edges drivable`"),
+        "{md}"
+    );
+    let (_, err) = eval_fails(
+        "eval_edges",
+        &["--checkpoint", drivable.to_str().unwrap()],
+        &shipped(),
+    );
+    assert!(
+        err.contains("different road edges") && err.contains("--map-edges"),
+        "{err}"
+    );
+}
+
 #[test]
 fn eval_json_is_byte_identical_for_one_and_two_workers() {
     let scratch = common::tmpdir("eval_det");

@@ -88,9 +88,12 @@ pub struct EvalArgs {
     /// keeps plans clear of (`lane-bounds`: every bound without a same-direction neighbour, a
     /// junction's connector bounds included, what the shipped checkpoints were trained on;
     /// `drivable`: the drivable area's boundary). Episode outcomes are judged on the drivable
-    /// area either way.
-    #[arg(long, value_enum, default_value_t = EdgeSet::default())]
-    pub map_edges: EdgeSet,
+    /// area either way. Without it, the set the checkpoints trained on (their `diver.map_edges`
+    /// metadata; refused when they differ, since every row of a run sees the same scenes), or
+    /// `lane-bounds` for the expert alone: weights read tokens of the set they learned unless
+    /// a user asks for another.
+    #[arg(long, value_enum)]
+    pub map_edges: Option<EdgeSet>,
     /// Worker threads over episodes (changes only the wall time).
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
@@ -262,16 +265,6 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
                     let ck = Checkpoint::open(path)?;
                     println!("{}", ck.provenance_line());
                     ck.check_split(&splits, &args.split)?;
-                    let trained = ck.map_edges();
-                    if trained != args.map_edges.name() {
-                        // A measurement a user may want (weights on another edge set), never a
-                        // silent one: the row's edge tokens mean something else to the model.
-                        println!(
-                            "note: {} trained on road edges {trained}, evaluated with --map-edges {}",
-                            path.display(),
-                            args.map_edges.name()
-                        );
-                    }
                     let planner = planner_with(path, &args.planner_args)?;
                     rows_to_run.push(RowDriver::Planner(Box::new(planner), ck));
                 }
@@ -280,6 +273,25 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
     }
     if rows_to_run.is_empty() {
         bail!("nothing to evaluate: give --driver planner (with --checkpoint) or --driver expert");
+    }
+    let trained: Vec<(&Path, &str)> = rows_to_run
+        .iter()
+        .filter_map(|r| match r {
+            RowDriver::Planner(_, ck) => Some((ck.path.as_path(), ck.map_edges())),
+            RowDriver::Expert => None,
+        })
+        .collect();
+    let map_edges = road_edges(args.map_edges, &trained)?;
+    for (path, set) in &trained {
+        if *set != map_edges.name() {
+            // A measurement a user may want (weights on another edge set), never a silent one:
+            // the row's edge tokens mean something else to the model.
+            println!(
+                "note: {} trained on road edges {set}, evaluated with --map-edges {}",
+                path.display(),
+                map_edges.name()
+            );
+        }
     }
     let world = WorldConfig {
         timeout_s: args.episode_timeout,
@@ -332,7 +344,7 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
         // The planner reads no `agent_future`; building it would only cost eval time.
         scene: SceneConfig {
             agent_future: false,
-            edges: args.map_edges,
+            edges: map_edges,
             ..SceneConfig::default()
         },
         expert: Default::default(),
@@ -419,7 +431,7 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
                 "scenarios".to_string()
             },
             coast_frames: args.coast_frames,
-            road_edges: args.map_edges,
+            road_edges: map_edges,
             episodes: summaries.len(),
             closed_loop: report::closed_loop(&summaries),
             open_loop: report::open_loop(&open),
@@ -482,6 +494,34 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
 }
 
 /// The training splits the checkpoints under evaluation name (for `--scenarios` overlap checks).
+/// The road-edge set of a run's scenes: `--map-edges` where given, else the one set every
+/// checkpoint (path, `diver.map_edges`) trained on, else the default (the expert alone reads no
+/// edge tokens that could disagree).
+fn road_edges(flag: Option<EdgeSet>, trained: &[(&Path, &str)]) -> anyhow::Result<EdgeSet> {
+    if let Some(set) = flag {
+        return Ok(set);
+    }
+    let Some((_, first)) = trained.first() else {
+        return Ok(EdgeSet::default());
+    };
+    if let Some((path, other)) = trained.iter().find(|(_, s)| s != first) {
+        bail!(
+            "the checkpoints trained on different road edges ({} on {first}, {} on {other}) and \
+             every row of one run sees the same scenes: give --map-edges, or evaluate them in \
+             separate runs (`diver eval compare --pair` pairs rows across runs)",
+            trained[0].0.display(),
+            path.display()
+        );
+    }
+    EdgeSet::from_name(first).with_context(|| {
+        format!(
+            "{}: diver.map_edges = {first:?} is not a road-edge set this build knows ({})",
+            trained[0].0.display(),
+            diver_bus::schema::scene::EDGE_SETS.join(", ")
+        )
+    })
+}
+
 fn rows_to_run_splits(rows: &[RowDriver]) -> Vec<String> {
     rows.iter()
         .filter_map(|r| match r {
@@ -489,4 +529,30 @@ fn rows_to_run_splits(rows: &[RowDriver]) -> Vec<String> {
             RowDriver::Expert => None,
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The flag wins; without it the checkpoints' one set, the default for the expert alone,
+    /// and a refusal naming both files when they trained on different sets.
+    #[test]
+    fn road_edges_follow_the_checkpoints() {
+        let (a, b) = (Path::new("a.safetensors"), Path::new("b.safetensors"));
+        let drivable = [(a, "drivable"), (b, "drivable")];
+        assert_eq!(road_edges(None, &drivable).unwrap(), EdgeSet::Drivable);
+        assert_eq!(road_edges(None, &[]).unwrap(), EdgeSet::default());
+        let flag = Some(EdgeSet::LaneBounds);
+        assert_eq!(road_edges(flag, &drivable).unwrap(), EdgeSet::LaneBounds);
+        let mixed = [(a, "lane-bounds"), (b, "drivable")];
+        let e = road_edges(None, &mixed).unwrap_err().to_string();
+        assert!(
+            e.contains("a.safetensors on lane-bounds") && e.contains("b.safetensors on drivable"),
+            "{e}"
+        );
+        assert_eq!(road_edges(flag, &mixed).unwrap(), EdgeSet::LaneBounds);
+        let e = road_edges(None, &[(a, "kerbs")]).unwrap_err().to_string();
+        assert!(e.contains("\"kerbs\""), "{e}");
+    }
 }

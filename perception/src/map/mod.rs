@@ -64,6 +64,14 @@ impl EdgeSet {
         }
     }
 
+    /// The set of a name (`diver.map_edges` metadata, a cache manifest), `None` for a name this
+    /// build does not know.
+    pub fn from_name(name: &str) -> Option<EdgeSet> {
+        [EdgeSet::LaneBounds, EdgeSet::Drivable]
+            .into_iter()
+            .find(|s| s.name() == name)
+    }
+
     /// The set's name (`diver_bus::schema::scene::EDGE_SETS`, what `--map-edges` takes).
     pub fn name(self) -> &'static str {
         diver_bus::schema::scene::EDGE_SETS[self.code() as usize]
