@@ -27,7 +27,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 /// DIVER: reinforced diffusion planning as a pipeline of cooperating processes.
 #[derive(Parser)]
-#[command(name = "diver", version, about, long_about = None)]
+#[command(name = "diver", version = concat!(env!("CARGO_PKG_VERSION"), " (", env!("DIVER_GIT_HEAD"), ")"), about, long_about = None)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

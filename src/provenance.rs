@@ -23,6 +23,10 @@ use sha2::{Digest, Sha256};
 /// split, and `diver eval` refuses it.
 pub const ALL: &str = "all";
 
+/// The git commit this binary was built from (`build.rs`; `unknown` outside a git checkout):
+/// written into weights (`diver.build`), evaluation rows and recipe stage records.
+pub const BUILD: &str = env!("DIVER_GIT_HEAD");
+
 #[derive(Parser)]
 struct PerceptionCli {
     #[command(flatten)]
@@ -84,6 +88,7 @@ pub fn for_worlds(
         data_sha256: hex(&lines),
         command: command_line(),
         map_edges: None,
+        build: Some(BUILD.to_string()),
     })
 }
 
@@ -132,6 +137,7 @@ pub fn for_rewarder() -> Provenance {
             data_sha256: UNKNOWN.to_string(),
             command: command_line(),
             map_edges: None,
+            build: Some(BUILD.to_string()),
         }
     })
 }
@@ -198,5 +204,6 @@ pub fn for_sessions(paths: &[PathBuf]) -> anyhow::Result<Provenance> {
         data_sha256: hex(&lines),
         command: command_line(),
         map_edges,
+        build: Some(BUILD.to_string()),
     })
 }

@@ -142,6 +142,7 @@ fn cache_round_trip_and_bounded_streaming() {
     );
     assert!(meta["diver.command"].contains("--cache"), "{meta:?}");
     assert_eq!(meta["diver.map_edges"], "lane-bounds", "{meta:?}");
+    assert_eq!(meta["diver.build"], common::diver_build(), "{meta:?}");
 
     // A cache of the drivable area's boundary says so, and cannot train one checkpoint with a
     // cache of the lane bounds: the weights would learn two meanings of one token.

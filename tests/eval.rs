@@ -201,6 +201,20 @@ fn planner_args_are_applied_and_recorded() {
     );
     let v = json(&p);
     assert_eq!(v["planner_args"], "--brake-fallback off", "{v}");
+    // The row says which build measured it: the commit this checkout's HEAD names (the test
+    // binary and `diver` are built from it), `unknown` outside a git checkout.
+    let build = common::diver_build();
+    assert_eq!(v["diver_build"], build.as_str(), "{v}");
+    let head = std::process::Command::new("git")
+        .args(["rev-parse", "--short=12", "HEAD"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output();
+    match head {
+        Ok(h) if h.status.success() => {
+            assert_eq!(String::from_utf8_lossy(&h.stdout).trim(), build)
+        }
+        _ => assert_eq!(build, "unknown"),
+    }
     assert_eq!(v["coast_frames"], 2, "{v}");
     let md = std::fs::read_to_string(scratch.path().join("off.md")).unwrap();
     assert!(

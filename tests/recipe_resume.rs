@@ -40,6 +40,10 @@ fn a_killed_recipe_resumes_with_its_finished_stages_kept() {
         assert!(records.join(format!("{name}.json")).exists(), "{name}");
     }
     assert!(!records.join("il-dagger-2.json").exists());
+    // Each record names the build that ran the stage.
+    let cache: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(records.join("cache.json")).unwrap()).unwrap();
+    assert_eq!(cache["build"], common::diver_build().as_str(), "{cache}");
 
     // Other flags: refused by the first stage whose command line differs, nothing run.
     let refused = common::failure(&mut recipe(&["--resume", "--perturb", "0.25"]));

@@ -18,6 +18,9 @@ pub const COMMAND_KEY: &str = "diver.command";
 /// `--map-edges`: `lane-bounds` or `drivable`); absent where it cannot be known, and in every
 /// file written before the option existed (which trained on `lane-bounds`).
 pub const MAP_EDGES_KEY: &str = "diver.map_edges";
+/// Metadata key: the git commit of the `diver` build that wrote the file (absent in files from
+/// before it was recorded, and where the writer is not the `diver` binary).
+pub const BUILD_KEY: &str = "diver.build";
 
 /// The split name written when the training data's split cannot be known.
 pub const UNKNOWN: &str = "unknown";
@@ -30,6 +33,8 @@ pub struct Provenance {
     pub command: String,
     /// The road-edge set of the training scenes, when known ([`MAP_EDGES_KEY`]).
     pub map_edges: Option<String>,
+    /// The writing build's git commit ([`BUILD_KEY`]), when known.
+    pub build: Option<String>,
 }
 
 impl Provenance {
@@ -43,6 +48,9 @@ impl Provenance {
         ]);
         if let Some(e) = &self.map_edges {
             m.insert(MAP_EDGES_KEY.to_string(), e.clone());
+        }
+        if let Some(b) = &self.build {
+            m.insert(BUILD_KEY.to_string(), b.clone());
         }
         m
     }

@@ -385,6 +385,7 @@ pub fn train_il(
         data_sha256: manifest_sha256.clone(),
         command: diver_rewarder::provenance::command_line(),
         map_edges: edges.map(|e| e.name().to_string()),
+        build: Some(crate::provenance::BUILD.to_string()),
     });
     let reader = shard::CacheShards { expected };
     let cache = diver_rewarder::stream::SceneCache {

@@ -432,6 +432,7 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
             },
             coast_frames: args.coast_frames,
             road_edges: map_edges,
+            diver_build: crate::provenance::BUILD.to_string(),
             episodes: summaries.len(),
             closed_loop: report::closed_loop(&summaries),
             open_loop: report::open_loop(&open),

@@ -137,6 +137,10 @@ pub struct Row {
     pub coast_frames: usize,
     /// `--map-edges` of the run: which road edges the scenes carried (every row shares it).
     pub road_edges: EdgeSet,
+    /// The git commit of the `diver` build that measured the row
+    /// ([`crate::provenance::BUILD`]): the same weights score differently across builds
+    /// (planner, world and scoring changes), so a number says which build it is from.
+    pub diver_build: String,
     pub episodes: usize,
     pub closed_loop: ClosedLoopReport,
     pub open_loop: OpenLoopReport,
@@ -872,6 +876,7 @@ mod tests {
             split: "val".into(),
             coast_frames: 0,
             road_edges: EdgeSet::default(),
+            diver_build: "0123456789ab".into(),
             episodes: eps.len(),
             closed_loop: closed_loop(&eps.iter().collect::<Vec<_>>()),
             open_loop: OpenLoopReport::default(),

@@ -191,6 +191,7 @@ mod tests {
             split: "val".into(),
             coast_frames: 0,
             road_edges: diver_perception::map::EdgeSet::default(),
+            diver_build: "0123456789ab".into(),
             episodes: 350,
             closed_loop: ClosedLoopReport {
                 overall: ClosedLoop {

@@ -167,6 +167,11 @@ pub(crate) struct Stage {
     pub(crate) command: Vec<String>,
     pub(crate) seconds: f64,
     pub(crate) log: PathBuf,
+    /// The git commit of the `diver` build that ran it ([`crate::provenance::BUILD`]; empty in
+    /// records from before builds were recorded). A kept stage of another build is said, not
+    /// refused: the command line, not the build, decides what a stage makes.
+    #[serde(default)]
+    pub(crate) build: String,
     /// Finished by an earlier run of the same command line and kept (`--resume`): `seconds` is
     /// that run's.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
@@ -600,6 +605,7 @@ pub(crate) fn stage(out: &Path, name: &str, args: &[String]) -> Result<Stage> {
         command: resume::command_line(args),
         seconds: t.elapsed().as_secs_f64(),
         log,
+        build: crate::provenance::BUILD.to_string(),
         kept: false,
     })
 }

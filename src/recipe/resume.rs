@@ -142,6 +142,18 @@ impl Ledger {
             seconds = st.seconds,
             "recipe stage kept (finished by an earlier run)"
         );
+        if st.build != crate::provenance::BUILD {
+            tracing::warn!(
+                stage = name,
+                "kept stage was run by diver build {}, this is {}: its outputs are that build's",
+                if st.build.is_empty() {
+                    "(not recorded)"
+                } else {
+                    &st.build
+                },
+                crate::provenance::BUILD
+            );
+        }
         st.kept = true;
         self.state.borrow_mut().kept.push(name.to_string());
         Ok(Some(st))
@@ -285,6 +297,7 @@ mod tests {
             command: command_line(&args.iter().map(|a| a.to_string()).collect::<Vec<_>>()),
             seconds: 1.0,
             log: out.join("logs").join(format!("{name}.log")),
+            build: "0123456789ab".into(),
             kept: false,
         };
         let l = Ledger::start(out, true, "recipe").unwrap();

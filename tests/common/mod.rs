@@ -236,3 +236,14 @@ pub fn stdout_of_success(cmd: &mut Command) -> String {
     );
     stdout
 }
+
+/// The build stamp of the `diver` under test (`diver --version`: `diver 0.1.0 (COMMIT)`).
+pub fn diver_build() -> String {
+    let v = stdout_of_success(Command::new(env!("CARGO_BIN_EXE_diver")).arg("--version"));
+    let stamp = v
+        .trim()
+        .rsplit_once(" (")
+        .and_then(|(_, s)| s.strip_suffix(')'))
+        .unwrap_or_else(|| panic!("no build stamp in {v:?}"));
+    stamp.to_string()
+}
