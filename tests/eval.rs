@@ -165,14 +165,10 @@ fn missing_or_malformed_checkpoint_is_a_clear_error() {
     assert!(err.contains("--planner-args"), "{err}");
 }
 
-/// `--planner-args` evaluates the same weights under other planner flags and says so in the row,
-/// as does `--coast-frames` (JSON and Markdown).
-#[test]
-fn planner_args_are_applied_and_recorded() {
-    let scratch = common::tmpdir("eval_pargs");
-    let p = scratch.path().join("off.json");
-    let out = common::diver("eval_pargs")
-        .env("DIVER_DATA", common::data_dir())
+/// `diver eval` of one 4-second `test` car-following episode, no open-loop samples.
+fn one_short_episode(test: &str) -> std::process::Command {
+    let mut c = common::diver(test);
+    c.env("DIVER_DATA", common::data_dir())
         .args(["eval", "--split", "test", "--scenario", "car_following"])
         .args([
             "--episodes",
@@ -181,7 +177,17 @@ fn planner_args_are_applied_and_recorded() {
             "0",
             "--episode-timeout",
             "4",
-        ])
+        ]);
+    c
+}
+
+/// `--planner-args` evaluates the same weights under other planner flags and says so in the row,
+/// as does `--coast-frames` (JSON and Markdown).
+#[test]
+fn planner_args_are_applied_and_recorded() {
+    let scratch = common::tmpdir("eval_pargs");
+    let p = scratch.path().join("off.json");
+    let out = one_short_episode("eval_pargs")
         .args([
             "--planner-args",
             "--brake-fallback off",
@@ -241,17 +247,7 @@ fn road_edges_default_to_the_checkpoints() {
     )
     .unwrap();
     let md = scratch.path().join("edges.md");
-    let out = common::diver("eval_edges")
-        .env("DIVER_DATA", common::data_dir())
-        .args(["eval", "--split", "test", "--scenario", "car_following"])
-        .args([
-            "--episodes",
-            "1",
-            "--open-loop",
-            "0",
-            "--episode-timeout",
-            "4",
-        ])
+    let out = one_short_episode("eval_edges")
         .arg("--checkpoint")
         .arg(&drivable)
         .arg("--md")
