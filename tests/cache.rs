@@ -193,6 +193,11 @@ fn cache_round_trip_and_bounded_streaming() {
     // is the share of waypoints meeting both conditions (between the union bound and either).
     let of = |k: &str| all[k].as_f64().unwrap();
     assert!(of("expert_in_lane") > 0.9, "{all}");
+    // The expert's plans start where they end up going: the first waypoint short of the last.
+    assert!(
+        0.0 < of("expert_first_m") && of("expert_first_m") < of("expert_reach_m"),
+        "{all}"
+    );
     let (lane, clear, both) = (
         of("expert_in_lane"),
         of("expert_clear_of_edges"),

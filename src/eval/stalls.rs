@@ -58,10 +58,13 @@ pub struct StallRow {
     pub executed_goes: f64,
     /// Share of frames where the executed plan ends within 1 m (stays).
     pub executed_stays: f64,
-    /// Mean reach (m) of the executed plan's last and first waypoints, and of the expert's.
+    /// Mean reach (m) of the executed plan's last and first waypoints, and of the expert's: the
+    /// first waypoints say whether a going plan starts now or later (from a standstill, 0.5 s
+    /// at 2 m/s² is 0.25 m), which is what moves the ego when only the plan's start is driven.
     pub executed_reach_m: f64,
     pub executed_first_m: f64,
     pub expert_reach_m: f64,
+    pub expert_first_m: f64,
     /// Mean rank (0 = first) by score of the mode that reaches farthest.
     pub farthest_mode_rank: f64,
     /// Selection's lane compliance (share of waypoints near a lane and clear of the road edges)
@@ -176,6 +179,7 @@ fn row(
     let go_m = a.go_m;
     let (mut any, mut exec, mut stays) = (0usize, 0usize, 0usize);
     let (mut reach, mut first, mut expert, mut rank) = (0.0, 0.0, 0.0, 0.0);
+    let mut expert_first = 0.0;
     let (mut exec_c, mut going_c, mut going_free) = (0.0, 0.0, 0usize);
     for (i, chunk) in scenes.chunks(16).enumerate() {
         let seeds: Vec<u64> = (0..chunk.len())
@@ -201,6 +205,7 @@ fn row(
             reach += f64::from(r);
             first += f64::from(p.trajectory[0]);
             expert += f64::from(s.gt.data[s.gt.data.len() - 2]);
+            expert_first += f64::from(s.gt.data[0]);
             rank += p.scores.iter().filter(|&&x| x > p.scores[farthest]).count() as f64;
             let going: Vec<&diver_planner::ModeScore> = (0..m)
                 .filter(|&j| mode_reach(j) > go_m)
@@ -229,6 +234,7 @@ fn row(
         executed_reach_m: reach / n,
         executed_first_m: first / n,
         expert_reach_m: expert / n,
+        expert_first_m: expert_first / n,
         farthest_mode_rank: rank / n,
         executed_compliance: exec_c / n,
         best_going_compliance: going_c / (any.max(1) as f64),
@@ -273,12 +279,12 @@ pub fn run(a: StallsArgs) -> anyhow::Result<()> {
         scenes.len()
     );
     println!(
-        "| checkpoint | frames | any mode goes | executed goes | executed stays | executed reach / first (m) | expert reach (m) | farthest mode's rank | compliance executed / best going / expert | expert in lane / clear of edges | a going mode collision-free | expert collides |"
+        "| checkpoint | frames | any mode goes | executed goes | executed stays | executed reach / first (m) | expert reach / first (m) | farthest mode's rank | compliance executed / best going / expert | expert in lane / clear of edges | a going mode collision-free | expert collides |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     for r in &rows {
         println!(
-            "| {} | {} | {:.3} | {:.3} | {:.3} | {:.2} / {:.2} | {:.2} | {:.2} | {:.3} / {:.3} / {:.3} | {:.3} / {:.3} | {:.3} | {:.3} |",
+            "| {} | {} | {:.3} | {:.3} | {:.3} | {:.2} / {:.2} | {:.2} / {:.2} | {:.2} | {:.3} / {:.3} / {:.3} | {:.3} / {:.3} | {:.3} | {:.3} |",
             r.checkpoint,
             r.frames,
             r.any_mode_goes,
@@ -287,6 +293,7 @@ pub fn run(a: StallsArgs) -> anyhow::Result<()> {
             r.executed_reach_m,
             r.executed_first_m,
             r.expert_reach_m,
+            r.expert_first_m,
             r.farthest_mode_rank,
             r.executed_compliance,
             r.best_going_compliance,
