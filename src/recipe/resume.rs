@@ -113,6 +113,11 @@ impl Ledger {
     /// The record of stage `name` if this run keeps it: `--resume`, no stage run yet in this
     /// invocation, and a record of exactly the command line `diver ARGS`.
     pub(crate) fn kept(&self, name: &str, args: &[String]) -> Result<Option<Stage>> {
+        self.kept_with(name, args, &[])
+    }
+
+    /// [`Ledger::kept`], also requiring the outputs `also` that the command line does not name.
+    fn kept_with(&self, name: &str, args: &[String], also: &[&Path]) -> Result<Option<Stage>> {
         if !self.resume || self.state.borrow().ran {
             return Ok(None);
         }
@@ -153,6 +158,18 @@ impl Ledger {
                 },
                 crate::provenance::BUILD
             );
+        }
+        // A record outlives what it describes when someone frees disk space: a stage whose
+        // outputs are gone runs again (and so does every later one), instead of a later stage
+        // failing on a missing cache or weights file.
+        let also = also.iter().map(|p| p.to_path_buf());
+        if let Some(gone) = outputs(args).into_iter().chain(also).find(|p| !p.exists()) {
+            tracing::warn!(
+                stage = name,
+                "recorded as finished, but its output {} is gone: running it again",
+                gone.display()
+            );
+            return Ok(None);
         }
         st.kept = true;
         self.state.borrow_mut().kept.push(name.to_string());
@@ -197,8 +214,17 @@ impl Ledger {
         snapshot_dir: &Path,
         every: Duration,
     ) -> Result<(Stage, Vec<PathBuf>)> {
-        if let Some(st) = self.kept(name, args)? {
-            return Ok((st, snapshots::on_disk(snapshot_dir)?));
+        if let Some(st) = self.kept_with(name, args, &[snapshot_dir])? {
+            let taken = snapshots::on_disk(snapshot_dir)?;
+            if taken.is_empty() {
+                bail!(
+                    "--resume: stage {name} is recorded as finished but {} holds no snapshot; \
+                     delete {} to run it again",
+                    snapshot_dir.display(),
+                    self.record(name).display()
+                );
+            }
+            return Ok((st, taken));
         }
         self.prepare(&[session, snapshot_dir])?;
         let snapshotter = Snapshotter::start(
@@ -285,6 +311,17 @@ pub(crate) fn command_line(args: &[String]) -> Vec<String> {
         .collect()
 }
 
+/// The paths a stage's command line writes: the values of its output flags (`--out` of the
+/// caches and trainers, `--json` / `--md` / `--export` of the evaluations, `--session-dir` of
+/// a GRPO launch).
+fn outputs(args: &[String]) -> Vec<PathBuf> {
+    const OUTPUT_FLAGS: [&str; 5] = ["--out", "--json", "--md", "--export", "--session-dir"];
+    args.windows(2)
+        .filter(|w| OUTPUT_FLAGS.contains(&w[0].as_str()))
+        .map(|w| PathBuf::from(&w[1]))
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
@@ -336,6 +373,37 @@ mod tests {
         assert!(out.join(STAGES).join("a.json").exists());
         assert!(!out.join(STAGES).join("c.json").exists());
         assert!(l.kept("c", &words(&["z"])).unwrap().is_none());
+    }
+
+    /// A record whose outputs are gone is not kept: that stage runs again, and every later one.
+    #[test]
+    fn a_record_without_its_outputs_is_run_again() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("r");
+        drop(Ledger::start(&out, false, "recipe").unwrap());
+        let cache = out.join("cache");
+        std::fs::create_dir_all(&cache).unwrap();
+        let json = out.join("val.json");
+        let a = ["train", "cache", "--out", cache.to_str().unwrap()];
+        let b = ["eval", "--json", json.to_str().unwrap()];
+        rec(&out, "a", &a);
+        rec(&out, "b", &b);
+        let l = Ledger::start(&out, true, "recipe").unwrap();
+        assert!(
+            l.kept("a", &words(&a)).unwrap().is_some(),
+            "its cache is there"
+        );
+        assert!(
+            l.kept("b", &words(&b)).unwrap().is_none(),
+            "val.json is gone"
+        );
+        drop(l);
+        // GRPO's snapshots are not on its command line: the stage names them itself.
+        let l = Ledger::start(&out, true, "recipe").unwrap();
+        let snaps = out.join("snaps");
+        assert!(l.kept_with("a", &words(&a), &[&snaps]).unwrap().is_none());
+        assert_eq!(outputs(&words(&a)), [cache]);
+        assert!(outputs(&words(&["train", "il", "--steps", "3"])).is_empty());
     }
 
     /// A resume needs records; a new run needs an empty folder; one run at a time; a stage's
