@@ -330,7 +330,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
     let grpo_extra = grpo_learner_args(&args.grpo_learner_args)?;
     let learner_json = learner_config(args.ref_dropout, &args.learner_json)?;
     if let Some(w) = &args.from_il {
-        check_from_il(w)?;
+        check_from_il(w, args.map_edges)?;
     }
     let out = &args.out;
     let ledger = resume::Ledger::start(out, args.resume, "recipe")?;
@@ -757,14 +757,26 @@ fn unknown_key(given: &serde_json::Value, known: &serde_json::Value, at: &str) -
 }
 
 /// `--from-il` weights must carry anchors and have been trained on `train` only: every later
-/// choice is made on `val`, and weights that saw it would make that choice meaningless.
-fn check_from_il(w: &Path) -> Result<()> {
+/// choice is made on `val`, and weights that saw it would make that choice meaningless. They
+/// must also have learned the road edges this run's caches carry (`edges`): their DAgger rounds
+/// would otherwise teach one token two meanings, and `val-il` could not evaluate them beside
+/// the new rounds in one run.
+fn check_from_il(w: &Path, edges: EdgeSet) -> Result<()> {
     let bytes = std::fs::read(w).with_context(|| format!("--from-il {}", w.display()))?;
     let meta = weights_metadata(&bytes, w).context("--from-il")?;
     anyhow::ensure!(
         meta.contains_key("diver.anchors"),
         "--from-il {} lacks `diver.anchors` in its metadata",
         w.display()
+    );
+    let trained = meta
+        .get(diver_rewarder::provenance::MAP_EDGES_KEY)
+        .map_or(EdgeSet::default().name(), String::as_str);
+    anyhow::ensure!(
+        trained == edges.name(),
+        "--from-il {} trained on road edges {trained}, this recipe's --map-edges is {}",
+        w.display(),
+        edges.name()
     );
     match meta.get("diver.split").map(String::as_str) {
         Some("train") => Ok(()),
@@ -945,11 +957,26 @@ mod tests {
         }
     }
 
-    /// Only `train`-split weights with anchors can be continued from.
+    /// Only `train`-split weights with anchors, trained on this run's road edges, can be
+    /// continued from.
     #[test]
     fn from_il_needs_train_split_weights_with_anchors() {
+        let lb = EdgeSet::LaneBounds;
         let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/models/padg-il.safetensors");
-        check_from_il(Path::new(shipped)).unwrap();
+        check_from_il(Path::new(shipped), lb).unwrap();
+        let err = format!(
+            "{:#}",
+            check_from_il(Path::new(shipped), EdgeSet::Drivable).unwrap_err()
+        );
+        assert!(
+            err.contains("trained on road edges lane-bounds") && err.contains("drivable"),
+            "{err}"
+        );
+        let drivable = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/models/candidates/padg-il-drivable-s0.safetensors"
+        );
+        check_from_il(Path::new(drivable), EdgeSet::Drivable).unwrap();
         let dir = tempfile::tempdir().unwrap();
         let write = |name: &str, meta: &[(&str, &str)]| {
             let meta: std::collections::HashMap<String, String> = meta
@@ -966,12 +993,15 @@ mod tests {
             "val.safetensors",
             &[("diver.split", "val"), ("diver.anchors", "[]")],
         );
-        let err = format!("{:#}", check_from_il(&val).unwrap_err());
+        let err = format!("{:#}", check_from_il(&val, lb).unwrap_err());
         assert!(err.contains("\"val\"") && err.contains("train"), "{err}");
         let bare = write("bare.safetensors", &[("diver.split", "train")]);
-        let err = format!("{:#}", check_from_il(&bare).unwrap_err());
+        let err = format!("{:#}", check_from_il(&bare, lb).unwrap_err());
         assert!(err.contains("diver.anchors"), "{err}");
-        let err = format!("{:#}", check_from_il(&dir.path().join("none")).unwrap_err());
+        let err = format!(
+            "{:#}",
+            check_from_il(&dir.path().join("none"), lb).unwrap_err()
+        );
         assert!(err.contains("--from-il"), "{err}");
     }
 }
