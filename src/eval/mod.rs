@@ -494,7 +494,6 @@ pub fn run(mut args: EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The training splits the checkpoints under evaluation name (for `--scenarios` overlap checks).
 /// The road-edge set of a run's scenes: `--map-edges` where given, else the one set every
 /// checkpoint (path, `diver.map_edges`) trained on, else the default (the expert alone reads no
 /// edge tokens that could disagree).
@@ -523,6 +522,7 @@ fn road_edges(flag: Option<EdgeSet>, trained: &[(&Path, &str)]) -> anyhow::Resul
     })
 }
 
+/// The training splits the checkpoints under evaluation name (for `--scenarios` overlap checks).
 fn rows_to_run_splits(rows: &[RowDriver]) -> Vec<String> {
     rows.iter()
         .filter_map(|r| match r {

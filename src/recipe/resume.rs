@@ -142,23 +142,6 @@ impl Ledger {
                 want.join(" ")
             );
         }
-        tracing::info!(
-            stage = name,
-            seconds = st.seconds,
-            "recipe stage kept (finished by an earlier run)"
-        );
-        if st.build != crate::provenance::BUILD {
-            tracing::warn!(
-                stage = name,
-                "kept stage was run by diver build {}, this is {}: its outputs are that build's",
-                if st.build.is_empty() {
-                    "(not recorded)"
-                } else {
-                    &st.build
-                },
-                crate::provenance::BUILD
-            );
-        }
         // A record outlives what it describes when someone frees disk space: a stage whose
         // outputs are gone runs again (and so does every later one), instead of a later stage
         // failing on a missing cache or weights file.
@@ -171,6 +154,23 @@ impl Ledger {
             );
             return Ok(None);
         }
+        if st.build != crate::provenance::BUILD {
+            tracing::warn!(
+                stage = name,
+                "kept stage was run by diver build {}, this is {}: its outputs are that build's",
+                if st.build.is_empty() {
+                    "(not recorded)"
+                } else {
+                    &st.build
+                },
+                crate::provenance::BUILD
+            );
+        }
+        tracing::info!(
+            stage = name,
+            seconds = st.seconds,
+            "recipe stage kept (finished by an earlier run)"
+        );
         st.kept = true;
         self.state.borrow_mut().kept.push(name.to_string());
         Ok(Some(st))
