@@ -229,6 +229,44 @@ fn dry_run_prints_the_graph() {
     );
 }
 
+/// A planner (or learner) loading weights trained on another road-edge set than perception
+/// publishes is said before anything starts; the matching flag silences it.
+#[test]
+fn weights_on_other_road_edges_are_said_at_launch() {
+    let scratch = tmpdir("edges");
+    let ck = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/models/candidates/padg-il-drivable-r8.safetensors"
+    );
+    let dry = |perception_args: &str| {
+        let path = write(
+            scratch.path(),
+            "l.toml",
+            &format!(
+                "[[node]]\nname = 'planner'\ncmd = 'planner'\nargs = ['--checkpoint', '{ck}']\n\
+                 [[node]]\nname = 'perception'\ncmd = 'perception'\nargs = [{perception_args}]\n\
+                 depends_on = ['planner']\n"
+            ),
+        );
+        let out = diver("edges")
+            .args(["launch"])
+            .arg(&path)
+            .arg("--dry-run")
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{out:?}");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let err = dry("'--worlds', '1'");
+    assert!(
+        err.contains("node planner")
+            && err.contains("trained on road edges drivable")
+            && err.contains("publishes lane-bounds"),
+        "{err}"
+    );
+    assert!(!dry("'--map-edges', 'drivable'").contains("trained on road edges"));
+}
+
 #[test]
 fn required_dependency_failing_at_startup_fails_the_launch() {
     let scratch = tmpdir("startfail");

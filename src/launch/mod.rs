@@ -3,6 +3,7 @@
 pub mod config;
 #[cfg(test)]
 mod config_fuzz;
+mod edges;
 pub mod supervisor;
 
 use std::path::PathBuf;
@@ -91,6 +92,9 @@ pub fn run(args: LaunchArgs) -> Result<ExitCode> {
             return Ok(ExitCode::from(2));
         }
     };
+    for m in edges::mismatches(&file) {
+        tracing::warn!("{m}");
+    }
     if args.dry_run {
         print_graph(&file);
         return Ok(ExitCode::SUCCESS);
