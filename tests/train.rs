@@ -195,6 +195,30 @@ fn recipe_runs_imitation_grpo_and_val_eval_at_toy_size() {
     let choices = report["choices"].as_array().unwrap();
     assert_eq!(choices.len(), 2, "{report}");
     assert_eq!(choices[0]["candidates"].as_array().unwrap().len(), 3);
+    // The GRPO choice carries the IL it was measured against, and the report says so exactly
+    // when the chosen snapshot drives worse than that IL.
+    let grpo = &choices[1];
+    let il_score = grpo["against"]["driving_score"].as_f64().unwrap();
+    let chosen_score = grpo["candidates"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["checkpoint"] == grpo["chosen"])
+        .unwrap()["driving_score"]
+        .as_f64()
+        .unwrap();
+    let warnings = report["warnings"].as_array().unwrap();
+    assert_eq!(
+        warnings.len(),
+        usize::from(chosen_score < il_score),
+        "{report}"
+    );
+    if let Some(w) = warnings.first() {
+        assert!(
+            w.as_str().unwrap().contains("drives worse than its IL"),
+            "{w}"
+        );
+    }
     // Reference dropout reaches every imitation stage and GRPO's learner; each DAgger round is
     // driven by the round before it, and rounds never share episode seeds.
     let learner: serde_json::Value =

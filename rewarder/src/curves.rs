@@ -76,24 +76,36 @@ impl Curves {
 
     /// The rows of a CSV written by [`Curves::write_csv`] with the same columns whose `key`
     /// column is at most `max_key` (a resumed learner keeps the curve up to its checkpoint's
-    /// step). A missing file, another header or an unparsable row gives no rows: the curves of
-    /// a run are a convenience, never a reason not to train.
+    /// step). A file written before later columns were appended (its header a prefix of
+    /// `columns`: a session resumed by a newer build) keeps its rows, the new columns NaN. A
+    /// missing file, another header or an unparsable row gives no rows: the curves of a run are
+    /// a convenience, never a reason not to train.
     pub fn resume_csv(columns: &[&str], path: &Path, key: &str, max_key: f64) -> Self {
         let mut out = Self::new(columns);
         let Ok(text) = std::fs::read_to_string(path) else {
             return out;
         };
         let mut lines = text.lines();
-        if lines.next() != Some(columns.join(",").as_str()) {
+        let Some(header) = lines.next() else {
+            return out;
+        };
+        let had: Vec<&str> = header.split(',').collect();
+        if had.len() > columns.len() || had[..] != columns[..had.len()] {
             return out;
         }
         let Ok(ki) = out.column(key) else {
             return out;
         };
+        if ki >= had.len() {
+            return out;
+        }
         for line in lines {
             let row: Option<Vec<f64>> = line.split(',').map(|v| v.parse().ok()).collect();
             match row {
-                Some(r) if r.len() == columns.len() && r[ki] <= max_key => out.rows.push(r),
+                Some(mut r) if r.len() == had.len() && r[ki] <= max_key => {
+                    r.resize(columns.len(), f64::NAN);
+                    out.rows.push(r);
+                }
                 Some(_) => {}
                 None => return Self::new(columns),
             }
@@ -268,6 +280,28 @@ mod tests {
             moving_average(&[(0.0, 1.0), (1.0, 3.0), (2.0, 5.0)], 2),
             vec![(0.0, 1.0), (1.0, 2.0), (2.0, 4.0)]
         );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A resumed run keeps the rows up to its step; a CSV from before a column was appended
+    /// keeps its rows with the new column NaN; another header starts afresh.
+    #[test]
+    fn resumed_curves_keep_their_rows_across_an_appended_column() {
+        let dir = std::env::temp_dir().join(format!("diver-curves-resume-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let csv = dir.join("m.csv");
+        std::fs::write(&csv, "step,loss\n1,0.5\n2,0.25\n3,0.125\n").unwrap();
+        let same = Curves::resume_csv(&["step", "loss"], &csv, "step", 2.0);
+        assert_eq!(same.rows, vec![vec![1.0, 0.5], vec![2.0, 0.25]]);
+        let wider = Curves::resume_csv(&["step", "loss", "r_ep"], &csv, "step", 9.0);
+        assert_eq!(wider.len(), 3);
+        assert_eq!(wider.rows[2][..2], [3.0, 0.125]);
+        assert!(wider.rows[2][2].is_nan());
+        assert_eq!(wider.last("step"), Some(3.0));
+        let other = Curves::resume_csv(&["loss", "step"], &csv, "step", 9.0);
+        assert!(other.is_empty());
+        let narrower = Curves::resume_csv(&["step"], &csv, "step", 9.0);
+        assert!(narrower.is_empty());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -113,6 +113,8 @@ pub struct RewardMeans {
     pub tc: f32,
     pub lk: f32,
     pub pdms: f32,
+    /// r_EP (computed whatever its weight: how far the modes lag the expert).
+    pub ep: f32,
     pub total: f32,
 }
 
@@ -126,6 +128,7 @@ impl RewardMeans {
             tc: sum(|r| r.tc),
             lk: sum(|r| r.lk),
             pdms: sum(|r| r.pdms),
+            ep: sum(|r| r.ep),
             total: sum(|r| r.total),
         }
     }

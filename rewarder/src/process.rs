@@ -112,8 +112,9 @@ struct Shared {
     stop: AtomicBool,
 }
 
-/// Columns of the learner's metrics CSV.
-const CURVE_COLUMNS: [&str; 17] = [
+/// Columns of the learner's metrics CSV. New ones go at the end: a session resumed by a newer
+/// build keeps its rows (`Curves::resume_csv`).
+const CURVE_COLUMNS: [&str; 18] = [
     "step",
     "time_s",
     "weights_version",
@@ -131,6 +132,7 @@ const CURVE_COLUMNS: [&str; 17] = [
     "div_mean",
     "div_3s",
     "updates_per_s",
+    "r_ep",
 ];
 
 /// The learner a run starts with: resumed (explicitly, or from the session's own checkpoints)
@@ -424,6 +426,7 @@ impl UpdateLoop {
             report.div.mean,
             report.div.at_3s,
             ups,
+            f64::from(r.ep),
         ])?;
         let by_time = args.checkpoint_every_s > 0.0
             && self.last_checkpoint.elapsed().as_secs_f64() >= args.checkpoint_every_s;
@@ -436,6 +439,7 @@ impl UpdateLoop {
             loss = report.loss_total,
             reward = r.total,
             div = report.div.mean,
+            r_ep = r.ep,
             kl = report.grpo.kl,
             skipped = ingest.skipped,
             "update"

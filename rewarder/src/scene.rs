@@ -57,9 +57,11 @@ pub fn reward_scene(s: &SceneInputs, dt: f32) -> RewardScene {
             .map(|p| [p[0], p[1]])
             .collect()
     });
+    let expert_plan = Some(s.gt.data.chunks_exact(2).map(|p| [p[0], p[1]]).collect());
     RewardScene {
         agents,
         forecast: None,
+        expert_plan,
         lanes: polylines(&s.map_lanes),
         edges: polylines(&s.map_edges),
         prev_plan,

@@ -43,6 +43,45 @@ pub struct Choice {
     pub rule: &'static str,
     pub candidates: Vec<Scored>,
     pub chosen: PathBuf,
+    /// The IL a choice by targets measured the candidates against (its row of the same eval).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub against: Option<Scored>,
+}
+
+impl Choice {
+    /// What a user must be told about a choice by targets whose winner drives worse than the IL
+    /// it was measured against: the targets rule can crown a snapshot that spreads its modes
+    /// and loses the driving (issue #12: from a strong IL every snapshot of the recipe's GRPO
+    /// did), and a `padg-diver` that drives worse than `padg-il` is not what its name promises.
+    /// `None` when the chosen one drives at least as well, or without an IL row.
+    pub fn worse_than_il(&self) -> Option<String> {
+        let il = self.against.as_ref()?;
+        let chosen = self
+            .candidates
+            .iter()
+            .find(|c| c.checkpoint == self.chosen)?;
+        if chosen.driving_score >= il.driving_score {
+            return None;
+        }
+        let best = best(&self.candidates)?;
+        let better = self
+            .candidates
+            .iter()
+            .filter(|c| c.driving_score >= il.driving_score)
+            .count();
+        Some(format!(
+            "{}: the chosen GRPO snapshot {} drives worse than its IL on val (driving score {:.3} \
+             against {:.3}); {better} of {} snapshots drove as well as the IL, the best {} \
+             ({:.3})",
+            self.stage,
+            self.chosen.display(),
+            chosen.driving_score,
+            il.driving_score,
+            self.candidates.len(),
+            best.checkpoint.display(),
+            best.driving_score,
+        ))
+    }
 }
 
 /// `diver eval --split val --checkpoint C1 --checkpoint C2 ...` into `OUT/<name>.{json,md}`.
@@ -137,6 +176,7 @@ fn decide(
         rule,
         candidates: scored,
         chosen,
+        against: None,
     })
 }
 
@@ -155,13 +195,14 @@ pub fn choose_on_val_by_targets<R: Stages + ?Sized>(
         .chain(candidates.iter().cloned())
         .collect();
     let (st, mut scored) = scored_on_val(run, name, sizes, &all)?;
-    scored.remove(0);
-    let chosen = decide(
+    let il_row = scored.remove(0);
+    let mut chosen = decide(
         name,
         "most DIVER targets met against the IL on val (Div avg ≥ 1.6×, mode feasibility ≥, collision ≤, off-road ≤, driving score ≥, success ≥), then the highest driving score (then success rate, then the later)",
         scored,
         best_by_targets,
     )?;
+    chosen.against = Some(il_row);
     Ok((st, chosen))
 }
 
@@ -272,5 +313,29 @@ mod tests {
         assert_eq!(s[1].targets_met, Some(5));
         assert_eq!(best(&s).unwrap().checkpoint, PathBuf::from("a"));
         assert_eq!(best_by_targets(&s).unwrap().checkpoint, PathBuf::from("c"));
+    }
+
+    /// A choice by targets whose winner drives worse than the IL is said, with how many
+    /// snapshots did drive as well; one that drives as well is not.
+    #[test]
+    fn a_diver_that_drives_worse_than_its_il_is_said() {
+        let row = |c: &str, d: f64, t: u64| {
+            serde_json::json!({"checkpoint": c, "closed_loop": {"episodes": 7,
+                "driving_score": d, "success_rate": 0.5, "collision_rate": 0.1,
+                "offroad_rate": 0.1}, "targets": {"met": t}})
+        };
+        let v = serde_json::json!([row("il", 0.8, 0), row("a", 0.7, 3), row("b", 0.82, 1)]);
+        let mut s = scores(&v, &["il".into(), "a".into(), "b".into()]).unwrap();
+        let il = s.remove(0);
+        let mut choice = decide("val-grpo", "targets", s, best_by_targets).unwrap();
+        assert_eq!(choice.chosen, PathBuf::from("a"));
+        assert_eq!(choice.worse_than_il(), None, "no IL row, nothing to say");
+        choice.against = Some(il);
+        let said = choice.worse_than_il().unwrap();
+        assert!(said.contains("0.700 against 0.800"), "{said}");
+        assert!(said.contains("1 of 2 snapshots"), "{said}");
+        assert!(said.contains("the best b (0.820)"), "{said}");
+        choice.chosen = PathBuf::from("b");
+        assert_eq!(choice.worse_than_il(), None);
     }
 }

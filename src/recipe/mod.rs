@@ -159,6 +159,8 @@ struct Report {
     choices: Vec<choice::Choice>,
     eval_val: PathBuf,
     total_s: f64,
+    /// What the user must know of the result (a DIVER that drives worse than its IL).
+    warnings: Vec<String>,
 }
 
 #[derive(Debug, serde::Serialize, serde::Deserialize)]
@@ -471,6 +473,10 @@ pub fn run(args: RecipeArgs) -> Result<()> {
         choice::choose_on_val_by_targets(&ledger, "val-grpo", &sizes.val(), &il.path, &taken)?;
     stages.push(st);
     let diver = copy_weights(&chosen.chosen, &out.join("padg-diver.safetensors"))?;
+    let warnings: Vec<String> = chosen.worse_than_il().into_iter().collect();
+    for w in &warnings {
+        tracing::warn!("{w}");
+    }
     choices.push(chosen);
     bar.inc(1);
 
@@ -491,6 +497,7 @@ pub fn run(args: RecipeArgs) -> Result<()> {
         choices,
         eval_val: eval_json,
         total_s: started.elapsed().as_secs_f64(),
+        warnings,
     };
     let json = serde_json::to_string_pretty(&report)?;
     std::fs::write(out.join("recipe.json"), &json)

@@ -13,7 +13,8 @@
 //! centre, so with d_thresh = 1 m a 4.5 m long ego box already overlaps the car it is scored
 //! safe against, and `diver eval`'s collision checks boxes. And r_TTC ∈ {0, 1} (PDMS's TTC
 //! alone): the time headway to the agent ahead along the mode, which r_NC does not see until
-//! the boxes touch. None is a column of the
+//! the boxes touch. And r_EP ∈ [0, 1] (`progress`): progress as a share of the expert plan's,
+//! capped at 1, which sees the time-outs the other terms reward. None is a column of the
 //! `rewards` tensor (the PDMS components are not either); they enter `total`. We normalise
 //! instead of standardising each term within its group: GRPO already standardises the total,
 //! and a per-term z-score would blow a near-constant term (one mode of six leaving its lane) up
@@ -23,6 +24,7 @@ pub mod consistency;
 pub mod diversity;
 pub mod lane_keeping;
 pub mod pdms;
+pub mod progress;
 pub mod safety;
 
 use serde::{Deserialize, Serialize};
@@ -59,6 +61,11 @@ pub struct RewardConfig {
     /// outweighs them; the gate removes that trade. Off by default (the paper's r_div). The
     /// r_div column of the published `rewards` tensor is then the gated value.
     pub feasible_div: bool,
+    /// Weight of r_EP, progress as a share of the expert plan's (see `progress`; 0: off, the
+    /// paper's).
+    pub lambda_ep: f32,
+    /// Expert progress (m) below which r_EP asks for none (the expert waits).
+    pub ep_min_m: f32,
     /// Safety margin `d_thresh` (m) of r_safe.
     pub d_thresh: f32,
     /// Lane-keeping distance threshold τ_LK (m).
@@ -87,6 +94,8 @@ impl Default for RewardConfig {
             lambda_nc: 0.0,
             lambda_ttc: 0.0,
             feasible_div: false,
+            lambda_ep: 0.0,
+            ep_min_m: 1.0,
             d_thresh: 1.0,
             tau_lk: 0.5,
             delta_lk: 4,
@@ -126,6 +135,8 @@ pub struct RewardScene {
     pub edges: Vec<Vec<Point>>,
     /// The previously executed plan, time-aligned to the current waypoints, when there is one.
     pub prev_plan: Option<Vec<Point>>,
+    /// The expert's plan for this scene (the GT), the reference of r_EP.
+    pub expert_plan: Option<Vec<Point>>,
     /// Ego speed (m/s), length and width (m).
     pub ego_speed: f32,
     pub ego_length: f32,
@@ -148,6 +159,8 @@ pub struct ModeReward {
     /// Longest run of waypoints farther than τ_LK from a lane centerline (input of r_LK).
     pub lk_run: usize,
     pub pdms_components: PdmsComponents,
+    /// r_EP, progress as a share of the expert's (not a column of the `rewards` tensor).
+    pub ep: f32,
 }
 
 impl ModeReward {
@@ -194,6 +207,7 @@ pub fn score_modes(
             } else {
                 div
             };
+            let ep = progress::reward(scene, mode, cfg.ep_min_m);
             let total = cfg.lambda_div * div
                 + cfg.lambda_safe * safe
                 + cfg.lambda_tc * tc
@@ -201,7 +215,8 @@ pub fn score_modes(
                 + cfg.lambda_pdms * pdms
                 + cfg.lambda_dac * pdms_components.dac
                 + cfg.lambda_nc * pdms_components.nc
-                + cfg.lambda_ttc * pdms_components.ttc;
+                + cfg.lambda_ttc * pdms_components.ttc
+                + cfg.lambda_ep * ep;
             ModeReward {
                 div,
                 safe,
@@ -211,6 +226,7 @@ pub fn score_modes(
                 total,
                 lk_run,
                 pdms_components,
+                ep,
             }
         })
         .collect()
@@ -227,9 +243,12 @@ mod tests {
             lambda_dac: 0.4,
             lambda_nc: 0.3,
             lambda_ttc: 0.7,
+            lambda_ep: 0.6,
             ..RewardConfig::default()
         };
         let scene = RewardScene {
+            expert_plan: Some((1..=6).map(|k| [2.0 * k as f32, 0.0]).collect()),
+            target: [40.0, 0.0],
             lanes: vec![vec![[-10.0, 0.0], [50.0, 0.0]]],
             edges: vec![vec![[-10.0, -1.5], [50.0, -1.5]]],
             prev_plan: Some((1..=6).map(|k| [k as f32, 0.0]).collect()),
@@ -250,8 +269,11 @@ mod tests {
                 + 0.2 * r.pdms
                 + 0.4 * r.pdms_components.dac
                 + 0.3 * r.pdms_components.nc
-                + 0.7 * r.pdms_components.ttc;
+                + 0.7 * r.pdms_components.ttc
+                + 0.6 * r.ep;
             assert!((r.total - want).abs() < 1e-6);
+            // Every mode goes 6 m against the expert's 12 m.
+            assert!((r.ep - 0.5).abs() < 1e-6, "{}", r.ep);
             assert_eq!(r.row()[5], r.total);
         }
     }
@@ -513,6 +535,8 @@ mod tests {
             target: [40.0, 0.0],
             dt: 0.5,
             forecast: None,
+            // The expert goes 20 m in 3 s: the reversing and the stopped modes lag it.
+            expert_plan: Some((1..=6).map(|k| [20.0 * k as f32 / 6.0, 0.0]).collect()),
         };
         let fan = |speed: f32, spread: f32| -> Vec<Vec<Point>> {
             (0..6)
@@ -528,6 +552,7 @@ mod tests {
         };
         let cfg = RewardConfig {
             lambda_pdms: 0.1,
+            lambda_ep: 0.2,
             ..RewardConfig::default()
         };
         let far_prev: Vec<Point> = (1..=6).map(|k| [k as f32, 60.0]).collect();
@@ -555,6 +580,7 @@ mod tests {
         let mut saw_unsafe = false;
         let mut saw_off_lane = false;
         let mut saw_inconsistent = false;
+        let mut saw_lagging = false;
         for (scene, modes) in &cases {
             for r in score_modes(&cfg, scene, modes) {
                 assert!((0.0..=1.0).contains(&r.div), "r_div {}", r.div);
@@ -562,15 +588,17 @@ mod tests {
                 assert!((-1.0..=0.0).contains(&r.tc), "r_tc {}", r.tc);
                 assert!(r.lk == 0.0 || r.lk == 1.0, "r_lk {}", r.lk);
                 assert!((0.0..=1.0).contains(&r.pdms), "r_pdms {}", r.pdms);
-                let bound = cfg.lambda_div + cfg.lambda_lk + cfg.lambda_pdms;
+                assert!((0.0..=1.0).contains(&r.ep), "r_ep {}", r.ep);
+                let bound = cfg.lambda_div + cfg.lambda_lk + cfg.lambda_pdms + cfg.lambda_ep;
                 assert!(r.total.abs() <= bound + cfg.lambda_safe + cfg.lambda_tc);
                 saw_full_div |= r.div == 1.0;
                 saw_unsafe |= r.safe < 0.0;
                 saw_off_lane |= r.lk == 0.0;
                 saw_inconsistent |= r.tc == -1.0;
+                saw_lagging |= r.ep == 0.0;
             }
         }
         // The cases reach the ends of the ranges (the test is not vacuous).
-        assert!(saw_full_div && saw_unsafe && saw_off_lane && saw_inconsistent);
+        assert!(saw_full_div && saw_unsafe && saw_off_lane && saw_inconsistent && saw_lagging);
     }
 }
