@@ -14,11 +14,12 @@
 //! safe against, and `diver eval`'s collision checks boxes. And r_TTC ∈ {0, 1} (PDMS's TTC
 //! alone): the time headway to the agent ahead along the mode, which r_NC does not see until
 //! the boxes touch. And r_EP ∈ [0, 1] (`progress`): progress as a share of the expert plan's,
-//! capped at 1, which sees the time-outs the other terms reward. None is a column of the
-//! `rewards` tensor (the PDMS components are not either); they enter `total`. We normalise
-//! instead of standardising each term within its group: GRPO already standardises the total,
-//! and a per-term z-score would blow a near-constant term (one mode of six leaving its lane) up
-//! to the same weight as a term that really varies, so λ would stop meaning anything.
+//! capped at 1: it tells a creeping mode, which every other term scores like the expert's.
+//! None is a column of the `rewards` tensor (the PDMS components are not either); they enter
+//! `total`. We normalise instead of standardising each term within its group: GRPO already
+//! standardises the total, and a per-term z-score would blow a near-constant term (one mode of
+//! six leaving its lane) up to the same weight as a term that really varies, so λ would stop
+//! meaning anything.
 
 pub mod consistency;
 pub mod diversity;
