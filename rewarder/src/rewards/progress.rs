@@ -10,7 +10,7 @@
 //! Measured against the expert instead, a mode earns nothing for going further than the expert
 //! would (the cap), and where the expert itself stands (its plan below `min_m`) every mode
 //! scores 1: there is nothing to catch up with, so the term cannot push through a give-way line
-//! the expert waits at. Measured (README, "Four more GRPO runs from round 8"): with λ_EP = 0.5
+//! the expert waits at. Measured (README, "Five more GRPO runs from round 8"): with λ_EP = 0.5
 //! GRPO raised the term by 0.03 and the time-outs on `val` did not fall; it stays off by default.
 
 use super::RewardScene;
