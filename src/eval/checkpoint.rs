@@ -19,6 +19,15 @@ pub struct Checkpoint {
     pub metadata: HashMap<String, String>,
 }
 
+/// The road-edge set a weights file's metadata says it trained on (`diver.map_edges`;
+/// `lane-bounds` for every file from before the option): the one reading that `diver eval`,
+/// `diver launch` and `train recipe --from-il` share.
+pub fn trained_map_edges(metadata: &HashMap<String, String>) -> &str {
+    metadata
+        .get(diver_rewarder::provenance::MAP_EDGES_KEY)
+        .map_or(diver_bus::schema::scene::EDGE_SETS[0], String::as_str)
+}
+
 impl Checkpoint {
     /// Reads and validates the file as safetensors; a missing or malformed file is an error that
     /// names it.
@@ -67,9 +76,7 @@ impl Checkpoint {
     /// The road-edge set the weights trained on (`diver.map_edges`; `lane-bounds` for every
     /// file from before the option).
     pub fn map_edges(&self) -> &str {
-        self.metadata
-            .get(diver_rewarder::provenance::MAP_EDGES_KEY)
-            .map_or(diver_bus::schema::scene::EDGE_SETS[0], String::as_str)
+        trained_map_edges(&self.metadata)
     }
 
     /// Refuses evaluation on a split that shares files or seeds with the checkpoint's training

@@ -7,7 +7,6 @@
 use std::path::{Path, PathBuf};
 
 use diver_perception::map::EdgeSet;
-use diver_rewarder::provenance::MAP_EDGES_KEY;
 
 use super::config::{LaunchFile, NodeConfig};
 
@@ -25,14 +24,8 @@ fn flag_value<'a>(args: &'a [String], flag: &str) -> Option<&'a str> {
 /// The road-edge set a weights file trained on (`None` where it cannot be read: the node
 /// itself reports a missing or broken file).
 fn trained_edges(path: &Path) -> Option<String> {
-    let bytes = std::fs::read(path).ok()?;
-    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).ok()?;
-    let meta = header.metadata().clone().unwrap_or_default();
-    Some(
-        meta.get(MAP_EDGES_KEY)
-            .cloned()
-            .unwrap_or_else(|| EdgeSet::default().name().to_string()),
-    )
+    let ck = crate::eval::checkpoint::Checkpoint::open(path).ok()?;
+    Some(ck.map_edges().to_string())
 }
 
 /// A node's path argument as the node will open it (relative to its `cwd`, if it has one).

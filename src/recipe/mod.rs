@@ -776,9 +776,7 @@ fn check_from_il(w: &Path, edges: EdgeSet) -> Result<()> {
         "--from-il {} lacks `diver.anchors` in its metadata",
         w.display()
     );
-    let trained = meta
-        .get(diver_rewarder::provenance::MAP_EDGES_KEY)
-        .map_or(EdgeSet::default().name(), String::as_str);
+    let trained = crate::eval::checkpoint::trained_map_edges(&meta);
     anyhow::ensure!(
         trained == edges.name(),
         "--from-il {} trained on road edges {trained}, this recipe's --map-edges is {}",
