@@ -2,6 +2,7 @@
 //! (a scene frame + the plan that answers it) or from the learner's own sampling (offline GRPO,
 //! the benchmark).
 
+use diver_bus::schema;
 use diver_padg::{SamplerConfig, SceneInputs};
 
 use crate::geometry::Point;
@@ -31,6 +32,24 @@ pub struct Experience {
     /// Per-mode rewards, when whoever ingested the rollout already scored it (the learner's
     /// receive thread publishes them) under the learner's reward configuration.
     pub rewards: Option<Vec<ModeReward>>,
+    /// Where in the closed loop the rollout came from (`None`: the learner's own sampling).
+    pub origin: Option<Origin>,
+    /// r_CL of the executed mode: its episode's driving score against its family's baseline
+    /// (`crate::outcome`); `None` while uncredited.
+    pub outcome_credit: Option<f32>,
+}
+
+/// A bus rollout's place in the closed loop: what the episode-outcome credit needs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Origin {
+    /// The scene's world (frame id).
+    pub world: u64,
+    /// The world's episode id (the scene's `info` row).
+    pub episode: i64,
+    /// Sim time of the scene (ns).
+    pub sim_time_ns: i64,
+    /// The mode the planner executed, when the plan names a valid one.
+    pub chosen: Option<usize>,
 }
 
 impl Experience {
@@ -49,6 +68,17 @@ impl Experience {
             source,
         };
         let scene = scene::scene_inputs(&sv).map_err(bad)?;
+        let info = sv.i32(schema::scene::INFO.name).map_err(bad)?;
+        let episode = info
+            .data
+            .get(schema::scene::info::EPISODE)
+            .copied()
+            .map_or(-1, i64::from);
+        let modes = r.modes()?;
+        let chosen = r
+            .chosen()?
+            .and_then(|c| usize::try_from(c).ok())
+            .filter(|&c| c < modes.len());
         let n_ref_valid = scene::n_ref_valid(&sv).map_err(bad)?;
         let timesteps = r
             .timesteps()?
@@ -65,13 +95,39 @@ impl Experience {
             reward_scene,
             scene,
             n_ref_valid,
-            modes: r.modes()?,
+            modes,
             chain: r.chain()?,
             log_probs: r.log_probs()?,
             timesteps,
             weights_version: r.weights_version(),
             sampler: r.sampler()?,
             rewards: None,
+            origin: Some(Origin {
+                world: r.scene.header().frame_id,
+                episode,
+                sim_time_ns: r.scene.header().sim_time_ns,
+                chosen,
+            }),
+            outcome_credit: None,
         })
+    }
+
+    /// An experience with no scene, modes or chain (tests of the bookkeeping around them).
+    #[cfg(test)]
+    pub(crate) fn empty_for_tests() -> Self {
+        Self {
+            scene: SceneInputs::default(),
+            n_ref_valid: 0,
+            reward_scene: RewardScene::default(),
+            modes: Vec::new(),
+            chain: Vec::new(),
+            log_probs: Vec::new(),
+            timesteps: Vec::new(),
+            weights_version: 0,
+            sampler: None,
+            rewards: None,
+            origin: None,
+            outcome_credit: None,
+        }
     }
 }

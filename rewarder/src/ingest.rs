@@ -19,6 +19,7 @@ use diver_bus::OwnedFrame;
 use serde::Serialize;
 
 use crate::experience::Experience;
+use crate::outcome::{EpisodeOutcome, OutcomeConfig, OutcomeCredit, OutcomeError, OutcomeStats};
 use crate::rollout::{Rollout, RolloutError};
 
 /// Counters of the ingest side.
@@ -38,6 +39,27 @@ pub struct IngestStats {
     pub duplicate_scenes: u64,
     /// Further plans for a scene already paired (ignored: no rollout is trained on twice).
     pub duplicate_plans: u64,
+    /// The episode-outcome credit (all zero when it is off).
+    pub outcome: OutcomeStats,
+}
+
+/// Appends to the FIFO; when it is full the oldest uncredited rollout goes (an episode's credited
+/// rollouts arrive together and are the scarce ones), else the oldest, counted as skipped.
+fn push_fifo(
+    buffer: &mut VecDeque<Experience>,
+    capacity: usize,
+    stats: &mut IngestStats,
+    exp: Experience,
+) {
+    if buffer.len() >= capacity {
+        let drop = buffer
+            .iter()
+            .position(|e| e.outcome_credit.is_none())
+            .unwrap_or(0);
+        buffer.remove(drop);
+        stats.skipped += 1;
+    }
+    buffer.push_back(exp);
 }
 
 /// How many paired scenes are remembered to recognise their copies.
@@ -65,6 +87,8 @@ pub struct Ingest {
     paired: VecDeque<SceneKey>,
     paired_keys: HashSet<SceneKey>,
     paired_replies: HashSet<(u64, u64)>,
+    /// Rollouts waiting for their episode's outcome (r_CL on), outside the FIFO.
+    credit: Option<OutcomeCredit>,
     pub stats: IngestStats,
 }
 
@@ -80,8 +104,38 @@ impl Ingest {
             paired: VecDeque::new(),
             paired_keys: HashSet::new(),
             paired_replies: HashSet::new(),
+            credit: None,
             stats: IngestStats::default(),
         }
+    }
+
+    /// Holds every rollout until its episode's outcome credits it (or it leaves the credit
+    /// window): see [`crate::outcome`]. The FIFO then only holds rollouts ready to train on.
+    pub fn with_outcome_credit(mut self, cfg: OutcomeConfig) -> Self {
+        self.credit = Some(OutcomeCredit::new(cfg));
+        self
+    }
+
+    /// An `episode` frame's JSON from `world`: the rollouts waiting for that episode go to the
+    /// FIFO, credited. Returns how many; without the credit on, the frame is ignored.
+    pub fn push_outcome(&mut self, world: u64, json: &[u8]) -> Result<usize, OutcomeError> {
+        let Some(credit) = self.credit.as_mut() else {
+            return Ok(0);
+        };
+        let outcome = EpisodeOutcome::parse(json)?;
+        let mut released = Vec::new();
+        credit.outcome(world, &outcome, &mut released);
+        self.stats.outcome = credit.stats;
+        let n = released.len();
+        for r in released {
+            push_fifo(&mut self.buffer, self.capacity, &mut self.stats, r);
+        }
+        Ok(n)
+    }
+
+    /// Rollouts waiting for their episode's outcome (not yet in the FIFO).
+    pub fn awaiting_outcome(&self) -> usize {
+        self.credit.as_ref().map_or(0, OutcomeCredit::waiting)
     }
 
     /// A scene frame arrived (already copied out of shared memory).
@@ -146,12 +200,20 @@ impl Ingest {
                 return Err(e);
             }
         };
-        if self.buffer.len() >= self.capacity {
-            self.buffer.pop_front();
-            self.stats.skipped += 1;
-        }
-        self.buffer.push_back(exp);
         self.stats.accepted += 1;
+        if let Some(credit) = self.credit.as_mut() {
+            let mut released = Vec::new();
+            let held = credit.hold(exp, &mut released);
+            self.stats.outcome = credit.stats;
+            for r in released {
+                push_fifo(&mut self.buffer, self.capacity, &mut self.stats, r);
+            }
+            if held && let Some(exp) = credit.last_held() {
+                return Ok(exp);
+            }
+        } else {
+            push_fifo(&mut self.buffer, self.capacity, &mut self.stats, exp);
+        }
         self.buffer
             .back_mut()
             .ok_or_else(|| RolloutError::Inconsistent("empty buffer".into()))

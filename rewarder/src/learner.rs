@@ -116,6 +116,10 @@ pub struct RewardMeans {
     /// r_EP (computed whatever its weight: how far the modes lag the expert).
     pub ep: f32,
     pub total: f32,
+    /// Mean r_CL of the credited rollouts' executed modes (0 when none was credited).
+    pub cl: f32,
+    /// Rollouts of the batch that carried an episode-outcome credit.
+    pub credited: usize,
 }
 
 impl RewardMeans {
@@ -130,6 +134,18 @@ impl RewardMeans {
             pdms: sum(|r| r.pdms),
             ep: sum(|r| r.ep),
             total: sum(|r| r.total),
+            cl: 0.0,
+            credited: 0,
+        }
+    }
+
+    /// [`Self::of`], plus the mean credit of the rollouts that carry one.
+    pub fn of_batch(rows: &[Vec<ModeReward>], batch: &[Experience]) -> Self {
+        let credits: Vec<f32> = batch.iter().filter_map(|e| e.outcome_credit).collect();
+        Self {
+            cl: credits.iter().sum::<f32>() / credits.len().max(1) as f32,
+            credited: credits.len(),
+            ..Self::of(rows)
         }
     }
 }
@@ -468,11 +484,17 @@ impl Learner {
         Ok(diver_padg::weights_to_safetensors(&self.varmap)?)
     }
 
-    /// Per-mode rewards of one rollout (the ones scored at ingest, else computed now).
+    /// Per-mode rewards of one rollout (the ones scored at ingest, else computed now), with
+    /// the episode-outcome credit r_CL on its executed mode when it has one.
     pub fn rewards(&self, e: &Experience) -> Vec<ModeReward> {
-        e.rewards
+        let mut rows = e
+            .rewards
             .clone()
-            .unwrap_or_else(|| rewards::score_modes(&self.cfg.rewards, &e.reward_scene, &e.modes))
+            .unwrap_or_else(|| rewards::score_modes(&self.cfg.rewards, &e.reward_scene, &e.modes));
+        if let (Some(credit), Some(chosen)) = (e.outcome_credit, e.origin.and_then(|o| o.chosen)) {
+            rewards::credit_outcome(&self.cfg.rewards, &mut rows, chosen, credit);
+        }
+        rows
     }
 
     fn batch(&self, scenes: &[SceneInputs]) -> Result<SceneBatch> {
@@ -533,6 +555,8 @@ impl Learner {
                 weights_version: self.weights_version,
                 sampler: Some(self.cfg.sampler),
                 rewards: None,
+                origin: None,
+                outcome_credit: None,
             })
             .collect())
     }
@@ -751,7 +775,7 @@ impl Learner {
             beta,
             refused: 0,
             refused_total: self.refused,
-            rewards: RewardMeans::of(&rewards),
+            rewards: RewardMeans::of_batch(&rewards, batch),
             div: DivMetrics::of(&mode_sets, self.model_cfg.dt),
             staleness,
             batch: b,

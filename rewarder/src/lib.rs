@@ -18,6 +18,7 @@ pub mod ingest;
 pub mod learner;
 pub mod matching;
 pub mod optim;
+pub mod outcome;
 pub mod process;
 pub mod provenance;
 pub mod published;

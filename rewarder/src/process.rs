@@ -105,6 +105,10 @@ pub struct Backlog {
     pub batch: u64,
 }
 
+/// A FIFO that holds what r_CL releases when episodes end (two worlds, 30 plans of 0.5 s
+/// each, twice over).
+const OUTCOME_BUFFER: usize = 128;
+
 /// State shared by the receive and training threads.
 struct Shared {
     ingest: Mutex<Ingest>,
@@ -114,7 +118,7 @@ struct Shared {
 
 /// Columns of the learner's metrics CSV. New ones go at the end: a session resumed by a newer
 /// build keeps its rows (`Curves::resume_csv`).
-const CURVE_COLUMNS: [&str; 18] = [
+const CURVE_COLUMNS: [&str; 20] = [
     "step",
     "time_s",
     "weights_version",
@@ -133,6 +137,8 @@ const CURVE_COLUMNS: [&str; 18] = [
     "div_3s",
     "updates_per_s",
     "r_ep",
+    "r_cl",
+    "credited",
 ];
 
 /// The learner a run starts with: resumed (explicitly, or from the session's own checkpoints)
@@ -216,10 +222,23 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
         dir: out_dir,
     };
     let shared = Arc::new(Shared {
-        ingest: Mutex::new(Ingest::new(args.buffer, 64, setup.padg.dt)),
+        ingest: Mutex::new({
+            let ingest = Ingest::new(args.buffer, 64, setup.padg.dt);
+            match learner.config().rewards.lambda_cl != 0.0 {
+                true => ingest.with_outcome_credit(learner.config().rewards.outcome),
+                false => ingest,
+            }
+        }),
         arrived: Condvar::new(),
         stop: AtomicBool::new(false),
     });
+    if learner.config().rewards.lambda_cl != 0.0 && args.buffer < OUTCOME_BUFFER {
+        tracing::warn!(
+            buffer = args.buffer,
+            "r_CL releases an episode's rollouts into the FIFO at once: a FIFO this small drops \
+             credited ones (--buffer {OUTCOME_BUFFER} holds two worlds' episodes of 15 s)"
+        );
+    }
     let rx = spawn_receiver(&shared, learner.config().rewards.clone())?;
     // A fresh version at start: the planner only accepts versions above its live one, and this
     // aligns its weights with the learner's π_θ before the first rollout.
@@ -233,6 +252,11 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
     );
 
     let mut state = UpdateLoop::new(&learner, &out.dir);
+    // With r_CL the FIFO can stay empty while rollouts wait for their episode to end, and a
+    // learner-paced perception steps only on the learner's metrics: see `UpdateLoop::heartbeat`.
+    let holds_for_outcomes = learner.config().rewards.lambda_cl != 0.0;
+    // Idle heartbeats every 50 ms then (each lets perception step about two batches on).
+    let wait = Duration::from_millis(if holds_for_outcomes { 50 } else { 200 });
     let result = loop {
         if bus.should_stop() || shared.stop.load(Ordering::SeqCst) {
             break Ok(());
@@ -240,7 +264,10 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
         if args.max_updates.is_some_and(|m| state.updates_here >= m) {
             break Ok(());
         }
-        let Some((batch, ingest_stats)) = take_batch(&shared, args.batch)? else {
+        let Some((batch, ingest_stats)) = take_batch(&shared, args.batch, wait)? else {
+            if holds_for_outcomes {
+                state.heartbeat(&args, &learner, &mut out, &shared)?;
+            }
             continue;
         };
         let report = match learner.grpo_update(&batch) {
@@ -315,11 +342,12 @@ fn spawn_receiver(
     Ok(rx)
 }
 
-/// A batch of `n` rollouts (and the ingest counters at that moment), waiting up to 200 ms for
+/// A batch of `n` rollouts (and the ingest counters at that moment), waiting up to `wait` for
 /// the receive thread to queue them; `None` when there are not enough yet.
 fn take_batch(
     shared: &Shared,
     n: usize,
+    wait: Duration,
 ) -> anyhow::Result<Option<(Vec<crate::experience::Experience>, IngestStats)>> {
     let guard = shared
         .ingest
@@ -327,7 +355,7 @@ fn take_batch(
         .map_err(|_| anyhow::anyhow!("ingest lock poisoned"))?;
     let (mut guard, _) = shared
         .arrived
-        .wait_timeout_while(guard, Duration::from_millis(200), |i| {
+        .wait_timeout_while(guard, wait, |i| {
             i.len() < n && !shared.stop.load(Ordering::SeqCst)
         })
         .map_err(|_| anyhow::anyhow!("ingest lock poisoned"))?;
@@ -347,6 +375,8 @@ struct UpdateLoop {
     failed: u64,
     updates_here: u64,
     last_checkpoint: Instant,
+    /// The last update's report (the default before the first), for heartbeats.
+    last_report: UpdateReport,
 }
 
 impl UpdateLoop {
@@ -367,6 +397,7 @@ impl UpdateLoop {
             failed: 0,
             updates_here: 0,
             last_checkpoint: Instant::now(),
+            last_report: UpdateReport::default(),
         }
     }
 
@@ -387,26 +418,13 @@ impl UpdateLoop {
         while self.window.len() > 20 {
             self.window.pop_front();
         }
-        let (ups, sps) = rates(&self.window);
+        let (ups, _) = rates(&self.window);
         if learner.step().is_multiple_of(args.publish_every.max(1)) {
             learner.bump_weights_version();
             publish_weights(&out.weights, learner, &out.published)?;
         }
-        let metrics = Metrics {
-            update: *report,
-            weights_version: learner.weights_version(),
-            updates_per_s: ups,
-            scenes_per_s: sps,
-            failed_updates: self.failed,
-            ingest,
-            backlog,
-        };
-        publish_json(
-            &mut out.metrics,
-            &metrics,
-            learner.step(),
-            learner.weights_version(),
-        )?;
+        self.last_report = *report;
+        self.publish_metrics(learner, out, (ingest, backlog))?;
         let r = &report.rewards;
         self.curves.push(&[
             report.step as f64,
@@ -427,6 +445,13 @@ impl UpdateLoop {
             report.div.at_3s,
             ups,
             f64::from(r.ep),
+            // NaN, not 0, for a batch with nothing credited: no point is drawn.
+            if r.credited > 0 {
+                f64::from(r.cl)
+            } else {
+                f64::NAN
+            },
+            r.credited as f64,
         ])?;
         let by_time = args.checkpoint_every_s > 0.0
             && self.last_checkpoint.elapsed().as_secs_f64() >= args.checkpoint_every_s;
@@ -440,11 +465,62 @@ impl UpdateLoop {
             reward = r.total,
             div = report.div.mean,
             r_ep = r.ep,
+            credited = r.credited,
             kl = report.grpo.kl,
             skipped = ingest.skipped,
             "update"
         );
         Ok(())
+    }
+}
+
+impl UpdateLoop {
+    fn publish_metrics(
+        &self,
+        learner: &Learner,
+        out: &mut Outputs,
+        (ingest, backlog): (IngestStats, Backlog),
+    ) -> anyhow::Result<()> {
+        let (ups, sps) = rates(&self.window);
+        let metrics = Metrics {
+            update: self.last_report,
+            weights_version: learner.weights_version(),
+            updates_per_s: ups,
+            scenes_per_s: sps,
+            failed_updates: self.failed,
+            ingest,
+            backlog,
+        };
+        publish_json(
+            &mut out.metrics,
+            &metrics,
+            learner.step(),
+            learner.weights_version(),
+        )
+    }
+
+    /// No batch came within the wait while rollouts wait for their episodes' outcomes: the
+    /// metrics again (the last update's, the FIFO as it is now), so that a learner-paced
+    /// perception, which holds its worlds until the learner says its FIFO has room, steps the
+    /// episodes on to their ends. Without it the two wait on each other until perception's
+    /// quiet timeout.
+    fn heartbeat(
+        &self,
+        args: &RewarderArgs,
+        learner: &Learner,
+        out: &mut Outputs,
+        shared: &Shared,
+    ) -> anyhow::Result<()> {
+        let (waiting, stats) = match shared.ingest.lock() {
+            Ok(i) => (i.len() as u64, i.stats),
+            Err(_) => anyhow::bail!("ingest lock poisoned"),
+        };
+        let backlog = Backlog {
+            waiting,
+            capacity: args.buffer as u64,
+            batch: args.batch as u64,
+        };
+        self.publish_metrics(learner, out, (stats, backlog))
     }
 }
 
@@ -545,10 +621,17 @@ fn receive(
     scenes.set_finite_check(true);
     plans.set_finite_check(true);
     let mut rewards_pub = bus.publisher(&topics::REWARDS)?;
+    // Episode outcomes only when r_CL is on: without it nothing waits for them.
+    let mut episodes = match cfg.lambda_cl != 0.0 {
+        true => Some(bus.subscriber(&topics::EPISODE)?),
+        false => None,
+    };
     let _ = ready.send(());
     let mut said_forecast = false;
     while !shared.stop.load(Ordering::SeqCst) {
-        match bus.wait_any(&[&scenes, &plans], Duration::from_millis(200)) {
+        let mut subs = vec![&scenes, &plans];
+        subs.extend(episodes.as_ref());
+        match bus.wait_any(&subs, Duration::from_millis(200)) {
             Ok(_) => {}
             Err(BusError::TerminationRequested) => break,
             Err(e) => return Err(e.into()),
@@ -586,6 +669,40 @@ fn receive(
                 shared.arrived.notify_all();
                 publish_rewards(&mut rewards_pub, &header, &rows)?;
             }
+        }
+        // Outcomes last: the plans of an episode's final scene came before its outcome.
+        if let Some(sub) = episodes.as_mut() {
+            while let Some(frame) = next(sub, shared)? {
+                receive_outcome(shared, &frame)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// An `episode` frame: the rollouts that waited for it go to the FIFO, credited. A frame that
+/// is no episode summary is counted as rejected and logged, never fatal.
+fn receive_outcome(shared: &Shared, frame: &OwnedFrame) -> anyhow::Result<()> {
+    let world = frame.header().frame_id;
+    let json = frame
+        .view(false)
+        .ok()
+        .and_then(|v| v.u8(schema::json::JSON.name).ok().map(|t| t.data.to_vec()));
+    let mut ingest = lock(shared)?;
+    let Some(json) = json else {
+        ingest.count_rejected();
+        tracing::warn!(world, "episode frame without its JSON");
+        return Ok(());
+    };
+    match ingest.push_outcome(world, &json) {
+        Ok(0) => {}
+        Ok(n) => {
+            tracing::debug!(world, released = n, "episode outcome credited");
+            shared.arrived.notify_all();
+        }
+        Err(e) => {
+            ingest.count_rejected();
+            tracing::warn!(world, error = %e, "episode frame not used");
         }
     }
     Ok(())

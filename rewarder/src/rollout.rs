@@ -151,6 +151,15 @@ impl Rollout {
             .and_then(|row| diver_padg::sampler_info::decode(row.data)))
     }
 
+    /// The mode the planner executed (`chosen`); `None` when the plan has no such row.
+    pub fn chosen(&self) -> Result<Option<i32>> {
+        let view = self.plan_view()?;
+        Ok(view
+            .i32(schema::plan::CHOSEN.name)
+            .ok()
+            .and_then(|t| t.data.first().copied()))
+    }
+
     /// Weights version the planner sampled with.
     pub fn weights_version(&self) -> u64 {
         self.plan.header().weights_version

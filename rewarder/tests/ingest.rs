@@ -127,3 +127,59 @@ fn resent_scenes_and_their_plans_are_trained_on_once() {
     assert_eq!(ingest.len(), 2);
     assert_eq!(ingest.stats.accepted, 2);
 }
+
+/// r_CL on: the rollouts of an episode's last `horizon_s` wait outside the FIFO until the
+/// episode's outcome (an `episode` frame's JSON) credits them; older ones go on uncredited; the
+/// credit is the driving score against the family's running baseline, and a GRPO update reports
+/// how many rollouts of its batch carried one.
+#[test]
+fn episode_outcomes_credit_the_executed_mode_of_the_last_plans() {
+    use diver_bus::{TensorsMut, schema};
+    use diver_rewarder::outcome::OutcomeConfig;
+
+    let mut l = common::learner(8);
+    let scenes = common::scenes(4, 80);
+    let rollouts = l.sample_rollouts(&scenes, 1).unwrap();
+    let mut ingest = Ingest::new(16, 8, 0.5).with_outcome_credit(OutcomeConfig {
+        horizon_s: 1.0,
+        baseline_rate: 0.5,
+    });
+    let world = 2;
+    for (k, r) in rollouts.iter().enumerate() {
+        let seq = k as u64;
+        let mut scene = scene_frame(&scenes[k].0, 6, seq, world).unwrap();
+        scene.header_mut().sim_time_ns = k as i64 * 500_000_000;
+        scene.i32_mut(schema::scene::INFO.name).unwrap()[schema::scene::info::EPISODE] = 5;
+        ingest.push_scene(scene);
+        let mut plan = plan_for(r, seq, seq, world, false);
+        plan.i32_mut(schema::plan::CHOSEN.name).unwrap()[0] = 1;
+        let held = ingest.push_plan(plan).unwrap();
+        assert_eq!(held.origin.unwrap().chosen, Some(1));
+        assert_eq!(held.origin.unwrap().episode, 5);
+    }
+    // Scenes at 0, 0.5, 1.0, 1.5 s: the one more than 1 s before the newest is already out.
+    assert_eq!(ingest.len(), 1);
+    assert_eq!(ingest.awaiting_outcome(), 3);
+    // Another episode of the family sets its baseline (its rollouts are gone: unmatched) …
+    let first = br#"{"episode_id":1,"family":"merging","driving_score":0.8,"impossible":null}"#;
+    assert_eq!(ingest.push_outcome(world, first).unwrap(), 0);
+    // … a malformed frame is refused …
+    assert!(ingest.push_outcome(world, b"{\"episode_id\":5}").is_err());
+    // … and episode 5, at 0.3, credits its three waiting rollouts with 0.3 − 0.8.
+    let fifth = br#"{"episode_id":5,"family":"merging","driving_score":0.3,"impossible":null}"#;
+    assert_eq!(ingest.push_outcome(world, fifth).unwrap(), 3);
+    assert_eq!(ingest.awaiting_outcome(), 0);
+    let stats = ingest.stats.outcome;
+    assert_eq!(
+        (stats.outcomes, stats.credited, stats.uncredited),
+        (2, 3, 1)
+    );
+    let batch = ingest.take(4);
+    assert_eq!(batch[0].outcome_credit, None);
+    for e in &batch[1..] {
+        assert!((e.outcome_credit.unwrap() + 0.5).abs() < 1e-6);
+    }
+    let report = l.grpo_update(&batch).unwrap();
+    assert_eq!(report.rewards.credited, 3);
+    assert!((report.rewards.cl + 0.5).abs() < 1e-6);
+}

@@ -65,6 +65,12 @@ pub struct RewardConfig {
     /// Weight of r_EP, progress as a share of the expert plan's (see `progress`; 0: off, the
     /// paper's).
     pub lambda_ep: f32,
+    /// Weight of r_CL, the episode's outcome credited to the executed mode of its last plans
+    /// (`crate::outcome`; 0: off, the paper's). It is added to the executed mode's total when
+    /// the learner trains, not at ingest, so the published `rewards` rows never include it.
+    pub lambda_cl: f32,
+    /// Which plans r_CL credits and what it measures the outcome against.
+    pub outcome: crate::outcome::OutcomeConfig,
     /// Expert progress (m) below which r_EP asks for none (the expert waits).
     pub ep_min_m: f32,
     /// Safety margin `d_thresh` (m) of r_safe.
@@ -96,6 +102,8 @@ impl Default for RewardConfig {
             lambda_ttc: 0.0,
             feasible_div: false,
             lambda_ep: 0.0,
+            lambda_cl: 0.0,
+            outcome: crate::outcome::OutcomeConfig::default(),
             ep_min_m: 1.0,
             d_thresh: 1.0,
             tau_lk: 0.5,
@@ -162,6 +170,9 @@ pub struct ModeReward {
     pub pdms_components: PdmsComponents,
     /// r_EP, progress as a share of the expert's (not a column of the `rewards` tensor).
     pub ep: f32,
+    /// r_CL, the episode-outcome credit (the executed mode of a credited rollout only; 0
+    /// otherwise; not a column of the `rewards` tensor).
+    pub cl: f32,
 }
 
 impl ModeReward {
@@ -228,14 +239,45 @@ pub fn score_modes(
                 lk_run,
                 pdms_components,
                 ep,
+                cl: 0.0,
             }
         })
         .collect()
 }
 
+/// Adds r_CL to the executed mode of a credited rollout: `rows[chosen].cl = credit` and its
+/// total grows by λ_CL·credit. The other modes were not executed, so the episode says nothing
+/// about them; GRPO's group normalisation turns the one shifted total into an advantage of the
+/// executed mode against its siblings.
+pub fn credit_outcome(cfg: &RewardConfig, rows: &mut [ModeReward], chosen: usize, credit: f32) {
+    if let Some(r) = rows.get_mut(chosen) {
+        r.cl = credit;
+        r.total += cfg.lambda_cl * credit;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn outcome_credit_moves_only_the_executed_mode() {
+        let cfg = RewardConfig {
+            lambda_cl: 0.5,
+            ..RewardConfig::default()
+        };
+        let modes = [vec![[1.0, 0.0], [2.0, 0.0]], vec![[1.0, 0.5], [2.0, 1.0]]];
+        let before = score_modes(&cfg, &RewardScene::default(), &modes);
+        let mut rows = before.clone();
+        credit_outcome(&cfg, &mut rows, 1, -0.4);
+        assert_eq!(rows[0], before[0]);
+        assert!((rows[1].total - (before[1].total - 0.2)).abs() < 1e-6);
+        assert_eq!(rows[1].cl, -0.4);
+        // A chosen index past the modes changes nothing.
+        let mut same = before.clone();
+        credit_outcome(&cfg, &mut same, 7, -0.4);
+        assert_eq!(same, before);
+    }
 
     #[test]
     fn total_is_the_weighted_sum() {
