@@ -51,6 +51,22 @@ impl Default for OutcomeConfig {
     }
 }
 
+impl OutcomeConfig {
+    /// A window of finite, non-negative seconds and a baseline rate in (0, 1].
+    pub fn check(&self) -> Result<(), String> {
+        if !(self.horizon_s.is_finite() && self.horizon_s >= 0.0) {
+            return Err(format!("horizon_s must be ≥ 0 s, got {}", self.horizon_s));
+        }
+        if !(self.baseline_rate > 0.0 && self.baseline_rate <= 1.0) {
+            return Err(format!(
+                "baseline_rate must be in (0, 1], got {}",
+                self.baseline_rate
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// The part of an `episode` frame's JSON (perception's `EpisodeSummary`) the credit needs.
 #[derive(Debug, Clone, Deserialize)]
 pub struct EpisodeOutcome {
@@ -324,6 +340,23 @@ mod tests {
         e.origin = None;
         assert!(!c.hold(e, &mut out));
         assert_eq!(out.len(), 1);
+    }
+
+    #[test]
+    fn bad_windows_and_rates_are_refused() {
+        assert!(OutcomeConfig::default().check().is_ok());
+        for (horizon_s, baseline_rate) in [(-1.0, 0.05), (f32::NAN, 0.05), (3.0, 0.0), (3.0, 1.5)] {
+            let e = OutcomeConfig {
+                horizon_s,
+                baseline_rate,
+            }
+            .check()
+            .unwrap_err();
+            assert!(
+                e.contains("horizon_s") || e.contains("baseline_rate"),
+                "{e}"
+            );
+        }
     }
 
     #[test]

@@ -116,6 +116,14 @@ impl ModelArgs {
                 "--reward-weights takes 4 finite values (div,safe,tc,lk), got {other:?}"
             ),
         }
+        if !learner.rewards.lambda_cl.is_finite() {
+            anyhow::bail!("rewards.lambda_cl must be finite");
+        }
+        learner
+            .rewards
+            .outcome
+            .check()
+            .map_err(|e| anyhow::anyhow!("rewards.outcome: {e}"))?;
         if let Some(w) = self.score_weight {
             learner.score_weight = w;
         }
