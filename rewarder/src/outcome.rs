@@ -21,6 +21,12 @@
 //! at most the window. An episode whose outcome never comes (a perception that died, an
 //! `episode` frame lost) is released uncredited when its world has moved two episodes on.
 //! Episodes no driver could have finished (`impossible` set) credit nothing.
+//!
+//! Measured (README, "The episode's outcome as a reward"): on `val` with the deterministic
+//! planner, four 600 s runs from the round-8 IL do not drive better than the same run without it
+//! (snapshot means 0.753 / 0.743 over whole episodes, 0.721 over the last 3 s, 0.705 at λ_CL 0.3,
+//! against 0.742). It does raise the training worlds' own episode scores, which the stochastic
+//! planner drives, 0.24 below the deterministic one.
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
 
