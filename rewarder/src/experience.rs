@@ -68,12 +68,7 @@ impl Experience {
             source,
         };
         let scene = scene::scene_inputs(&sv).map_err(bad)?;
-        let info = sv.i32(schema::scene::INFO.name).map_err(bad)?;
-        let episode = info
-            .data
-            .get(schema::scene::info::EPISODE)
-            .copied()
-            .map_or(-1, i64::from);
+        let episode = schema::scene::episode(&sv).map_err(bad)?;
         let modes = r.modes()?;
         let chosen = r
             .chosen()?

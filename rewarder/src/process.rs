@@ -224,7 +224,7 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
     let shared = Arc::new(Shared {
         ingest: Mutex::new({
             let ingest = Ingest::new(args.buffer, 64, setup.padg.dt);
-            match learner.config().rewards.lambda_cl != 0.0 {
+            match learner.config().rewards.credits_outcomes() {
                 true => ingest.with_outcome_credit(learner.config().rewards.outcome),
                 false => ingest,
             }
@@ -232,7 +232,7 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
         arrived: Condvar::new(),
         stop: AtomicBool::new(false),
     });
-    if learner.config().rewards.lambda_cl != 0.0 && args.buffer < OUTCOME_BUFFER {
+    if learner.config().rewards.credits_outcomes() && args.buffer < OUTCOME_BUFFER {
         tracing::warn!(
             buffer = args.buffer,
             "r_CL releases an episode's rollouts into the FIFO at once: a FIFO this small drops \
@@ -254,7 +254,7 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
     let mut state = UpdateLoop::new(&learner, &out.dir);
     // With r_CL the FIFO can stay empty while rollouts wait for their episode to end, and a
     // learner-paced perception steps only on the learner's metrics: see `UpdateLoop::heartbeat`.
-    let holds_for_outcomes = learner.config().rewards.lambda_cl != 0.0;
+    let holds_for_outcomes = learner.config().rewards.credits_outcomes();
     // Idle heartbeats every 50 ms then (each lets perception step about two batches on).
     let wait = Duration::from_millis(if holds_for_outcomes { 50 } else { 200 });
     let result = loop {
@@ -279,11 +279,7 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
             }
         };
         // The FIFO now, not at the take: rollouts that came during the update count.
-        let backlog = Backlog {
-            waiting: shared.ingest.lock().map(|i| i.len() as u64).unwrap_or(0),
-            capacity: args.buffer as u64,
-            batch: args.batch as u64,
-        };
+        let (_, backlog) = fifo_now(&shared, &args)?;
         state.after_update(
             &args,
             &mut learner,
@@ -511,17 +507,22 @@ impl UpdateLoop {
         out: &mut Outputs,
         shared: &Shared,
     ) -> anyhow::Result<()> {
-        let (waiting, stats) = match shared.ingest.lock() {
-            Ok(i) => (i.len() as u64, i.stats),
-            Err(_) => anyhow::bail!("ingest lock poisoned"),
-        };
-        let backlog = Backlog {
-            waiting,
+        let now = fifo_now(shared, args)?;
+        self.publish_metrics(learner, out, now)
+    }
+}
+
+/// The ingest counters and the FIFO's backlog as they are now.
+fn fifo_now(shared: &Shared, args: &RewarderArgs) -> anyhow::Result<(IngestStats, Backlog)> {
+    let ingest = lock(shared)?;
+    Ok((
+        ingest.stats,
+        Backlog {
+            waiting: ingest.len() as u64,
             capacity: args.buffer as u64,
             batch: args.batch as u64,
-        };
-        self.publish_metrics(learner, out, (stats, backlog))
-    }
+        },
+    ))
 }
 
 fn rates(window: &std::collections::VecDeque<(Instant, usize)>) -> (f64, f64) {
@@ -622,7 +623,7 @@ fn receive(
     plans.set_finite_check(true);
     let mut rewards_pub = bus.publisher(&topics::REWARDS)?;
     // Episode outcomes only when r_CL is on: without it nothing waits for them.
-    let mut episodes = match cfg.lambda_cl != 0.0 {
+    let mut episodes = match cfg.credits_outcomes() {
         true => Some(bus.subscriber(&topics::EPISODE)?),
         false => None,
     };

@@ -317,6 +317,12 @@ pub fn n_ref_valid(v: &FrameView<'_>) -> Result<usize> {
         .min(k))
 }
 
+/// The world's episode id of a scene frame (`info` slot EPISODE).
+pub fn episode(v: &FrameView<'_>) -> Result<i64> {
+    let info = INFO.check::<i32>(v, &super::AnySize)?;
+    Ok(i64::from(info.data[info::EPISODE]))
+}
+
 /// The route of a scene frame (`[P, 3]`, `P` the map polylines' points); `None` for a frame
 /// recorded before the tensor existed: its readers treat the route as absent (no valid point).
 pub fn route<'a>(v: &FrameView<'a>) -> Result<Option<crate::frame::TensorView<'a, f32>>> {

@@ -116,6 +116,13 @@ impl Default for RewardConfig {
     }
 }
 
+impl RewardConfig {
+    /// Whether r_CL is on: the learner then holds rollouts for their episodes' outcomes.
+    pub fn credits_outcomes(&self) -> bool {
+        self.lambda_cl != 0.0
+    }
+}
+
 /// Where the rewards' agents come from.
 #[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "snake_case")]
