@@ -9,7 +9,9 @@ use clap::parser::ValueSource;
 use clap::{CommandFactory, FromArgMatches, Parser};
 use diver_bus::{FrameLayout, OwnedFrame};
 use diver_planner::process::{plan_layout, stamp_plan_header, write_plan};
-use diver_planner::{AgentPrediction, AnchorNoise, EdgeCheck, PlannerArgs, planner_from_args};
+use diver_planner::{
+    AgentPrediction, AnchorNoise, EdgeCheck, Execute, PlannerArgs, planner_from_args,
+};
 use diver_recorder::{RecordedScene, ReplayArgs};
 
 #[derive(Parser)]
@@ -111,6 +113,12 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
                 EdgeCheck::OffCentre
             } else {
                 EdgeCheck::Always
+            };
+            // As the recorded world drove; before it was recorded, a mode of the plan.
+            pa.execute = if scene.executed.unwrap_or(false) {
+                Execute::Deterministic
+            } else {
+                Execute::Sampled
             };
             // A relative --checkpoint was relative to the launch's working directory; when it
             // is not here, the recorded weights version replaces it anyway.

@@ -98,6 +98,7 @@ fn real_scenes_match_torch() {
                 limits: SelectionLimits::default(),
                 seed: 3,
                 forward_only: false,
+                drive: diver_planner::Drive::Sampled,
             },
             anchors,
             Some(&ckpt),

@@ -153,6 +153,7 @@ fn planner_for(modes: usize, steps: usize, eta: f64) -> anyhow::Result<Planner> 
         limits: SelectionLimits::default(),
         seed: 0,
         forward_only: true,
+        drive: crate::planner::Drive::Sampled,
     };
     Ok(Planner::new(cfg, anchors, None)?)
 }

@@ -18,7 +18,7 @@ use diver_padg::{Anchors, PadgConfig, SamplerConfig};
 use tracing::info;
 
 pub use bench::{BenchArgs, BenchReport, bench};
-pub use planner::{PlanOutput, Planner, PlannerConfig, PlannerError, WeightsOrigin};
+pub use planner::{Drive, PlanOutput, Planner, PlannerConfig, PlannerError, WeightsOrigin};
 pub use selection::{ModeScore, SelectionLimits, SelectionWeights};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -119,6 +119,14 @@ pub struct PlannerArgs {
     /// every frame (issue #12).
     #[arg(long, value_enum, default_value_t = AnchorNoise::Auto)]
     pub anchor_noise: AnchorNoise,
+    /// Which plan the world drives (see `planner::Drive`): `sampled` (the default), mode
+    /// `chosen` of the published modes; `deterministic`, with `--stochastic`, the plan the
+    /// deterministic planner (`diver eval`, deployment) makes of the same scene, while the
+    /// published modes stay the stochastic group GRPO learns from: the training worlds then
+    /// visit the states the evaluated planner visits (issue #12). Costs a second decoding of
+    /// every scene; no effect without `--stochastic`.
+    #[arg(long, value_enum, default_value_t = Execute::Sampled)]
+    pub execute: Execute,
     /// Stop after this many plans (tests); default: until SIGINT/SIGTERM.
     #[arg(long)]
     pub max_frames: Option<u64>,
@@ -144,6 +152,15 @@ impl AnchorNoise {
             AnchorNoise::Off => false,
         }
     }
+}
+
+/// `--execute`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Execute {
+    /// The chosen mode of the published (sampled) modes.
+    Sampled,
+    /// The deterministic planner's plan of the same scene.
+    Deterministic,
 }
 
 /// `--reversing`.
@@ -321,7 +338,19 @@ pub fn planner_from_args(args: &PlannerArgs) -> anyhow::Result<Planner> {
         limits,
         seed: args.seed,
         forward_only: args.reversing.projects(args.stochastic),
+        drive: match args.execute {
+            Execute::Sampled => Drive::Sampled,
+            // Projected as the deterministic planner projects.
+            Execute::Deterministic => Drive::Deterministic {
+                forward_only: args.reversing.projects(false),
+            },
+        },
     };
+    if args.execute == Execute::Deterministic && !args.stochastic {
+        info!(
+            "--execute deterministic without --stochastic: the plan is the deterministic one anyway"
+        );
+    }
     let planner = Planner::new(cfg, anchors, args.checkpoint.as_deref())?;
     match planner.origin() {
         WeightsOrigin::Checkpoint(path) => info!("weights from checkpoint {path}"),

@@ -49,10 +49,12 @@ pub struct PlanOutput {
     pub scores: Vec<f32>,
     pub chosen: usize,
     /// `[T, 2]` the executed plan: mode `chosen`, or its braked copy when the chosen mode
-    /// collided and braking was safer (`brake`)
+    /// collided and braking was safer (`brake`); with `drives_deterministic`, the
+    /// deterministic plan of the scene (or its braked copy)
     pub trajectory: Vec<f32>,
     /// The braking fallback, when it replaced the chosen mode (see
-    /// [`crate::selection::select_with_fallback`])
+    /// [`crate::selection::select_with_fallback`]); with `drives_deterministic` its `mode`
+    /// indexes the deterministic plan's modes, which are not published
     pub brake: Option<crate::selection::BrakeFallback>,
     /// `[M]` selection components
     pub selection: Vec<ModeScore>,
@@ -70,6 +72,9 @@ pub struct PlanOutput {
     /// The geometric checks selection ran with (their collision-check part is published, so
     /// a replay re-plans a recording with the checks it ran with).
     pub limits: SelectionLimits,
+    /// `trajectory` is the deterministic planner's plan of the scene, not a mode of `modes`
+    /// (see [`Drive::Deterministic`]); `chosen` is then the mode nearest it.
+    pub drives_deterministic: bool,
 }
 
 impl PlanOutput {
@@ -86,6 +91,26 @@ impl PlanOutput {
     }
 }
 
+/// Which plan the world drives (`diver planner --execute`).
+///
+/// Why a choice: GRPO needs a stochastic group, and a world that drives one of its modes
+/// drives a different planner than the one evaluated and deployed. On `val` the shipped-recipe
+/// IL drives 0.580 stochastic against 0.816 deterministic, and a third of the training episodes
+/// leave the road, states the deterministic planner rarely reaches (issue #12). With
+/// [`Drive::Deterministic`] the world drives what `diver eval` measures while the learner's
+/// group is sampled around it from the same scene.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Drive {
+    /// Mode `chosen` of the sampled modes (or its braked copy).
+    #[default]
+    Sampled,
+    /// The deterministic planner's plan of the same scene (η = 0 from the anchors themselves,
+    /// selected with the same weights and fallback; projected never to step backwards when
+    /// `forward_only`), while the published modes, chain and log-probs stay the stochastic
+    /// group. A deterministic sampler has no group to publish: then the same as `Sampled`.
+    Deterministic { forward_only: bool },
+}
+
 /// How the planner runs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlannerConfig {
@@ -98,6 +123,8 @@ pub struct PlannerConfig {
     /// Project every decoded mode so that it never steps backwards
     /// ([`crate::forward_only`]) before selection and publishing.
     pub forward_only: bool,
+    /// Which plan the world drives.
+    pub drive: Drive,
 }
 
 pub struct Planner {
@@ -122,6 +149,26 @@ fn splitmix64(mut z: u64) -> u64 {
 
 fn to_vec(t: &Tensor) -> Result<Vec<f32>, PlannerError> {
     Ok(t.flatten_all()?.to_vec1::<f32>()?)
+}
+
+/// The mode of `modes` (`[M, T, 2]`) nearest `traj` (`[T, 2]`) by mean waypoint distance: the
+/// group member that stands for a driven plan that is not one of them. A mode with a
+/// non-finite waypoint is never nearest (unless every mode has one: then 0).
+pub fn nearest_mode(modes: &[f32], traj: &[f32]) -> usize {
+    let per = traj.len().max(1);
+    modes
+        .chunks_exact(per)
+        .enumerate()
+        .map(|(i, m)| {
+            let d: f32 = m
+                .chunks_exact(2)
+                .zip(traj.chunks_exact(2))
+                .map(|(a, b)| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt())
+                .sum();
+            (i, if d.is_finite() { d } else { f32::INFINITY })
+        })
+        .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)))
+        .map_or(0, |(i, _)| i)
 }
 
 impl Planner {
@@ -263,6 +310,22 @@ impl Planner {
         let t = self.cfg.model.horizon;
         let modes = to_vec(&rollout.modes)?;
         let scores = to_vec(&rollout.scores)?;
+        // The deterministic plan the world drives, decoded from the same scene encoding. Its
+        // generators are fresh copies of the frame seeds: a deterministic sampler's one draw
+        // (ε, unused without anchor noise) leaves the group's draws as a `Sampled` planner's.
+        let driven = match self.cfg.drive {
+            Drive::Deterministic { forward_only } if sampler.stochastic() => {
+                let mut det_rngs: Vec<ChaCha8Rng> = seeds
+                    .iter()
+                    .map(|&s| ChaCha8Rng::seed_from_u64(s))
+                    .collect();
+                let det =
+                    self.model
+                        .sample_per_scene(&ctx, &sampler.deterministic(), &mut det_rngs)?;
+                Some((to_vec(&det.modes)?, to_vec(&det.scores)?, forward_only))
+            }
+            _ => None,
+        };
         let chain = to_vec(&rollout.chain)?;
         let log_probs = to_vec(&rollout.log_probs)?;
         let s = rollout.timesteps.len() - 1;
@@ -287,6 +350,34 @@ impl Planner {
                 &self.cfg.weights,
                 &limits,
             );
+            let mut trajectory = brake.as_ref().map_or_else(
+                || scene_modes[chosen * per_mode..(chosen + 1) * per_mode].to_vec(),
+                |b| b.trajectory.clone(),
+            );
+            let (chosen, brake) = match &driven {
+                None => (chosen, brake),
+                Some((det_modes, det_scores, forward_only)) => {
+                    let mut det_modes =
+                        det_modes[bi * m * per_mode..(bi + 1) * m * per_mode].to_vec();
+                    if *forward_only {
+                        det_modes
+                            .chunks_exact_mut(per_mode)
+                            .for_each(crate::forward_only::project);
+                    }
+                    let (det_chosen, _, det_brake) = select_with_fallback(
+                        &geometry,
+                        &det_modes,
+                        &det_scores[bi * m..(bi + 1) * m],
+                        &self.cfg.weights,
+                        &limits,
+                    );
+                    let det_mode = &det_modes[det_chosen * per_mode..(det_chosen + 1) * per_mode];
+                    trajectory = det_brake
+                        .as_ref()
+                        .map_or_else(|| det_mode.to_vec(), |b| b.trajectory.clone());
+                    (nearest_mode(&scene_modes, det_mode), det_brake)
+                }
+            };
             let mut scene_chain = Vec::with_capacity((s + 1) * m * per_mode);
             for k in 0..=s {
                 let base = (k * b + bi) * m * per_mode;
@@ -298,10 +389,7 @@ impl Planner {
                 scene_lp.extend_from_slice(&log_probs[base..base + m]);
             }
             out.push(PlanOutput {
-                trajectory: brake.as_ref().map_or_else(
-                    || scene_modes[chosen * per_mode..(chosen + 1) * per_mode].to_vec(),
-                    |b| b.trajectory.clone(),
-                ),
+                trajectory,
                 brake,
                 modes: scene_modes,
                 scores: scene_scores,
@@ -315,6 +403,7 @@ impl Planner {
                 weights_version: self.weights_version,
                 sampler: *sampler,
                 limits,
+                drives_deterministic: driven.is_some(),
             });
         }
         Ok(out)

@@ -60,6 +60,7 @@ pub fn write_plan(
     t.i32_mut(plan::EDGE_CHECK.name)?[0] = i32::from(plan.limits.edges_off_centre_only);
     t.f32_mut(plan::SELECTION_CHECK.name)?
         .copy_from_slice(&plan.limits.recorded_check().row());
+    t.i32_mut(plan::EXECUTED.name)?[0] = i32::from(plan.drives_deterministic);
     Ok(())
 }
 

@@ -19,6 +19,7 @@ fn config(seed: u64, eta: f64) -> PlannerConfig {
         limits: SelectionLimits::default(),
         seed,
         forward_only: false,
+        drive: diver_planner::Drive::Sampled,
     }
 }
 
@@ -223,4 +224,63 @@ fn the_deterministic_planner_plans_without_anchor_noise_by_default() {
     assert_ne!(c.modes, d.modes, "anchor noise did not reach the plan");
     use clap::Parser;
     assert!(Cli::try_parse_from(["planner", "--anchor-noise", "sometimes"]).is_err());
+}
+
+/// `--execute deterministic`: the world drives the plan the deterministic planner (`diver
+/// eval`) makes of the scene, while the published modes, chain, log-probs and sampler are the
+/// stochastic planner's bit for bit (the learner's group); `chosen` is the group's mode nearest
+/// the driven plan. Without `--stochastic` it is the deterministic planner.
+#[test]
+fn execute_deterministic_drives_the_evaluated_plan_and_publishes_the_group() {
+    let group = from_flags(&["--stochastic"]);
+    let eval = from_flags(&[]);
+    let both = from_flags(&["--stochastic", "--execute", "deterministic"]);
+    let mut apart = 0;
+    for k in 0..6 {
+        let s = scene(8 + k);
+        let seed = both.frame_seed(17 + k);
+        let g = group.plan(&s, seed).unwrap();
+        let d = eval.plan(&s, seed).unwrap();
+        let b = both.plan(&s, seed).unwrap();
+        assert!(b.drives_deterministic && !g.drives_deterministic && !d.drives_deterministic);
+        assert_eq!(b.modes, g.modes);
+        assert_eq!(b.scores, g.scores);
+        assert_eq!(b.chain, g.chain);
+        assert_eq!(b.log_probs, g.log_probs);
+        assert_eq!(b.selection, g.selection);
+        assert_eq!(b.sampler, g.sampler);
+        assert!(b.stochastic);
+        assert_eq!(
+            b.trajectory, d.trajectory,
+            "drives what the evaluated planner drives"
+        );
+        assert_eq!(b.brake.is_some(), d.brake.is_some());
+        let driven_mode = &d.modes[d.chosen * 12..(d.chosen + 1) * 12];
+        assert_eq!(
+            b.chosen,
+            diver_planner::planner::nearest_mode(&b.modes, driven_mode)
+        );
+        if b.trajectory[..] != b.modes[b.chosen * 12..(b.chosen + 1) * 12] {
+            apart += 1;
+        }
+        let plain = from_flags(&["--execute", "deterministic"])
+            .plan(&s, seed)
+            .unwrap();
+        assert_eq!(plain, d);
+    }
+    assert!(
+        apart > 0,
+        "the driven plan was exactly a sampled mode in every scene"
+    );
+}
+
+#[test]
+fn the_nearest_mode_is_by_mean_waypoint_distance_and_never_a_non_finite_one() {
+    use diver_planner::planner::nearest_mode;
+    // two modes of two waypoints
+    let modes = [0.0, 0.0, 1.0, 0.0, 0.0, 3.0, 1.0, 3.0];
+    assert_eq!(nearest_mode(&modes, &[0.0, 0.5, 1.0, 0.5]), 0);
+    assert_eq!(nearest_mode(&modes, &[0.0, 2.0, 1.0, 2.0]), 1);
+    let nan = [f32::NAN, 0.0, 1.0, 0.0, 0.0, 3.0, 1.0, 3.0];
+    assert_eq!(nearest_mode(&nan, &[0.0, 0.5, 1.0, 0.5]), 1);
 }

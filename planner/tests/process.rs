@@ -108,6 +108,7 @@ fn bad_weights_are_rejected_while_planning_continues() {
             edge_check: diver_planner::EdgeCheck::Always,
             reversing: diver_planner::Reversing::Auto,
             anchor_noise: diver_planner::AnchorNoise::Auto,
+            execute: diver_planner::Execute::Sampled,
             max_frames: Some(3),
         };
         let mut p = planner_from_args(&args).unwrap();

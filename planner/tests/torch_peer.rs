@@ -31,6 +31,7 @@ fn planner(checkpoint: Option<&Path>, modes: usize, eta: f64, anchor_noise: bool
         limits: SelectionLimits::default(),
         seed: 11,
         forward_only: false,
+        drive: diver_planner::Drive::Sampled,
     };
     Planner::new(cfg, anchors, checkpoint).unwrap()
 }

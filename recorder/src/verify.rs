@@ -33,6 +33,10 @@ pub struct RecordedScene<'a> {
     /// (`plan_edge_check`); `None` for a plan recorded before the tensor existed (edges
     /// checked at every waypoint).
     pub edge_check: Option<bool>,
+    /// Whether the recorded world drove the deterministic plan of the scene while the plan's
+    /// modes are the stochastic group (`plan_executed`); `None` for a plan recorded before the
+    /// tensor existed (it drove a mode of the plan).
+    pub executed: Option<bool>,
     /// Every metadata record of the session (launch file, seeds, model config, ...).
     pub metadata: &'a BTreeMap<String, BTreeMap<String, String>>,
 }
@@ -172,6 +176,7 @@ pub fn verify(path: &Path, oracle: &mut impl PlanOracle) -> Result<VerifyReport>
             anchor_noise: schema::plan::anchor_noise(&rec_view).map_err(bad_plan)?,
             selection_check: schema::plan::selection_check(&rec_view).map_err(bad_plan)?,
             edge_check: schema::plan::edge_check(&rec_view).map_err(bad_plan)?,
+            executed: schema::plan::executed(&rec_view).map_err(bad_plan)?,
             metadata: &metadata,
         };
         let fresh = oracle.plan(&scene).map_err(|e| {
@@ -264,6 +269,8 @@ mod tests {
         let noise = schema::plan::ANCHOR_NOISE.name;
         let check = schema::plan::SELECTION_CHECK.name;
         let edges = schema::plan::EDGE_CHECK.name;
+        let executed = schema::plan::EXECUTED.name;
+        assert_eq!(compare(&plan(&[executed]), &plan(&[])), None);
         assert_eq!(compare(&plan(&[noise]), &plan(&[])), None);
         assert_eq!(compare(&plan(&[check]), &plan(&[])), None);
         assert_eq!(compare(&plan(&[edges]), &plan(&[])), None);

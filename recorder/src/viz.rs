@@ -418,7 +418,9 @@ fn score_color(t: f64) -> Color {
     rgba(1.0 - t, 0.3 + 0.6 * t, 0.2, 0.85)
 }
 
-/// A plan frame: the M modes as lines coloured by score, the chosen one thick and cyan.
+/// A plan frame: the M modes as lines coloured by score, the chosen one thick and cyan; when
+/// the world drove the deterministic plan instead (`plan_executed`), every mode thin and that
+/// plan (`trajectory`) thick and cyan.
 pub fn plan(view: &FrameView<'_>, log_time_ns: u64) -> Option<VizMessage> {
     let world = view.header().frame_id;
     let modes = view.f32(schema::plan::MODES.name).ok()?;
@@ -435,6 +437,12 @@ pub fn plan(view: &FrameView<'_>, log_time_ns: u64) -> Option<VizMessage> {
         .ok()
         .and_then(|c| c.data.first().copied())
         .and_then(|c| usize::try_from(c).ok());
+    let driven = schema::plan::executed(view)
+        .ok()
+        .flatten()
+        .unwrap_or(false)
+        .then(|| view.f32(schema::plan::TRAJECTORY.name).ok())
+        .flatten();
     let (lo, hi) = scores
         .as_ref()
         .map(|s| {
@@ -451,13 +459,17 @@ pub fn plan(view: &FrameView<'_>, log_time_ns: u64) -> Option<VizMessage> {
             Some(v) if hi > lo => ((v - lo) / (hi - lo)) as f64,
             _ => 1.0,
         };
-        if Some(m) == chosen {
+        if Some(m) == chosen && driven.is_none() {
             continue;
         }
         ent.lines
             .push(trajectory_line(xy, 0.08, 0.12, score_color(t)));
     }
-    if let Some(xy) = chosen.and_then(|c| modes.data.chunks_exact(per).nth(c)) {
+    let thick = match &driven {
+        Some(t) => Some(t.data),
+        None => chosen.and_then(|c| modes.data.chunks_exact(per).nth(c)),
+    };
+    if let Some(xy) = thick {
         ent.lines
             .push(trajectory_line(xy, 0.12, 0.4, rgba(0.0, 0.9, 1.0, 1.0)));
     }
@@ -574,5 +586,46 @@ mod tests {
         let q = matrix_quaternion([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]);
         let n = q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w;
         assert!((n - 1.0).abs() < 1e-9);
+    }
+
+    /// The thick cyan line is what the world drove: the chosen mode, or the deterministic
+    /// plan (`trajectory`) when the plan says it drove that one instead of a mode.
+    #[test]
+    fn the_thick_line_is_the_driven_plan() {
+        use diver_bus::{FrameLayout, OwnedFrame, TensorsMut};
+        use prost::Message;
+        let sizes = schema::plan::PlanSizes {
+            modes: 2,
+            waypoints: 3,
+            steps: 1,
+        };
+        let frame = |executed: i32| {
+            let specs = schema::plan::layout(&sizes).unwrap();
+            let mut f = OwnedFrame::with_layout(&FrameLayout::new(&specs).unwrap());
+            f.f32_mut(schema::plan::MODES.name)
+                .unwrap()
+                .copy_from_slice(&[1.0, 0.0, 2.0, 0.0, 3.0, 0.0, 1.0, 1.0, 2.0, 1.0, 3.0, 1.0]);
+            f.i32_mut(schema::plan::CHOSEN.name).unwrap()[0] = 1;
+            f.f32_mut(schema::plan::TRAJECTORY.name)
+                .unwrap()
+                .copy_from_slice(&[1.0, 0.5, 2.0, 0.5, 3.0, 0.5]);
+            f.i32_mut(schema::plan::EXECUTED.name).unwrap()[0] = executed;
+            f
+        };
+        let lines = |executed: i32| {
+            let f = frame(executed);
+            let msg = plan(&f.view(false).unwrap(), 0).unwrap();
+            let u = SceneUpdate::decode(msg.data.as_slice()).unwrap();
+            u.entities[0].lines.clone()
+        };
+        let ys = |l: &LinePrimitive| l.points.last().map(|p| p.y).unwrap();
+        let mode = lines(0);
+        assert_eq!(mode.len(), 2);
+        assert!(mode[1].thickness > mode[0].thickness);
+        assert_eq!(ys(&mode[1]), 1.0, "the chosen mode");
+        let det = lines(1);
+        assert_eq!(det.len(), 3, "both modes and the driven plan");
+        assert!(det[2].thickness > det[0].thickness && det[2].thickness > det[1].thickness);
+        assert_eq!(ys(&det[2]), 0.5, "the deterministic plan");
     }
 }

@@ -95,6 +95,11 @@ impl ModelArgs {
         if let Some(lr) = self.lr {
             learner.schedule.base_lr = lr;
         }
+        // 0 is allowed: a learner that runs every step and changes nothing (a control run).
+        let lr = learner.schedule.base_lr;
+        if !lr.is_finite() || lr < 0.0 {
+            anyhow::bail!("the learning rate must be finite and ≥ 0, got {lr}");
+        }
         let g = &mut learner.grpo;
         for (flag, slot) in [
             (self.lambda_match, &mut g.lambda_match),
@@ -228,5 +233,15 @@ mod tests {
             let e = parse(&["--reward-weights", bad]).load().unwrap_err();
             assert!(e.to_string().contains("--reward-weights"), "{bad}: {e}");
         }
+    }
+
+    #[test]
+    fn a_negative_or_non_finite_learning_rate_is_refused_and_zero_is_a_control() {
+        for bad in ["-1e-5", "NaN", "inf"] {
+            let e = parse(&["--lr", bad]).load().unwrap_err();
+            assert!(e.to_string().contains("learning rate"), "{bad}: {e}");
+        }
+        let zero = parse(&["--lr", "0"]).load().unwrap().learner.schedule;
+        assert_eq!(zero.base_lr, 0.0);
     }
 }

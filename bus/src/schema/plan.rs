@@ -100,10 +100,26 @@ pub const EDGE_CHECK: TensorDef = TensorDef::new(
      recorded before it existed, all of them 0",
 );
 
+pub const EXECUTED: TensorDef = TensorDef::new(
+    "plan_executed",
+    DType::I32,
+    &[Dim::Fixed(1)],
+    "which plan the world drives: 0 = mode `chosen` of `modes` (or its braked copy), 1 = the \
+     deterministic planner's plan of the same scene, not among `modes`, which are the \
+     stochastic group sampled for the learner (`chosen` is then the mode nearest the driven \
+     one); absent from plans recorded before it existed, all of them 0",
+);
+
 /// Tensors of [`TENSORS`] that plans recorded before them lack; each one's reader says what
 /// its absence means ([`anchor_noise`]: noised anchors, the only rollout there was;
-/// [`selection_check`]: checked at the waypoints only; [`edge_check`]: at every waypoint).
-pub const ADDED_LATER: &[&str] = &[ANCHOR_NOISE.name, SELECTION_CHECK.name, EDGE_CHECK.name];
+/// [`selection_check`]: checked at the waypoints only; [`edge_check`]: at every waypoint;
+/// [`executed`]: a mode of the plan was driven).
+pub const ADDED_LATER: &[&str] = &[
+    ANCHOR_NOISE.name,
+    SELECTION_CHECK.name,
+    EDGE_CHECK.name,
+    EXECUTED.name,
+];
 
 /// Columns of `selection`.
 pub const SELECTION_COLUMNS: usize = 5;
@@ -125,6 +141,7 @@ pub const TENSORS: &[TensorDef] = &[
     ANCHOR_NOISE,
     SELECTION_CHECK,
     EDGE_CHECK,
+    EXECUTED,
 ];
 
 pub const SCHEMA: TopicSchema = TopicSchema {
@@ -220,6 +237,13 @@ fn flag(v: &FrameView<'_>, def: &TensorDef) -> Result<Option<bool>> {
 /// recording as it ran after the default changed.
 pub fn edge_check(v: &FrameView<'_>) -> Result<Option<bool>> {
     flag(v, &EDGE_CHECK)
+}
+
+/// Whether the world drove the deterministic planner's plan of the scene rather than one of
+/// the plan's (stochastic) modes (`plan_executed`; see `diver planner --execute`); `None` for
+/// a plan recorded before the tensor existed (it drove mode `chosen`).
+pub fn executed(v: &FrameView<'_>) -> Result<Option<bool>> {
+    flag(v, &EXECUTED)
 }
 
 /// How a plan's selection checked its modes for collisions (`plan_selection_check`).
@@ -382,5 +406,15 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("plan_edge_check"), "{err}");
+    }
+
+    #[test]
+    fn executed_reads_old_plans_as_unknown_and_refuses_other_values() {
+        let read = |f: &OwnedFrame| executed(&f.view(false).unwrap());
+        assert_eq!(read(&flagged(&EXECUTED, false, 0)).unwrap(), None);
+        assert_eq!(read(&flagged(&EXECUTED, true, 0)).unwrap(), Some(false));
+        assert_eq!(read(&flagged(&EXECUTED, true, 1)).unwrap(), Some(true));
+        let err = read(&flagged(&EXECUTED, true, 2)).unwrap_err().to_string();
+        assert!(err.contains("plan_executed"), "{err}");
     }
 }
