@@ -238,7 +238,7 @@ mod tests {
     #[test]
     fn a_negative_or_non_finite_learning_rate_is_refused_and_zero_is_a_control() {
         for bad in ["-1e-5", "NaN", "inf"] {
-            let e = parse(&["--lr", bad]).load().unwrap_err();
+            let e = parse(&[&format!("--lr={bad}")]).load().unwrap_err();
             assert!(e.to_string().contains("learning rate"), "{bad}: {e}");
         }
         let zero = parse(&["--lr", "0"]).load().unwrap().learner.schedule;
