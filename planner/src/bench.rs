@@ -55,6 +55,11 @@ pub struct BenchReport {
     pub stochastic_plan_ms_p50: f64,
     pub stochastic_plan_ms_p99: f64,
     pub stochastic_batch8_plans_per_s: f64,
+    /// `--stochastic --execute deterministic`: the stochastic group and the driven
+    /// deterministic plan from one scene encoding (GRPO's training worlds, issue #12)
+    pub execute_deterministic_plan_ms_p50: f64,
+    /// that over `stochastic_plan_ms_p50`, same run: what driving the evaluated planner costs
+    pub execute_deterministic_ratio: f64,
     pub mflop_per_plan: f64,
     pub modes: usize,
     pub steps: usize,
@@ -137,6 +142,15 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 }
 
 fn planner_for(modes: usize, steps: usize, eta: f64) -> anyhow::Result<Planner> {
+    planner_driving(modes, steps, eta, crate::planner::Drive::Sampled)
+}
+
+fn planner_driving(
+    modes: usize,
+    steps: usize,
+    eta: f64,
+    drive: crate::planner::Drive,
+) -> anyhow::Result<Planner> {
     let model = PadgConfig {
         modes,
         ..PadgConfig::default()
@@ -153,7 +167,7 @@ fn planner_for(modes: usize, steps: usize, eta: f64) -> anyhow::Result<Planner> 
         limits: SelectionLimits::default(),
         seed: 0,
         forward_only: true,
-        drive: crate::planner::Drive::Sampled,
+        drive,
     };
     Ok(Planner::new(cfg, anchors, None)?)
 }
@@ -297,6 +311,13 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<BenchReport> {
     let (p50, p99, b8) = measure(&det, &sizes, &args)?;
     let sto = planner_for(args.modes, args.steps, 1.0)?;
     let (sp50, sp99, sb8) = measure(&sto, &sizes, &args)?;
+    let both = planner_driving(
+        args.modes,
+        args.steps,
+        1.0,
+        crate::planner::Drive::Deterministic { forward_only: true },
+    )?;
+    let (dp50, _, _) = measure(&both, &sizes, &args)?;
     let flops = plan_flops(&det.config().model, &sizes, args.modes, args.steps);
     let threads = candle_core::utils::get_num_threads();
     let shape = largest_matmul(&det.config().model, &sizes);
@@ -321,6 +342,8 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<BenchReport> {
         stochastic_plan_ms_p50: sp50,
         stochastic_plan_ms_p99: sp99,
         stochastic_batch8_plans_per_s: sb8,
+        execute_deterministic_plan_ms_p50: dp50,
+        execute_deterministic_ratio: dp50 / sp50,
         mflop_per_plan: flops / 1e6,
         modes: args.modes,
         steps: args.steps,
@@ -364,6 +387,11 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<BenchReport> {
             report.selection_ms_p50,
             100.0 * report.selection_share_of_plan,
             report.selection_waypoints_only_ms_p50
+        );
+        println!(
+            "stochastic, driving the deterministic plan (--execute deterministic): p50 {:.2} ms \
+             ({:.2}x the stochastic plan)",
+            report.execute_deterministic_plan_ms_p50, report.execute_deterministic_ratio
         );
         if let (Some(p), Some(b)) = (report.torch_plan_ms_p50, report.torch_batch8_plans_per_s) {
             println!(
