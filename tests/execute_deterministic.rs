@@ -49,18 +49,7 @@ fn worlds_drive_the_deterministic_plan_while_the_learner_trains_on_the_group() {
     let launch = dir.join("launch.toml");
     std::fs::write(&launch, LAUNCH).unwrap();
     let session = dir.join("s");
-    let mut run = Running::spawn({
-        let mut c = diver("execute_deterministic");
-        c.env("DIVER_DATA", data_dir())
-            .current_dir(env!("CARGO_MANIFEST_DIR"))
-            .arg("launch")
-            .arg(&launch)
-            .arg("--for")
-            .arg("20s")
-            .arg("--session-dir")
-            .arg(&session);
-        c
-    });
+    let mut run = launch_for("execute_deterministic", &launch, "20s", &session);
     let status = run
         .wait_exit(Duration::from_secs(120))
         .expect("launch did not end");

@@ -52,18 +52,7 @@ fn episode_outcomes_are_credited_while_perception_is_paced_by_the_learner() {
     )
     .unwrap();
     let session = dir.join("s");
-    let mut run = Running::spawn({
-        let mut c = diver("outcome_credit");
-        c.env("DIVER_DATA", data_dir())
-            .current_dir(env!("CARGO_MANIFEST_DIR"))
-            .arg("launch")
-            .arg(&launch)
-            .arg("--for")
-            .arg("30s")
-            .arg("--session-dir")
-            .arg(&session);
-        c
-    });
+    let mut run = launch_for("outcome_credit", &launch, "30s", &session);
     let status = run
         .wait_exit(Duration::from_secs(150))
         .expect("launch did not end");

@@ -94,11 +94,11 @@ impl PlanOutput {
 /// Which plan the world drives (`diver planner --execute`).
 ///
 /// Why a choice: GRPO needs a stochastic group, and a world that drives one of its modes
-/// drives a different planner than the one evaluated and deployed. On `val` the shipped-recipe
-/// IL drives 0.580 stochastic against 0.816 deterministic, and a third of the training episodes
-/// leave the road, states the deterministic planner rarely reaches (issue #12). With
-/// [`Drive::Deterministic`] the world drives what `diver eval` measures while the learner's
-/// group is sampled around it from the same scene.
+/// drives a different planner than the one evaluated and deployed. On `val` the drivable
+/// recipe's round-8 IL drives 0.580 stochastic against 0.816 deterministic, and a third of the
+/// training episodes leave the road, states the deterministic planner rarely reaches (issue
+/// #12). With [`Drive::Deterministic`] the world drives what `diver eval` measures while the
+/// learner's group is sampled around it from the same scene.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Drive {
     /// Mode `chosen` of the sampled modes (or its braked copy).

@@ -247,3 +247,23 @@ pub fn diver_build() -> String {
         .unwrap_or_else(|| panic!("no build stamp in {v:?}"));
     stamp.to_string()
 }
+
+/// `diver launch LAUNCH --for DURATION --session-dir SESSION`, run from the repository root
+/// with the shared data, as a user starts a pipeline.
+pub fn launch_for(
+    test: &str,
+    launch: &std::path::Path,
+    duration: &str,
+    session: &std::path::Path,
+) -> Running {
+    let mut c = diver(test);
+    c.env("DIVER_DATA", data_dir())
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .arg("launch")
+        .arg(launch)
+        .arg("--for")
+        .arg(duration)
+        .arg("--session-dir")
+        .arg(session);
+    Running::spawn(c)
+}
