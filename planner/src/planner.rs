@@ -15,7 +15,7 @@ use rand_chacha::ChaCha8Rng;
 use thiserror::Error;
 
 use crate::selection::{
-    ModeScore, SelectionLimits, SelectionScene, SelectionWeights, select_with_fallback,
+    ModeScore, SelectionLimits, SelectionScene, SelectionWeights, select, select_with_fallback,
 };
 
 #[derive(Debug, Error)]
@@ -343,19 +343,19 @@ impl Planner {
             let scene_scores = scores[bi * m..(bi + 1) * m].to_vec();
             let geometry = SelectionScene::new(scene, self.cfg.model.dt);
             let limits = self.cfg.limits.at_speed(scene.ego[3]);
-            let (chosen, selection, brake) = select_with_fallback(
-                &geometry,
-                &scene_modes,
-                &scene_scores,
-                &self.cfg.weights,
-                &limits,
-            );
-            let mut trajectory = brake.as_ref().map_or_else(
-                || scene_modes[chosen * per_mode..(chosen + 1) * per_mode].to_vec(),
-                |b| b.trajectory.clone(),
-            );
-            let (chosen, brake) = match &driven {
-                None => (chosen, brake),
+            // Selection with its braking fallback on the modes the world drives; the driven
+            // plan is the chosen mode, or its braked copy.
+            let drive = |modes: &[f32], scores: &[f32]| {
+                let (chosen, rows, brake) =
+                    select_with_fallback(&geometry, modes, scores, &self.cfg.weights, &limits);
+                let mode = &modes[chosen * per_mode..(chosen + 1) * per_mode];
+                let trajectory = brake
+                    .as_ref()
+                    .map_or_else(|| mode.to_vec(), |b| b.trajectory.clone());
+                (chosen, rows, brake, trajectory)
+            };
+            let (chosen, selection, brake, trajectory) = match &driven {
+                None => drive(&scene_modes, &scene_scores),
                 Some((det_modes, det_scores, forward_only)) => {
                     let mut det_modes =
                         det_modes[bi * m * per_mode..(bi + 1) * m * per_mode].to_vec();
@@ -364,18 +364,23 @@ impl Planner {
                             .chunks_exact_mut(per_mode)
                             .for_each(crate::forward_only::project);
                     }
-                    let (det_chosen, _, det_brake) = select_with_fallback(
+                    let (det_chosen, _, det_brake, trajectory) =
+                        drive(&det_modes, &det_scores[bi * m..(bi + 1) * m]);
+                    let det_mode = &det_modes[det_chosen * per_mode..(det_chosen + 1) * per_mode];
+                    // The group is not driven: its rows only (no braked copies to search).
+                    let (_, rows) = select(
                         &geometry,
-                        &det_modes,
-                        &det_scores[bi * m..(bi + 1) * m],
+                        &scene_modes,
+                        &scene_scores,
                         &self.cfg.weights,
                         &limits,
                     );
-                    let det_mode = &det_modes[det_chosen * per_mode..(det_chosen + 1) * per_mode];
-                    trajectory = det_brake
-                        .as_ref()
-                        .map_or_else(|| det_mode.to_vec(), |b| b.trajectory.clone());
-                    (nearest_mode(&scene_modes, det_mode), det_brake)
+                    (
+                        nearest_mode(&scene_modes, det_mode),
+                        rows,
+                        det_brake,
+                        trajectory,
+                    )
                 }
             };
             let mut scene_chain = Vec::with_capacity((s + 1) * m * per_mode);
