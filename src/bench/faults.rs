@@ -4,8 +4,8 @@
 //! back to check what the crash-safety work promises:
 //!
 //! - every message published while the recorder was alive is in the session's files: sequence
-//!   gaps (from the frame headers, per publisher run) may only fall inside the recorder's own
-//!   downtime;
+//!   gaps (from the frame headers, per publisher run) may only fall across a recorder restart
+//!   (a kill between the two frames' recording: the dead recorder's unflushed tail and downtime);
 //! - the learner resumes: the weights versions recorded after its restart are greater than all
 //!   before it, and no node logs a refused (older) weights version;
 //! - after a planner or perception restart (and after a SIGCONT) plans flow again, and how soon;
@@ -144,10 +144,27 @@ pub struct TopicReport {
     pub publisher_runs: u64,
     /// Frames seen twice (a re-sent scene: the same sequence and publisher wall time again).
     pub duplicates: u64,
-    /// Frames missing between two recorded ones while the recorder was down.
+    /// Frames missing across a recorder restart: the killed recorder's unflushed tail and what
+    /// was published until its successor subscribed.
     pub missing_in_recorder_downtime: u64,
     /// Frames missing while the recorder was alive: lost.
     pub missing_while_recording: u64,
+    /// Each gap, in the order the session holds them (where to look when one is lost).
+    pub gaps: Vec<Gap>,
+}
+
+/// Frames missing between two consecutive recorded frames of one publisher run.
+#[derive(Debug, Clone, Serialize)]
+pub struct Gap {
+    /// Sequence of the frame recorded before the gap; `missing` sequences follow it.
+    pub after_sequence: u64,
+    pub missing: u64,
+    /// When the frames on either side were published and recorded, s since the run started.
+    pub published_s: (f64, f64),
+    pub recorded_s: (f64, f64),
+    /// A recorder kill falls between the two frames' recording: the gap is the dead
+    /// recorder's unflushed tail and its downtime, not a loss while recording.
+    pub across_recorder_restart: bool,
 }
 
 /// One file of the session.
@@ -258,21 +275,77 @@ fn watch(stream: impl std::io::Read, seen: Arc<Mutex<Observed>>, log: Arc<Mutex<
 struct Seen {
     topic: &'static str,
     sequence: u64,
+    /// Publisher's wall time (frame header).
     wall_ns: i64,
+    /// When the recorder received it (MCAP log time).
+    log_ns: i64,
     weights_version: u64,
 }
 
-/// Intervals (unix ns) during which the recorder was not recording.
-fn recorder_downtime(faults: &[Fault]) -> Vec<(i64, i64)> {
+/// When the recorder was killed (unix ns).
+fn recorder_kills(faults: &[Fault]) -> Vec<i64> {
     faults
         .iter()
         .filter(|f| f.node == "recorder")
-        .map(|f| (f.at_unix_ns, f.back_unix_ns.unwrap_or(i64::MAX)))
+        .map(|f| f.at_unix_ns)
         .collect()
 }
 
-/// Reads the session back and checks it.
-fn analyse(dir: &Path, faults: &mut [Fault], report: &mut FaultsReport) -> Result<()> {
+/// One topic's frames in session order: its publisher runs, duplicates and sequence gaps.
+///
+/// A gap is the recorder's own downtime when a recorder kill (`kills`, unix ns) falls between
+/// the two frames' *recording* (log times): the frames the killed recorder had not flushed and
+/// those published until its successor subscribed. Publish times cannot tell: a latest-only
+/// topic's history hands the new recorder a frame published before the kill while the one
+/// before it died unflushed in the old recorder (seen once in CI on `metrics`).
+fn sequence_gaps(seen: &[&Seen], kills: &[i64], started_ns: i64) -> TopicReport {
+    let at_s = |t: i64| (t - started_ns) as f64 / 1e9;
+    let mut t = TopicReport {
+        messages: seen.len() as u64,
+        ..Default::default()
+    };
+    let mut last: Option<&Seen> = None;
+    // A re-sent scene (and the weights history a restarted recorder receives again) is the
+    // same frame twice: same sequence and the same publisher wall time.
+    let mut copies: std::collections::HashSet<(u64, i64)> = Default::default();
+    for &f in seen {
+        if !copies.insert((f.sequence, f.wall_ns)) {
+            t.duplicates += 1;
+            continue;
+        }
+        match last {
+            Some(p) if f.sequence > p.sequence => {
+                let missing = f.sequence - p.sequence - 1;
+                if missing > 0 {
+                    let across = kills.iter().any(|&k| p.log_ns < k && f.log_ns > k);
+                    if across {
+                        t.missing_in_recorder_downtime += missing;
+                    } else {
+                        t.missing_while_recording += missing;
+                    }
+                    t.gaps.push(Gap {
+                        after_sequence: p.sequence,
+                        missing,
+                        published_s: (at_s(p.wall_ns), at_s(f.wall_ns)),
+                        recorded_s: (at_s(p.log_ns), at_s(f.log_ns)),
+                        across_recorder_restart: across,
+                    });
+                }
+            }
+            _ => t.publisher_runs += 1,
+        }
+        last = Some(f);
+    }
+    t
+}
+
+/// Reads the session back and checks it; `started_ns` is the run's start (unix ns).
+fn analyse(
+    dir: &Path,
+    started_ns: i64,
+    faults: &mut [Fault],
+    report: &mut FaultsReport,
+) -> Result<()> {
     let mut frames: Vec<Seen> = Vec::new();
     for path in diver_recorder::files::inputs(dir)? {
         let mut n = 0u64;
@@ -287,6 +360,7 @@ fn analyse(dir: &Path, faults: &mut [Fault], report: &mut FaultsReport) -> Resul
                         topic: f.spec.name,
                         sequence: h.sequence,
                         wall_ns: h.wall_time_ns,
+                        log_ns: i64::try_from(f.log_time).unwrap_or(i64::MAX),
                         weights_version: h.weights_version,
                     });
                 }
@@ -317,43 +391,13 @@ fn analyse(dir: &Path, faults: &mut [Fault], report: &mut FaultsReport) -> Resul
         dir.display()
     );
 
-    // Sequence gaps per topic and publisher run, in publish order within a run.
-    let down = recorder_downtime(faults);
+    let kills = recorder_kills(faults);
     let mut by_topic: BTreeMap<&str, Vec<&Seen>> = BTreeMap::new();
     for f in &frames {
         by_topic.entry(f.topic).or_default().push(f);
     }
     for (topic, seen) in &by_topic {
-        let mut t = TopicReport {
-            messages: seen.len() as u64,
-            ..Default::default()
-        };
-        let mut last: Option<&Seen> = None;
-        // A re-sent scene (and the weights history a restarted recorder receives again) is the
-        // same frame twice: same sequence and the same publisher wall time.
-        let mut copies: std::collections::HashSet<(u64, i64)> = Default::default();
-        for f in seen {
-            if !copies.insert((f.sequence, f.wall_ns)) {
-                t.duplicates += 1;
-                continue;
-            }
-            match last {
-                Some(p) if f.sequence > p.sequence => {
-                    let missing = f.sequence - p.sequence - 1;
-                    if missing > 0 {
-                        let overlaps = down.iter().any(|&(a, b)| p.wall_ns < b && f.wall_ns > a);
-                        if overlaps {
-                            t.missing_in_recorder_downtime += missing;
-                        } else {
-                            t.missing_while_recording += missing;
-                        }
-                    }
-                }
-                Some(_) => t.publisher_runs += 1,
-                None => t.publisher_runs += 1,
-            }
-            last = Some(f);
-        }
+        let t = sequence_gaps(seen, &kills, started_ns);
         report.lost_while_recording += t.missing_while_recording;
         report.topics.insert(topic.to_string(), t);
     }
@@ -654,7 +698,7 @@ pub fn faults(args: &FaultsArgs) -> Result<FaultsReport> {
         rss_flat: true,
         errors_logged: observed.errors.clone(),
     };
-    analyse(&dir, &mut faults, &mut report)?;
+    analyse(&dir, started_ns, &mut faults, &mut report)?;
     report.faults = faults;
     let warmup = args.rss_warmup.as_secs_f64();
     for ((node, generation), samples) in rss {
@@ -709,4 +753,66 @@ pub fn faults(args: &FaultsArgs) -> Result<FaultsReport> {
         });
     }
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const S: i64 = 1_000_000_000;
+
+    fn seen(sequence: u64, published_s: f64, recorded_s: f64) -> Seen {
+        Seen {
+            topic: "metrics",
+            sequence,
+            wall_ns: (published_s * 1e9) as i64,
+            log_ns: (recorded_s * 1e9) as i64,
+            weights_version: 0,
+        }
+    }
+
+    /// The CI case: the killed recorder (36.2 s) never flushed sequence 11; its successor got
+    /// sequence 12 from the topic's history, published before the kill. A downtime gap, though
+    /// both neighbours were published while the recorder was alive.
+    #[test]
+    fn a_history_frame_from_before_the_kill_makes_a_downtime_gap() {
+        let frames = [
+            seen(10, 35.8, 35.8),
+            seen(12, 36.1, 36.7),
+            seen(13, 36.9, 36.9),
+        ];
+        let refs: Vec<&Seen> = frames.iter().collect();
+        let t = sequence_gaps(&refs, &[36 * S + S / 5], 0);
+        assert_eq!(t.missing_in_recorder_downtime, 1);
+        assert_eq!(t.missing_while_recording, 0);
+        assert_eq!(t.gaps.len(), 1);
+        assert!(t.gaps[0].across_recorder_restart);
+        assert_eq!(t.gaps[0].after_sequence, 10);
+    }
+
+    /// A gap between two frames one recorder received is a loss, whatever else was killed.
+    #[test]
+    fn a_gap_inside_one_recorder_generation_is_lost() {
+        let frames = [
+            seen(10, 20.0, 20.0),
+            seen(12, 20.5, 20.5),
+            seen(0, 21.0, 21.0),
+        ];
+        let refs: Vec<&Seen> = frames.iter().collect();
+        let t = sequence_gaps(&refs, &[36 * S], 0);
+        assert_eq!(t.missing_while_recording, 1);
+        assert_eq!(t.missing_in_recorder_downtime, 0);
+        assert!(!t.gaps[0].across_recorder_restart);
+        // Sequence 0 after 12: a restarted publisher, not a gap.
+        assert_eq!(t.publisher_runs, 2);
+    }
+
+    /// The same (sequence, publish time) twice is a re-sent frame, not a gap or a run.
+    #[test]
+    fn a_resent_frame_is_a_duplicate() {
+        let frames = [seen(5, 1.0, 1.0), seen(5, 1.0, 1.2), seen(6, 1.3, 1.3)];
+        let refs: Vec<&Seen> = frames.iter().collect();
+        let t = sequence_gaps(&refs, &[], 0);
+        assert_eq!((t.duplicates, t.publisher_runs, t.gaps.len()), (1, 1, 0));
+    }
 }
