@@ -445,6 +445,9 @@ fn start_actor(ns: &str, k: u8, data: &str, creds: &std::path::Path) -> ActorHos
             "6",
             "--threads",
             "1",
+            // Short episodes, so that their outcomes travel while the test runs.
+            "--episode-timeout",
+            "4",
         ],
     );
     p.env("DIVER_DATA", data);
@@ -487,6 +490,14 @@ fn actors_on_other_hosts_feed_one_learner_over_zenoh() {
     let sd = session.to_str().unwrap().to_string();
     let mut recorder = Running::spawn(in_ns(&learner_ns, &lp, &["recorder", "--session-dir", &sd]));
     recorder.wait_for("recording", Duration::from_secs(30));
+    // r_CL on: the learner holds each remote rollout until its episode's outcome comes over
+    // the same wire (the actors forward `episode` frames), and credits it.
+    let lj = creds.join("learner.json");
+    std::fs::write(
+        &lj,
+        r#"{"rewards":{"lambda_cl":1.0,"outcome":{"horizon_s":30.0}}}"#,
+    )
+    .unwrap();
     let mut rewarder = Running::spawn(in_ns(
         &learner_ns,
         &lp,
@@ -496,6 +507,10 @@ fn actors_on_other_hosts_feed_one_learner_over_zenoh() {
             "models/padg-il.safetensors",
             "--publish-every",
             "2",
+            "--buffer",
+            "128",
+            "--learner-config",
+            lj.to_str().unwrap(),
             "--session-dir",
             &sd,
         ],
@@ -624,6 +639,23 @@ fn actors_on_other_hosts_feed_one_learner_over_zenoh() {
         );
         assert_eq!(a["rejected"], 0, "{s}");
     }
+    // Episode outcomes travel with the rollouts, and r_CL credits remote rollouts with them.
+    assert!(s["actors"]["2"]["episodes"].as_u64() >= Some(1), "{s}");
+    let credited = |l: &String| {
+        l.split(" credited=")
+            .nth(1)
+            .and_then(|r| r.split(' ').next())
+            .and_then(|n| n.parse::<u64>().ok())
+    };
+    assert!(
+        rewarder
+            .seen
+            .iter()
+            .filter(|l| l.contains("diver_rewarder::process: update "))
+            .any(|l| credited(l).is_some_and(|c| c > 0)),
+        "no update credited an outcome:\n{}",
+        rewarder.seen.join("\n")
+    );
     kill_actor(&mut a2);
     kill_actor(&mut a3);
     // The recorder recorded the remote rollouts like local ones.
@@ -642,7 +674,13 @@ fn actors_on_other_hosts_feed_one_learner_over_zenoh() {
             .arg("--json"),
     );
     let info: serde_json::Value = serde_json::from_str(&out).unwrap();
-    for topic in ["\"scene\"", "\"plan\"", "\"weights\"", "\"rewards\""] {
+    for topic in [
+        "\"scene\"",
+        "\"plan\"",
+        "\"weights\"",
+        "\"rewards\"",
+        "\"episode\"",
+    ] {
         assert!(
             info.to_string().contains(topic),
             "{topic} not recorded: {info}"

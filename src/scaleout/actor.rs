@@ -78,11 +78,13 @@ pub fn run(args: ActorArgs) -> Result<()> {
     r.and(w)
 }
 
-/// Local scene/plan frames → zenoh.
+/// Local scene/plan/episode frames → zenoh. Episode outcomes travel too: a learner with r_CL
+/// holds each rollout until its episode's outcome, and the learner host records them.
 fn rollout_loop(args: &ActorArgs, session: &zenoh::Session, stop: &AtomicBool) -> Result<()> {
     let bus = Bus::new("actor")?;
     let mut scenes = bus.subscriber(&topics::SCENE)?;
     let mut plans = bus.subscriber(&topics::PLAN)?;
+    let mut episodes = bus.subscriber(&topics::EPISODE)?;
     let key = wire::rollout_key(&args.zenoh.session, args.actor_id);
     // Block, not Drop: a rollout is training data; zenoh's queue absorbs bursts and a learner
     // that cannot keep up drops the oldest rollouts itself (counted in its ingest stats).
@@ -93,20 +95,24 @@ fn rollout_loop(args: &ActorArgs, session: &zenoh::Session, stop: &AtomicBool) -
         .map_err(|e| anyhow!("zenoh publisher {key}: {e}"))?;
     let att_scene = wire::attachment(args.actor_id, "scene")?;
     let att_plan = wire::attachment(args.actor_id, "plan")?;
+    let att_episode = wire::attachment(args.actor_id, "episode")?;
     bus.ready()?;
     tracing::info!(actor = args.actor_id, %key, connect = ?args.zenoh.connect, "actor ready");
-    let (mut n_scene, mut n_plan, mut bytes) = (0u64, 0u64, 0u64);
+    let (mut n_scene, mut n_plan, mut n_episode, mut bytes) = (0u64, 0u64, 0u64, 0u64);
     let every = Duration::from_secs_f64(args.report_every_s.max(0.1));
     let mut next_report = Instant::now() + every;
     while !stop.load(Ordering::SeqCst) && !bus.should_stop() {
-        match bus.wait_any(&[&scenes, &plans], Duration::from_millis(200)) {
+        match bus.wait_any(&[&scenes, &plans, &episodes], Duration::from_millis(200)) {
             Ok(_) => {}
             Err(BusError::TerminationRequested) => break,
             Err(e) => return Err(e.into()),
         }
+        // In this order: a plan after its scene, an episode's outcome after its last plan
+        // (the ingress and the learner rely on both, as on one host).
         for (sub, att, count) in [
             (&mut scenes, &att_scene, &mut n_scene),
             (&mut plans, &att_plan, &mut n_plan),
+            (&mut episodes, &att_episode, &mut n_episode),
         ] {
             loop {
                 let frame = match sub.try_recv() {
@@ -136,6 +142,7 @@ fn rollout_loop(args: &ActorArgs, session: &zenoh::Session, stop: &AtomicBool) -
                 actor = args.actor_id,
                 scenes = n_scene,
                 plans = n_plan,
+                episodes = n_episode,
                 bytes,
                 "actor stats"
             );
@@ -145,6 +152,7 @@ fn rollout_loop(args: &ActorArgs, session: &zenoh::Session, stop: &AtomicBool) -
         actor = args.actor_id,
         scenes = n_scene,
         plans = n_plan,
+        episodes = n_episode,
         bytes,
         "actor stopped"
     );

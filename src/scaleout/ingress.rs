@@ -5,7 +5,9 @@
 //! for staleness against the newest weights this host published (plans made with weights more
 //! than `--max-staleness` versions behind are dropped and counted, their scene with them) and
 //! republished onto the local `scene` and `plan` topics, byte for byte, so the rewarder and the
-//! recorder take remote rollouts through the path they already read. A second thread sends each
+//! recorder take remote rollouts through the path they already read. Episode outcomes
+//! (`episode`) are republished as they come, after the plans before them: r_CL credits the
+//! rollouts that wait for them, and the recorder keeps them. A second thread sends each
 //! local `weights` frame to `diver/<session>/weights`, and re-sends the newest when an actor is
 //! first heard from (zenoh puts have no history; a late joiner would otherwise wait a period).
 
@@ -45,6 +47,8 @@ pub struct IngressArgs {
 pub struct ActorStats {
     pub scenes: u64,
     pub plans: u64,
+    /// Episode outcomes republished onto the local bus.
+    pub episodes: u64,
     /// Rollouts (scene + plan) republished onto the local bus.
     pub rollouts: u64,
     pub stale_dropped: u64,
@@ -61,6 +65,7 @@ pub struct ActorStats {
 #[derive(Debug, Default, Clone, Serialize)]
 pub struct IngressStats {
     pub rollouts: u64,
+    pub episodes: u64,
     pub rejected: u64,
     pub stale_dropped: u64,
     pub unpaired: u64,
@@ -85,6 +90,8 @@ pub enum Verdict {
     Held,
     /// Publish this scene then this plan.
     Publish(Box<(OwnedFrame, OwnedFrame)>),
+    /// Publish this episode outcome.
+    Outcome(Box<OwnedFrame>),
     /// Counted and dropped.
     Dropped,
 }
@@ -119,7 +126,8 @@ impl Door {
         let Some(actor) = wire::actor_of_key(key).filter(|a| *a > 0) else {
             return self.refuse(None, Refusal::ActorMismatch);
         };
-        let (frame, spec) = match wire::decode(bytes, &[&topics::SCENE, &topics::PLAN]) {
+        let allowed = [&topics::SCENE, &topics::PLAN, &topics::EPISODE];
+        let (frame, spec) = match wire::decode(bytes, &allowed) {
             Ok(x) => x,
             Err(why) => return self.refuse(Some(actor), why),
         };
@@ -129,6 +137,12 @@ impl Door {
         }
         let a = self.stats.actors.entry(actor).or_default();
         a.bytes += bytes.len() as u64;
+        if spec.name == topics::EPISODE.name {
+            // No weights made it: an outcome is never stale, and it pairs in the learner.
+            a.episodes += 1;
+            self.stats.episodes += 1;
+            return Verdict::Outcome(Box::new(frame));
+        }
         if spec.name == topics::SCENE.name {
             a.scenes += 1;
             let k = (h.frame_id, h.sequence);
@@ -232,6 +246,7 @@ fn rollout_loop(args: &IngressArgs, session: &zenoh::Session, shared: &Egress) -
     let bus = Bus::new("ingress")?;
     let mut scene_pub = bus.publisher(&topics::SCENE)?;
     let mut plan_pub = bus.publisher(&topics::PLAN)?;
+    let mut episode_pub = bus.publisher(&topics::EPISODE)?;
     let keys = wire::rollout_keys(&args.zenoh.session);
     let sub = session
         .declare_subscriber(keys.clone())
@@ -256,10 +271,14 @@ fn rollout_loop(args: &IngressArgs, session: &zenoh::Session, shared: &Egress) -
                     }
                     shared.resend.store(true, Ordering::SeqCst);
                 }
-                if let Verdict::Publish(pair) = verdict {
-                    let (scene, plan) = *pair;
-                    publish(&mut scene_pub, &scene)?;
-                    publish(&mut plan_pub, &plan)?;
+                match verdict {
+                    Verdict::Publish(pair) => {
+                        let (scene, plan) = *pair;
+                        publish(&mut scene_pub, &scene)?;
+                        publish(&mut plan_pub, &plan)?;
+                    }
+                    Verdict::Outcome(episode) => publish(&mut episode_pub, &episode)?,
+                    Verdict::Held | Verdict::Dropped => {}
                 }
                 door.compact();
             }
@@ -425,5 +444,27 @@ mod tests {
         assert_eq!(d.stats.rollouts, 1);
         assert_eq!(d.stats.actors[&2].staleness_last, 1);
         assert_eq!(d.stats.actors[&1].rejected, 3);
+    }
+
+    /// An episode outcome goes straight through (no weights made it, so it is never stale),
+    /// tagged with its actor; one claiming another actor is refused like any frame.
+    #[test]
+    fn episode_outcomes_pass_through_per_actor() {
+        let mut d = Door::new(2, 16);
+        let e = topics::EPISODE.schema_id;
+        let Verdict::Outcome(f) = d.receive("diver/x/rollout/4", &frame(e, 4, 0, u64::MAX, 0), 9)
+        else {
+            panic!("an episode outcome should be republished");
+        };
+        assert_eq!(wire::actor_of_frame_id(f.header().frame_id), 4);
+        assert!(matches!(
+            d.receive("diver/x/rollout/4", &frame(e, 5, 1, u64::MAX, 0), 9),
+            Verdict::Dropped
+        ));
+        assert_eq!((d.stats.episodes, d.stats.rollouts), (1, 0));
+        assert_eq!(
+            (d.stats.actors[&4].episodes, d.stats.actors[&4].rejected),
+            (1, 1)
+        );
     }
 }
