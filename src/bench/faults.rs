@@ -282,7 +282,8 @@ struct Seen {
     weights_version: u64,
 }
 
-/// When the recorder was killed (unix ns).
+/// When a recorder fault began (unix ns): its SIGKILLs, and a SIGSTOP if `--stop recorder`
+/// (a stopped recorder drops what overflows its buffers like a dead one).
 fn recorder_kills(faults: &[Fault]) -> Vec<i64> {
     faults
         .iter()
