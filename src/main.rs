@@ -197,7 +197,7 @@ fn main() -> std::process::ExitCode {
             {
                 a.session_dir = dir.into();
             }
-            diver_rewarder::run(a)
+            cache::run_rewarder(a)
         }
         Command::Train(t) => match t.what {
             Train::Il(mut a) => match (a.expert_frames, a.cache.is_empty()) {

@@ -217,6 +217,10 @@ pub struct UpdateReport {
     /// Mean number of weight versions the rollouts lag behind the learner.
     pub staleness: f64,
     pub batch: usize,
+    /// Scenes L_match and the score loss were computed on, and whether they were replayed
+    /// from the IL's cache (otherwise they are the rollouts' own scenes).
+    pub match_scenes: usize,
+    pub replayed: bool,
 }
 
 /// What one imitation update did.
@@ -656,6 +660,20 @@ impl Learner {
     /// a scene and forms one group with its M modes). Rollouts drawn with another sampler
     /// are refused first; a batch with none left is an error (nothing is updated).
     pub fn grpo_update(&mut self, batch: &[Experience]) -> Result<UpdateReport> {
+        self.grpo_update_with(batch, None)
+    }
+
+    /// [`Self::grpo_update`] with L_match and the score loss computed on `replay`, imitation
+    /// scenes drawn from the IL's own data (`diver rewarder --replay-cache`), instead of on the
+    /// rollouts' scenes. The rollouts of an online batch are the last seconds of a couple of
+    /// worlds: imitation on them alone (session 34's D3, no GRPO term) drove the deterministic
+    /// planner worse on `val`, as any non-i.i.d. stream would; the paper's L_match is over the
+    /// training set, which a shuffled replay of the cache is.
+    pub fn grpo_update_with(
+        &mut self,
+        batch: &[Experience],
+        replay: Option<&[ImitationScene]>,
+    ) -> Result<UpdateReport> {
         let (keep, refused) = self.admit(batch);
         if keep.is_empty() && !batch.is_empty() {
             return Err(Error::Refused(format!(
@@ -671,13 +689,17 @@ impl Learner {
             admitted = keep.iter().map(|&i| batch[i].clone()).collect();
             &admitted
         };
-        let mut report = self.grpo_update_admitted(batch)?;
+        let mut report = self.grpo_update_admitted(batch, replay)?;
         report.refused = refused;
         report.refused_total = self.refused;
         Ok(report)
     }
 
-    fn grpo_update_admitted(&mut self, batch: &[Experience]) -> Result<UpdateReport> {
+    fn grpo_update_admitted(
+        &mut self,
+        batch: &[Experience],
+        replay: Option<&[ImitationScene]>,
+    ) -> Result<UpdateReport> {
         let first = batch
             .first()
             .ok_or_else(|| Error::Shape("empty GRPO batch".into()))?;
@@ -738,13 +760,27 @@ impl Learner {
             ..self.cfg.grpo.clone()
         };
         let (l_rl, stats) = grpo::grpo_loss(&grpo_cfg, &log_probs, &old, &adv, &kl)?;
-        let imitation: Vec<ImitationScene> = batch
-            .iter()
-            .map(|e| (e.scene.clone(), e.n_ref_valid))
-            .collect();
+        let replay = replay.filter(|r| !r.is_empty());
+        let imitation: Vec<ImitationScene> = match replay {
+            Some(r) => r.to_vec(),
+            None => batch
+                .iter()
+                .map(|e| (e.scene.clone(), e.n_ref_valid))
+                .collect(),
+        };
         let (l_match, l_score) = if self.cfg.grpo.lambda_match > 0.0 || self.cfg.score_weight > 0.0
         {
-            let (l, score) = self.matching_terms(&ctx, &imitation)?;
+            let replay_ctx;
+            let match_ctx = match replay {
+                Some(_) => {
+                    let inputs: Vec<SceneInputs> =
+                        imitation.iter().map(|(s, _)| s.clone()).collect();
+                    replay_ctx = self.model.encode_scene(&self.batch(&inputs)?)?;
+                    &replay_ctx
+                }
+                None => &ctx,
+            };
+            let (l, score) = self.matching_terms(match_ctx, &imitation)?;
             let scale = reference_scale(&imitation);
             (l.affine(1.0 / f64::from(scale), 0.0)?, score)
         } else {
@@ -779,6 +815,8 @@ impl Learner {
             div: DivMetrics::of(&mode_sets, self.model_cfg.dt),
             staleness,
             batch: b,
+            match_scenes: imitation.len(),
+            replayed: replay.is_some(),
         })
     }
 

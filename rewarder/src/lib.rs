@@ -22,6 +22,7 @@ pub mod outcome;
 pub mod process;
 pub mod provenance;
 pub mod published;
+pub mod replay;
 pub mod rewards;
 pub mod rollout;
 pub mod scene;

@@ -29,7 +29,9 @@ use crate::curves::Curves;
 use crate::ingest::{Ingest, IngestStats};
 use crate::learner::{Learner, UpdateReport};
 use crate::published::PublishedVersion;
+use crate::replay::Replay;
 use crate::rewards::{self, REWARD_COLUMNS, RewardConfig};
+use crate::stream::SceneCache;
 
 // The rewards topic schema documents the columns the reward terms fill.
 const _: () = assert!(REWARD_COLUMNS == schema::rewards::COLUMNS);
@@ -78,6 +80,19 @@ pub struct RewarderArgs {
     /// Stop after this many updates (default: run until SIGINT/SIGTERM).
     #[arg(long)]
     pub max_updates: Option<u64>,
+    /// Scene caches of the IL (`diver train cache`, repeatable) to replay: every update takes
+    /// L_match and the score loss over `--replay-batch` scenes drawn from a shuffle buffer
+    /// over all their shards, instead of over the rollouts' own scenes (see
+    /// [`crate::replay`]). The binary opens them (it alone reads the shard format) and hands
+    /// them to [`run`]; they must hold the perception node's split and road edges.
+    #[arg(long)]
+    pub replay_cache: Vec<PathBuf>,
+    /// With `--replay-cache`: imitation scenes per update.
+    #[arg(long, default_value_t = 8)]
+    pub replay_batch: usize,
+    /// With `--replay-cache`: scenes in the replay's shuffle buffer.
+    #[arg(long, default_value_t = 2000)]
+    pub replay_buffer: usize,
 }
 
 /// One line of the `metrics` topic (and of the metrics CSV).
@@ -206,7 +221,13 @@ fn start_learner(
     Ok(learner)
 }
 
-pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
+/// The learner process. `replay` is the opened `--replay-cache` (the binary reads the shard
+/// format); passing caches without it, or it without caches, is a caller's error.
+pub fn run(args: RewarderArgs, replay: Option<&SceneCache>) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.replay_cache.is_empty() == replay.is_none(),
+        "--replay-cache needs the caches opened by the binary (`diver rewarder`)"
+    );
     let setup = args.model.load()?;
     let out_dir = args.session_dir.join("learner");
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
@@ -251,6 +272,29 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
         "rewarder ready"
     );
 
+    let mut replay = replay.map(|cache| {
+        let cfg = learner.config();
+        if cfg.grpo.lambda_match <= 0.0 && cfg.score_weight <= 0.0 {
+            tracing::warn!(
+                "--replay-cache with λ_match and the score weight both 0: nothing uses the replay"
+            );
+        }
+        tracing::info!(
+            shards = cache.shards.len(),
+            frames = cache.frames(),
+            batch = args.replay_batch,
+            buffer = args.replay_buffer,
+            manifest_sha256 = %cache.manifest_sha256,
+            "L_match on scenes replayed from the IL's caches"
+        );
+        Replay::new(
+            cache,
+            args.replay_buffer,
+            args.replay_batch,
+            args.model.seed,
+            learner.step(),
+        )
+    });
     let mut state = UpdateLoop::new(&learner, &out.dir);
     // With r_CL the FIFO can stay empty while rollouts wait for their episode to end, and a
     // learner-paced perception steps only on the learner's metrics: see `UpdateLoop::heartbeat`.
@@ -270,7 +314,11 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
             }
             continue;
         };
-        let report = match learner.grpo_update(&batch) {
+        let scenes = match replay.as_mut() {
+            Some(r) => Some(r.next_batch().context("replaying the IL's scene caches")?),
+            None => None,
+        };
+        let report = match learner.grpo_update_with(&batch, scenes.as_deref()) {
             Ok(r) => r,
             Err(e) => {
                 state.failed += 1;
@@ -296,6 +344,13 @@ pub fn run(args: RewarderArgs) -> anyhow::Result<()> {
     write_checkpoint(&learner, &state.curves, &out.dir, args.keep_checkpoints)?;
     if let Ok(ingest) = shared.ingest.lock() {
         tracing::info!(stats = ?ingest.stats, "rewarder stopped");
+    }
+    if let Some(r) = &replay {
+        tracing::info!(
+            scenes_read = r.scenes_read(),
+            rejected = r.rejected(),
+            "replay stopped"
+        );
     }
     result.and(rx_result)
 }

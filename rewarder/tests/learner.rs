@@ -81,6 +81,44 @@ fn imitation_updates_reduce_the_matching_loss() {
     assert!(r.loss_imitation.is_finite() && r.grad_norm > 0.0);
 }
 
+/// `--replay-cache`: L_match of a GRPO update is taken over the replayed imitation scenes,
+/// not the rollouts' own. With the GRPO term off, updates on rollouts of one scene set must
+/// lower the matching loss of *other* scenes (the replay's), which they only can through the
+/// replay; the report says what L_match was over.
+#[test]
+fn grpo_updates_take_the_matching_loss_over_replayed_scenes() {
+    let cfg = common::tiny_config();
+    let anchors = diver_padg::Anchors::default_fan(cfg.modes, cfg.horizon, cfg.dt);
+    let mut lc = diver_rewarder::learner::LearnerConfig::default();
+    lc.schedule.base_lr = 1e-2;
+    lc.schedule.warmup_steps = 2;
+    lc.grpo.lambda_rl = 0.0;
+    // L_match alone: online it is normalised by the references' scale (≈ 10³ m² on these
+    // scenes), so the score loss would otherwise outweigh it.
+    lc.score_weight = 0.0;
+    let mut l = diver_rewarder::learner::Learner::new(cfg, anchors, lc, 5).unwrap();
+    let online = common::scenes(2, 50);
+    let replay = common::scenes(3, 500);
+    let rollouts = l.sample_rollouts(&online, 1).unwrap();
+    let own = l.grpo_update(&rollouts).unwrap();
+    assert_eq!((own.match_scenes, own.replayed), (2, false));
+    let before = l.imitation_loss(&replay, ImitationKind::Matching).unwrap();
+    for _ in 0..20 {
+        let r = l.grpo_update_with(&rollouts, Some(&replay)).unwrap();
+        assert_eq!((r.match_scenes, r.replayed, r.batch), (3, true, 2));
+        assert!(r.loss_match.is_finite() && r.loss_match > 0.0);
+    }
+    let after = l.imitation_loss(&replay, ImitationKind::Matching).unwrap();
+    eprintln!("replayed scenes' matching loss {before:.1} → {after:.1}");
+    assert!(
+        after < 0.7 * before,
+        "replayed scenes' matching loss {before} → {after}"
+    );
+    // An empty replay falls back to the rollouts' scenes.
+    let r = l.grpo_update_with(&rollouts, Some(&[])).unwrap();
+    assert_eq!((r.match_scenes, r.replayed), (2, false));
+}
+
 #[test]
 fn checkpoint_resumes_bit_identically() {
     let scratch = common::temp_dir("resume");

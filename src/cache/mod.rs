@@ -308,26 +308,46 @@ pub fn run(args: CacheArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `diver train il --cache DIR...`: the caches' shards streamed into the imitation trainer;
-/// the weights' provenance is the caches' split, and `diver.data_sha256` is the sha256 of the
-/// manifest (which names every shard's sha256) — of the manifests' hashes, one per line, when
-/// several caches are streamed together.
-pub fn train_il(
-    args: &diver_rewarder::TrainIlArgs,
-) -> anyhow::Result<diver_rewarder::TrainSummary> {
+/// Scene caches opened together (`diver train il --cache`, `diver rewarder --replay-cache`):
+/// every shard verified, in manifest order, each cache's shards listed as often as its repeat
+/// count says; all of one split and one set of road edges (weights trained on them read those
+/// edges, and a split is never mixed into another's training).
+pub struct OpenedCaches {
+    pub shards: Vec<diver_rewarder::stream::CacheShard>,
+    pub reader: shard::CacheShards,
+    /// The manifest's sha256, or of the manifests' hashes (one per line) for several caches.
+    pub manifest_sha256: String,
+    pub split: String,
+    pub split_file: String,
+    pub edges: EdgeSet,
+}
+
+impl OpenedCaches {
+    /// The caches as the rewarder crate streams them.
+    pub fn scene_cache(&self) -> diver_rewarder::stream::SceneCache<'_> {
+        diver_rewarder::stream::SceneCache {
+            shards: self.shards.clone(),
+            manifest_sha256: self.manifest_sha256.clone(),
+            reader: &self.reader,
+        }
+    }
+}
+
+/// Opens `dirs` (each read `repeats[i]` times per epoch; none given: once each).
+pub fn open_caches(dirs: &[PathBuf], repeats: &[u32]) -> anyhow::Result<OpenedCaches> {
     let mut all_shards = Vec::new();
     let mut expected = BTreeMap::new();
     let mut hashes = Vec::new();
     let mut split: Option<(String, String)> = None;
     let mut edges: Option<EdgeSet> = None;
     anyhow::ensure!(
-        args.cache_repeats.is_empty() || args.cache_repeats.len() == args.cache.len(),
+        repeats.is_empty() || repeats.len() == dirs.len(),
         "--cache-repeats has {} counts for {} caches: give one per --cache, in their order",
-        args.cache_repeats.len(),
-        args.cache.len()
+        repeats.len(),
+        dirs.len()
     );
-    for (c, dir) in args.cache.iter().enumerate() {
-        let repeats = args.cache_repeats.get(c).copied().unwrap_or(1);
+    for (c, dir) in dirs.iter().enumerate() {
+        let repeats = repeats.get(c).copied().unwrap_or(1);
         let (m, sha, shards, reader) = shard::open(dir)?;
         let this = (m.params.split.clone(), m.params.split_file.clone());
         match edges {
@@ -356,7 +376,7 @@ pub fn train_il(
             shards = shards.len(),
             repeats,
             manifest_sha256 = %sha,
-            "imitation on a scene cache"
+            "opened a scene cache"
         );
         hashes.push(sha);
         expected.extend(reader.expected);
@@ -373,27 +393,84 @@ pub fn train_il(
             all_shards.extend(entries.iter().cloned());
         }
     }
-    let (split, split_file) = split.context("train il --cache needs at least one cache")?;
+    let (split, split_file) = split.context("at least one scene cache is needed")?;
     let manifest_sha256 = match hashes.as_slice() {
         [one] => one.clone(),
         many => manifest::sha256_hex(many.join("\n").as_bytes()),
     };
-    let mut args = args.clone();
-    args.provenance = Some(diver_rewarder::Provenance {
+    Ok(OpenedCaches {
+        shards: all_shards,
+        reader: shard::CacheShards { expected },
+        manifest_sha256,
         split,
         split_file,
-        data_sha256: manifest_sha256.clone(),
+        edges: edges.unwrap_or_default(),
+    })
+}
+
+/// `diver rewarder`: the learner process, with its `--replay-cache` opened here (the binary
+/// alone reads the shard format). The caches must be of the perception node's split and road
+/// edges, as the launch file it runs under names them: replaying `val` scenes into training
+/// would tune on `val`, and other edges are other inputs.
+pub fn run_rewarder(args: diver_rewarder::RewarderArgs) -> anyhow::Result<()> {
+    if args.replay_cache.is_empty() {
+        return diver_rewarder::run(args, None);
+    }
+    let caches = open_caches(&args.replay_cache, &[])?;
+    match &args.provenance {
+        Some(p) if p.split != diver_rewarder::provenance::UNKNOWN => {
+            check_replay_matches(p, &caches)?
+        }
+        _ => tracing::warn!(
+            "the worlds' split is unknown (not under diver launch): --replay-cache's split and \
+             road edges are not checked against them"
+        ),
+    }
+    diver_rewarder::run(args, Some(&caches.scene_cache()))
+}
+
+/// The replayed caches hold the worlds' split and road edges.
+fn check_replay_matches(
+    p: &diver_rewarder::Provenance,
+    caches: &OpenedCaches,
+) -> anyhow::Result<()> {
+    if p.split != caches.split {
+        bail!(
+            "--replay-cache holds `{}` scenes, the worlds drive `{}`: the replay must be of \
+             the training split",
+            caches.split,
+            p.split
+        );
+    }
+    let edges = p.map_edges.as_deref().unwrap_or(EdgeSet::default().name());
+    if edges != caches.edges.name() {
+        bail!(
+            "--replay-cache scenes carry `{}` road edges, the worlds `{edges}`: the model \
+             would imitate inputs the planner never sees",
+            caches.edges.name()
+        );
+    }
+    Ok(())
+}
+
+/// `diver train il --cache DIR...`: the caches' shards streamed into the imitation trainer;
+/// the weights' provenance is the caches' split, and `diver.data_sha256` is the sha256 of the
+/// manifest (which names every shard's sha256) — of the manifests' hashes, one per line, when
+/// several caches are streamed together.
+pub fn train_il(
+    args: &diver_rewarder::TrainIlArgs,
+) -> anyhow::Result<diver_rewarder::TrainSummary> {
+    let caches = open_caches(&args.cache, &args.cache_repeats)?;
+    let mut args = args.clone();
+    args.provenance = Some(diver_rewarder::Provenance {
+        split: caches.split.clone(),
+        split_file: caches.split_file.clone(),
+        data_sha256: caches.manifest_sha256.clone(),
         command: diver_rewarder::provenance::command_line(),
-        map_edges: edges.map(|e| e.name().to_string()),
+        map_edges: Some(caches.edges.name().to_string()),
         build: Some(crate::provenance::BUILD.to_string()),
     });
-    let reader = shard::CacheShards { expected };
-    let cache = diver_rewarder::stream::SceneCache {
-        shards: all_shards,
-        manifest_sha256,
-        reader: &reader,
-    };
-    diver_rewarder::train_il_cached(&args, &cache)
+    diver_rewarder::train_il_cached(&args, &caches.scene_cache())
 }
 
 #[cfg(test)]
@@ -407,6 +484,42 @@ mod tests {
     struct Cli {
         #[command(flatten)]
         cache: CacheArgs,
+    }
+
+    fn opened(split: &str, edges: EdgeSet) -> OpenedCaches {
+        OpenedCaches {
+            shards: Vec::new(),
+            reader: shard::CacheShards {
+                expected: BTreeMap::new(),
+            },
+            manifest_sha256: String::new(),
+            split: split.to_string(),
+            split_file: "splits/v1.toml".to_string(),
+            edges,
+        }
+    }
+
+    /// The replay holds the worlds' split and road edges, or the learner does not start.
+    #[test]
+    fn replay_of_another_split_or_edges_is_refused() {
+        let worlds = |split: &str, edges: Option<&str>| diver_rewarder::Provenance {
+            split: split.to_string(),
+            split_file: "splits/v1.toml".to_string(),
+            data_sha256: String::new(),
+            command: String::new(),
+            map_edges: edges.map(String::from),
+            build: None,
+        };
+        let drivable = worlds("train", Some("drivable"));
+        check_replay_matches(&drivable, &opened("train", EdgeSet::Drivable)).unwrap();
+        let e = check_replay_matches(&drivable, &opened("val", EdgeSet::Drivable)).unwrap_err();
+        assert!(e.to_string().contains("`val` scenes"), "{e}");
+        let e = check_replay_matches(&drivable, &opened("train", EdgeSet::default()))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("road edges"), "{e}");
+        // A launch file without --map-edges runs the default edges.
+        check_replay_matches(&worlds("train", None), &opened("train", EdgeSet::default())).unwrap();
     }
 
     fn args(extra: &[&str]) -> CacheArgs {
