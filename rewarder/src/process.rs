@@ -314,8 +314,11 @@ pub fn run(args: RewarderArgs, replay: Option<&SceneCache>) -> anyhow::Result<()
             }
             continue;
         };
-        let scenes = match replay.as_mut() {
-            Some(r) => Some(r.next_batch().context("replaying the IL's scene caches")?),
+        // A damaged shard ends the run like any fatal error: checkpoint written, receiver
+        // joined (below), never trained on in part.
+        let scenes = match replay.as_mut().map(Replay::next_batch) {
+            Some(Ok(s)) => Some(s),
+            Some(Err(e)) => break Err(e.context("replaying the IL's scene caches")),
             None => None,
         };
         let report = match learner.grpo_update_with(&batch, scenes.as_deref()) {

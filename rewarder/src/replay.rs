@@ -62,27 +62,16 @@ impl<'a> Replay<'a> {
 mod tests {
     #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
 
-    use std::path::{Path, PathBuf};
+    use std::path::PathBuf;
 
-    use diver_bus::OwnedFrame;
     use diver_padg::PadgConfig;
     use diver_padg::synthetic::{SyntheticSizes, synthetic_scene};
 
     use super::*;
-    use crate::stream::{CacheShard, ShardReader};
+    use crate::stream::CacheShard;
+    use crate::stream::tests::Frames;
 
     /// One in-memory shard of scenes told apart by their ego x (= index).
-    struct Frames(Vec<OwnedFrame>);
-
-    impl ShardReader for Frames {
-        fn frames<'a>(
-            &'a self,
-            _shard: &Path,
-        ) -> anyhow::Result<Box<dyn Iterator<Item = anyhow::Result<OwnedFrame>> + 'a>> {
-            Ok(Box::new(self.0.iter().cloned().map(Ok)))
-        }
-    }
-
     fn reader(n: usize) -> Frames {
         let (cfg, sizes) = (PadgConfig::default(), SyntheticSizes::default());
         Frames(

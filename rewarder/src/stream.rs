@@ -417,7 +417,7 @@ impl Batches for Streamed<'_> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is how a test reports
 
     use rand::SeedableRng;
@@ -429,8 +429,8 @@ mod tests {
     /// The synthetic GTs' waypoint spacing (s).
     const DT: f32 = 0.5;
 
-    /// One "shard" of scene frames held in memory: every fourth scene's expert pulls out.
-    struct Frames(Vec<OwnedFrame>);
+    /// One "shard" of scene frames held in memory (every fourth scene's expert pulls out).
+    pub(crate) struct Frames(pub(crate) Vec<OwnedFrame>);
 
     impl ShardReader for Frames {
         fn frames<'a>(
